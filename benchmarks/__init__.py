@@ -1,0 +1,1 @@
+"""jaxfrenet benchmarks.  Each script prints a table and writes JSON to ``benchmarks/results/``."""

@@ -1,0 +1,84 @@
+"""Environment steps per second against the number of parallel environments.
+
+    python -m benchmarks.env_throughput                # both presets, 1 .. 16384 envs
+    python -m benchmarks.env_throughput --envs 4096 --presets paper
+
+Random actions are drawn inside the compiled loop; compile time is measured
+apart from run time.  Reports the median of ``--repeats`` runs (and the best).
+"""
+from __future__ import annotations
+
+import argparse
+
+import jax
+
+from benchmarks._common import compile_timed, machine, table, time_call, write
+from jaxfrenet import HighwayEnv
+
+DEFAULT_ENVS = (1, 64, 512, 4096, 16384)
+
+
+def rollout_fn(env, params, num_envs: int, steps: int):
+    def run(state, key):
+        def body(state, k):
+            ka, ks = jax.random.split(k)
+            action = env.action_space.sample(ka, (num_envs,))
+            obs, state, reward, terminated, truncated, info = env.step_batch(ks, state, action, params)
+            return state, reward.mean()
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+    return jax.jit(run)
+
+
+def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
+            repeats: int = 3) -> dict:
+    env = HighwayEnv(preset, action_mode=action_mode)
+    params = env.default_params
+    _, state = jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))
+    # Size the loop from a short probe so each timed run takes about target_s.
+    probe_steps = 4
+    probe, _ = compile_timed(rollout_fn(env, params, num_envs, probe_steps), state, jax.random.key(1))
+    jax.block_until_ready(probe(state, jax.random.key(1)))
+    t_probe, _, _ = time_call(probe, state, jax.random.key(2), repeats=2)
+    steps = int(max(8, min(4000, target_s / max(t_probe / probe_steps, 1e-6))))
+    fn, compile_s = compile_timed(rollout_fn(env, params, num_envs, steps), state, jax.random.key(3))
+    state, _ = jax.block_until_ready(fn(state, jax.random.key(4)))          # warm-up
+    med, best, _ = time_call(fn, state, jax.random.key(5), repeats=repeats)
+    sps = steps * num_envs / med
+    return {
+        "preset": preset, "action_mode": action_mode, "num_envs": num_envs, "steps": steps,
+        "ticks_per_step": env.ticks_per_step, "max_vehicles": env.max_vehicles,
+        "compile_s": compile_s, "run_s_median": med, "run_s_best": best,
+        "steps_per_s": sps, "steps_per_s_best": steps * num_envs / best,
+        "sim_s_per_wall_s": sps * env.ticks_per_step * float(params.dt),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", nargs="+", default=["paper", "reference"], choices=["paper", "reference"])
+    ap.add_argument("--envs", nargs="+", type=int, default=list(DEFAULT_ENVS))
+    ap.add_argument("--action-mode", default="continuous", choices=["continuous", "discrete"])
+    ap.add_argument("--target-seconds", type=float, default=1.0, help="length of one timed run")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default="env_throughput")
+    args = ap.parse_args(argv)
+    rows = []
+    for preset in args.presets:
+        for n in args.envs:
+            row = measure(preset, n, args.action_mode, args.target_seconds, args.repeats)
+            rows.append(row)
+            print(f"{preset:9s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
+                  f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
+    path = write(args.out, {"rows": rows})
+    m = machine()
+    print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")
+    print(table(rows, [("preset", "preset", ""), ("num_envs", "envs", "d"),
+                       ("steps_per_s", "env steps/s", ",.0f"),
+                       ("sim_s_per_wall_s", "simulated s / wall s", ",.0f"),
+                       ("compile_s", "compile s", ".1f")]))
+    print(f"\nwrote {path}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,777 @@
+"""``HighwayEnv``: the Frenet-frame highway, gymnax-style pure functions.
+
+::
+
+    env = HighwayEnv(preset="paper")             # or "reference"; action_mode="discrete"
+    params = env.default_params
+    obs, state = env.reset_batch(key, params, num_envs=4096)     # the fast path
+    obs, state, reward, terminated, truncated, info = env.step_batch(key, state, actions, params)
+
+    obs, state = env.reset(key, params)                           # one environment
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+
+The batched calls are the implementation; the single-environment calls run
+them with a batch of one.  Observations, actions, rewards and ``info`` are
+batch-first (``[B, ...]``); the state keeps the environment axis *last* (see
+:class:`~jaxfrenet.env.state.EnvState`).
+
+One RL step plans a trajectory from the ego's actual state (so consecutive
+plans join with continuous position, speed and acceleration) and drives the
+first ``ticks_per_step`` ticks of it (``dt = 0.1`` s) while the traffic
+follows the IDM.  Each tick makes one ego-versus-traffic pass whose offsets
+serve the traffic's leader choice, the collision check, the ego's leader and
+TTC, and the observation rows.  Traffic that keeps its lane keeps its order
+(:mod:`~jaxfrenet.env.scenarios`), so its leader among traffic is the next
+slot and only the ego, who changes lanes, is compared with everyone every
+tick.  With ``traffic_lane_changes=True`` the all-pairs leader search runs
+every tick instead.
+
+**Actions.**
+
+* ``paper`` / ``continuous``: ``(v_f, d_f, t_f)`` in [-1, 1]^3, mapped affinely
+  to ``[v_f_min, v_f_max] = [0, 25]`` m/s, ``[d_f_min, d_f_max] = [-5.25, 8.75]`` m
+  (edge to edge: targets need not be lane centres, and a target within half
+  a car width of an edge leaves the road) and ``[t_f_min, t_f_max] = [3, 6]`` s.
+  Lateral: quintic to ``(d_f, 0, 0)``; longitudinal: quartic to ``(v_f, 0)``,
+  whose acceleration the ego tracks within ``[-ego_b_max, ego_a_max]`` with
+  speed >= 0.
+* ``reference`` / ``continuous``: one lateral value in [-1, 1]; above
+  ``+0.33`` asks for the lane to the left, below ``-0.33`` for the one to the
+  right (positive = towards +d = left); the target is that lane's centre,
+  reached by a quintic over 5 s, re-planned every step.  Speed: IDM cruise
+  control at ``v_target``.
+* ``discrete`` (either preset): 0 keep, 1 left, 2 right; the lane target is
+  reached by a quintic over ``lane_change_duration``, speed from the IDM.
+
+Actions outside [-1, 1] are clipped; discrete actions are clipped to {0, 1, 2}.
+A NaN action (any component) is replaced by the *hold* action -- keep the
+current speed and the nearest lane centre (continuous), or keep the lane
+(lane-level) -- and flagged in ``info["invalid_action"]``; it never reaches the
+state.
+
+**Episode end.** ``terminated`` on a collision (reward -10), on leaving the
+road (``paper``: any part of the ego's box beyond an edge; reward -10) and on
+reaching ``episode_distance`` metres (a success).  ``truncated`` after
+``max_steps`` steps.  ``step`` resets finished environments automatically; the
+observation before the reset is ``info["final_obs"]``.  Within a step, the
+world freezes at the tick that ends the episode.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxfrenet.env import observation as obs_lib
+from jaxfrenet.env.reward import paper_reward, reference_reward
+from jaxfrenet.env.scenarios import make_ego, make_traffic, paper_scenario, reference_scenario
+from jaxfrenet.env.state import EgoState, EnvParams, EnvState, EpisodeStats, TrafficState, VehiclePool
+from jaxfrenet.sim import counter_rng as crng
+from jaxfrenet.sim import road as road_lib
+from jaxfrenet.sim.collision import time_to_collision
+from jaxfrenet.sim.idm import IDMParams, find_leaders, idm_acceleration, leader_gaps
+from jaxfrenet.sim.mobil import evaluate_lane_change
+from jaxfrenet.sim.polynomials import polyval, quartic_coefficients, quintic_coefficients
+
+__all__ = ["HighwayEnv", "PRESETS", "ACTION_MODES", "Space", "env_slice"]
+
+PRESETS = ("paper", "reference")
+ACTION_MODES = ("continuous", "discrete")
+# Below this longitudinal speed [m/s] the heading of the velocity is taken
+# against this speed instead, so the yaw rate of a (nearly) stopped car stays finite.
+_YAW_SPEED_FLOOR = 1.0
+_NOISE_STREAM = 101
+
+
+@dataclasses.dataclass(frozen=True)
+class Space:
+    """A box (float32, ``low``..``high``) or a discrete space (``n`` actions, int32)."""
+
+    shape: tuple[int, ...]
+    dtype: Any
+    low: float | None = None
+    high: float | None = None
+    n: int | None = None
+
+    def sample(self, key, batch_shape: tuple[int, ...] = ()):
+        if self.n is not None:
+            return jax.random.randint(key, batch_shape + self.shape, 0, self.n, jnp.int32)
+        return jax.random.uniform(key, batch_shape + self.shape, jnp.float32, self.low, self.high)
+
+
+def env_slice(state: EnvState, index) -> EnvState:
+    """Environment ``index`` of a batched state (its environment axis removed)."""
+    return jax.tree.map(lambda x: x[..., index], state).replace(history=state.history[index])
+
+
+def _as_batch_of_one(state: EnvState) -> EnvState:
+    """The inverse of ``env_slice(state, 0)`` for a batch of one."""
+    return jax.tree.map(lambda x: x[..., None], state).replace(history=state.history[None])
+
+
+class _Carry(NamedTuple):
+    ego: EgoState
+    traffic: TrafficState
+    ds: jnp.ndarray          # [N, B] traffic s - ego s, wrapped
+    dd: jnp.ndarray          # [N, B] traffic d - ego d
+    lead_gap: jnp.ndarray    # [B] ego's leader gap, m (inf if none)
+    lead_v: jnp.ndarray      # [B] ego's leader speed
+    alive: jnp.ndarray       # [B] bool, episode still running
+    collided: jnp.ndarray
+    offroad: jnp.ndarray
+    finished: jnp.ndarray
+    ticks: jnp.ndarray       # int32 scalar, ticks run (never batched: the gate of _materialise)
+
+
+class HighwayEnv:
+    """The highway environment.  See the module docstring for the whole contract.
+
+    Args:
+      preset: ``"paper"`` (default; the paper's spaces, reward and termination) or
+        ``"reference"`` (what the released code did; comparable to its logs).
+      action_mode: ``"continuous"`` (default) or ``"discrete"`` (keep/left/right).
+      max_vehicles: static size of the traffic arrays (default 20 paper, 12 reference).
+      ticks_per_step: simulator ticks per RL step (default 10 paper, 47 reference).
+      road: a :class:`~jaxfrenet.sim.road.Road` (default: the ~3.2 km loop).
+      lanes: the :class:`~jaxfrenet.sim.road.Lanes` layout.
+      ego_length, ego_width: ego box, m.
+      traffic_lane_changes: let traffic change lanes by MOBIL (decided once per
+        RL step, executed as a lateral quintic); off by default, as in the paper.
+      observation_noise: draw perception noise (``params.obs_noise`` is its std);
+        default on for ``paper``, off for ``reference`` (the code had none).
+    """
+
+    def __init__(self, preset: str = "paper", *, action_mode: str = "continuous",
+                 max_vehicles: int | None = None, ticks_per_step: int | None = None,
+                 road: road_lib.Road | None = None, lanes: road_lib.Lanes = road_lib.Lanes(),
+                 ego_length: float = 5.0, ego_width: float = 2.0,
+                 traffic_lane_changes: bool = False, observation_noise: bool | None = None):
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"unknown action_mode {action_mode!r}; choose one of {ACTION_MODES}")
+        self.preset = preset
+        self.action_mode = action_mode
+        self.max_vehicles = int(max_vehicles if max_vehicles is not None else
+                                (20 if preset == "paper" else 12))
+        self.ticks_per_step = int(ticks_per_step if ticks_per_step is not None else
+                                  (10 if preset == "paper" else 47))
+        if self.max_vehicles < 1:
+            raise ValueError(f"max_vehicles must be a positive integer, got {max_vehicles!r}")
+        if self.ticks_per_step < 1:
+            raise ValueError(f"ticks_per_step must be a positive integer, got {ticks_per_step!r}")
+        self.road = road if road is not None else road_lib.closed_loop()
+        self.lanes = lanes
+        self.ego_length = float(ego_length)
+        self.ego_width = float(ego_width)
+        self.traffic_lane_changes = bool(traffic_lane_changes)
+        self.observation_noise = (preset == "paper") if observation_noise is None else bool(observation_noise)
+        self.plans_speed = preset == "paper" and action_mode == "continuous"
+        # The code re-plans the lane quintic every step; a lane command in the
+        # paper preset keeps its plan until the target changes.
+        self.replan_every_step = preset == "reference"
+        self._track_length = self.road.length if self.road.closed else None
+        # The paper scenario keeps each lane's vehicles in a fixed block of
+        # slots (until traffic changes lanes), which the observation exploits.
+        self._lane_blocks = (self.max_vehicles // lanes.num
+                             if preset == "paper" and not traffic_lane_changes else None)
+        self._jit_new_state = jax.jit(lambda ego, traffic, seed, params: self._new_state(
+            (ego, traffic, seed), params))
+        # Which rows of the last-30-ticks window the observation shows, which
+        # ticks of a step must produce a row, and how many rows the state keeps.
+        H, T = obs_lib.HISTORY, self.ticks_per_step
+        self._obs_rows = obs_lib.PAPER_ROWS if preset == "paper" else obs_lib.REFERENCE_ROWS
+        self._num_features = obs_lib.PAPER_FEATURES if preset == "paper" else obs_lib.REFERENCE_FEATURES
+        if T >= H:
+            self._row_ticks = tuple(T - H + r for r in self._obs_rows)
+            self._stored_rows = len(self._obs_rows)
+        else:
+            self._row_ticks = tuple(range(T))
+            self._stored_rows = H
+
+    # ------------------------------------------------------------------ spaces
+    @property
+    def name(self) -> str:
+        return f"Highway-{self.preset}-{self.action_mode}"
+
+    @property
+    def observation_shape(self) -> tuple[int, ...]:
+        return (len(self._obs_rows), self._num_features)
+
+    @property
+    def observation_space(self) -> Space:
+        return Space(self.observation_shape, jnp.float32, -1.0, 1.0)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        if self.action_mode == "discrete":
+            return ()
+        return (3,) if self.preset == "paper" else (1,)
+
+    @property
+    def num_actions(self) -> int | None:
+        return 3 if self.action_mode == "discrete" else None
+
+    @property
+    def action_space(self) -> Space:
+        if self.action_mode == "discrete":
+            return Space((), jnp.int32, n=3)
+        return Space(self.action_shape, jnp.float32, -1.0, 1.0)
+
+    @property
+    def default_params(self) -> EnvParams:
+        if self.preset == "paper":
+            return EnvParams()
+        return EnvParams(
+            episode_distance=750.0, max_steps=50, w_speed_width=5.0, w_lc_plus=1.0,
+            w_lc_minus=0.2, lc_gain_threshold=0.07, ego_v_init_min=0.0, ego_v_init_max=0.0,
+            lane_change_duration=5.0, obs_noise=0.0, pool=VehiclePool.reference())
+
+    # ------------------------------------------------------------------ batched API
+    def reset_batch(self, key, params: EnvParams | None = None, num_envs: int = 1):
+        """Starts ``num_envs`` episodes.  Returns ``(obs [B, ...], state)``."""
+        params = self.default_params if params is None else params
+        state = self._reset_state(key, params, int(num_envs))
+        return self._observe(state.history), state
+
+    def step_batch(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """One RL step of every environment, with auto-reset.
+
+        Args:
+          key: a ``jax.random`` key for this step (one for the whole batch).
+          state: batched :class:`EnvState`.
+          action: ``[B, *action_shape]``.
+        Returns:
+          ``(obs [B, ...], state, reward [B], terminated [B], truncated [B], info)``;
+          ``info["final_obs"]`` is the observation before any reset.
+        """
+        params = self.default_params if params is None else params
+        k_step, k_reset = jax.random.split(key)
+        fresh = self._fresh_episodes(k_reset, params, state.step.shape[-1])
+        obs, next_state, reward, terminated, truncated, info, gate = self._step(
+            k_step, state, action, params)
+        done = terminated | truncated
+        fresh = self._new_state(fresh, params, gate)
+        next_state = _select_env(done, fresh, next_state)
+        info["final_obs"] = obs
+        return next_state.history, next_state, reward, terminated, truncated, info
+
+    def step_env_batch(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """One RL step without auto-reset (gymnax's ``step_env``), batched."""
+        params = self.default_params if params is None else params
+        return self._step(key, state, action, params)[:6]
+
+    def ego_from(self, s, d, v, lane=None) -> EgoState:
+        """Egos [B] at arc length ``s``, offset ``d`` and speed ``v``, driving straight.
+
+        ``lane`` (the lane-level commands' target) defaults to the nearest lane.
+        """
+        s, d, v = (jnp.atleast_1d(jnp.asarray(x, jnp.float32)) for x in (s, d, v))
+        lane = self.lanes.index(d) if lane is None else jnp.atleast_1d(jnp.asarray(lane, jnp.int32))
+        return make_ego(self.road, s, d, v, lane)
+
+    def traffic_from(self, ego_s, s, d, v, *, v0=None, kind=None, active=None,
+                     params: EnvParams | None = None) -> TrafficState:
+        """Hand-built traffic in this environment's slot layout.
+
+        Args:
+          ego_s: [B] the egos' arc length (orders traffic around them).
+          s, d, v: [n, B] (or [n] for one environment) vehicle positions [m] and speeds [m/s].
+          v0: desired speeds (default: ``v``).  kind: vehicle-pool type per vehicle
+            (default 0, a car).  active: which of the n exist (default all).
+        Returns:
+          A :class:`TrafficState` with ``max_vehicles`` slots.
+        """
+        params = self.default_params if params is None else params
+        s = jnp.asarray(s, jnp.float32)
+        if s.ndim == 1:
+            s, d, v = s[:, None], jnp.asarray(d, jnp.float32)[:, None], jnp.asarray(v, jnp.float32)[:, None]
+            v0 = None if v0 is None else jnp.asarray(v0, jnp.float32)[:, None]
+            kind = None if kind is None else jnp.asarray(kind)[:, None]
+            active = None if active is None else jnp.asarray(active)[:, None]
+        n, num_envs = s.shape
+        if n > self.max_vehicles:
+            raise ValueError(f"{n} vehicles given; this env has max_vehicles={self.max_vehicles}")
+        pad = self.max_vehicles - n
+        grow = lambda x, fill: jnp.concatenate([jnp.broadcast_to(x, (n, num_envs)),
+                                                jnp.full((pad, num_envs), fill, jnp.asarray(x).dtype)])
+        kind = jnp.zeros((n, num_envs), jnp.int32) if kind is None else jnp.broadcast_to(kind, (n, num_envs))
+        active = jnp.ones((n, num_envs), bool) if active is None else active
+        v0 = v if v0 is None else v0
+        pool = params.pool
+        k = grow(kind, 0)
+        pick = lambda table: jnp.asarray(table)[k]
+        return make_traffic(
+            self.road, self.lanes, jnp.atleast_1d(jnp.asarray(ego_s, jnp.float32)), grow(s, 0.0),
+            grow(jnp.asarray(d, jnp.float32), 0.0), grow(jnp.asarray(v, jnp.float32), 0.0),
+            grow(jnp.asarray(v0, jnp.float32), 1.0), pick(pool.length), pick(pool.width),
+            pick(pool.a_max), pick(pool.b), pick(pool.time_headway), pick(pool.min_gap), k,
+            grow(jnp.asarray(active, bool), False), lane_blocks=self._lane_blocks,
+            num_slots=self.max_vehicles)
+
+    def state_from(self, ego: EgoState, traffic: TrafficState, params: EnvParams | None = None,
+                   key=None) -> tuple[jnp.ndarray, EnvState]:
+        """``(obs, state)`` of new episodes from hand-built egos and traffic.
+
+        Build them with :func:`~jaxfrenet.env.scenarios.make_ego` and
+        :func:`~jaxfrenet.env.scenarios.make_traffic` (batched, env axis last);
+        ``key`` seeds the first row's perception noise.
+        """
+        params = self.default_params if params is None else params
+        key = jax.random.key(0) if key is None else key
+        if traffic.s.shape[0] != self.max_vehicles:
+            raise ValueError(f"traffic has {traffic.s.shape[0]} slots; this env has max_vehicles="
+                             f"{self.max_vehicles}")
+        state = self._jit_new_state(ego, traffic, crng.seed_from_key(key), params)
+        return self._observe(state.history), state
+
+    # ------------------------------------------------------------------ single env
+    def reset(self, key, params: EnvParams | None = None):
+        """Starts one episode.  Returns ``(obs, state)``."""
+        obs, state = self.reset_batch(key, params, 1)
+        return obs[0], env_slice(state, 0)
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """One RL step of one environment (``step_batch`` with a batch of one)."""
+        out = self.step_batch(key, _as_batch_of_one(state), jnp.asarray(action)[None], params)
+        obs, next_state, reward, terminated, truncated, info = out
+        first = lambda x: x[0]
+        return (obs[0], env_slice(next_state, 0), reward[0], terminated[0], truncated[0],
+                jax.tree.map(first, info))
+
+    # ------------------------------------------------------------------ the step
+    def _step(self, key, state: EnvState, action, params: EnvParams):
+        """The step proper.  Also returns the materialisation ``gate`` (see :func:`_materialise`)."""
+        ego0, traffic = state.ego, state.traffic
+        ego, request, illegal, invalid = self._plan(ego0, action, params)
+        if self.traffic_lane_changes:
+            traffic = self._traffic_lane_decisions(ego, traffic, params)
+        ds, dd = self._offsets(ego, traffic)
+        lead_gap, lead_v = self._ego_leader(traffic, ds, dd, params)
+        n_env = ego.s.shape[-1]
+        false = jnp.zeros((n_env,), bool)
+        carry = _Carry(ego, traffic, ds, dd, lead_gap, lead_v, ~false, false, false, false, jnp.int32(0))
+        carry, (seen, ticks) = jax.lax.scan(
+            functools.partial(self._tick, params=params), carry, None, length=self.ticks_per_step)
+        ego, traffic = carry.ego, carry.traffic
+        gate = carry.ticks > 0
+
+        seen = jax.tree.map(lambda x: _take_static(x, self._row_ticks), seen)
+        seed = crng.seed_from_key(key)
+        rows = _materialise(gate, lambda: self._rows(seen, traffic, params, seed))
+        rows = _batch_first(gate, rows)                                        # [B, t, F]
+        history = self._push_history(state.history, rows)
+        lane = self.lanes.index(ego.d)
+        if self.preset == "paper":
+            lane_changed = lane != state.lane
+            reward, terms = paper_reward(ego0.v, ego.v, lane_changed, carry.collided, carry.offroad, params)
+        else:
+            lane_changed = (request != 0) & ~illegal
+            reward, terms = reference_reward(ego0.v, ego.v, lane_changed, carry.collided, illegal, params)
+        terminated = carry.collided | carry.offroad | carry.finished
+        step = state.step + 1
+        truncated = (step >= params.max_steps) & ~terminated
+        stats = _accumulate(state.stats, ticks, lane_changed)
+        episode_return = state.episode_return + reward
+        next_state = EnvState(ego=ego, traffic=traffic, history=history, step=step,
+                              episode_return=episode_return, lane=lane, stats=stats)
+        info = {
+            "episode_done": terminated | truncated,
+            "episode_return": episode_return,
+            "episode_length": step,
+            "success": carry.finished,
+            "collision": carry.collided,
+            "offroad": carry.offroad,
+            "distance": ego.distance,
+            "invalid_action": invalid,
+            "illegal_lane_change": illegal,
+            "reward_terms": terms,
+            "ticks": _materialise(gate, lambda: jax.tree.map(lambda x: x.T, ticks)),
+            "episode_stats": stats,
+        }
+        return self._observe(history), next_state, reward, terminated, truncated, info, gate
+
+    # ------------------------------------------------------------ internals
+    def _fresh_episodes(self, key, params, num_envs: int):
+        """New scenarios ``(ego, traffic, seed)`` for ``num_envs`` environments."""
+        scenario = paper_scenario if self.preset == "paper" else reference_scenario
+        seed = crng.seed_from_key(key)
+        ego, traffic = scenario(seed, num_envs, params, self.road, self.lanes, self.max_vehicles,
+                                self.ego_length)
+        return ego, traffic, seed
+
+    def _new_state(self, fresh, params, gate=None) -> EnvState:
+        """The state of new episodes; their history repeats the first tick's row."""
+        ego, traffic, seed = fresh
+        num_envs = ego.s.shape[-1]
+        ds, dd = self._offsets(ego, traffic)
+        seen = (ds[None], dd[None], ego.d[None], ego.v[None], ego.distance[None])
+        row = _batch_first(gate, _materialise(gate, lambda: self._rows(seen, traffic, params, seed)))
+        history = jnp.broadcast_to(row, (num_envs, self._stored_rows, self._num_features))
+        zero = jnp.zeros((num_envs,), jnp.float32)
+        stats = EpisodeStats(ticks=zero, sum_speed=zero, sum_abs_accel=zero, sum_abs_jerk=zero,
+                             sum_abs_yaw_rate=zero, min_ttc=jnp.full((num_envs,), jnp.inf, jnp.float32),
+                             lane_changes=zero)
+        return EnvState(ego=ego, traffic=traffic, history=history,
+                        step=jnp.zeros((num_envs,), jnp.int32), episode_return=zero,
+                        lane=self.lanes.index(ego.d), stats=stats)
+
+    def _reset_state(self, key, params, num_envs: int) -> EnvState:
+        return self._new_state(self._fresh_episodes(key, params, num_envs), params)
+
+    def _offsets(self, ego: EgoState, traffic: TrafficState):
+        return road_lib.delta_s(self.road, ego.s, traffic.s), traffic.d - ego.d
+
+    def _half_sums(self, traffic):
+        return 0.5 * (traffic.length + self.ego_length), 0.5 * (traffic.width + self.ego_width)
+
+    def _ego_leader(self, traffic, ds, dd, params):
+        """Gap [m] and speed of the ego's leader (reduces the vehicle axis)."""
+        hl, hw = self._half_sums(traffic)
+        gaps = leader_gaps(ds, dd, hl, hw, traffic.active, params.lateral_margin)
+        gap = jnp.min(gaps, axis=0)
+        v = jnp.max(jnp.where(gaps == gap, traffic.v, -jnp.inf), axis=0)
+        return gap, jnp.where(jnp.isinf(gap), 0.0, v)
+
+    def _rows(self, seen, traffic, params, seed):
+        """Observation rows [t, F, B] for the per-tick ``seen`` values (each [t, ...])."""
+        ds, dd, ego_d, ego_v, distance = seen
+        if self.preset == "paper":
+            noise = None
+            if self.observation_noise:
+                noise = crng.normal(seed, (2, len(obs_lib.PAPER_REGIONS)) + ego_d.shape, _NOISE_STREAM)
+            hl, _ = self._half_sums(traffic)
+            return obs_lib.paper_rows(distance, ego_d, ds, dd, hl, traffic.active, params, self.lanes, noise,
+                                      lane_blocks=self._lane_blocks)
+        noise = None
+        if self.observation_noise:
+            noise = crng.normal(seed, (len(obs_lib.REFERENCE_REGIONS),) + ego_d.shape, _NOISE_STREAM)
+        return obs_lib.reference_rows(ego_v, ego_d, ds, dd, traffic.active, params, self.lanes, noise)
+
+    def _push_history(self, history, rows):
+        """Appends rows [B, t, F] to the history [B, stored, F] (oldest first)."""
+        t = rows.shape[1]
+        if t >= self._stored_rows:
+            return rows[:, -self._stored_rows:]
+        return jnp.concatenate([history[:, t:], rows], axis=1)
+
+    def _observe(self, history):
+        """The observation [B, rows, F] shown for a history."""
+        if self._stored_rows == len(self._obs_rows):
+            return history
+        return jnp.stack([history[:, i] for i in self._obs_rows], axis=1)
+
+    def _lane_centre(self, lane):
+        return lane.astype(jnp.float32) * self.lanes.width
+
+    def _plan(self, ego: EgoState, action, params):
+        """Turns a batch of actions into the egos' new plans.
+
+        Returns ``(ego, request, illegal, invalid)``: the egos with their new
+        plans; the lane request (-1 right, 0 keep, +1 left; 0 in the paper
+        continuous mode); whether it pointed off the road; whether the action
+        held a NaN.
+        """
+        n_env = ego.s.shape[-1]
+        if self.plans_speed:
+            a = jnp.asarray(action, jnp.float32).reshape(n_env, 3)
+            invalid = jnp.any(jnp.isnan(a), axis=-1)
+            a = jnp.clip(jnp.where(jnp.isnan(a), 0.0, a), -1.0, 1.0)
+            lerp = lambda lo, hi, x: lo + 0.5 * (x + 1.0) * (hi - lo)
+            v_f = lerp(params.v_f_min, params.v_f_max, a[:, 0])
+            d_f = lerp(params.d_f_min, params.d_f_max, a[:, 1])
+            t_f = lerp(params.t_f_min, params.t_f_max, a[:, 2])
+            # Hold: keep the speed and settle on the nearest lane centre.
+            hold_lane = jnp.clip(self.lanes.index(ego.d), self.lanes.min_index, self.lanes.max_index)
+            v_f = jnp.where(invalid, ego.v, v_f)
+            d_f = jnp.where(invalid, self._lane_centre(hold_lane), d_f)
+            t_f = jnp.where(invalid, 0.5 * (params.t_f_min + params.t_f_max), t_f)
+            ego = ego.replace(
+                lon_coeffs=quartic_coefficients(0.0, ego.v, ego.a, v_f, 0.0, t_f, axis=0),
+                lat_coeffs=quintic_coefficients(ego.d, ego.d_dot, ego.d_ddot, d_f, 0.0, 0.0, t_f, axis=0),
+                plan_t=jnp.zeros_like(ego.plan_t), plan_T=t_f)
+            zeros = jnp.zeros((n_env,), jnp.int32)
+            return ego, zeros, jnp.zeros((n_env,), bool), invalid
+
+        a = jnp.asarray(action)
+        if self.action_mode == "discrete":
+            a = a.reshape(n_env)
+            if jnp.issubdtype(a.dtype, jnp.floating):
+                invalid = jnp.isnan(a)
+                a = jnp.where(invalid, 0.0, jnp.round(a))
+            else:
+                invalid = jnp.zeros((n_env,), bool)
+            a = jnp.clip(a.astype(jnp.int32), 0, 2)
+            request = jnp.where(a == 1, 1, jnp.where(a == 2, -1, 0)).astype(jnp.int32)
+        else:  # the code's 1-D lateral action, thresholded
+            a = a.astype(jnp.float32).reshape(n_env)
+            invalid = jnp.isnan(a)
+            a = jnp.where(invalid, 0.0, a)
+            request = jnp.where(a > params.lane_threshold, 1,
+                                jnp.where(a < -params.lane_threshold, -1, 0)).astype(jnp.int32)
+        target = ego.target_lane + request
+        illegal = (target < self.lanes.min_index) | (target > self.lanes.max_index)
+        target = jnp.where(illegal, ego.target_lane, target)
+        replan = jnp.ones((n_env,), bool) if self.replan_every_step else target != ego.target_lane
+        T = jnp.broadcast_to(jnp.asarray(params.lane_change_duration, jnp.float32), (n_env,))
+        new_lat = quintic_coefficients(ego.d, ego.d_dot, ego.d_ddot, self._lane_centre(target),
+                                       0.0, 0.0, T, axis=0)
+        ego = ego.replace(
+            lat_coeffs=jnp.where(replan, new_lat, ego.lat_coeffs),
+            plan_t=jnp.where(replan, 0.0, ego.plan_t),
+            plan_T=jnp.where(replan, T, ego.plan_T),
+            target_lane=target)
+        return ego, request, illegal, invalid
+
+    def _traffic_lane_decisions(self, ego, traffic: TrafficState, params):
+        """MOBIL for every traffic vehicle not already changing lanes (once per RL step)."""
+        return jax.vmap(functools.partial(self._mobil_one_env, params=params),
+                        in_axes=-1, out_axes=-1)(ego, traffic)
+
+    def _mobil_one_env(self, ego, traffic: TrafficState, *, params):
+        n = traffic.s.shape[0]
+        append = lambda xs, x: jnp.concatenate([xs, jnp.reshape(jnp.asarray(x, jnp.float32), (1,))])
+        # Everyone sees everyone, the ego included (appended as vehicle n).
+        s, d, v = append(traffic.s, ego.s), append(traffic.d, ego.d), append(traffic.v, ego.v)
+        length = append(traffic.length, self.ego_length)
+        width = append(traffic.width, self.ego_width)
+        v0 = append(traffic.v0, params.v_target)
+        idm_all = IDMParams(
+            a_max=append(traffic.a_max, params.ego_idm.a_max), b=append(traffic.b, params.ego_idm.b),
+            time_headway=append(traffic.time_headway, params.ego_idm.time_headway),
+            min_gap=append(traffic.min_gap, params.ego_idm.min_gap),
+            delta=params.traffic_idm_delta, max_decel=params.traffic_max_decel)
+        active = jnp.concatenate([traffic.active, jnp.ones((1,), bool)])
+        ds = road_lib.delta_s(self.road, s[:n, None], s[None, :])          # [n, n+1]
+        valid = active[None, :] & ~jnp.eye(n, n + 1, dtype=bool)
+        idm_self = _traffic_idm(traffic, params)
+        idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
+        lane = self.lanes.index(traffic.d)
+        rep = lambda x: jnp.broadcast_to(x[None, :], (n, n + 1))
+        best_gain = jnp.full((n,), -jnp.inf)
+        target = traffic.d
+        for direction in (1, -1):
+            t_lane = lane + direction
+            exists = (t_lane >= self.lanes.min_index) & (t_lane <= self.lanes.max_index)
+            t_d = self._lane_centre(t_lane)
+            change, gain, _ = evaluate_lane_change(
+                ds, rep(d), traffic.d, t_d, traffic.v, rep(v), traffic.length, rep(length),
+                traffic.width, rep(width), valid, traffic.v0, rep(v0), idm_self,
+                jax.tree.map(lambda p: rep(p) if jnp.ndim(p) else p, idm_all), params.traffic_mobil,
+                params.lateral_margin)
+            take = change & exists & idle & (gain > best_gain)
+            best_gain = jnp.where(take, gain, best_gain)
+            target = jnp.where(take, t_d, target)
+        starts = target != traffic.d
+        return traffic.replace(lc_d0=jnp.where(starts, traffic.d, traffic.lc_d0),
+                               lc_d1=jnp.where(starts, target, traffic.lc_d1),
+                               lc_t=jnp.where(starts, 0.0, traffic.lc_t))
+
+    def _traffic_leaders(self, ego, traffic: TrafficState, ds, dd, params):
+        """Gap [m] and speed of each traffic vehicle's leader, the ego included; [N, B]."""
+        hl, hw = self._half_sums(traffic)
+        if self.traffic_lane_changes:
+            search = functools.partial(find_leaders, track_length=self._track_length,
+                                       lateral_margin=params.lateral_margin)
+            idx, gap_tt = jax.vmap(search, in_axes=-1, out_axes=-1)(
+                traffic.s, traffic.d, traffic.length, traffic.width, traffic.active)
+            v_tt = jnp.take_along_axis(traffic.v, jnp.maximum(idx, 0), axis=0)
+        else:
+            nxt = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)
+            gap_tt = road_lib.delta_s(self.road, traffic.s, nxt(traffic.s)) \
+                - 0.5 * (traffic.length + nxt(traffic.length))
+            gap_tt = jnp.where(traffic.has_leader, gap_tt, jnp.inf)
+            v_tt = nxt(traffic.v)
+        # The ego leads vehicle j when it is ahead of j (ds < 0) and overlaps it laterally.
+        ego_leads = (ds < 0.0) & (jnp.abs(dd) < hw + params.lateral_margin)
+        gap_te = jnp.where(ego_leads, -ds - hl, jnp.inf)
+        return jnp.minimum(gap_tt, gap_te), jnp.where(gap_te < gap_tt, ego.v, v_tt)
+
+    def _move(self, carry: _Carry, params):
+        """Accelerations from the state at the start of a tick, then one tick of motion.
+
+        Returns the egos' new fields, the traffic's new ``(s, v, a)``, and the
+        egos' yaw rate and jerk over the tick.
+        """
+        ego, traffic = carry.ego, carry.traffic
+        dt = params.dt
+        gap, v_lead = self._traffic_leaders(ego, traffic, carry.ds, carry.dd, params)
+        a_tr = idm_acceleration(traffic.v, traffic.v0, gap, v_lead, _traffic_idm(traffic, params))
+        t1 = ego.plan_t + dt
+        if self.plans_speed:
+            a1 = jnp.clip(polyval(ego.lon_coeffs, t1, 2, axis=0), -params.ego_b_max, params.ego_a_max)
+            a_mean = 0.5 * (ego.a + a1)       # trapezoid: exact for a linear a(t)
+        else:
+            a1 = jnp.clip(idm_acceleration(ego.v, params.v_target, carry.lead_gap, carry.lead_v,
+                                           params.ego_idm), -params.ego_b_max, params.ego_a_max)
+            a_mean = a1
+        # Ballistic integration, stopping exactly at v = 0.
+        v_e, ds_e, stopped = _ballistic(ego.v, a_mean, dt)
+        a1 = jnp.where(stopped, 0.0, a1)
+        v_t, ds_t, _ = _ballistic(traffic.v, a_tr, dt)
+        tl = jnp.minimum(t1, ego.plan_T)
+        d_e = polyval(ego.lat_coeffs, tl, 0, axis=0)
+        d_dot = polyval(ego.lat_coeffs, tl, 1, axis=0)
+        d_ddot = polyval(ego.lat_coeffs, tl, 2, axis=0)
+        s_e = road_lib.wrap_s(self.road, ego.s + ds_e)
+        _, _, theta_r, kappa = road_lib.pose(self.road, s_e)
+        yaw = theta_r + jnp.arctan2(d_dot, jnp.maximum(v_e * (1.0 - kappa * d_e), _YAW_SPEED_FLOOR))
+        yaw_rate = (jnp.mod(yaw - ego.yaw + jnp.pi, 2 * jnp.pi) - jnp.pi) / dt
+        jerk = jnp.hypot((a1 - ego.a) / dt, (d_ddot - ego.d_ddot) / dt)
+        ego_fields = dict(s=s_e, d=d_e, v=v_e, a=a1, d_dot=d_dot, d_ddot=d_ddot, yaw=yaw, plan_t=t1,
+                          distance=ego.distance + ds_e)
+        traffic_fields = dict(s=road_lib.wrap_s(self.road, traffic.s + ds_t), v=v_t,
+                              a=jnp.where(v_t > 0.0, a_tr, 0.0))
+        return ego_fields, traffic_fields, yaw_rate, jerk
+
+    def _tick(self, carry: _Carry, _, *, params):
+        ego, traffic = carry.ego, carry.traffic
+        dt = params.dt
+        # The motion is materialised once: its long chain of cheap ops would
+        # otherwise be duplicated into each of the reductions below.
+        gate = carry.ticks >= 0
+        ego_fields, traffic_fields, yaw_rate, jerk = _materialise(gate, lambda: self._move(carry, params))
+        new_ego = ego.replace(**ego_fields)
+        new_traffic = traffic.replace(**traffic_fields)
+        s_e, d_e, v_e, a1, d_ddot = (ego_fields[k] for k in ("s", "d", "v", "a", "d_ddot"))
+        if self.traffic_lane_changes:
+            new_traffic = _advance_lane_changes(new_traffic, dt, params.traffic_lane_change_duration)
+        # --- one ego-versus-traffic pass on the new state -----------------------------
+        ds, dd = self._offsets(new_ego, new_traffic)
+        hl, hw = self._half_sums(new_traffic)
+        hit = jnp.any(new_traffic.active & (jnp.abs(ds) < hl) & (jnp.abs(dd) < hw), axis=0)
+        lead_gap, lead_v = self._ego_leader(new_traffic, ds, dd, params)
+        if self.preset == "paper":
+            right_edge, left_edge = self.lanes.edges
+            off = (d_e - 0.5 * self.ego_width < right_edge) | (d_e + 0.5 * self.ego_width > left_edge)
+        else:
+            off = jnp.zeros_like(hit)
+        arrived = new_ego.distance >= params.episode_distance
+        # --- freeze the world once the episode has ended --------------------------------
+        alive = carry.alive
+        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(alive, n, o), new, old)
+        nxt = _Carry(
+            ego=keep(new_ego, ego), traffic=keep(new_traffic, traffic),
+            ds=keep(ds, carry.ds), dd=keep(dd, carry.dd),
+            lead_gap=keep(lead_gap, carry.lead_gap), lead_v=keep(lead_v, carry.lead_v),
+            alive=alive & ~(hit | off | arrived),
+            collided=carry.collided | (alive & hit),
+            offroad=carry.offroad | (alive & off & ~hit),
+            finished=carry.finished | (alive & arrived & ~hit & ~off),
+            ticks=carry.ticks + 1)
+        seen = (nxt.ds, nxt.dd, nxt.ego.d, nxt.ego.v, nxt.ego.distance)
+        ticks = {
+            "alive": alive,
+            "speed": v_e,
+            "accel": jnp.hypot(a1, d_ddot),
+            "jerk": jerk,
+            "yaw_rate": yaw_rate,
+            "ttc": time_to_collision(lead_gap, v_e, lead_v),
+            "lead_gap": lead_gap,
+            "s": s_e,
+            "d": d_e,
+        }
+        return nxt, (seen, ticks)
+
+
+def _materialise(gate, fn):
+    """``fn()``, computed once into a buffer of its own.
+
+    XLA on CPU fuses long chains of cheap elementwise ops (the observation's
+    region search is one) into every consumer, and recomputes them per element
+    where the consumer reuses elements (a broadcast) or walks them in another
+    order (a transpose): measured 5-30x slowdowns.  ``optimization_barrier``
+    is removed before fusion on CPU, and short loops are unrolled, but the
+    branches of a ``lax.cond`` are always computed into their own buffers.
+    ``gate`` must be a traced boolean that is true at run time and never
+    batched: the tick scan's counter (``carry.ticks > 0``) is both, also when
+    the caller vmaps over seeds.  With ``gate=None`` (cold paths) this is plain ``fn()``.
+    """
+    if gate is None:
+        return fn()
+    zeros = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn))
+    return jax.lax.cond(gate, fn, zeros)
+
+
+def _batch_first(gate, rows):
+    """Rows [t, F, B] -> [B, t, F].
+
+    A plain transpose on XLA-CPU is either turned into a layout change whose
+    copy lands, strided and slow, in the consumer, or emitted as a slow
+    element-wise loop.  A matrix product with the identity moves the data
+    through the GEMM's packing instead; it is exact (rows are finite).
+    """
+    eye = jnp.eye(rows.shape[1], dtype=rows.dtype)
+    swapped = _materialise(gate, lambda: jax.lax.dot_general(
+        rows, eye, (((1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST))   # [t, B, F]
+    return jnp.swapaxes(swapped, 0, 1)
+
+
+def _select_env(done, fresh: EnvState, current: EnvState) -> EnvState:
+    """``fresh`` where ``done`` [B], else ``current`` (env axis last; history's first)."""
+    sel = lambda f, c: jnp.where(done, f, c)
+    return EnvState(
+        ego=jax.tree.map(sel, fresh.ego, current.ego),
+        traffic=jax.tree.map(sel, fresh.traffic, current.traffic),
+        history=jnp.where(done[:, None, None], fresh.history, current.history),
+        step=sel(fresh.step, current.step), episode_return=sel(fresh.episode_return, current.episode_return),
+        lane=sel(fresh.lane, current.lane), stats=jax.tree.map(sel, fresh.stats, current.stats))
+
+
+def _take_static(x, indices: tuple[int, ...]):
+    """``x[indices]`` along axis 0 for static indices, without a gather.
+
+    XLA on CPU fuses an index-array gather into its consumers as a slow
+    per-element lookup; static slices stay plain strided reads.
+    """
+    if tuple(indices) == tuple(range(x.shape[0])):
+        return x
+    lo = indices[0]
+    if tuple(indices) == tuple(range(lo, lo + len(indices))):
+        return x[lo:lo + len(indices)]
+    return jnp.stack([x[i] for i in indices])
+
+
+def _traffic_idm(traffic: TrafficState, params) -> IDMParams:
+    return IDMParams(a_max=traffic.a_max, b=traffic.b, time_headway=traffic.time_headway,
+                     min_gap=traffic.min_gap, delta=params.traffic_idm_delta,
+                     max_decel=params.traffic_max_decel)
+
+
+def _accumulate(stats: EpisodeStats, ticks, lane_changed) -> EpisodeStats:
+    """Adds one step's ticks ([T, B] each) to the running episode sums."""
+    alive = ticks["alive"]
+    w = alive.astype(jnp.float32)
+    total = lambda x: jnp.sum(w * x, axis=0)
+    return EpisodeStats(
+        ticks=stats.ticks + jnp.sum(w, axis=0),
+        sum_speed=stats.sum_speed + total(ticks["speed"]),
+        sum_abs_accel=stats.sum_abs_accel + total(ticks["accel"]),
+        sum_abs_jerk=stats.sum_abs_jerk + total(ticks["jerk"]),
+        sum_abs_yaw_rate=stats.sum_abs_yaw_rate + total(jnp.abs(ticks["yaw_rate"])),
+        min_ttc=jnp.minimum(stats.min_ttc, jnp.min(jnp.where(alive, ticks["ttc"], jnp.inf), axis=0)),
+        lane_changes=stats.lane_changes + lane_changed.astype(jnp.float32))
+
+
+def _ballistic(v, a, dt):
+    """Constant-acceleration update that stops at v = 0 instead of reversing.
+
+    Returns ``(v_new, distance, stopped)``.
+    """
+    v_free = v + a * dt
+    stopped = v_free < 0.0
+    dist_free = v * dt + 0.5 * a * dt * dt
+    dist_stop = -0.5 * v * v / jnp.where(stopped, a, -1.0)
+    return jnp.maximum(v_free, 0.0), jnp.where(stopped, dist_stop, dist_free), stopped
+
+
+def _advance_lane_changes(traffic: TrafficState, dt, duration):
+    t = traffic.lc_t + dt
+    tau = jnp.clip(t / duration, 0.0, 1.0)
+    blend = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))   # quintic with zero end rates
+    d = traffic.lc_d0 + (traffic.lc_d1 - traffic.lc_d0) * blend
+    running = traffic.lc_t < duration
+    return traffic.replace(d=jnp.where(running, d, traffic.d), lc_t=t)

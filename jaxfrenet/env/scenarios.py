@@ -1,0 +1,239 @@
+"""Scenario generators: the initial ego and traffic of a batch of episodes.
+
+All generators are batched with the environment axis **last** (ego fields
+``[B]``, traffic ``[N, B]``) and draw from :mod:`jaxfrenet.sim.counter_rng`
+seeded by the caller's key.
+
+**The traffic layout invariant.** Traffic is stored sorted by lane, then by
+position along the road (rear to front), with each lane's active vehicles in
+consecutive slots.  Traffic that keeps its lane cannot overtake within it, so
+the order holds for the whole episode and a vehicle's leader among traffic is
+simply the next slot (``has_leader``).  :func:`make_traffic` sorts arbitrary
+hand-built traffic into this layout.
+
+``paper_scenario`` (ours, following SPEC §3):
+  * the ego starts anywhere on the loop, in a random lane, at a speed drawn
+    from ``[ego_v_init_min, ego_v_init_max]``;
+  * a traffic density ``rho ~ U(density_min, density_max)`` per episode; each of
+    the ``max_vehicles // lanes`` slots of a lane holds a vehicle with
+    probability ``rho``;
+  * a lane's vehicles are spread evenly over the spawn window
+    ``[-spawn_behind, +spawn_ahead]`` around the ego, each jittered by up to
+    ``+-spawn_jitter / 2`` of its share, skipping a clear zone around the ego
+    (``spawn_clear_behind`` / ``spawn_clear_ahead`` in its lane, one car length
+    + 5 m elsewhere): vehicles ahead and behind, never overlapping, at least
+    ``(1 - spawn_jitter) x free window / vehicles`` apart;
+  * each lane has a base speed ``~ U(lane_speed_min, lane_speed_max)`` (slow
+    and fast lanes); a vehicle's desired speed is its lane's speed plus
+    ``U(-speed_jitter, speed_jitter)``, times its type's speed factor, and it
+    starts at that speed;
+  * types (car / van / truck) come from the :class:`~jaxfrenet.env.state.VehiclePool`.
+
+``reference_scenario`` (the released code, PAPER_CODE.md §1.3): the ego at
+rest in a random lane; ``max_vehicles`` (12) vehicles at rest on a uniformly
+random subset of the 44 cells 20, 30, ..., 120 m ahead x 4 lanes, desired
+speeds ``U(8.33, 11.11)``, one vehicle type.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfrenet.env.state import EgoState, TrafficState
+from jaxfrenet.sim import counter_rng as crng
+from jaxfrenet.sim import road as road_lib
+from jaxfrenet.sim.polynomials import quartic_coefficients, quintic_coefficients
+
+__all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "REFERENCE_COLUMNS"]
+
+REFERENCE_COLUMNS = 11   # the code's cells idx 16..59: columns 4..14, 20..120 m ahead
+
+
+def make_ego(road, s, d, v, lane) -> EgoState:
+    """Egos driving straight at constant speed ``v`` in ``lane``; all args [B]."""
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    s = road_lib.wrap_s(road, f(s))
+    d, v = jnp.broadcast_to(f(d), s.shape), jnp.broadcast_to(f(v), s.shape)
+    zero = jnp.zeros_like(s)
+    one = jnp.ones_like(s)
+    _, _, theta, _ = road_lib.pose(road, s)
+    return EgoState(
+        s=s, d=d, v=v, a=zero, d_dot=zero, d_ddot=zero, yaw=theta,
+        lon_coeffs=quartic_coefficients(0.0, v, 0.0, v, 0.0, one, axis=0),
+        lat_coeffs=quintic_coefficients(d, 0.0, 0.0, d, 0.0, 0.0, one, axis=0),
+        plan_t=zero, plan_T=one, target_lane=jnp.broadcast_to(jnp.asarray(lane, jnp.int32), s.shape),
+        distance=zero)
+
+
+def _lane_block_order(lane, rel, active, lanes, per_lane: int, num_slots: int):
+    """Host-side slot assignment for the lane-block layout: [num_slots, B] source indices.
+
+    Returns ``(order, filled)``: for each slot, which input vehicle goes there
+    (an arbitrary inactive one when the slot stays empty) and whether it is filled.
+    """
+    lane, rel, active = (np.asarray(x) for x in (lane, rel, active))
+    n, num_envs = lane.shape
+    order = np.zeros((num_slots, num_envs), np.int64)
+    filled = np.zeros((num_slots, num_envs), bool)
+    for e in range(num_envs):
+        spare = [i for i in range(n) if not active[i, e]] or [0]
+        for a, ln in enumerate(range(lanes.min_index, lanes.max_index + 1)):
+            members = sorted((i for i in range(n) if active[i, e] and lane[i, e] == ln),
+                             key=lambda i: rel[i, e])
+            if len(members) > per_lane:
+                raise ValueError(f"lane {ln} holds {len(members)} vehicles in environment {e}; this "
+                                 f"layout has room for {per_lane} per lane (raise max_vehicles)")
+            for k in range(per_lane):
+                slot = a * per_lane + k
+                filled[slot, e] = k < len(members)
+                order[slot, e] = members[k] if k < len(members) else spare[0]
+        order[lanes.num * per_lane:, e] = spare[0]
+    return order, filled
+
+
+def make_traffic(road, lanes, ego_s, s, d, v, v0, length, width, a_max, b, time_headway,
+                 min_gap, kind, active, *, presorted: bool = False,
+                 lane_blocks: int | None = None, num_slots: int | None = None) -> TrafficState:
+    """Traffic from per-vehicle arrays [n, B] (broadcast), in the environment's layout.
+
+    * ``presorted=True``: the arrays already follow the layout (generators).
+    * ``lane_blocks=k``: slot ``j`` holds lane ``min_index + j // k``'s vehicles,
+      rear to front, the rest of a block empty (the ``paper`` layout).  Done on
+      the host, for hand-built scenes; ``num_slots`` (default n) sizes the result.
+    * otherwise: sorted by (active first, lane, position relative to the ego)
+      with an argsort, traceable.
+    """
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    s = road_lib.wrap_s(road, f(s))
+    shape = s.shape
+    arrays = dict(s=s, d=f(d), v=f(v), v0=f(v0), length=f(length), width=f(width), a_max=f(a_max),
+                  b=f(b), time_headway=f(time_headway), min_gap=f(min_gap),
+                  kind=jnp.asarray(kind, jnp.int32), active=jnp.asarray(active, bool))
+    arrays = {k: jnp.broadcast_to(x, shape) for k, x in arrays.items()}
+    lane = lanes.index(arrays["d"])
+    if lane_blocks is not None:
+        rel = road_lib.delta_s(road, jnp.asarray(ego_s, jnp.float32), arrays["s"])
+        order, filled = _lane_block_order(lane, rel, arrays["active"], lanes, lane_blocks,
+                                          num_slots or shape[0])
+        order = jnp.asarray(order)
+        arrays = {k: jnp.take_along_axis(x, order, axis=0) for k, x in arrays.items()}
+        arrays["active"] = jnp.asarray(filled)
+        # Empty slots are parked half a loop away from the ego.
+        park = road_lib.wrap_s(road, jnp.asarray(ego_s, jnp.float32) + 0.5 * road.length)
+        arrays["s"] = jnp.where(arrays["active"], arrays["s"], park)
+        arrays["v"] = jnp.where(arrays["active"], arrays["v"], 0.0)
+        lane = jnp.take_along_axis(lane, order, axis=0)
+        shape = arrays["s"].shape
+    elif not presorted:
+        rel = road_lib.delta_s(road, jnp.asarray(ego_s, jnp.float32), arrays["s"])
+        key = (jnp.where(arrays["active"], 0.0, 1e7) + (lane - lanes.min_index) * 1e4
+               + jnp.clip(rel, -4e3, 4e3))
+        order = jnp.argsort(key, axis=0)
+        arrays = {k: jnp.take_along_axis(x, order, axis=0) for k, x in arrays.items()}
+        lane = jnp.take_along_axis(lane, order, axis=0)
+    act = arrays["active"]
+    nxt = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)
+    has_leader = act & nxt(act) & (nxt(lane) == lane)
+    has_leader = has_leader.at[-1].set(False)
+    return TrafficState(**arrays, a=jnp.zeros(shape, jnp.float32), has_leader=has_leader,
+                        lc_d0=arrays["d"], lc_d1=arrays["d"], lc_t=jnp.full(shape, 1e3, jnp.float32))
+
+
+def _pick(table, kind):
+    """``table[kind]`` for a small type table, as a sum over types (no gather)."""
+    out = jnp.zeros(kind.shape, jnp.float32)
+    for t in range(table.shape[0]):
+        out = out + jnp.where(kind == t, table[t], 0.0)
+    return out
+
+
+def paper_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: int, ego_length: float):
+    """``num_envs`` random ``paper``-preset scenarios.  Returns ``(EgoState, TrafficState)``."""
+    B, nl = num_envs, lanes.num
+    per_lane = max_vehicles // nl
+    u = lambda stream, shape: crng.uniform(seed, shape, stream)
+    lerp = lambda lo, hi, x: lo + (hi - lo) * x
+    s_e = u(0, (B,)) * road.length
+    lane_e = jnp.minimum(lanes.min_index + jnp.floor(u(1, (B,)) * nl), lanes.max_index).astype(jnp.int32)
+    v_e = lerp(params.ego_v_init_min, params.ego_v_init_max, u(2, (B,)))
+    ego = make_ego(road, s_e, lane_e * lanes.width, v_e, lane_e)
+
+    density = lerp(params.density_min, params.density_max, u(3, (B,)))
+    count = jnp.sum(u(4, (nl, per_lane, B)) < density, axis=1)                    # [nl, B]
+    lane_ids = jnp.arange(lanes.min_index, lanes.max_index + 1, dtype=jnp.int32)[:, None]
+    own = lane_ids == lane_e
+    side_clear = ego_length + 5.0
+    z0 = jnp.where(own, -params.spawn_clear_behind, -side_clear)                 # clear zone (z0, z1)
+    z1 = jnp.where(own, params.spawn_clear_ahead, side_clear)
+    free = params.spawn_ahead + params.spawn_behind - (z1 - z0)
+    k = jnp.arange(per_lane, dtype=jnp.float32)[None, :, None]
+    jitter = (u(5, (nl, per_lane, B)) - 0.5) * params.spawn_jitter
+    share = free[:, None] / jnp.maximum(count[:, None], 1)
+    x = -params.spawn_behind + (k + 0.5 + jitter) * share
+    rel_s = jnp.where(x < z0[:, None], x, x + (z1 - z0)[:, None])
+    active = k < count[:, None]
+
+    pool = params.pool
+    cum = jnp.cumsum(pool.prob)
+    draw = u(6, (nl, per_lane, B)) * cum[-1]
+    kind = jnp.zeros(draw.shape, jnp.int32)
+    for t in range(pool.prob.shape[0] - 1):
+        kind = kind + (draw >= cum[t]).astype(jnp.int32)
+    lane_speed = lerp(params.lane_speed_min, params.lane_speed_max, u(7, (nl, B)))
+    v0 = lane_speed[:, None] + (2.0 * u(8, (nl, per_lane, B)) - 1.0) * params.speed_jitter
+    v0 = jnp.maximum(v0 * _pick(pool.speed_factor, kind), 1.0)
+    # Inactive vehicles are parked half a loop away, where nothing meets them.
+    s = jnp.where(active, s_e + rel_s, s_e + 0.5 * road.length)
+    d = jnp.broadcast_to((lane_ids.astype(jnp.float32) * lanes.width)[:, :, None], s.shape)
+
+    def flat(x):
+        x = jnp.broadcast_to(x, (nl, per_lane, B)).reshape(nl * per_lane, B)
+        pad = max_vehicles - nl * per_lane
+        return x if pad == 0 else jnp.concatenate([x, jnp.zeros((pad, B), x.dtype)], axis=0)
+
+    s_flat = flat(s)
+    if max_vehicles > nl * per_lane:     # spare slots: parked and inactive
+        s_flat = s_flat.at[nl * per_lane:].set(s_e + 0.5 * road.length)
+    traffic = make_traffic(
+        road, lanes, s_e, s_flat, flat(d), flat(jnp.where(active, v0, 0.0)), flat(v0),
+        flat(_pick(pool.length, kind)), flat(_pick(pool.width, kind)), flat(_pick(pool.a_max, kind)),
+        flat(_pick(pool.b, kind)), flat(_pick(pool.time_headway, kind)),
+        flat(_pick(pool.min_gap, kind)), flat(kind), flat(active), presorted=True)
+    return ego, traffic
+
+
+def reference_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: int, ego_length: float):
+    """``num_envs`` random ``reference``-preset scenarios.  Returns ``(EgoState, TrafficState)``."""
+    del ego_length
+    B, nl = num_envs, lanes.num
+    cells = REFERENCE_COLUMNS * nl
+    if max_vehicles > cells:
+        raise ValueError(f"the reference grid has {cells} cells; max_vehicles={max_vehicles} do not fit")
+    u = lambda stream, shape: crng.uniform(seed, shape, stream)
+    s_e = u(0, (B,)) * road.length
+    lane_e = jnp.minimum(lanes.min_index + jnp.floor(u(1, (B,)) * nl), lanes.max_index).astype(jnp.int32)
+    ego = make_ego(road, s_e, lane_e * lanes.width, 0.0, lane_e)
+    # Selection sampling (Knuth's algorithm S): a uniform subset of exactly
+    # max_vehicles cells, visited in lane-major order so the result is sorted.
+    draw = u(2, (cells, B))
+    need = jnp.full((B,), max_vehicles, jnp.float32)
+    picked = []
+    for c in range(cells):
+        take = draw[c] * (cells - c) < need
+        need = need - take
+        picked.append(take)
+    picked = jnp.stack(picked)                                                    # [cells, B]
+    rank = jnp.cumsum(picked, axis=0) - 1
+    slot = jnp.arange(max_vehicles)[:, None, None]
+    onehot = picked[None] & (rank[None] == slot)                                  # [N, cells, B]
+    cell = jnp.sum(jnp.where(onehot, jnp.arange(cells)[None, :, None], 0), axis=1)
+    col = 4 + cell % REFERENCE_COLUMNS
+    lane = lanes.min_index + cell // REFERENCE_COLUMNS
+    pool = params.pool
+    v0 = params.ref_v0_min + (params.ref_v0_max - params.ref_v0_min) * u(3, (max_vehicles, B))
+    kind = jnp.zeros((max_vehicles, B), jnp.int32)
+    traffic = make_traffic(
+        road, lanes, s_e, s_e + 10.0 * col - 20.0, lane * lanes.width, 0.0, v0,
+        pool.length[0], pool.width[0], pool.a_max[0], pool.b[0], pool.time_headway[0],
+        pool.min_gap[0], kind, True, presorted=True)
+    return ego, traffic

@@ -1,0 +1,209 @@
+"""Environment state and parameter pytrees.
+
+``EnvParams`` holds the numbers that may be traced (swept, vmapped, tuned)
+without recompiling; sizes and modes live in the static config of
+:class:`jaxfrenet.env.highway.HighwayEnv`.  Units are SI throughout.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+from jaxfrenet.sim.idm import IDMParams
+from jaxfrenet.sim.mobil import MOBILParams
+
+__all__ = ["VehiclePool", "EnvParams", "EgoState", "TrafficState", "EpisodeStats", "EnvState"]
+
+F = jnp.ndarray
+
+
+@struct.dataclass
+class VehiclePool:
+    """Vehicle types that traffic is drawn from (one entry per type, arrays [K]).
+
+    The paper drew "vehicles with various dynamics" from CARLA's blueprint
+    pool.  Default pool (``paper`` preset), ours:
+
+    ======  =====  ======  =====  ======  =====  =====  ======
+    type    prob   length  a_max    b       T      s0   v0 x
+    ======  =====  ======  =====  ======  =====  =====  ======
+    car     0.65    4.8     1.0    1.7     1.6    2.0    1.00
+    van     0.20    5.5     0.9    1.5     1.7    2.5    0.95
+    truck   0.15   10.0     0.6    1.2     1.9    3.0    0.85
+    ======  =====  ======  =====  ======  =====  =====  ======
+
+    ``v0 x`` scales the lane's speed to a type's desired speed.  The car row is
+    the paper code's IDM.  All types are 2.0 m wide.
+    """
+
+    prob: F
+    length: F
+    width: F
+    a_max: F
+    b: F
+    time_headway: F
+    min_gap: F
+    speed_factor: F
+
+    @staticmethod
+    def paper() -> "VehiclePool":
+        a = lambda *v: jnp.asarray(v, jnp.float32)
+        return VehiclePool(prob=a(0.65, 0.20, 0.15), length=a(4.8, 5.5, 10.0),
+                           width=a(2.0, 2.0, 2.0), a_max=a(1.0, 0.9, 0.6), b=a(1.7, 1.5, 1.2),
+                           time_headway=a(1.6, 1.7, 1.9), min_gap=a(2.0, 2.5, 3.0),
+                           speed_factor=a(1.0, 0.95, 0.85))
+
+    @staticmethod
+    def reference() -> "VehiclePool":
+        """The released code's single blueprint (a Mercedes coupe) with the code's IDM."""
+        a = lambda *v: jnp.asarray(v, jnp.float32)
+        return VehiclePool(prob=a(1.0), length=a(5.0), width=a(2.0), a_max=a(1.0), b=a(1.7),
+                           time_headway=a(1.6), min_gap=a(2.0), speed_factor=a(1.0))
+
+
+@struct.dataclass
+class EnvParams:
+    """Traced environment parameters.  Defaults are the ``paper`` preset.
+
+    See ``HighwayEnv.default_params`` for the ``reference`` preset values and
+    ``docs`` in the README for the reasoning behind every choice marked *ours*.
+    """
+
+    dt: F = 0.1                      # s, one simulator tick
+    # --- task -------------------------------------------------------------
+    v_target: F = 13.89              # m/s, ego target speed (paper code: 50 km/h)
+    v_max: F = 25.0                  # m/s, speed normaliser in the reward and observation
+    episode_distance: F = 500.0      # m travelled that ends an episode as a success
+    max_steps: int = 100               # RL steps before truncation (ours)
+    # --- reward (paper eq. 8-10) -------------------------------------------
+    w_speed: F = 10.0                # w_v+
+    w_speed_width: F = 5.0           # w_v, bell width exp(-e^2 / (w_v v_max))
+    w_lc_plus: F = 0.07              # w_lc+
+    w_lc_minus: F = 0.2              # w_lc-
+    lc_gain_threshold: F = 0.08      # relative speed gain for a rewarded lane change
+    collision_reward: F = -10.0
+    offroad_reward: F = -10.0
+    # --- ego ----------------------------------------------------------------
+    ego_a_max: F = 4.0               # m/s^2, longitudinal acceleration limit (ours)
+    ego_b_max: F = 8.0               # m/s^2, braking limit (ours)
+    ego_v_init_min: F = 6.0          # m/s, initial speed range at reset (ours)
+    ego_v_init_max: F = 14.0
+    ego_idm: IDMParams = struct.field(default_factory=IDMParams)  # cruise control (IDM modes)
+    # --- action mapping: [-1, 1] -> physical, affine ---------------------------
+    v_f_min: F = 0.0                 # m/s
+    v_f_max: F = 25.0
+    d_f_min: F = -5.25               # m, the right road edge
+    d_f_max: F = 8.75                # m, the left road edge
+    t_f_min: F = 3.0                 # s (the code's lattice used 3 and 6 s)
+    t_f_max: F = 6.0
+    lane_change_duration: F = 4.0    # s, lateral quintic of a lane-level command (ours)
+    lane_threshold: F = 0.33         # |a| above which a 1-D lateral action asks for a lane change
+    # --- observation ------------------------------------------------------------
+    sensing_range: F = 100.0         # m, normaliser of the region offsets
+    obs_noise: F = 0.01              # std of Gaussian noise on vehicle features
+    ref_s_scale: F = 3000.0          # reference preset: offsets / MAX_S
+    ref_speed_scale: F = 25.0        # reference preset: ego speed / MAX_SPEED
+    # --- traffic generation (paper preset, ours) -----------------------------
+    density_min: F = 0.5             # each traffic slot is filled with prob rho ~ U(min, max)
+    density_max: F = 1.0
+    lane_speed_min: F = 7.0          # m/s, each lane's base speed ~ U(min, max)
+    lane_speed_max: F = 13.0
+    speed_jitter: F = 0.8            # m/s, per-vehicle spread around the lane speed
+    spawn_behind: F = 60.0           # m, traffic spawns in [s_ego - behind, s_ego + ahead]
+    spawn_ahead: F = 240.0
+    spawn_jitter: F = 0.5            # fraction of a vehicle's share of the window it may move
+    spawn_clear_behind: F = 25.0     # m, no traffic this close behind the ego in its lane
+    spawn_clear_ahead: F = 35.0      # m, ... and ahead
+    pool: VehiclePool = struct.field(default_factory=VehiclePool.paper)
+    traffic_idm_delta: F = 4.0
+    traffic_max_decel: F = 9.0       # m/s^2
+    traffic_mobil: MOBILParams = struct.field(default_factory=MOBILParams)
+    traffic_lane_change_duration: F = 3.0  # s
+    lateral_margin: F = 0.3          # m, a vehicle within this of lateral overlap still leads
+    # --- reference preset traffic (the released code) ---------------------------
+    ref_v0_min: F = 8.33
+    ref_v0_max: F = 11.11
+
+
+@struct.dataclass
+class EgoState:
+    """The ego vehicle, arrays [B] (the plan coefficients [K, B]).
+
+    ``lon_coeffs`` / ``lat_coeffs`` are the current plan (quartic in ``s`` relative
+    to ``plan_s0``, quintic in ``d``); ``plan_t`` is the time since it started.
+    """
+
+    s: F                # m, on-track arc length in [0, L)
+    d: F                # m
+    v: F                # m/s, s_dot
+    a: F                # m/s^2, s_ddot
+    d_dot: F
+    d_ddot: F
+    yaw: F              # rad, Cartesian heading (for the yaw rate)
+    lon_coeffs: F       # [5, B]
+    lat_coeffs: F       # [6, B]
+    plan_t: F           # s since the plan started
+    plan_T: F           # s, plan duration
+    target_lane: F      # int32 lane index targeted by lane-level commands
+    distance: F         # m travelled this episode
+
+
+@struct.dataclass
+class TrafficState:
+    """Other vehicles, arrays [N, B] (``N = max_vehicles``) with an ``active`` mask.
+
+    Stored sorted by lane, then rear to front (see :mod:`jaxfrenet.env.scenarios`).
+    """
+
+    s: F
+    d: F
+    v: F
+    a: F
+    length: F
+    width: F
+    v0: F               # desired speed, m/s
+    a_max: F
+    b: F
+    time_headway: F
+    min_gap: F
+    kind: F             # int32 index into the vehicle pool
+    active: F           # bool
+    has_leader: F       # bool: the next slot is this vehicle's leader (see scenarios.py)
+    lc_d0: F            # m, lateral start of the current lane change
+    lc_d1: F            # m, lateral target
+    lc_t: F             # s since the lane change started (>= duration: none running)
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Running per-episode sums for the metrics, arrays [B]."""
+
+    ticks: F
+    sum_speed: F
+    sum_abs_accel: F
+    sum_abs_jerk: F
+    sum_abs_yaw_rate: F
+    min_ttc: F
+    lane_changes: F
+
+
+@struct.dataclass
+class EnvState:
+    """The whole simulation state of a batch of environments.
+
+    **Every leaf keeps the environment axis last** (``[B]``, ``[N, B]``,
+    ``[K, B]``) -- the per-vehicle work then vectorises across environments,
+    which on CPU is several times faster than the batch-first layout ``vmap``
+    produces -- **except** ``history``, which *is* the observation and is
+    stored batch-first, ``[B, rows, F]``, so that no step transposes it whole.  :meth:`HighwayEnv.reset` / ``step`` (one environment) use the same
+    code with ``B = 1`` squeezed away; :func:`jaxfrenet.env.highway.env_slice`
+    takes one environment out of a batch.
+    """
+
+    ego: EgoState
+    traffic: TrafficState
+    history: F          # [B, rows, F] observation rows the next observation needs, oldest first
+    step: F             # int32 [B], RL steps this episode
+    episode_return: F   # [B]
+    lane: F             # int32 [B], ego lane index at the end of the last step
+    stats: EpisodeStats

@@ -1,0 +1,1 @@
+"""Numerical kernels: pure jnp, batched by broadcasting, float32.  No flax modules, no config."""

@@ -1,0 +1,227 @@
+"""The HighwayEnv contract: spaces, jit/vmap, determinism, termination, bad actions, retracing."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import B, compiled_reset, compiled_step, make_env
+from jaxfrenet.env.highway import env_slice
+
+
+def _rollout(env, params, key, steps, num_envs=B):
+    obs, state = compiled_reset(env, num_envs)(key, params)
+    step = compiled_step(env)
+    out = []
+    for t in range(steps):
+        key, ka, ks = jax.random.split(key, 3)
+        a = env.action_space.sample(ka, (num_envs,))
+        obs, state, r, te, tr, info = step(ks, state, a, params)
+        out.append((obs, r, te, tr, info))
+    return state, out
+
+
+def test_spaces(env):
+    p = env.default_params
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    assert obs.shape == (B,) + env.observation_shape and obs.dtype == jnp.float32
+    expected_obs = (30, 30) if env.preset == "paper" else (5, 9)
+    assert env.observation_shape == expected_obs
+    expected_act = () if env.action_mode == "discrete" else ((3,) if env.preset == "paper" else (1,))
+    assert env.action_shape == expected_act
+    a = env.action_space.sample(jax.random.key(1), (B,))
+    assert a.shape == (B,) + env.action_shape
+    assert float(obs.min()) >= -1.0 and float(obs.max()) <= 1.0
+
+
+def test_same_key_same_result_and_different_key_differs(env):
+    p = env.default_params
+    _, out1 = _rollout(env, p, jax.random.key(3), 4)
+    _, out2 = _rollout(env, p, jax.random.key(3), 4)
+    _, out3 = _rollout(env, p, jax.random.key(4), 4)
+    for (o1, r1, *_), (o2, r2, *_) in zip(out1, out2):
+        np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
+        np.testing.assert_array_equal(np.asarray(r1), np.asarray(r2))
+    assert not np.array_equal(np.asarray(out1[-1][0]), np.asarray(out3[-1][0]))
+
+
+def test_single_env_api_jits_vmaps_and_matches_the_batch():
+    env = make_env("paper")
+    p = env.default_params
+    keys = jax.random.split(jax.random.key(5), 3)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    assert obs.shape == (3, 30, 30) and state.traffic.s.shape == (3, env.max_vehicles)
+    acts = jax.random.uniform(jax.random.key(6), (3, 3), minval=-1, maxval=1)
+    vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    o_v, s_v, r_v, te_v, tr_v, info_v = vstep(keys, state, acts, p)
+    step1 = jax.jit(env.step)
+    for i in range(3):
+        o, s, r, te, tr, info = step1(keys[i], jax.tree.map(lambda x: x[i], state), acts[i], p)
+        np.testing.assert_allclose(np.asarray(o), np.asarray(o_v[i]), atol=1e-6)
+        np.testing.assert_allclose(float(r), float(r_v[i]), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(s.ego.s), np.asarray(s_v.ego.s[i]), rtol=1e-6)
+    # One environment of a batch is a slice of it.
+    ob, sb = env.reset_batch(jax.random.key(7), p, 4)
+    one = env_slice(sb, 2)
+    assert one.traffic.s.shape == (env.max_vehicles,) and one.history.shape == (30, 30)
+
+
+def test_no_retracing_after_the_first_step(env):
+    p = env.default_params
+    step = compiled_step(env)
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    for t in range(4):
+        a = env.action_space.sample(jax.random.key(t), (B,))
+        obs, state, *_ = step(jax.random.key(100 + t), state, a, p)
+        if t == 0:
+            after_first = step._cache_size()
+    assert step._cache_size() == after_first
+
+
+def _scene(env, vehicles, ego=(100.0, 0.0, 10.0), params=None):
+    """A hand-built scene, repeated over the B environments of the shared compiled step.
+
+    ego = (s, d, v); vehicles = [(s, d, v)] with v0 = v.
+    """
+    s, d, v = (np.asarray(x, np.float32) for x in zip(*vehicles)) if vehicles else (np.zeros(0),) * 3
+    rep = lambda x: np.repeat(np.asarray(x, np.float32)[..., None], B, axis=-1)
+    e = env.ego_from(*(rep(x) for x in ego))
+    t = env.traffic_from(e.s, rep(s), rep(d), rep(v), params=params)
+    return env.state_from(e, t, params)
+
+
+def _run(env, state, action, params, steps):
+    step = compiled_step(env)
+    actions = jnp.broadcast_to(jnp.asarray(action, jnp.float32), (B,) + env.action_shape)
+    outs = []
+    for t in range(steps):
+        obs, state, r, te, tr, info = step(jax.random.key(t), state, actions, params)
+        outs.append((float(r[0]), bool(te[0]), bool(tr[0]), jax.tree.map(lambda x: x[0], info)))
+        if te[0] or tr[0]:
+            break
+    return state, outs
+
+
+def test_collision_gives_minus_ten_and_terminates():
+    env = make_env("paper")
+    p = env.default_params
+    _, state = _scene(env, [(118.0, 0.0, 0.0)], ego=(100.0, 0.0, 15.0), params=p)  # stopped car 13 m ahead
+    _, outs = _run(env, state, [1.0, 0.0, 0.0], p, 5)   # full speed ahead, keep d ~ road centre... d_f=1.75
+    r, te, tr, info = outs[-1]
+    assert r == -10.0 and te and not tr and bool(info["collision"]) and not bool(info["success"])
+    assert float(info["reward_terms"]["collision"]) == -10.0
+
+
+def test_offroad_gives_minus_ten_and_terminates_in_paper():
+    env = make_env("paper")
+    p = env.default_params
+    _, state = _scene(env, [], ego=(100.0, 7.0, 10.0), params=p)
+    _, outs = _run(env, state, [0.0, 1.0, -1.0], p, 6)     # steer for the left edge in 3 s
+    r, te, tr, info = outs[-1]
+    assert r == -10.0 and te and bool(info["offroad"]) and not bool(info["collision"])
+
+
+def test_reaching_the_episode_distance_terminates_as_success():
+    env = make_env("paper")
+    p = env.default_params.replace(episode_distance=40.0)
+    _, state = _scene(env, [], ego=(100.0, 0.0, 12.0), params=p)
+    _, outs = _run(env, state, [0.0, -0.5, 0.0], p, 10)     # keep ~12.5 m/s in lane 0 (d_f = 0)
+    r, te, tr, info = outs[-1]
+    assert te and not tr and bool(info["success"]) and r > 0
+    assert len(outs) == 4 and float(info["distance"]) >= 40.0
+
+
+def test_step_limit_truncates_without_terminating():
+    env = make_env("paper")
+    p = env.default_params.replace(max_steps=3)
+    _, state = _scene(env, [], ego=(100.0, 0.0, 12.0), params=p)
+    _, outs = _run(env, state, [0.0, -0.5, 0.0], p, 10)
+    assert len(outs) == 3
+    r, te, tr, info = outs[-1]
+    assert tr and not te and bool(info["episode_done"]) and int(info["episode_length"]) == 3
+
+
+def test_auto_reset_returns_final_obs_and_a_fresh_episode():
+    env = make_env("paper")
+    p = env.default_params.replace(max_steps=2)
+    _, state = _scene(env, [], ego=(100.0, 0.0, 12.0), params=p)
+    step = compiled_step(env)
+    a = jnp.broadcast_to(jnp.asarray([0.0, -0.5, 0.0]), (B, 3))
+    obs, state, *_ = step(jax.random.key(0), state, a, p)
+    obs, state, r, te, tr, info = step(jax.random.key(1), state, a, p)
+    assert bool(tr[0])
+    assert int(state.step[0]) == 0 and float(state.episode_return[0]) == 0.0
+    assert not np.allclose(np.asarray(info["final_obs"]), np.asarray(obs))
+    # A fresh history repeats its first row.
+    np.testing.assert_array_equal(np.asarray(obs[0, 0]), np.asarray(obs[0, -1]))
+    # The final observation shows the ego where the episode ended (lane 0, 2 s on).
+    assert float(info["final_obs"][0, -1, 0]) == pytest.approx(float(info["distance"][0]) / 500.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("preset", ["paper", "reference"])
+def test_out_of_range_actions_are_clipped(preset):
+    env = make_env(preset)
+    p = env.default_params
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    a = env.action_space.sample(jax.random.key(1), (B,))
+    big = a * 7.0
+    o1, s1, r1, *_ = compiled_step(env)(jax.random.key(2), state, jnp.clip(big, -1, 1), p)
+    o2, s2, r2, *_ = compiled_step(env)(jax.random.key(2), state, big, p)
+    np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
+    np.testing.assert_array_equal(np.asarray(r1), np.asarray(r2))
+
+
+def test_discrete_actions_are_clipped_to_the_three_commands():
+    env = make_env("paper", "discrete")
+    p = env.default_params
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    a = jnp.arange(B, dtype=jnp.int32) % 3
+    o1, *_ = compiled_step(env)(jax.random.key(2), state, a, p)
+    o2, *_ = compiled_step(env)(jax.random.key(2), state, jnp.where(a == 2, 9, a), p)
+    np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
+
+
+@pytest.mark.parametrize("preset", ["paper", "reference"])
+def test_nan_actions_hold_and_are_flagged(preset):
+    env = make_env(preset)
+    p = env.default_params
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    a = env.action_space.sample(jax.random.key(1), (B,))
+    a = a.at[::2].set(jnp.nan)
+    obs, s, r, te, tr, info = compiled_step(env)(jax.random.key(2), state, a, p)
+    flags = np.asarray(info["invalid_action"])
+    assert flags[::2].all() and not flags[1::2].any()
+    assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(r)).all()
+    for leaf in jax.tree.leaves(s):            # (inf is legitimate: "no leader", "no TTC yet")
+        assert not np.isnan(np.asarray(leaf, np.float64)).any()
+    # Hold keeps the lane: the NaN-driven egos are still in their starting lanes.
+    lanes0 = np.asarray(env.lanes.index(state.ego.d))
+    lanes1 = np.asarray(env.lanes.index(s.ego.d))
+    held = flags & ~np.asarray(te | tr)
+    np.testing.assert_array_equal(lanes0[held], lanes1[held])
+
+
+@pytest.mark.parametrize("preset", ["paper", "reference"])
+def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset):
+    env = make_env(preset)
+    p = env.default_params
+    n = 1024
+
+    @jax.jit
+    def run(key):
+        obs, state = env.reset_batch(key, p, n)
+
+        def body(carry, k):
+            state, bad = carry
+            ka, ks = jax.random.split(k)
+            a = env.action_space.sample(ka, (n,))
+            obs, state, r, te, tr, info = env.step_batch(ks, state, a, p)
+            finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
+            finite &= jnp.all(jnp.isfinite(state.ego.s)) & jnp.all(jnp.isfinite(state.traffic.v))
+            return (state, bad + (~finite).astype(jnp.int32)), (te | tr).sum()
+
+        (state, bad), dones = jax.lax.scan(body, (state, jnp.int32(0)), jax.random.split(key, 1000))
+        return bad, dones.sum()
+
+    bad, dones = run(jax.random.key(11))
+    assert int(bad) == 0
+    assert int(dones) > 1000      # episodes really end and restart throughout
