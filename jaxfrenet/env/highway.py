@@ -206,6 +206,11 @@ class HighwayEnv:
         return Space(self.observation_shape, jnp.float32, -1.0, 1.0)
 
     @property
+    def ego_features(self) -> int:
+        """Leading observation columns that describe the ego (the rest: other vehicles)."""
+        return 2 if self.preset == "paper" else 1
+
+    @property
     def action_shape(self) -> tuple[int, ...]:
         if self.action_mode == "discrete":
             return ()

@@ -1,0 +1,137 @@
+"""What every learner shares: the learner contract, advantages, averaging, schedules, metrics.
+
+**The learner contract.**  Each learner module exposes
+
+    make_learner(config, env, env_params) -> Learner
+    make_train(config, env, env_params)   -> train(key) -> (runner_state, metrics)
+    make_policy(runner_state, ...)        -> act(obs, key) -> action
+
+A :class:`Learner` is three pure pieces: ``init(key) -> runner_state``,
+``update(runner_state) -> (runner_state, metrics)`` (one update: collect a
+rollout, take the gradient steps) and ``num_updates``.  ``train`` is
+``init`` followed by a ``lax.scan`` of ``update``; the training command runs
+the same ``update`` in jitted chunks, checkpoints the ``runner_state`` pytree
+between them, and resumes bit for bit.  ``jax.jit(jax.vmap(train))(keys)``
+trains several seeds at once.
+
+**Environments** are driven through their batched API (``reset_batch`` /
+``step_batch``; observations and actions batch-first), so learners work on
+any environment with that API -- the highway and the probe environments of
+the tests alike.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["Learner", "train_from", "gae", "polyak", "linear_schedule", "episode_metrics",
+           "EPISODE_KEYS"]
+
+
+class Learner(NamedTuple):
+    """A learner as pure functions (see the module docstring)."""
+
+    init: Callable[[Any], Any]
+    update: Callable[[Any], tuple[Any, dict]]
+    num_updates: int
+    steps_per_update: int          # environment steps (all envs) per update
+
+
+def train_from(learner: Learner) -> Callable:
+    """``train(key) -> (runner_state, metrics)``: init, then scan ``update`` over all updates.
+
+    ``metrics`` holds one entry per update (leading axis ``num_updates``).
+    """
+    def train(key):
+        state = learner.init(key)
+        return jax.lax.scan(lambda s, _: learner.update(s), state, None, length=learner.num_updates)
+    return train
+
+
+def gae(rewards, values, next_values, terminated, done, gamma, lam):
+    """Generalised advantage estimation over a rollout, bootstrapping on truncation.
+
+    Args:
+      rewards: [T, ...] r_t.
+      values: [T, ...] V(s_t).
+      next_values: [T, ...] V of the state that followed transition t: V(s_{t+1}),
+        or V(final observation) where the episode ended at t (so a truncated
+        episode is bootstrapped from where it really stopped).
+      terminated: [T, ...] bool, the episode ended in a terminal state at t
+        (no bootstrapping).
+      done: [T, ...] bool, terminated or truncated at t (the advantage stops
+        accumulating across the boundary).
+      gamma, lam: discount and GAE lambda (lambda = 1 gives Monte-Carlo-style
+        returns bootstrapped at the rollout end and at truncations).
+    Returns:
+      ``(advantages, returns)``, each [T, ...]; ``returns = advantages + values``.
+    """
+    not_term = 1.0 - terminated.astype(jnp.float32)
+    not_done = 1.0 - done.astype(jnp.float32)
+    deltas = rewards + gamma * not_term * next_values - values
+
+    def body(acc, x):
+        delta, nd = x
+        acc = delta + gamma * lam * nd * acc
+        return acc, acc
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(deltas[0]), (deltas, not_done), reverse=True)
+    return adv, adv + values
+
+
+def polyak(target, online, tau):
+    """``tau * online + (1 - tau) * target``, leaf by leaf (soft target update)."""
+    return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
+
+
+def linear_schedule(start, end, steps):
+    """``f(count) -> value`` going linearly from ``start`` to ``end`` over ``steps``, then flat.
+
+    Usable as an optax learning-rate schedule (``count`` = optimiser steps) or
+    for exploration (``count`` = environment steps).
+    """
+    steps = max(int(steps), 1)
+
+    def schedule(count):
+        frac = jnp.clip(jnp.asarray(count, jnp.float32) / steps, 0.0, 1.0)
+        return start + frac * (end - start)
+
+    return schedule
+
+
+EPISODE_KEYS = ("episode_return", "episode_length", "success")
+
+
+def episode_metrics(info) -> dict:
+    """Sums over the episodes that ended in a batch of steps, for averaging later.
+
+    Args:
+      info: the env's ``info`` with leaves ``[..., B]`` (any leading axes, e.g.
+        the rollout's time axis): ``episode_done``, ``episode_return``,
+        ``episode_length``, ``success``.
+    Returns:
+      ``{"episodes": n, "episode_return_sum": ..., "episode_length_sum": ...,
+      "success_sum": ...}`` -- combine over updates, then divide by ``episodes``
+      (:func:`finish_episode_metrics`).
+    """
+    done = info["episode_done"].astype(jnp.float32)
+    out = {"episodes": done.sum()}
+    for k in EPISODE_KEYS:
+        out[k + "_sum"] = (done * info[k].astype(jnp.float32)).sum()
+    return out
+
+
+def finish_episode_metrics(sums: dict) -> dict:
+    """Means from :func:`episode_metrics` sums; NaN when no episode ended."""
+    n = sums["episodes"]
+    safe = jnp.maximum(n, 1.0)
+    out = {"episodes": n}
+    for k in EPISODE_KEYS:
+        out[k] = jnp.where(n > 0, sums[k + "_sum"] / safe, jnp.nan)
+    out["success_rate"] = out.pop("success")
+    return out
+
+
+__all__ += ["finish_episode_metrics"]

@@ -1,0 +1,201 @@
+"""Networks for the learners (flax linen), and the one place distributions are built.
+
+Encoders turn an observation ``[..., *obs_shape]`` into features ``[..., H]``
+for any number of leading batch axes:
+
+* :class:`ConvEncoder` -- the paper's design: two separate 1-D convolutions
+  along the time axis, one over the ego's own features (the first
+  ``ego_features`` columns, in the inertial Frenet frame) and one over the
+  surrounding vehicles' features (the other columns, relative to the ego),
+  flattened, concatenated, then a dense layer.  Observations are
+  ``[time, features]``: (30, 30) for the paper preset, (5, 9) for the reference.
+* :class:`MLPEncoder` -- a flattening MLP; tanh 64-64 is what the released
+  TRPO and A2C agents used.
+
+Heads: :class:`ActorCritic` (Gaussian policy + value, for PPO / A2C / TRPO),
+:class:`DeterministicActor` and :class:`QCritic` (DDPG), :class:`QNetwork`
+(DQN, one Q per discrete action).  :func:`gaussian` builds the policy
+distribution; distrax is imported here and nowhere else.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["EncoderSpec", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
+           "QCritic", "QNetwork", "gaussian"]
+
+_ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
+
+
+def _symmetric_uniform(limit: float):
+    """Initialiser uniform on [-limit, limit] (flax's ``uniform`` draws on [0, scale))."""
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -limit, limit)
+    return init
+
+
+def _dense(features, scale=np.sqrt(2.0), name=None):
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale),
+                    bias_init=nn.initializers.zeros, name=name)
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderSpec:
+    """A hashable description of an encoder (a static field of the heads).
+
+    Attributes:
+      kind: ``"conv"`` (the paper's) or ``"mlp"``.
+      obs_ndim: number of trailing observation axes (2 for the highway, 1 for flat probes).
+      ego_features: leading observation columns that describe the ego (conv only).
+      conv_features: filters of the surrounding-vehicle convolution.
+      ego_conv_features: filters of the ego convolution.
+      kernel: convolution width along time, in rows.
+      stride: convolution stride along time.
+      hidden: dense layer sizes after the convolutions (conv) or of the MLP.
+      activation: ``relu`` | ``tanh`` | ``elu`` | ``gelu``.
+    """
+
+    kind: str = "conv"
+    obs_ndim: int = 2
+    ego_features: int = 2
+    conv_features: int = 32
+    ego_conv_features: int = 8
+    kernel: int = 3
+    stride: int = 1
+    hidden: tuple[int, ...] = (256,)
+    activation: str = "relu"
+
+    def build(self, name=None) -> nn.Module:
+        if self.kind == "conv":
+            return ConvEncoder(self, name=name)
+        if self.kind == "mlp":
+            return MLPEncoder(self, name=name)
+        raise ValueError(f"unknown encoder kind {self.kind!r}; choose 'conv' or 'mlp'")
+
+
+class ConvEncoder(nn.Module):
+    """The paper's encoder: separate 1-D convolutions for the ego and the others."""
+
+    spec: EncoderSpec
+
+    @nn.compact
+    def __call__(self, obs):
+        spec = self.spec
+        if obs.ndim < 2:
+            raise ValueError(f"the conv encoder needs [..., time, features] observations, got {obs.shape}")
+        act = _ACTIVATIONS[spec.activation]
+        batch = obs.shape[:-2]
+        flat = obs.reshape((-1,) + obs.shape[-2:])
+        ego, others = flat[..., :spec.ego_features], flat[..., spec.ego_features:]
+        conv = lambda f, name: nn.Conv(f, (spec.kernel,), strides=(spec.stride,), padding="VALID",
+                                       kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)), name=name)
+        parts = []
+        if spec.ego_features:
+            parts.append(act(conv(spec.ego_conv_features, "ego_conv")(ego)).reshape(flat.shape[0], -1))
+        parts.append(act(conv(spec.conv_features, "vehicle_conv")(others)).reshape(flat.shape[0], -1))
+        x = jnp.concatenate(parts, axis=-1)
+        for i, h in enumerate(spec.hidden):
+            x = act(_dense(h, name=f"dense_{i}")(x))
+        return x.reshape(batch + x.shape[-1:])
+
+
+class MLPEncoder(nn.Module):
+    """Flatten, then dense layers."""
+
+    spec: EncoderSpec
+
+    @nn.compact
+    def __call__(self, obs):
+        spec = self.spec
+        act = _ACTIVATIONS[spec.activation]
+        x = obs.reshape(obs.shape[:obs.ndim - spec.obs_ndim] + (-1,))
+        for i, h in enumerate(spec.hidden):
+            x = act(_dense(h, name=f"dense_{i}")(x))
+        return x
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy and state value (PPO, A2C, TRPO).
+
+    Returns ``(mean [..., A], log_std [A], value [...])``; the log-std is a
+    state-independent parameter (CleanRL / SB convention), initialised to
+    ``log_std_init``.  ``shared=False`` gives the actor and the critic their own
+    encoders (the released TRPO / A2C); ``True`` shares one (the released PPO2).
+    """
+
+    action_dim: int
+    encoder: EncoderSpec = EncoderSpec()
+    shared: bool = False
+    log_std_init: float = 0.0
+
+    @nn.compact
+    def __call__(self, obs):
+        actor_features = self.encoder.build(name="actor_encoder")(obs)
+        critic_features = actor_features if self.shared else self.encoder.build(name="critic_encoder")(obs)
+        mean = _dense(self.action_dim, 0.01, name="mean")(actor_features)
+        log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.action_dim,))
+        value = _dense(1, 1.0, name="value")(critic_features)[..., 0]
+        return mean, log_std, value
+
+
+def gaussian(mean, log_std) -> distrax.Distribution:
+    """Diagonal Gaussian over actions; ``log_std`` broadcasts against ``mean``."""
+    return distrax.MultivariateNormalDiag(mean, jnp.exp(jnp.broadcast_to(log_std, mean.shape)))
+
+
+class DeterministicActor(nn.Module):
+    """DDPG actor: encoder, dense layers, tanh into [-1, 1]^A.
+
+    The last layer starts uniform in +-3e-3 (Lillicrap et al.; the paper's code).
+    """
+
+    action_dim: int
+    encoder: EncoderSpec = EncoderSpec()
+    hidden: Sequence[int] = (64, 64)
+
+    @nn.compact
+    def __call__(self, obs):
+        x = self.encoder.build(name="encoder")(obs)
+        for i, h in enumerate(self.hidden):
+            x = nn.relu(_dense(h, name=f"dense_{i}")(x))
+        out = nn.Dense(self.action_dim, kernel_init=_symmetric_uniform(3e-3),
+                       bias_init=nn.initializers.zeros, name="out")(x)
+        return jnp.tanh(out)
+
+
+class QCritic(nn.Module):
+    """DDPG critic ``Q(s, a)``: encoder, a dense layer, the action joins, a dense layer, Q."""
+
+    encoder: EncoderSpec = EncoderSpec()
+    hidden: Sequence[int] = (64, 64)
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = self.encoder.build(name="encoder")(obs)
+        x = nn.relu(_dense(self.hidden[0], name="dense_0")(x))
+        x = jnp.concatenate([x, action], axis=-1)
+        for i, h in enumerate(self.hidden[1:], start=1):
+            x = nn.relu(_dense(h, name=f"dense_{i}")(x))
+        return nn.Dense(1, kernel_init=_symmetric_uniform(3e-3), name="q")(x)[..., 0]
+
+
+class QNetwork(nn.Module):
+    """DQN: one Q value per discrete action, ``[..., num_actions]``."""
+
+    num_actions: int
+    encoder: EncoderSpec = EncoderSpec()
+    hidden: Sequence[int] = (64,)
+
+    @nn.compact
+    def __call__(self, obs):
+        x = self.encoder.build(name="encoder")(obs)
+        for i, h in enumerate(self.hidden):
+            x = nn.relu(_dense(h, name=f"dense_{i}")(x))
+        return _dense(self.num_actions, 1.0, name="q")(x)

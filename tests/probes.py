@@ -1,0 +1,157 @@
+"""Probe environments for learner tests (Andy Jones' debugging probes).
+
+Each has the highway's batched API (``reset_batch`` / ``step_batch``, auto-reset,
+the same ``info`` keys) and a known answer:
+
+==================  =========================================  ==============================
+probe               dynamics                                   what a learner must get
+==================  =========================================  ==============================
+ConstantReward      1 step, reward 1                           V = 1
+ObservationReward   obs = +-1, 1 step, reward = obs            V(obs) = obs
+ActionReward        1 step; reward 1 for the right action      the right action
+                    (discrete: action 1; continuous: a = 0.5,
+                    reward 1 - (a - 0.5)^2)
+TwoStep             obs 0 then 1, reward 1 on the 2nd step     V(0) = gamma, V(1) = 1
+Target              obs = target ~ U(-0.8, 0.8), 1 step,       a = target
+                    reward -(a - target)^2
+Truncation          reward 1 every step, never terminates,     V = 1 / (1 - gamma): only if
+                    truncated after ``horizon`` steps          truncation is bootstrapped
+==================  =========================================  ==============================
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxfrenet.env.highway import Space
+
+
+@struct.dataclass
+class ProbeState:
+    obs: jnp.ndarray        # [B, obs_dim]
+    t: jnp.ndarray          # [B] int32, step within the episode
+    ret: jnp.ndarray        # [B] running return
+
+
+class Probe:
+    obs_dim = 1
+    horizon = 1             # steps per episode
+    terminates = True       # False: the horizon truncates instead
+    action_mode = "continuous"
+    ego_features = 0
+    default_params = None
+
+    def __init__(self, action_mode: str | None = None):
+        if action_mode is not None:
+            self.action_mode = action_mode
+
+    # -- spaces -------------------------------------------------------------
+    @property
+    def observation_shape(self):
+        return (self.obs_dim,)
+
+    @property
+    def action_shape(self):
+        return () if self.action_mode == "discrete" else (1,)
+
+    @property
+    def num_actions(self):
+        return 2 if self.action_mode == "discrete" else None
+
+    @property
+    def action_space(self):
+        if self.action_mode == "discrete":
+            return Space((), jnp.int32, n=2)
+        return Space((1,), jnp.float32, -1.0, 1.0)
+
+    # -- to override ----------------------------------------------------------
+    def first_obs(self, key, n):
+        return jnp.zeros((n, self.obs_dim))
+
+    def next_obs(self, key, obs, t):
+        return obs
+
+    def reward(self, obs, action, t):
+        raise NotImplementedError
+
+    def success(self, ret):
+        return jnp.ones_like(ret, bool)
+
+    # -- batched API ------------------------------------------------------------
+    def reset_batch(self, key, params=None, num_envs=1):
+        obs = self.first_obs(key, num_envs)
+        return obs, ProbeState(obs, jnp.zeros(num_envs, jnp.int32), jnp.zeros(num_envs))
+
+    def step_batch(self, key, state, action, params=None):
+        k_next, k_reset = jax.random.split(key)
+        if self.action_mode == "continuous":
+            action = jnp.clip(jnp.asarray(action, jnp.float32).reshape(-1, 1), -1.0, 1.0)
+        r = self.reward(state.obs, action, state.t)
+        t = state.t + 1
+        end = t >= self.horizon
+        terminated = end if self.terminates else jnp.zeros_like(end)
+        truncated = end & ~terminated
+        ret = state.ret + r
+        next_obs = self.next_obs(k_next, state.obs, t)
+        fresh = self.first_obs(k_reset, state.obs.shape[0])
+        obs = jnp.where(end[:, None], fresh, next_obs)
+        info = {"episode_done": end, "episode_return": ret, "episode_length": t,
+                "success": end & self.success(ret), "final_obs": next_obs}
+        new = ProbeState(obs, jnp.where(end, 0, t), jnp.where(end, 0.0, ret))
+        return obs, new, r, terminated, truncated, info
+
+
+class ConstantReward(Probe):
+    def reward(self, obs, action, t):
+        return jnp.ones(obs.shape[0])
+
+
+class ObservationReward(Probe):
+    def first_obs(self, key, n):
+        return jnp.where(jax.random.bernoulli(key, 0.5, (n, 1)), 1.0, -1.0)
+
+    def reward(self, obs, action, t):
+        return obs[:, 0]
+
+
+class ActionReward(Probe):
+    def reward(self, obs, action, t):
+        if self.action_mode == "discrete":
+            return (jnp.asarray(action).reshape(-1) == 1).astype(jnp.float32)
+        return 1.0 - (action[:, 0] - 0.5) ** 2
+
+    def success(self, ret):
+        return ret > 0.99
+
+
+class TwoStep(Probe):
+    horizon = 2
+
+    def next_obs(self, key, obs, t):
+        return jnp.ones_like(obs)
+
+    def reward(self, obs, action, t):
+        return (t == 1).astype(jnp.float32)
+
+
+class Target(Probe):
+    def first_obs(self, key, n):
+        return jax.random.uniform(key, (n, 1), minval=-0.8, maxval=0.8)
+
+    def reward(self, obs, action, t):
+        return -((action[:, 0] - obs[:, 0]) ** 2)
+
+    def success(self, ret):
+        return ret > -0.01
+
+
+class Truncation(Probe):
+    horizon = 5
+    terminates = False
+
+    def next_obs(self, key, obs, t):
+        return obs
+
+    def reward(self, obs, action, t):
+        return jnp.ones(obs.shape[0])
