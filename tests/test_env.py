@@ -6,6 +6,7 @@ import pytest
 
 from conftest import B, compiled_reset, compiled_step, make_env
 from jaxfrenet.env.highway import env_slice
+from jaxfrenet.sim.road import curvature
 
 
 def _rollout(env, params, key, steps, num_envs=B):
@@ -225,3 +226,36 @@ def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset):
     bad, dones = run(jax.random.key(11))
     assert int(bad) == 0
     assert int(dones) > 1000      # episodes really end and restart throughout
+
+
+def test_tick_traces_match_closed_forms_on_the_loop():
+    """Constant speed in lane 0: yaw rate = kappa * v, no jerk, TTC from a slower leader."""
+    env = make_env("paper")
+    p = env.default_params.replace(obs_noise=0.0, max_steps=1000, episode_distance=1e5)
+    road = env.road
+    v = 12.0
+    # Start each of the B egos somewhere else on the loop; a slower car far ahead in lane 0.
+    s0 = np.linspace(0.0, float(road.length), B, endpoint=False).astype(np.float32)
+    ego = env.ego_from(s0, np.zeros(B), np.full(B, v))
+    lead_s = s0 + 80.0
+    traffic = env.traffic_from(ego.s, lead_s[None], np.zeros((1, B)), np.full((1, B), 8.0), params=p)
+    _, state = env.state_from(ego, traffic, p)
+    hold = jnp.broadcast_to(jnp.asarray([v / 12.5 - 1.0, -0.25, 0.0]), (B, 3))  # v_f = v, d_f = 0
+    obs, state, r, te, tr, info = compiled_step(env)(jax.random.key(0), state, hold, p)
+    ticks = jax.tree.map(np.asarray, info["ticks"])
+    s_ticks = ticks["s"]
+    kappa = np.asarray(curvature(road, s_ticks))
+    # Skip ticks that straddle a segment joint (the curvature jumps there).
+    kappa_prev = np.asarray(curvature(road, s_ticks - v * 0.1))
+    steady = kappa_prev == kappa
+    np.testing.assert_allclose(ticks["yaw_rate"][steady], (kappa * v)[steady], atol=2e-3)
+    np.testing.assert_allclose(ticks["speed"], v, atol=1e-4)
+    assert np.abs(ticks["jerk"]).max() < 1e-3
+    # The leader (a car, 4.8 m) starts 80 m ahead, centre to centre, and we close at 4 m/s.
+    gap0 = 80.0 - 0.5 * (5.0 + 4.8)
+    t = 0.1 * np.arange(1, 11)
+    expected_gap = gap0 - (v - 8.0) * t
+    np.testing.assert_allclose(ticks["lead_gap"], np.broadcast_to(expected_gap, ticks["lead_gap"].shape),
+                               atol=0.05)
+    np.testing.assert_allclose(ticks["ttc"], np.broadcast_to(expected_gap / (v - 8.0), ticks["ttc"].shape),
+                               rtol=2e-2)

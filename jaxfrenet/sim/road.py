@@ -224,6 +224,20 @@ def segment_index(road: Road, s):
     return jnp.sum(s[..., None] >= road.seg_s0[1:], axis=-1).astype(jnp.int32)
 
 
+def _segment_fields(road: Road, s, *fields):
+    """The per-segment ``fields`` of the segment holding each (wrapped) ``s``.
+
+    A chain of selects over the (few, sorted) segments instead of a gather:
+    on CPU an index gather inside the simulator's tick costs as much as the
+    rest of the ego's update.
+    """
+    out = [f[0] * jnp.ones_like(s) for f in fields]
+    for k in range(1, road.num_segments):
+        here = s >= road.seg_s0[k]
+        out = [jnp.where(here, f[k], o) for f, o in zip(fields, out)]
+    return out
+
+
 def pose(road: Road, s):
     """Reference-line pose at ``s``.
 
@@ -235,17 +249,17 @@ def pose(road: Road, s):
     """
     s = jnp.asarray(s, jnp.float32)
     s = wrap_s(road, s)
-    i = segment_index(road, s)
-    u = s - road.seg_s0[i]
-    kappa = road.seg_kappa[i]
-    theta0 = road.seg_theta0[i]
+    s0, x0, y0, theta0, kappa = _segment_fields(road, s, road.seg_s0, road.seg_x0, road.seg_y0,
+                                                road.seg_theta0, road.seg_kappa)
+    u = s - s0
     dx, dy = _chord(u, theta0, kappa)
-    return road.seg_x0[i] + dx, road.seg_y0[i] + dy, theta0 + kappa * u, kappa
+    return x0 + dx, y0 + dy, theta0 + kappa * u, kappa
 
 
 def curvature(road: Road, s):
     """Curvature [1/m] of the reference line at ``s``, shaped like ``s``."""
-    return road.seg_kappa[segment_index(road, s)]
+    s = wrap_s(road, jnp.asarray(s, jnp.float32))
+    return _segment_fields(road, s, road.seg_kappa)[0]
 
 
 def frenet_to_cartesian(road: Road, s, d):
