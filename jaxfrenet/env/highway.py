@@ -55,6 +55,19 @@ reaching ``episode_distance`` metres (a success).  ``truncated`` after
 ``max_steps`` steps.  ``step`` resets finished environments automatically; the
 observation before the reset is ``info["final_obs"]``.  Within a step, the
 world freezes at the tick that ends the episode.
+
+**info** (batch-first, ``[B]`` unless noted): ``final_obs`` [B, *obs_shape];
+``episode_done``; ``episode_return`` and ``episode_length`` (steps), running
+totals, final where ``episode_done``; ``success`` (reached
+``episode_distance``), ``collision``, ``offroad``; ``distance`` [m];
+``invalid_action`` (a NaN was replaced); ``illegal_lane_change`` (a lane
+request beyond the road); ``lane_changed``; ``reward_terms`` (a dict of the
+reward's parts); ``ticks``, a dict of ``[B, ticks_per_step]`` per-tick traces
+for the metrics: ``alive`` (the tick ran: false after the episode ended
+within the step), ``speed`` [m/s], ``accel`` and ``jerk`` (magnitudes of the
+(s, d) vectors, [m/s^2], [m/s^3]), ``yaw_rate`` [rad/s, Cartesian],
+``ttc`` [s] to the ego's leader (inf when not closing), ``lead_gap`` [m],
+``s`` and ``d`` [m].
 """
 from __future__ import annotations
 
@@ -68,7 +81,7 @@ import jax.numpy as jnp
 from jaxfrenet.env import observation as obs_lib
 from jaxfrenet.env.reward import paper_reward, reference_reward
 from jaxfrenet.env.scenarios import make_ego, make_traffic, paper_scenario, reference_scenario
-from jaxfrenet.env.state import EgoState, EnvParams, EnvState, EpisodeStats, TrafficState, VehiclePool
+from jaxfrenet.env.state import EgoState, EnvParams, EnvState, TrafficState, VehiclePool
 from jaxfrenet.sim import counter_rng as crng
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.collision import time_to_collision
@@ -379,10 +392,9 @@ class HighwayEnv:
         terminated = carry.collided | carry.offroad | carry.finished
         step = state.step + 1
         truncated = (step >= params.max_steps) & ~terminated
-        stats = _accumulate(state.stats, ticks, lane_changed)
         episode_return = state.episode_return + reward
         next_state = EnvState(ego=ego, traffic=traffic, history=history, step=step,
-                              episode_return=episode_return, lane=lane, stats=stats)
+                              episode_return=episode_return, lane=lane)
         info = {
             "episode_done": terminated | truncated,
             "episode_return": episode_return,
@@ -394,8 +406,8 @@ class HighwayEnv:
             "invalid_action": invalid,
             "illegal_lane_change": illegal,
             "reward_terms": terms,
+            "lane_changed": lane_changed,
             "ticks": _materialise(gate, lambda: jax.tree.map(lambda x: x.T, ticks)),
-            "episode_stats": stats,
         }
         return self._observe(history), next_state, reward, terminated, truncated, info, gate
 
@@ -416,13 +428,9 @@ class HighwayEnv:
         seen = (ds[None], dd[None], ego.d[None], ego.v[None], ego.distance[None])
         row = _batch_first(gate, _materialise(gate, lambda: self._rows(seen, traffic, params, seed)))
         history = jnp.broadcast_to(row, (num_envs, self._stored_rows, self._num_features))
-        zero = jnp.zeros((num_envs,), jnp.float32)
-        stats = EpisodeStats(ticks=zero, sum_speed=zero, sum_abs_accel=zero, sum_abs_jerk=zero,
-                             sum_abs_yaw_rate=zero, min_ttc=jnp.full((num_envs,), jnp.inf, jnp.float32),
-                             lane_changes=zero)
         return EnvState(ego=ego, traffic=traffic, history=history,
-                        step=jnp.zeros((num_envs,), jnp.int32), episode_return=zero,
-                        lane=self.lanes.index(ego.d), stats=stats)
+                        step=jnp.zeros((num_envs,), jnp.int32),
+                        episode_return=jnp.zeros((num_envs,), jnp.float32), lane=self.lanes.index(ego.d))
 
     def _reset_state(self, key, params, num_envs: int) -> EnvState:
         return self._new_state(self._fresh_episodes(key, params, num_envs), params)
@@ -723,7 +731,7 @@ def _select_env(done, fresh: EnvState, current: EnvState) -> EnvState:
         traffic=jax.tree.map(sel, fresh.traffic, current.traffic),
         history=jnp.where(done[:, None, None], fresh.history, current.history),
         step=sel(fresh.step, current.step), episode_return=sel(fresh.episode_return, current.episode_return),
-        lane=sel(fresh.lane, current.lane), stats=jax.tree.map(sel, fresh.stats, current.stats))
+        lane=sel(fresh.lane, current.lane))
 
 
 def _take_static(x, indices: tuple[int, ...]):
@@ -744,21 +752,6 @@ def _traffic_idm(traffic: TrafficState, params) -> IDMParams:
     return IDMParams(a_max=traffic.a_max, b=traffic.b, time_headway=traffic.time_headway,
                      min_gap=traffic.min_gap, delta=params.traffic_idm_delta,
                      max_decel=params.traffic_max_decel)
-
-
-def _accumulate(stats: EpisodeStats, ticks, lane_changed) -> EpisodeStats:
-    """Adds one step's ticks ([T, B] each) to the running episode sums."""
-    alive = ticks["alive"]
-    w = alive.astype(jnp.float32)
-    total = lambda x: jnp.sum(w * x, axis=0)
-    return EpisodeStats(
-        ticks=stats.ticks + jnp.sum(w, axis=0),
-        sum_speed=stats.sum_speed + total(ticks["speed"]),
-        sum_abs_accel=stats.sum_abs_accel + total(ticks["accel"]),
-        sum_abs_jerk=stats.sum_abs_jerk + total(ticks["jerk"]),
-        sum_abs_yaw_rate=stats.sum_abs_yaw_rate + total(jnp.abs(ticks["yaw_rate"])),
-        min_ttc=jnp.minimum(stats.min_ttc, jnp.min(jnp.where(alive, ticks["ttc"], jnp.inf), axis=0)),
-        lane_changes=stats.lane_changes + lane_changed.astype(jnp.float32))
 
 
 def _ballistic(v, a, dt):

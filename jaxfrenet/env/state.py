@@ -12,7 +12,7 @@ from flax import struct
 from jaxfrenet.sim.idm import IDMParams
 from jaxfrenet.sim.mobil import MOBILParams
 
-__all__ = ["VehiclePool", "EnvParams", "EgoState", "TrafficState", "EpisodeStats", "EnvState"]
+__all__ = ["VehiclePool", "EnvParams", "EgoState", "TrafficState", "EnvState"]
 
 F = jnp.ndarray
 
@@ -175,19 +175,6 @@ class TrafficState:
 
 
 @struct.dataclass
-class EpisodeStats:
-    """Running per-episode sums for the metrics, arrays [B]."""
-
-    ticks: F
-    sum_speed: F
-    sum_abs_accel: F
-    sum_abs_jerk: F
-    sum_abs_yaw_rate: F
-    min_ttc: F
-    lane_changes: F
-
-
-@struct.dataclass
 class EnvState:
     """The whole simulation state of a batch of environments.
 
@@ -206,4 +193,3 @@ class EnvState:
     step: F             # int32 [B], RL steps this episode
     episode_return: F   # [B]
     lane: F             # int32 [B], ego lane index at the end of the last step
-    stats: EpisodeStats
