@@ -87,12 +87,15 @@ from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.collision import time_to_collision
 from jaxfrenet.sim.idm import IDMParams, find_leaders, idm_acceleration, leader_gaps
 from jaxfrenet.sim.mobil import evaluate_lane_change
+from jaxfrenet.sim.planner import LatticeGrid
+from jaxfrenet.sim.planner import plan as lattice_plan
 from jaxfrenet.sim.polynomials import polyval, quartic_coefficients, quintic_coefficients
 
 __all__ = ["HighwayEnv", "PRESETS", "ACTION_MODES", "Space", "env_slice"]
 
 PRESETS = ("paper", "reference")
 ACTION_MODES = ("continuous", "discrete")
+LANE_PLANNERS = ("quintic", "lattice")
 # Below this longitudinal speed [m/s] the heading of the velocity is taken
 # against this speed instead, so the yaw rate of a (nearly) stopped car stays finite.
 _YAW_SPEED_FLOOR = 1.0
@@ -161,11 +164,17 @@ class HighwayEnv:
                  max_vehicles: int | None = None, ticks_per_step: int | None = None,
                  road: road_lib.Road | None = None, lanes: road_lib.Lanes = road_lib.Lanes(),
                  ego_length: float = 5.0, ego_width: float = 2.0,
-                 traffic_lane_changes: bool = False, observation_noise: bool | None = None):
+                 traffic_lane_changes: bool = False, observation_noise: bool | None = None,
+                 lane_planner: str = "quintic", lattice_grid: LatticeGrid | None = None):
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
         if action_mode not in ACTION_MODES:
             raise ValueError(f"unknown action_mode {action_mode!r}; choose one of {ACTION_MODES}")
+        if lane_planner not in LANE_PLANNERS:
+            raise ValueError(f"unknown lane_planner {lane_planner!r}; choose one of {LANE_PLANNERS}")
+        if lane_planner == "lattice" and preset == "paper" and action_mode == "continuous":
+            raise ValueError("lane_planner='lattice' plans lane-level commands; the paper preset's "
+                             "continuous actions are trajectories already")
         self.preset = preset
         self.action_mode = action_mode
         self.max_vehicles = int(max_vehicles if max_vehicles is not None else
@@ -182,7 +191,12 @@ class HighwayEnv:
         self.ego_width = float(ego_width)
         self.traffic_lane_changes = bool(traffic_lane_changes)
         self.observation_noise = (preset == "paper") if observation_noise is None else bool(observation_noise)
-        self.plans_speed = preset == "paper" and action_mode == "continuous"
+        self.lane_planner = lane_planner
+        self.lattice_grid = lattice_grid if lattice_grid is not None else LatticeGrid(lanes_around=0)
+        # The paper preset's continuous actions are trajectory end states; the
+        # lane-level commands become a lane quintic at IDM speed, or a lattice plan.
+        self.action_is_trajectory = preset == "paper" and action_mode == "continuous"
+        self.plans_speed = self.action_is_trajectory or lane_planner == "lattice"
         # The code re-plans the lane quintic every step; a lane command in the
         # paper preset keeps its plan until the target changes.
         self.replan_every_step = preset == "reference"
@@ -364,7 +378,7 @@ class HighwayEnv:
     def _step(self, key, state: EnvState, action, params: EnvParams):
         """The step proper.  Also returns the materialisation ``gate`` (see :func:`_materialise`)."""
         ego0, traffic = state.ego, state.traffic
-        ego, request, illegal, invalid = self._plan(ego0, action, params)
+        ego, request, illegal, invalid = self._plan(ego0, traffic, action, params)
         if self.traffic_lane_changes:
             traffic = self._traffic_lane_decisions(ego, traffic, params)
         ds, dd = self._offsets(ego, traffic)
@@ -480,7 +494,7 @@ class HighwayEnv:
     def _lane_centre(self, lane):
         return lane.astype(jnp.float32) * self.lanes.width
 
-    def _plan(self, ego: EgoState, action, params):
+    def _plan(self, ego: EgoState, traffic: TrafficState, action, params):
         """Turns a batch of actions into the egos' new plans.
 
         Returns ``(ego, request, illegal, invalid)``: the egos with their new
@@ -489,7 +503,7 @@ class HighwayEnv:
         held a NaN.
         """
         n_env = ego.s.shape[-1]
-        if self.plans_speed:
+        if self.action_is_trajectory:
             a = jnp.asarray(action, jnp.float32).reshape(n_env, 3)
             invalid = jnp.any(jnp.isnan(a), axis=-1)
             a = jnp.clip(jnp.where(jnp.isnan(a), 0.0, a), -1.0, 1.0)
@@ -528,6 +542,20 @@ class HighwayEnv:
         target = ego.target_lane + request
         illegal = (target < self.lanes.min_index) | (target > self.lanes.max_index)
         target = jnp.where(illegal, ego.target_lane, target)
+        if self.lane_planner == "lattice":
+            # The paper's "Discrete RL": the command picks the lane, the IDM the
+            # speed, and the lattice planner the trajectory, re-planned every step.
+            ds, dd = self._offsets(ego, traffic)
+            gap, v_lead = self._ego_leader(traffic, ds, dd, params)
+            a_idm = idm_acceleration(ego.v, params.v_target, gap, v_lead, params.ego_idm)
+            v_goal = jnp.clip(ego.v + a_idm * params.lattice_lookahead, 0.0, params.v_target)
+            others = (ds, traffic.d, traffic.v, traffic.length, traffic.width, traffic.active)
+            chosen = lattice_plan(ego.v, ego.a, ego.d, ego.d_dot, ego.d_ddot, v_goal, target, others,
+                                  self.ego_length, self.ego_width, self.lanes, params.lattice,
+                                  self.lattice_grid)
+            ego = ego.replace(lon_coeffs=chosen.lon_coeffs, lat_coeffs=chosen.lat_coeffs,
+                              plan_t=jnp.zeros_like(ego.plan_t), plan_T=chosen.t_f, target_lane=target)
+            return ego, request, illegal, invalid
         replan = jnp.ones((n_env,), bool) if self.replan_every_step else target != ego.target_lane
         T = jnp.broadcast_to(jnp.asarray(params.lane_change_duration, jnp.float32), (n_env,))
         new_lat = quintic_coefficients(ego.d, ego.d_dot, ego.d_ddot, self._lane_centre(target),

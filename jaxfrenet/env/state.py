@@ -11,6 +11,7 @@ from flax import struct
 
 from jaxfrenet.sim.idm import IDMParams
 from jaxfrenet.sim.mobil import MOBILParams
+from jaxfrenet.sim.planner import LatticeParams
 
 __all__ = ["VehiclePool", "EnvParams", "EgoState", "TrafficState", "EnvState"]
 
@@ -98,6 +99,9 @@ class EnvParams:
     t_f_max: F = 6.0
     lane_change_duration: F = 4.0    # s, lateral quintic of a lane-level command (ours)
     lane_threshold: F = 0.33         # |a| above which a 1-D lateral action asks for a lane change
+    # --- lane_planner="lattice": the discrete commands' local planner ------------
+    lattice: LatticeParams = struct.field(default_factory=LatticeParams)
+    lattice_lookahead: F = 1.0       # s, IDM speed target = v + a_IDM * lookahead
     # --- observation ------------------------------------------------------------
     sensing_range: F = 100.0         # m, normaliser of the region offsets
     obs_noise: F = 0.01              # std of Gaussian noise on vehicle features

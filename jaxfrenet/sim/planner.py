@@ -19,10 +19,12 @@ times over ``(0, horizon]``:
   of the offset to the target lane centre squared, the speed error squared,
   the squared acceleration and jerk (longitudinal plus lateral), and the
   squared yaw rate relative to the road;
-* hard constraints: ``v_min <= s' <= v_max``, ``|s''| <= a_max``, path
-  curvature ``|kappa| <= kappa_max``, and no overlap with any other vehicle's
-  predicted box (constant speed along its lane), both boxes inflated by
-  ``safety_margin`` metres on every side.
+* hard constraints: ``v_min <= s' <= v_max`` and ``|s''| <= a_max`` over the
+  whole trajectory (closed-form extrema of the quartic, not samples), path
+  curvature ``|kappa| <= kappa_max`` (at the samples), and no overlap with any
+  other vehicle's predicted box (constant speed along its lane) with both
+  boxes inflated by ``safety_margin`` metres on every side, checked so that
+  no overlap can slip between two samples.
 
 The plan is the feasible candidate of least cost; where none is feasible the
 fallback brakes in lane (``v_f = 0``, ``d_f`` = the current lane centre,
@@ -161,7 +163,7 @@ def evaluate_candidates(v, a, d, d_dot, d_ddot, v_f, d_f, t_f, v_target, d_targe
     lon = quartic_coefficients(0.0, v, a, v_f, 0.0, t_f, axis=0)            # [5, C, B]
     lat = quintic_coefficients(d, d_dot, d_ddot, d_f, 0.0, 0.0, t_f, axis=0)  # [6, C, B]
     k = grid.horizon_points
-    t = params.horizon * (jnp.arange(1, k + 1, dtype=jnp.float32) / k)
+    t = params.horizon * (jnp.arange(k, dtype=jnp.float32) / (k - 1))      # 0 .. horizon
     s, s_d, s_dd, s_ddd, dd_, d_d, d_dd, d_ddd = _trajectory(lon, lat, t_f, t)
 
     mean_t = lambda x: jnp.mean(x, axis=1)
@@ -173,26 +175,70 @@ def evaluate_candidates(v, a, d, d_dot, d_ddot, v_f, d_f, t_f, v_target, d_targe
             + params.w_jerk * mean_t(s_ddd * s_ddd + d_ddd * d_ddd)
             + params.w_yaw_rate * mean_t(yaw_rate * yaw_rate))
     curvature = jnp.abs(s_d * d_dd - d_d * s_dd) / jnp.maximum(speed_sq, 1.0) ** 1.5
-    ok = jnp.all((s_d >= params.v_min - 1e-3) & (s_d <= params.v_max + 1e-3)
-                 & (jnp.abs(s_dd) <= params.a_max + 1e-3) & (curvature <= params.kappa_max), axis=1)
-    ok = ok & ~_collides(s, dd_, t, others, ego_length, ego_width, params)
+    v_lo, v_hi, a_abs = _quartic_bounds(lon, t_f)
+    ok = ((v_lo >= params.v_min - 1e-3) & (v_hi <= params.v_max + 1e-3) & (a_abs <= params.a_max + 1e-3)
+          & jnp.all(curvature <= params.kappa_max, axis=1))
+    ok = ok & ~_collides(s, s_d, dd_, d_d, t, others, ego_length, ego_width, params)
     return cost, ok, lon, lat
 
 
-def _collides(s, d, t, others, ego_length, ego_width, params):
+def _quartic_bounds(lon, t_f):
+    """Exact extrema of the speed and |acceleration| of quartics on [0, t_f] (then held).
+
+    ``s''(t) = 2 c2 + 6 c3 t + 12 c4 t^2`` peaks at the ends or its vertex;
+    ``s'(t)`` at the ends or where ``s''`` vanishes (a quadratic's roots).
+    Returns ``(v_min, v_max, max|a|)``, each [C, B].
+    """
+    c1, c2, c3, c4 = lon[1], lon[2], lon[3], lon[4]
+    T = t_f
+    vel = lambda t: c1 + t * (2 * c2 + t * (3 * c3 + t * 4 * c4))
+    acc = lambda t: 2 * c2 + t * (6 * c3 + t * 12 * c4)
+    inside = lambda t: (t > 0.0) & (t < T)
+    # |a| at the ends and at the vertex of the parabola.
+    safe_c4 = jnp.where(c4 == 0.0, 1.0, c4)
+    t_vertex = jnp.where(c4 == 0.0, -1.0, -6.0 * c3 / (24.0 * safe_c4))
+    a_abs = jnp.maximum(jnp.abs(acc(0.0 * T)), jnp.abs(acc(T)))
+    a_abs = jnp.maximum(a_abs, jnp.where(inside(t_vertex), jnp.abs(acc(t_vertex)), 0.0))
+    # Speed at the ends and at the roots of a(t) = 0.
+    qa, qb, qc = 12.0 * c4, 6.0 * c3, 2.0 * c2
+    disc = qb * qb - 4.0 * qa * qc
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    quadratic = jnp.abs(qa) > 1e-9
+    safe_qa = jnp.where(quadratic, qa, 1.0)
+    safe_qb = jnp.where(jnp.abs(qb) > 1e-9, qb, 1.0)
+    r1 = jnp.where(quadratic, (-qb - sq) / (2.0 * safe_qa), -qc / safe_qb)
+    r2 = jnp.where(quadratic, (-qb + sq) / (2.0 * safe_qa), -qc / safe_qb)
+    real = (disc >= 0.0) | ~quadratic
+    v_lo = jnp.minimum(vel(0.0 * T), vel(T))
+    v_hi = jnp.maximum(vel(0.0 * T), vel(T))
+    for r in (r1, r2):
+        use = real & inside(r)
+        v_lo = jnp.where(use, jnp.minimum(v_lo, vel(r)), v_lo)
+        v_hi = jnp.where(use, jnp.maximum(v_hi, vel(r)), v_hi)
+    return v_lo, v_hi, a_abs
+
+
+def _collides(s, s_d, d, d_d, t, others, ego_length, ego_width, params):
     """Whether each candidate [C, K, B] meets a predicted box, [C, B].
 
     Other vehicles are predicted at constant speed along their lanes.  The
-    loop over vehicles is unrolled so that XLA keeps the candidate samples in
-    registers and reduces as it goes (no [C, K, N, B] tensor).
+    boxes are checked at the K sample times (0 to the horizon) with the
+    margins widened by the relative motion over half a sample interval, so
+    that the boxes cannot pass through each other between samples.  The loop
+    over vehicles is unrolled so that XLA keeps the candidate samples in
+    registers and reduces as it goes.
     """
     ds, d_o, v_o, length, width, active = others
+    half_step = 0.5 * t[1]
     hit = jnp.zeros(s.shape[:1] + s.shape[2:], bool)
     for j in range(ds.shape[0]):
         s_j = ds[j][None, None] + v_o[j][None, None] * t[None, :, None]          # [1, K, B]
+        sweep_s = jnp.abs(s_d - v_o[j][None, None]) * half_step
+        sweep_d = jnp.abs(d_d) * half_step
         hl = 0.5 * (ego_length + length[j]) + params.safety_margin
         hw = 0.5 * (ego_width + width[j]) + params.safety_margin
-        overlap = (jnp.abs(s - s_j) < hl[None, None]) & (jnp.abs(d - d_o[j][None, None]) < hw[None, None])
+        overlap = ((jnp.abs(s - s_j) < hl[None, None] + sweep_s)
+                   & (jnp.abs(d - d_o[j][None, None]) < hw[None, None] + sweep_d))
         hit = hit | (active[j][None] & jnp.any(overlap, axis=1))
     return hit
 
