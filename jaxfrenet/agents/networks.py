@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["EncoderSpec", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
+__all__ = ["EncoderSpec", "Conv1D", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
            "QCritic", "QNetwork", "gaussian"]
 
 _ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
@@ -80,6 +80,35 @@ class EncoderSpec:
         raise ValueError(f"unknown encoder kind {self.kind!r}; choose 'conv' or 'mlp'")
 
 
+class Conv1D(nn.Module):
+    """VALID 1-D convolution along axis -2, ``[n, T, C] -> [n, P, F]``, as one matrix product.
+
+    The parameters (``kernel [k, C, F]`` orthogonal x sqrt(2), ``bias [F]``) and outputs are
+    those of ``nn.Conv(F, (k,), strides=(s,), padding="VALID")``; the windows are stacked
+    (a reshape when ``k == s``) and multiplied by the kernel instead, because XLA:CPU runs
+    the weight gradient of a convolution inside a ``while`` loop -- every ``lax.scan``
+    over minibatches -- 10-40x slower than the same product as a dot (2 cores, 16 k samples:
+    k 10 / s 10: 123 vs 3.4 us per sample; k 3 / s 1: 528 vs 33).
+    """
+
+    features: int
+    kernel: int
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x):
+        k, s = self.kernel, self.stride
+        n, t, c = x.shape
+        kernel = self.param("kernel", nn.initializers.orthogonal(np.sqrt(2.0)), (k, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        p = (t - k) // s + 1
+        if k == s:
+            windows = x[:, :p * k].reshape(n, p, k * c)
+        else:
+            windows = jnp.concatenate([x[:, j:j + s * (p - 1) + 1:s] for j in range(k)], axis=-1)
+        return windows @ kernel.reshape(k * c, self.features) + bias
+
+
 class ConvEncoder(nn.Module):
     """The paper's encoder: separate 1-D convolutions for the ego and the others."""
 
@@ -94,8 +123,7 @@ class ConvEncoder(nn.Module):
         batch = obs.shape[:-2]
         flat = obs.reshape((-1,) + obs.shape[-2:])
         ego, others = flat[..., :spec.ego_features], flat[..., spec.ego_features:]
-        conv = lambda f, name: nn.Conv(f, (spec.kernel,), strides=(spec.stride,), padding="VALID",
-                                       kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)), name=name)
+        conv = lambda f, name: Conv1D(f, spec.kernel, spec.stride, name=name)
         parts = []
         if spec.ego_features:
             parts.append(act(conv(spec.ego_conv_features, "ego_conv")(ego)).reshape(flat.shape[0], -1))
