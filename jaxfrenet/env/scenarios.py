@@ -44,7 +44,8 @@ from jaxfrenet.sim import counter_rng as crng
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.polynomials import quartic_coefficients, quintic_coefficients
 
-__all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "REFERENCE_COLUMNS"]
+__all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "REFERENCE_COLUMNS",
+           "TEST_SET_SEED", "TEST_SET_SIZE", "test_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
 
 REFERENCE_COLUMNS = 11   # the code's cells idx 16..59: columns 4..14, 20..120 m ahead
 
@@ -237,3 +238,74 @@ def reference_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: i
         pool.length[0], pool.width[0], pool.a_max[0], pool.b[0], pool.time_headway[0],
         pool.min_gap[0], kind, True, presorted=True)
     return ego, traffic
+
+
+# --------------------------------------------------------------------------- evaluation scenarios
+
+# The test set's key: the paper's arXiv number.  Every agent meets the same
+# 1000 scenarios (for a given environment configuration).
+TEST_SET_SEED = 201113098
+TEST_SET_SIZE = 1000
+
+
+def test_set_key():
+    import jax
+    return jax.random.key(TEST_SET_SEED)
+
+
+class CaseStudy:
+    """A hand-built scene: the ego at ``(d, v)`` and vehicles ``(Δs, d, v, kind)`` around it.
+
+    Every vehicle drives at its desired speed ``v`` (``v0 = v``); ``kind``
+    indexes the vehicle pool (0 car, 1 van, 2 truck).  The ego starts at
+    ``s_start`` on the track (the long straight of the default loop).
+    """
+
+    def __init__(self, name, description, ego, vehicles, s_start=10.0):
+        self.name, self.description = name, description
+        self.ego, self.vehicles, self.s_start = ego, list(vehicles), s_start
+
+
+# The paper's three case studies (its Fig. 6); the paper gives no coordinates
+# or speeds, so these are ours.  Lanes: d = -3.5 (rightmost), 0, 3.5, 7 (leftmost).
+CASE_STUDIES = {
+    "case1": CaseStudy(
+        "case1", "Intelligence: ego in a middle lane; the left lane is slower than the ego, "
+        "the right lane faster, the far-left lane empty",
+        ego=(0.0, 10.0),
+        vehicles=[(25.0, 0.0, 10.0, 0),                                   # ego lane: leader at 10 m/s
+                  (12.0, 3.5, 7.0, 0), (40.0, 3.5, 7.0, 2), (70.0, 3.5, 7.0, 0),   # left: slow
+                  (30.0, -3.5, 12.0, 0), (60.0, -3.5, 12.0, 1), (-25.0, -3.5, 12.0, 0)]),  # right: faster
+    "case2": CaseStudy(
+        "case2", "Maneuverability: ego tailgates two slow vehicles driving off their lane "
+        "centres, which leaves a gap between them; all neighbours are slow",
+        ego=(1.75, 8.0),
+        vehicles=[(16.0, -1.3, 7.0, 0), (16.0, 4.8, 7.0, 0),              # off-centre pair ahead
+                  (2.0, -3.5, 7.0, 0), (30.0, -3.5, 7.0, 0),              # right lane, slow
+                  (-4.0, 7.0, 7.0, 0), (24.0, 7.0, 7.0, 0)]),             # far left, slow
+    "case3": CaseStudy(
+        "case3", "Manipulation: ego in a slow lane beside a faster lane, with a follower close "
+        "behind in the faster lane",
+        ego=(-3.5, 9.0),                                                  # the rightmost lane
+        vehicles=[(20.0, -3.5, 9.0, 0), (50.0, -3.5, 9.0, 1),             # slow lane ahead
+                  (-9.0, 0.0, 13.0, 0), (45.0, 0.0, 13.0, 0),             # fast lane: close follower
+                  (-40.0, -3.5, 9.0, 0),
+                  (10.0, 3.5, 13.0, 0), (-30.0, 3.5, 13.0, 0)]),          # beyond: fast too
+}
+
+
+def case_study_state(env, name: str, num_envs: int = 1, params=None, key=None):
+    """``(obs, state)`` of a case study, repeated over ``num_envs`` environments."""
+    if name not in CASE_STUDIES:
+        raise ValueError(f"unknown case study {name!r}; choose one of {sorted(CASE_STUDIES)}")
+    case = CASE_STUDIES[name]
+    rep = lambda x: np.repeat(np.asarray(x, np.float32)[..., None], num_envs, axis=-1)
+    d_e, v_e = case.ego
+    ego = env.ego_from(rep(case.s_start), rep(d_e), rep(v_e))
+    if case.vehicles:
+        ds, d, v, kind = (np.asarray(x) for x in zip(*case.vehicles))
+    else:
+        ds = d = v = kind = np.zeros(0)
+    traffic = env.traffic_from(ego.s, rep(case.s_start + ds), rep(d), rep(v),
+                               kind=np.repeat(kind.astype(np.int32)[:, None], num_envs, -1), params=params)
+    return env.state_from(ego, traffic, params, key)

@@ -1,0 +1,257 @@
+"""Pictures: bird's-eye scenes, episode animations, and case-study comparisons (matplotlib).
+
+Everything here runs outside ``jit`` on one environment of a batched state
+(pick it with ``index``).  The view is centred on the ego and rotated so that
+it drives to the right; the road is drawn in Cartesian coordinates, so bends
+look like bends.
+
+* :func:`draw_scene` -- road, lane lines, vehicles as boxes labelled with their
+  speed in m/s, the ego's current plan, and (for the baselines) the lattice
+  candidates: feasible in grey, infeasible in red, the chosen one in green;
+* :func:`rollout_frames` + :func:`animate` -- an episode as a GIF (or MP4
+  when ffmpeg is installed);
+* :func:`compare_agents` -- a grid of scenes, one row per scenario and one
+  column per agent, with each agent's driven path (the paper's Fig. 6).
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfrenet.env.highway import env_slice
+from jaxfrenet.sim import road as road_lib
+from jaxfrenet.sim.planner import candidate_grid, evaluate_candidates
+from jaxfrenet.sim.polynomials import polyval
+
+__all__ = ["draw_scene", "rollout_frames", "animate", "compare_agents"]
+
+EGO_COLOUR = "#d62728"
+CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")      # car, van, truck
+
+
+def _plt():
+    try:
+        import matplotlib
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+    except ImportError as e:                                        # pragma: no cover
+        raise ImportError("jaxfrenet.render needs matplotlib: pip install matplotlib") from e
+    return plt
+
+
+class _View:
+    """Frenet -> rotated Cartesian coordinates centred on the ego."""
+
+    def __init__(self, road, s_ego, d_ego):
+        x0, y0 = road_lib.frenet_to_cartesian(road, s_ego, d_ego)
+        _, _, th, _ = road_lib.pose(road, s_ego)
+        self.road, self.x0, self.y0, self.th = road, float(x0), float(y0), float(th)
+
+    def xy(self, s, d):
+        x, y = road_lib.frenet_to_cartesian(self.road, jnp.asarray(s, jnp.float32), jnp.asarray(d, jnp.float32))
+        x, y = np.asarray(x) - self.x0, np.asarray(y) - self.y0
+        c, s_ = np.cos(-self.th), np.sin(-self.th)
+        return c * x - s_ * y, s_ * x + c * y
+
+
+def _box(view, s, d, length, width, n=6):
+    """Polygon of an (s, d) box following the road's curvature."""
+    ss = np.linspace(s - length / 2, s + length / 2, n)
+    xs_r, ys_r = view.xy(ss, np.full(n, d - width / 2))
+    xs_l, ys_l = view.xy(ss[::-1], np.full(n, d + width / 2))
+    return np.stack([np.concatenate([xs_r, xs_l]), np.concatenate([ys_r, ys_l])], axis=1)
+
+
+def _plan_path(ego, steps=40):
+    """(Δs, d) along the ego's current plan, from now to its end, relative to the ego's s."""
+    t_now, t_end = float(ego.plan_t), max(float(ego.plan_T), float(ego.plan_t) + 1e-3)
+    t = np.linspace(t_now, t_end, steps, dtype=np.float32)
+    s = np.asarray(polyval(ego.lon_coeffs[:, None], t, 0, axis=0))
+    d = np.asarray(polyval(ego.lat_coeffs[:, None], np.minimum(t, float(ego.plan_T)), 0, axis=0))
+    return s - s[0], d
+
+
+def draw_scene(env, state, index: int = 0, *, ax=None, window=(-30.0, 110.0), show_plan: bool = True,
+               candidates=None, title: str | None = None, path=None, ghost=None):
+    """Draws one environment of a batched state.
+
+    Args:
+      env: the :class:`~jaxfrenet.env.highway.HighwayEnv`.
+      state: a batched ``EnvState``; ``index`` picks the environment.
+      window: (behind, ahead) metres of road around the ego.
+      show_plan: draw the ego's current trajectory plan.
+      candidates: a :class:`~jaxfrenet.agents.baselines.BaselineParams` to draw
+        that baseline's lattice candidates for this state.
+      path: optional ``(s, d)`` arrays of a driven ego path to overlay.
+      ghost: optional ``(s, d)`` of a later ego position, drawn transparent.
+    Returns:
+      The matplotlib axes.
+    """
+    plt = _plt()
+    one = env_slice(state, index)
+    ego, tr = one.ego, one.traffic
+    s_e, d_e = float(ego.s), float(ego.d)
+    view = _View(env.road, s_e, d_e)
+    if ax is None:
+        _, ax = plt.subplots(figsize=(12, 3.2))
+    lanes = env.lanes
+    s_line = s_e + np.linspace(window[0], window[1], 200)
+    right, left = lanes.edges
+    for d, style in [(right, "-"), (left, "-")] + [(c + 0.5 * lanes.width, "--") for c in lanes.centres[:-1]]:
+        x, y = view.xy(s_line, np.full_like(s_line, d))
+        ax.plot(x, y, style, color="0.35" if style == "-" else "0.7", lw=1.2 if style == "-" else 0.8)
+    xr, yr = view.xy(s_line, np.full_like(s_line, right))
+    xl, yl = view.xy(s_line[::-1], np.full_like(s_line, left))
+    ax.fill(np.concatenate([xr, xl]), np.concatenate([yr, yl]), color="0.93", zorder=0)
+
+    if candidates is not None:
+        _draw_candidates(ax, view, env, state, index, candidates)
+    if show_plan:
+        ds_p, d_p = _plan_path(ego)
+        x, y = view.xy(s_e + ds_p, d_p)
+        ax.plot(x, y, color=EGO_COLOUR, lw=2.0, alpha=0.8, zorder=4)
+        ax.annotate("", xy=(x[-1], y[-1]), xytext=(x[-2], y[-2]),
+                    arrowprops=dict(arrowstyle="->", color=EGO_COLOUR, lw=2.0), zorder=4)
+    if path is not None:
+        x, y = view.xy(np.asarray(path[0]), np.asarray(path[1]))
+        ax.plot(x, y, color=EGO_COLOUR, lw=1.5, ls=":", zorder=4)
+
+    ds_all = np.asarray(road_lib.delta_s(env.road, ego.s, tr.s))
+    for j in range(ds_all.shape[0]):
+        if not bool(tr.active[j]) or not (window[0] - 10 < ds_all[j] < window[1] + 10):
+            continue
+        poly = _box(view, s_e + ds_all[j], float(tr.d[j]), float(tr.length[j]), float(tr.width[j]))
+        ax.add_patch(plt.Polygon(poly, closed=True, color=CAR_COLOURS[int(tr.kind[j]) % 3], alpha=0.85, zorder=5))
+        cx, cy = poly.mean(axis=0)
+        ax.text(cx, cy, f"{float(tr.v[j]):.1f}", ha="center", va="center", fontsize=7, color="white", zorder=6)
+    poly = _box(view, s_e, d_e, env.ego_length, env.ego_width)
+    ax.add_patch(plt.Polygon(poly, closed=True, color=EGO_COLOUR, zorder=7))
+    ax.text(*poly.mean(axis=0), f"{float(ego.v):.1f}", ha="center", va="center", fontsize=7, color="white",
+            zorder=8, weight="bold")
+    if ghost is not None:
+        poly = _box(view, float(ghost[0]), float(ghost[1]), env.ego_length, env.ego_width)
+        ax.add_patch(plt.Polygon(poly, closed=True, color=EGO_COLOUR, alpha=0.3, zorder=7))
+    ax.set_aspect("equal")
+    ax.set_xlim(window[0], window[1])
+    ax.set_ylim(right - d_e - 6, left - d_e + 6)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax
+
+
+def _draw_candidates(ax, view, env, state, index, baseline):
+    from jaxfrenet.agents import baselines as BL
+    v_target, lane = BL.behaviour(env, state, baseline)
+    chosen = BL.plan_for(env, state, baseline, v_target, lane)
+    sl = lambda x: x[..., index:index + 1]
+    ego, tr = jax.tree.map(sl, state.ego), jax.tree.map(sl, state.traffic)
+    v_f, d_f, t_f, on_road = candidate_grid(sl(v_target), sl(lane), env.lanes, baseline.lattice, baseline.grid)
+    ds = road_lib.delta_s(env.road, ego.s, tr.s)
+    others = (ds, tr.d, tr.v, tr.length, tr.width, tr.active)
+    _, ok, lon, lat = evaluate_candidates(ego.v, ego.a, ego.d, ego.d_dot, ego.d_ddot, v_f, d_f, t_f,
+                                          sl(v_target), sl(lane).astype(jnp.float32) * env.lanes.width,
+                                          others, env.ego_length, env.ego_width, baseline.lattice, baseline.grid)
+    ok = np.asarray(ok & on_road)[:, 0]
+    t = np.linspace(0.0, float(baseline.lattice.horizon), 30, dtype=np.float32)
+    s_e = float(ego.s[0])
+    best = int(chosen.index[index])
+    for c in range(v_f.shape[0]):
+        if not bool(on_road[c, 0]):
+            continue
+        T = float(t_f[c, 0])
+        tau = np.minimum(t, T)
+        s = np.asarray(polyval(lon[:, c, 0][:, None], tau, 0, axis=0))
+        s = s + np.where(t > T, float(v_f[c, 0]) * (t - T), 0.0)
+        d = np.asarray(polyval(lat[:, c, 0][:, None], tau, 0, axis=0))
+        x, y = view.xy(s_e + s, d)
+        colour, lw, z = ("#2ca02c", 2.2, 3) if c == best else (("0.55", 0.6, 2) if ok[c] else ("#ff9896", 0.6, 1))
+        ax.plot(x, y, color=colour, lw=lw, zorder=z, alpha=0.9)
+
+
+def rollout_frames(env, params, state, policy: Callable, steps: int, key=None, index: int = 0,
+                   stop_at_end: bool = True):
+    """Runs ``policy(state, obs, key) -> action [B, ...]`` and keeps every step's state.
+
+    Returns ``(states, infos)``: lists of the batched states (the first is the
+    initial one) and of the steps' ``info`` dicts.  Stops after environment
+    ``index``'s first episode ends, unless ``stop_at_end=False``.
+    """
+    key = jax.random.key(0) if key is None else key
+    step = jax.jit(lambda k, s, a: env.step_batch(k, s, a, params))
+    obs = env._observe(state.history)
+    states, infos = [state], []
+    for t in range(steps):
+        key, k_act, k_step = jax.random.split(key, 3)
+        action = policy(state, obs, k_act)
+        obs, nxt, r, te, tr, info = step(k_step, state, action)
+        infos.append(info)
+        done = bool((te | tr)[index])
+        states.append(state if done else nxt)      # keep the final pre-reset state on screen
+        state = nxt
+        if done and stop_at_end:
+            break
+    return states, infos
+
+
+def animate(env, states: Sequence, path, index: int = 0, fps: int = 4, window=(-30.0, 110.0),
+            candidates=None, title: str | None = None) -> Path:
+    """Writes an animation of ``states`` (from :func:`rollout_frames`): GIF, or MP4 if ffmpeg exists.
+
+    Returns the path written (its suffix says which format).
+    """
+    plt = _plt()
+    from matplotlib import animation
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(10, 3.0))
+
+    def frame(i):
+        ax.clear()
+        draw_scene(env, states[i], index, ax=ax, window=window, candidates=candidates,
+                   title=f"{title + ' - ' if title else ''}t = {i * env.ticks_per_step * 0.1:.1f} s")
+
+    anim = animation.FuncAnimation(fig, frame, frames=len(states), interval=1000 / fps)
+    if path.suffix.lower() == ".mp4" and shutil.which("ffmpeg"):
+        anim.save(path, writer=animation.FFMpegWriter(fps=fps))
+    else:
+        path = path.with_suffix(".gif")
+        anim.save(path, writer=animation.PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
+
+
+def compare_agents(env, params, scenarios: dict, agents: dict, steps: int = 8, path=None,
+                   key=None, window=(-30.0, 140.0)):
+    """Side-by-side figure: rows are scenarios, columns agents.
+
+    Args:
+      scenarios: ``{name: batched state}`` (environment 0 is drawn).
+      agents: ``{name: policy(state, obs, key) -> action}``.
+      steps: RL steps each agent drives before its path and final position are drawn.
+    Returns:
+      The matplotlib figure (saved to ``path`` if given).
+    """
+    plt = _plt()
+    fig, axes = plt.subplots(len(scenarios), len(agents), figsize=(4.2 * len(agents), 1.25 * len(scenarios)),
+                             squeeze=False)
+    for r, (sname, state) in enumerate(scenarios.items()):
+        for c, (aname, policy) in enumerate(agents.items()):
+            states, infos = rollout_frames(env, params, state, policy, steps, key)
+            s_path = np.concatenate([np.asarray(i["ticks"]["s"][0]) for i in infos])
+            d_path = np.concatenate([np.asarray(i["ticks"]["d"][0]) for i in infos])
+            # The path is on the track; unwrap it against the start for drawing.
+            s0 = float(state.ego.s[0])
+            s_path = s0 + np.asarray(road_lib.delta_s(env.road, s0, s_path))
+            draw_scene(env, state, 0, ax=axes[r, c], window=window, show_plan=False,
+                       path=(s_path, d_path), ghost=(s_path[-1], d_path[-1]),
+                       title=f"{sname}: {aname}")
+    fig.tight_layout(h_pad=0.4, w_pad=0.4)
+    if path is not None:
+        fig.savefig(path, dpi=130)
+    return fig

@@ -1,0 +1,40 @@
+"""Pictures are drawn from the state they are given (headless matplotlib)."""
+import jax
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from conftest import make_env
+from jaxfrenet import render
+from jaxfrenet.agents import baselines as BL
+from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state
+
+
+def test_scene_draws_every_visible_vehicle_and_the_candidates():
+    env = make_env("paper")
+    p = env.default_params
+    obs, state = case_study_state(env, "case1", 1, p)
+    ax = render.draw_scene(env, state, 0, candidates=BL.safe(), window=(-30.0, 110.0))
+    n_vehicles = len(CASE_STUDIES["case1"].vehicles)
+    assert len(ax.patches) == n_vehicles + 1                  # every vehicle is in the window, plus the ego
+    speeds = sorted(t.get_text() for t in ax.texts)
+    assert "10.0" in speeds and "12.0" in speeds              # labelled in m/s
+    grid = BL.safe().grid
+    lanes_on_road = 3                                         # case1's ego is in lane 0: both neighbours exist
+    drawn = [l for l in ax.lines if l.get_linewidth() in (0.6, 2.2)]
+    assert len(drawn) == grid.num_speeds * grid.num_times * lanes_on_road
+    ax.figure.clf()
+
+
+def test_animation_writes_one_frame_per_step(tmp_path):
+    from PIL import Image
+    env = make_env("paper")
+    p = env.default_params
+    obs, state = case_study_state(env, "case3", 1, p)
+    act = BL.make_policy(env, p, "agile")
+    states, infos = render.rollout_frames(env, p, state, lambda s, o, k: act(s), steps=4)
+    assert len(states) == 5 and len(infos) == 4
+    path = render.animate(env, states, tmp_path / "ep.gif")
+    assert path.suffix == ".gif" and path.exists()
+    assert Image.open(path).n_frames == 5
