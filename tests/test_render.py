@@ -17,7 +17,7 @@ def test_scene_draws_every_visible_vehicle_and_the_candidates():
     obs, state = case_study_state(env, "case1", 1, p)
     ax = render.draw_scene(env, state, 0, candidates=BL.safe(), window=(-30.0, 110.0))
     n_vehicles = len(CASE_STUDIES["case1"].vehicles)
-    assert len(ax.patches) == n_vehicles + 1                  # every vehicle is in the window, plus the ego
+    assert len(ax.patches) == n_vehicles + 2                  # every vehicle in the window, the ego, the road
     speeds = sorted(t.get_text() for t in ax.texts)
     assert "10.0" in speeds and "12.0" in speeds              # labelled in m/s
     grid = BL.safe().grid
