@@ -185,7 +185,7 @@ def rollout_frames(env, params, state, policy: Callable, steps: int, key=None, i
     """
     key = jax.random.key(0) if key is None else key
     step = jax.jit(lambda k, s, a: env.step_batch(k, s, a, params))
-    obs = env._observe(state.history)
+    obs = env.observe(state)
     states, infos = [state], []
     for t in range(steps):
         key, k_act, k_step = jax.random.split(key, 3)

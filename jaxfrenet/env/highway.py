@@ -360,6 +360,10 @@ class HighwayEnv:
         state = self._jit_new_state(ego, traffic, crng.seed_from_key(key), params)
         return self._observe(state.history), state
 
+    def observe(self, state: EnvState):
+        """The observation [B, *observation_shape] of a batched state."""
+        return self._observe(state.history)
+
     # ------------------------------------------------------------------ single env
     def reset(self, key, params: EnvParams | None = None):
         """Starts one episode.  Returns ``(obs, state)``."""

@@ -82,21 +82,21 @@ class EnvParams:
     w_lc_plus: F = 0.07              # w_lc+
     w_lc_minus: F = 0.2              # w_lc-
     lc_gain_threshold: F = 0.08      # relative speed gain for a rewarded lane change
-    collision_reward: F = -10.0
-    offroad_reward: F = -10.0
+    collision_reward: F = -10.0      # reward of a step that ends in a collision (replaces the shaped reward)
+    offroad_reward: F = -10.0        # reward of leaving the road (paper) or of an illegal lane request (reference)
     # --- ego ----------------------------------------------------------------
-    ego_a_max: F = 4.0               # m/s^2, longitudinal acceleration limit (ours)
-    ego_b_max: F = 8.0               # m/s^2, braking limit (ours)
-    ego_v_init_min: F = 6.0          # m/s, initial speed range at reset (ours)
-    ego_v_init_max: F = 14.0
+    ego_a_max: F = 4.0               # m/s^2, the ego's longitudinal acceleration limit (ours)
+    ego_b_max: F = 8.0               # m/s^2, the ego's braking limit (ours)
+    ego_v_init_min: F = 6.0          # m/s, lower end of the initial speed range at reset (ours)
+    ego_v_init_max: F = 14.0         # m/s, upper end of the initial speed range
     ego_idm: IDMParams = struct.field(default_factory=IDMParams)  # cruise control (IDM modes)
     # --- action mapping: [-1, 1] -> physical, affine ---------------------------
-    v_f_min: F = 0.0                 # m/s
-    v_f_max: F = 25.0
-    d_f_min: F = -5.25               # m, the right road edge
-    d_f_max: F = 8.75                # m, the left road edge
-    t_f_min: F = 3.0                 # s (the code's lattice used 3 and 6 s)
-    t_f_max: F = 6.0
+    v_f_min: F = 0.0                 # m/s, v_f at action -1 (the action maps [-1, 1] affinely)
+    v_f_max: F = 25.0                # m/s, v_f at action +1
+    d_f_min: F = -5.25               # m, d_f at action -1: the right road edge
+    d_f_max: F = 8.75                # m, d_f at action +1: the left road edge
+    t_f_min: F = 3.0                 # s, t_f at action -1 (the code's lattice used 3 and 6 s)
+    t_f_max: F = 6.0                 # s, t_f at action +1
     lane_change_duration: F = 4.0    # s, lateral quintic of a lane-level command (ours)
     lane_threshold: F = 0.33         # |a| above which a 1-D lateral action asks for a lane change
     # --- lane_planner="lattice": the discrete commands' local planner ------------
@@ -109,24 +109,24 @@ class EnvParams:
     ref_speed_scale: F = 25.0        # reference preset: ego speed / MAX_SPEED
     # --- traffic generation (paper preset, ours) -----------------------------
     density_min: F = 0.5             # each traffic slot is filled with prob rho ~ U(min, max)
-    density_max: F = 1.0
-    lane_speed_min: F = 7.0          # m/s, each lane's base speed ~ U(min, max)
-    lane_speed_max: F = 13.0
+    density_max: F = 1.0             # upper end of the traffic density range
+    lane_speed_min: F = 7.0          # m/s, lower end of a lane's base speed ~ U(min, max)
+    lane_speed_max: F = 13.0         # m/s, upper end of a lane's base speed
     speed_jitter: F = 0.8            # m/s, per-vehicle spread around the lane speed
-    spawn_behind: F = 60.0           # m, traffic spawns in [s_ego - behind, s_ego + ahead]
-    spawn_ahead: F = 240.0
+    spawn_behind: F = 60.0           # m, traffic spawns up to this far behind the ego
+    spawn_ahead: F = 240.0           # m, traffic spawns up to this far ahead of the ego
     spawn_jitter: F = 0.5            # fraction of a vehicle's share of the window it may move
     spawn_clear_behind: F = 25.0     # m, no traffic this close behind the ego in its lane
     spawn_clear_ahead: F = 35.0      # m, ... and ahead
     pool: VehiclePool = struct.field(default_factory=VehiclePool.paper)
-    traffic_idm_delta: F = 4.0
-    traffic_max_decel: F = 9.0       # m/s^2
+    traffic_idm_delta: F = 4.0       # IDM acceleration exponent delta of the traffic
+    traffic_max_decel: F = 9.0       # m/s^2, the traffic's braking limit
     traffic_mobil: MOBILParams = struct.field(default_factory=MOBILParams)
-    traffic_lane_change_duration: F = 3.0  # s
+    traffic_lane_change_duration: F = 3.0  # s, duration of a traffic lane change (MOBIL mode)
     lateral_margin: F = 0.3          # m, a vehicle within this of lateral overlap still leads
     # --- reference preset traffic (the released code) ---------------------------
-    ref_v0_min: F = 8.33
-    ref_v0_max: F = 11.11
+    ref_v0_min: F = 8.33             # m/s, reference preset: traffic desired speed lower end (the code's 30-40 km/h)
+    ref_v0_max: F = 11.11            # m/s, reference preset: traffic desired speed upper end
 
 
 @struct.dataclass

@@ -1,0 +1,398 @@
+"""Configuration of the command-line front-ends: schema, presets, overrides, errors.
+
+A training run is described by one tree::
+
+    algo:   {name: ddpg, <the learner's dataclass fields>}
+    env:    {preset, action_mode, lane_planner, ..., params: {<EnvParams fields>}}
+    num_envs, total_timesteps, seed, num_seeds, run_dir, resume, chunk_updates, ...
+
+built as OmegaConf structured configs over the dataclasses (the learners'
+own config dataclasses hold their published defaults), then updated by
+
+1. the preset file ``jaxfrenet/presets/<algo>-<env preset>.yaml`` if it exists
+   (tuned settings that differ from the dataclass defaults for that pairing),
+2. Hydra-style ``key=value`` overrides from the command line
+   (``algo=ppo env.preset=reference algo.learning_rate=3e-4 num_envs=1024``).
+
+Errors in user input raise :class:`ConfigError` with one line that names the
+key, says what is allowed and suggests the nearest valid key; the front-ends
+turn it into exit status 2.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import difflib
+import importlib
+import inspect
+import io
+import math
+import tokenize
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException, ValidationError
+
+__all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
+           "help_text", "algo_config", "make_env", "env_params", "PRESET_DIR"]
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+
+# name -> (module, config class, the env's action mode it drives)
+ALGORITHMS = {
+    "ppo": ("jaxfrenet.agents.ppo", "PPOConfig", "continuous"),
+    "a2c": ("jaxfrenet.agents.a2c", "A2CConfig", "continuous"),
+    "trpo": ("jaxfrenet.agents.trpo", "TRPOConfig", "continuous"),
+    "ddpg": ("jaxfrenet.agents.ddpg", "DDPGConfig", "continuous"),
+    "dqn": ("jaxfrenet.agents.dqn", "DQNConfig", "discrete"),
+}
+
+
+class ConfigError(ValueError):
+    """Bad user input: one line naming the key, what is allowed, and the nearest valid key."""
+
+
+@dataclasses.dataclass
+class EnvConfig:
+    preset: str = "paper"                 # "paper" (the paper's spaces and reward) or "reference" (the released code's)
+    action_mode: str = "auto"             # "continuous" | "discrete" | "auto" (what the algorithm drives: dqn -> discrete)
+    lane_planner: str = "quintic"         # discrete commands become a lane "quintic" at IDM speed, or a "lattice" plan
+    max_vehicles: int = 0                 # traffic slots per environment (0: the preset's, 20 paper / 12 reference)
+    ticks_per_step: int = 0               # 0.1 s simulator ticks per RL step (0: the preset's, 10 paper / 47 reference)
+    traffic_lane_changes: bool = False    # let traffic change lanes by MOBIL
+    observation_noise: str = "auto"       # perception noise: "auto" (the preset's), "on" or "off"
+    # env.params.<name>: overrides of the scalar EnvParams fields; the schema
+    # adds them (typed by their defaults) in schema().
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    num_envs: int = 0                     # parallel environments per seed (0: the algorithm's default)
+    total_timesteps: int = 0              # environment steps per seed (0: the algorithm's default)
+    seed: int = 0                         # base seed; seed i of num_seeds uses seed + i
+    num_seeds: int = 1                    # seeds trained at once with vmap
+    run_dir: str = ""                     # where the run is written (default: runs/<algo>-<preset>-<time>)
+    resume: str = ""                      # a run directory to continue from its last checkpoint
+    chunk_updates: int = 0                # updates per jitted chunk (0: about 100k environment steps a chunk)
+    checkpoint_every: int = 1             # chunks between checkpoints
+    keep_checkpoints: int = 3             # most recent checkpoints kept (plus the best)
+    eval_scenarios: int = 1000            # final evaluation on this many scenarios of the fixed test set (0: none)
+    tensorboard: bool = True              # write TensorBoard events when tensorboardX is installed
+    progress: bool = True                 # show a progress bar
+
+
+# Meanings of the usual hyper-parameters, for fields whose source has no comment.
+GLOSSARY = {
+    "total_timesteps": "environment steps over all environments", "num_envs": "parallel environments",
+    "num_steps": "rollout steps per environment per update", "num_epochs": "passes over each rollout",
+    "num_minibatches": "minibatches per epoch", "learning_rate": "optimiser step size",
+    "anneal_lr": "decay the learning rate linearly to 0", "adam_eps": "Adam epsilon",
+    "gamma": "discount factor", "gae_lambda": "GAE lambda", "clip_eps": "PPO clip range",
+    "clip_value": "clip the value loss like the policy's", "ent_coef": "entropy bonus coefficient",
+    "vf_coef": "value loss coefficient", "max_grad_norm": "global gradient-norm clip",
+    "normalize_advantages": "normalise advantages per minibatch", "reward_scale": "multiplies rewards for learning",
+    "network": "encoder: conv (the paper's), mlp, or auto", "shared_encoder": "actor and critic share one encoder",
+    "conv_features": "filters of the vehicles' 1-D convolution", "ego_conv_features": "filters of the ego's 1-D convolution",
+    "conv_kernel": "convolution width along time (rows)", "conv_stride": "convolution stride along time (rows)",
+    "conv_hidden": "dense layers after the convolutions", "conv_activation": "activation of the conv encoder",
+    "mlp_hidden": "hidden layers of the MLP encoder", "mlp_activation": "activation of the MLP encoder",
+    "log_std_init": "initial log standard deviation of the Gaussian policy",
+    "gradient_steps": "gradient steps per update", "batch_size": "minibatch size sampled from the replay buffer",
+    "buffer_size": "replay buffer capacity (transitions)", "learning_starts": "environment steps before learning",
+    "actor_lr": "actor learning rate", "critic_lr": "critic learning rate", "tau": "soft target-update rate",
+    "policy_frequency": "critic updates per actor update", "exploration_noise": "std of the Gaussian action noise",
+    "noise": "exploration noise: gaussian or ou (Ornstein-Uhlenbeck)", "ou_sigma": "Ornstein-Uhlenbeck noise scale",
+    "ou_theta": "Ornstein-Uhlenbeck mean reversion", "ou_dt": "Ornstein-Uhlenbeck time step",
+    "target_update_interval": "updates between target-network copies", "epsilon_start": "initial exploration rate",
+    "epsilon_end": "final exploration rate", "exploration_fraction": "fraction of training the epsilon decays over",
+    "max_kl": "TRPO trust region (mean KL bound)", "cg_iters": "conjugate-gradient iterations",
+    "cg_damping": "damping added to the Fisher-vector product", "vf_iters": "value-function passes per update",
+    "vf_lr": "value-function learning rate", "line_search_steps": "backtracking line-search steps",
+    "rmsprop_alpha": "RMSprop decay", "rmsprop_eps": "RMSprop epsilon",
+}
+
+
+def _field_help(cls) -> dict[str, str]:
+    """One-line help per field, from the field's trailing or preceding comment in the source."""
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
+    comments = {t.start[0]: t.string.lstrip("#").strip() for t in tokens if t.type == tokenize.COMMENT}
+    lines = source.splitlines()
+    out = {}
+    tree = ast.parse(source)
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    for node in body:
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            row = node.lineno
+            text = comments.get(row)
+            if text is None:                           # the comment block just above
+                block, r = [], row - 1
+                while r in comments and lines[r - 1].strip().startswith("#"):
+                    block.insert(0, comments[r])
+                    r -= 1
+                text = " ".join(block) if block else ""
+            out[node.target.id] = text
+    return out
+
+
+def _import_config(algo: str):
+    if algo not in ALGORITHMS:
+        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(ALGORITHMS)}"
+                          + _suggest(algo, ALGORITHMS))
+    module, cls, _ = ALGORITHMS[algo]
+    return getattr(importlib.import_module(module), cls)
+
+
+def _suggest(word, options) -> str:
+    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.5)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def _env_params_fields(preset: str = "paper") -> dict:
+    """The scalar fields of the preset's default EnvParams (the settable ``env.params``)."""
+    from jaxfrenet.env.highway import HighwayEnv
+    from jaxfrenet.env.state import EnvParams
+    defaults = HighwayEnv(preset).default_params
+    scalar = {}
+    for f in dataclasses.fields(EnvParams):
+        value = getattr(defaults, f.name)
+        if isinstance(value, (bool, int, float)):
+            scalar[f.name] = value
+    return scalar
+
+
+def schema(algo: str, env_preset: str = "paper") -> DictConfig:
+    """The full, mutable structured config for ``algo`` on ``env_preset``, with all defaults."""
+    cls = _import_config(algo)
+    algo_node = OmegaConf.structured(cls)
+    OmegaConf.set_readonly(algo_node, False)
+    root = OmegaConf.structured(TrainConfig)
+    env_node = OmegaConf.structured(EnvConfig)
+    # env.params: the scalar EnvParams fields, typed by their defaults.
+    overrides = dataclasses.make_dataclass(
+        "EnvParamsOverrides",
+        [(k, type(v), dataclasses.field(default=v)) for k, v in _env_params_fields(env_preset).items()])
+    OmegaConf.set_struct(env_node, False)
+    env_node.params = OmegaConf.structured(overrides)
+    OmegaConf.set_struct(root, False)
+    root.env = env_node
+    root.algo = algo_node
+    root.algo_name = algo
+    OmegaConf.set_struct(root, True)
+    return root
+
+
+def _split_overrides(args: list[str]):
+    pairs = []
+    for a in args:
+        if "=" not in a:
+            raise ConfigError(f"bad argument {a!r}: overrides are key=value, e.g. algo=ppo num_envs=1024")
+        k, v = a.split("=", 1)
+        if not k:
+            raise ConfigError(f"bad argument {a!r}: an override needs a key before '='")
+        pairs.append((k.strip(), v))
+    return pairs
+
+
+def _all_keys(node, prefix="") -> list[str]:
+    """Every settable (leaf) key of a config, dotted."""
+    keys = []
+    for k, v in node.items():
+        if isinstance(v, DictConfig):
+            keys += _all_keys(v, f"{prefix}{k}.")
+        else:
+            keys.append(f"{prefix}{k}")
+    return keys
+
+
+def _coerce_integral(cfg: DictConfig, key: str, value: str) -> str:
+    """``2e6`` for an int field: accept floats with an integral value."""
+    try:
+        current = OmegaConf.select(cfg, key, throw_on_missing=False)
+    except OmegaConfBaseException:
+        return value
+    if isinstance(current, bool) or not isinstance(current, int):
+        return value
+    try:
+        f = float(value)
+    except ValueError:
+        return value
+    if math.isfinite(f) and f == int(f):
+        return str(int(f))
+    return value
+
+
+def parse(args: list[str]) -> DictConfig:
+    """The resolved config for command-line ``args`` (``key=value`` strings).
+
+    Raises :class:`ConfigError` for an unknown key, algorithm, type or value.
+    """
+    pairs = _split_overrides(args)
+    algo = "ddpg"
+    rest = []
+    for k, v in pairs:
+        if k in ("algo", "algo.name"):
+            algo = v
+        else:
+            rest.append((k, v))
+    preset = dict(rest).get("env.preset", "paper")
+    from jaxfrenet.env.highway import PRESETS
+    if preset not in PRESETS:
+        raise ConfigError(f"bad value {preset!r} for env.preset: choose one of {', '.join(PRESETS)}"
+                          + _suggest(preset, PRESETS))
+    cfg = schema(algo, preset)
+    preset_file = PRESET_DIR / f"{algo}-{preset}.yaml"
+    if preset_file.exists():
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.load(preset_file))
+        except OmegaConfBaseException as e:                    # a broken preset is our bug, say where
+            raise ConfigError(f"preset file {preset_file} does not match the schema: {e}") from e
+    valid = _all_keys(cfg)
+    for k, v in rest:
+        if k not in valid:
+            prefix_hint = [x for x in valid if x.startswith(k + ".")]
+            allowed = ("; it is a group, set one of its keys: " + ", ".join(prefix_hint[:8])) if prefix_hint else ""
+            raise ConfigError(f"unknown key {k!r}{allowed}" + (_suggest(k, valid) if not prefix_hint else "")
+                              + ("" if prefix_hint else f" (see --help for all {len(valid)} keys)"))
+        v = _coerce_integral(cfg, k, v)
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}"]))
+        except ValidationError as e:
+            current = OmegaConf.select(cfg, k)
+            kind = type(current).__name__ if current is not None else "value"
+            raise ConfigError(f"bad value {v!r} for {k}: expected {kind} like {current!r}") from e
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"bad override {k}={v}: {str(e).splitlines()[0]}") from e
+    _check_ranges(cfg)
+    return cfg
+
+
+def from_saved(saved: DictConfig, overrides: list[str] = ()) -> DictConfig:
+    """A saved run's config (its ``config.yaml``) validated against today's schema, plus overrides."""
+    cfg = schema(saved.algo_name, saved.env.preset)
+    try:
+        cfg = OmegaConf.merge(cfg, saved)
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"the saved config does not fit this version's schema: {str(e).splitlines()[0]}") from e
+    for k, v in _split_overrides(list(overrides)):
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}"]))
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"bad override {k}={v}: {str(e).splitlines()[0]}") from e
+    _check_ranges(cfg)
+    return cfg
+
+
+def _check_ranges(cfg: DictConfig):
+    def need(cond, key, what):
+        if not cond:
+            raise ConfigError(f"bad value {OmegaConf.select(cfg, key)!r} for {key}: {what}")
+    need(cfg.num_envs >= 0, "num_envs", "must be >= 1 (0 means the algorithm's default)")
+    need(cfg.total_timesteps >= 0, "total_timesteps", "must be > 0 (0 means the algorithm's default)")
+    need(cfg.num_seeds >= 1, "num_seeds", "must be >= 1")
+    need(cfg.seed >= 0, "seed", "must be >= 0")
+    need(cfg.chunk_updates >= 0, "chunk_updates", "must be >= 1 (0 means automatic)")
+    need(cfg.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
+    need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "must be >= 1")
+    need(cfg.eval_scenarios >= 0, "eval_scenarios", "must be >= 0")
+    from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, PRESETS
+    need(cfg.env.preset in PRESETS, "env.preset", f"choose one of {', '.join(PRESETS)}"
+         + _suggest(cfg.env.preset, PRESETS))
+    need(cfg.env.action_mode in ACTION_MODES + ("auto",), "env.action_mode",
+         f"choose one of auto, {', '.join(ACTION_MODES)}")
+    need(cfg.env.lane_planner in LANE_PLANNERS, "env.lane_planner", f"choose one of {', '.join(LANE_PLANNERS)}")
+    need(cfg.env.observation_noise in ("auto", "on", "off"), "env.observation_noise", "choose auto, on or off")
+    need(cfg.env.max_vehicles >= 0, "env.max_vehicles", "must be >= 1 (0 means the preset's)")
+    need(cfg.env.ticks_per_step >= 0, "env.ticks_per_step", "must be >= 1 (0 means the preset's)")
+    mode = _action_mode(cfg)
+    need(mode == ALGORITHMS[cfg.algo_name][2], "env.action_mode",
+         f"{cfg.algo_name} drives the {ALGORITHMS[cfg.algo_name][2]} action mode")
+    # Let the learner's own validation speak (it names its fields).
+    try:
+        algo_config(cfg)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"bad algo setting: {e}") from e
+
+
+def _action_mode(cfg) -> str:
+    return ALGORITHMS[cfg.algo_name][2] if cfg.env.action_mode == "auto" else cfg.env.action_mode
+
+
+def algo_config(cfg: DictConfig):
+    """The learner's config dataclass, with the run-level num_envs / total_timesteps applied."""
+    cls = _import_config(cfg.algo_name)
+    values = OmegaConf.to_container(cfg.algo, resolve=True)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k, v in list(values.items()):
+        if isinstance(v, list):
+            values[k] = tuple(v)
+    if cfg.num_envs and "num_envs" in fields:
+        values["num_envs"] = int(cfg.num_envs)
+    if cfg.total_timesteps and "total_timesteps" in fields:
+        values["total_timesteps"] = int(cfg.total_timesteps)
+    config = cls(**values)
+    validate = getattr(importlib.import_module(ALGORITHMS[cfg.algo_name][0]), "_validate", None)
+    if validate is not None:
+        validate(config)
+    return config
+
+
+def make_env(cfg: DictConfig):
+    """The :class:`~jaxfrenet.env.highway.HighwayEnv` a config describes."""
+    from jaxfrenet.env.highway import HighwayEnv
+    e = cfg.env
+    kwargs = dict(action_mode=_action_mode(cfg), lane_planner=e.lane_planner,
+                  traffic_lane_changes=bool(e.traffic_lane_changes))
+    if e.max_vehicles:
+        kwargs["max_vehicles"] = int(e.max_vehicles)
+    if e.ticks_per_step:
+        kwargs["ticks_per_step"] = int(e.ticks_per_step)
+    if e.observation_noise != "auto":
+        kwargs["observation_noise"] = e.observation_noise == "on"
+    try:
+        return HighwayEnv(e.preset, **kwargs)
+    except ValueError as err:
+        raise ConfigError(f"bad env setting: {err}") from err
+
+
+def env_params(cfg: DictConfig, env):
+    """The env's params: its preset's defaults with every ``env.params`` value applied."""
+    return env.default_params.replace(**OmegaConf.to_container(cfg.env.params))
+
+
+def help_text() -> str:
+    """Every key with its default and a one-line meaning, for ``--help``."""
+    lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
+             "  algo=<name>            the learner: " + ", ".join(ALGORITHMS) + " (default ddpg)", ""]
+
+    def section(title, cls, prefix, skip=()):
+        lines.append(title)
+        helps = _field_help(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in skip:
+                continue
+            default = (f.default if f.default is not dataclasses.MISSING else
+                       (f.default_factory() if f.default_factory is not dataclasses.MISSING else None))
+            meaning = helps.get(f.name) or GLOSSARY.get(f.name, "")
+            lines.append(f"  {prefix + f.name + '=' + repr(default):<44} {meaning}".rstrip())
+        lines.append("")
+
+    section("run:", TrainConfig, "")
+    section("environment:", EnvConfig, "env.")
+    from jaxfrenet.env.state import EnvParams
+    helps = _field_help(EnvParams)
+    lines.append("environment parameters (env.params.<name>; the paper preset's defaults, the reference "
+                 "preset's differ -- see HighwayEnv.default_params):")
+    for k, v in _env_params_fields().items():
+        lines.append(f"  {'env.params.' + k + '=' + repr(v):<44} {helps.get(k, '')}".rstrip())
+    lines.append("")
+    for name, (module, cls_name, mode) in ALGORITHMS.items():
+        try:
+            cls = _import_config(name)
+        except ImportError:
+            continue
+        section(f"algo={name} ({mode} actions): algo.<key>", cls, "algo.")
+    return "\n".join(lines)

@@ -1,0 +1,189 @@
+"""Run directories: checkpoints that survive crashes, and loading trained agents back.
+
+A run directory holds::
+
+    config.yaml          the resolved configuration
+    metrics.csv          one row per chunk of updates
+    checkpoints/         ckpt-<chunk>.jfc (the last K) and best.jfc
+    learning_curve.png   return and success rate against environment steps
+    summary.json         totals and the final evaluation on the fixed test set
+    events.*             TensorBoard scalars (when tensorboardX is installed)
+
+**Checkpoint format** (``.jfc``): a magic line, a JSON header (format
+version, metadata, the SHA-256 of the payload, the shape and dtype of every
+array), then the payload: the runner state's leaves as msgpack (flax
+serialization).  PRNG keys are stored as their raw key data and re-wrapped.
+Files are written to a temporary name, flushed, fsynced and renamed, so a
+checkpoint is either complete or absent; a truncated or altered file fails
+its checksum and raises :class:`CheckpointError` naming the file.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
+           "best_checkpoint", "atomic_write", "load_agent"]
+
+MAGIC = b"JAXFRENET-CHECKPOINT\n"
+VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used: missing, corrupt, or from another configuration."""
+
+
+def atomic_write(path, data: bytes | str):
+    """Writes ``data`` to ``path`` via a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def save_checkpoint(path, state, meta: dict) -> Path:
+    """Writes ``state`` (any pytree of arrays) and JSON-able ``meta`` to ``path`` atomically."""
+    leaves = jax.tree.leaves(state)
+    arrays, keys = [], []
+    for x in leaves:
+        if _is_key(x):
+            keys.append(str(jax.random.key_impl(x)))
+            arrays.append(np.asarray(jax.random.key_data(x)))
+        else:
+            keys.append(None)
+            arrays.append(np.asarray(x))
+    payload = serialization.msgpack_serialize({str(i): a for i, a in enumerate(arrays)})
+    header = {
+        "version": VERSION, "meta": meta, "sha256": hashlib.sha256(payload).hexdigest(),
+        "leaves": [{"shape": list(a.shape), "dtype": str(a.dtype), "key_impl": k} for a, k in zip(arrays, keys)],
+    }
+    head = json.dumps(header).encode()
+    atomic_write(path, MAGIC + len(head).to_bytes(8, "little") + head + payload)
+    return Path(path)
+
+
+def _read(path):
+    path = Path(path)
+    try:
+        blob = path.read_bytes()
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror or e}") from e
+    if not blob.startswith(MAGIC) or len(blob) < len(MAGIC) + 8:
+        raise CheckpointError(f"{path} is not a jaxfrenet checkpoint (bad header)")
+    n = int.from_bytes(blob[len(MAGIC):len(MAGIC) + 8], "little")
+    start = len(MAGIC) + 8
+    try:
+        header = json.loads(blob[start:start + n])
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint {path} is corrupt: unreadable header") from e
+    payload = blob[start + n:]
+    if hashlib.sha256(payload).hexdigest() != header.get("sha256"):
+        raise CheckpointError(f"checkpoint {path} is corrupt: its checksum does not match "
+                              f"(truncated or altered file; {len(payload)} payload bytes)")
+    return header, payload
+
+
+def load_checkpoint(path, template):
+    """Restores a state shaped like ``template`` from ``path``; returns ``(state, meta)``.
+
+    Raises :class:`CheckpointError` if the file is corrupt or holds a differently shaped state.
+    """
+    header, payload = _read(path)
+    specs = header["leaves"]
+    leaves, treedef = jax.tree.flatten(template)
+    if len(specs) != len(leaves):
+        raise CheckpointError(f"checkpoint {path} holds {len(specs)} arrays; this configuration's state has "
+                              f"{len(leaves)} (was it written by another algorithm or configuration?)")
+    data = serialization.msgpack_restore(payload)
+    out = []
+    for i, (spec, ref) in enumerate(zip(specs, leaves)):
+        a = np.asarray(data[str(i)])
+        if spec["key_impl"] is not None:
+            x = jax.random.wrap_key_data(jnp.asarray(a), impl=spec["key_impl"])
+            ref_shape = ref.shape
+        else:
+            x = jnp.asarray(a)
+            ref_shape = ref.shape
+        if tuple(x.shape) != tuple(ref_shape) or (spec["key_impl"] is None and x.dtype != ref.dtype):
+            raise CheckpointError(f"checkpoint {path}: array {i} is {spec['dtype']}{tuple(spec['shape'])}, "
+                                  f"the configuration expects {ref.dtype}{tuple(ref_shape)}")
+        out.append(x)
+    return jax.tree.unflatten(treedef, out), header["meta"]
+
+
+def list_checkpoints(run_dir) -> list[Path]:
+    """The periodic checkpoints of a run, oldest first."""
+    d = Path(run_dir) / "checkpoints"
+    return sorted(d.glob("ckpt-*.jfc"), key=lambda p: int(p.stem.split("-")[1])) if d.exists() else []
+
+
+def latest_checkpoint(run_dir) -> Path | None:
+    ckpts = list_checkpoints(run_dir)
+    return ckpts[-1] if ckpts else None
+
+
+def best_checkpoint(run_dir) -> Path | None:
+    p = Path(run_dir) / "checkpoints" / "best.jfc"
+    return p if p.exists() else None
+
+
+def load_agent(run_dir, which: str = "best", seed_index: int = 0):
+    """A trained agent from a run directory.
+
+    Returns ``(policy, env, env_params, cfg)`` where ``policy(state, obs, key)
+    -> action`` is the learner's deterministic evaluation policy.  ``which`` is
+    ``"best"`` (falling back to the last) or ``"last"``.
+    """
+    from omegaconf import OmegaConf
+
+    from jaxfrenet import config as C
+
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.yaml"
+    if not cfg_path.exists():
+        raise CheckpointError(f"{run_dir} is not a run directory: {cfg_path} is missing")
+    cfg = OmegaConf.load(cfg_path)
+    path = (best_checkpoint(run_dir) if which == "best" else None) or latest_checkpoint(run_dir)
+    if path is None:
+        raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")
+    env, params, module, acfg, learner = build(cfg)
+    template = jax.eval_shape(jax.vmap(learner.init), seed_keys(cfg))
+    state, meta = load_checkpoint(path, template)
+    one = jax.tree.map(lambda x: x[seed_index], state)
+    act = module.make_policy(one, acfg, env, deterministic=True)
+    return (lambda s, obs, key: act(obs, key)), env, params, cfg
+
+
+def build(cfg):
+    """``(env, env_params, learner module, algo config, learner)`` of a resolved config."""
+    import importlib
+
+    from jaxfrenet import config as C
+    env = C.make_env(cfg)
+    params = C.env_params(cfg, env)
+    module = importlib.import_module(C.ALGORITHMS[cfg.algo_name][0])
+    acfg = C.algo_config(cfg)
+    return env, params, module, acfg, module.make_learner(acfg, env, params)
+
+
+def seed_keys(cfg):
+    """One PRNG key per trained seed: seeds ``seed .. seed + num_seeds - 1``."""
+    return jax.vmap(jax.random.key)(jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds))
+
+
+__all__ += ["build", "seed_keys"]

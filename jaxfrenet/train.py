@@ -1,0 +1,372 @@
+"""``python -m jaxfrenet.train``: train an agent from the command line.
+
+    python -m jaxfrenet.train algo=ddpg                 # the default job: ~10 min on 2 CPU cores
+    python -m jaxfrenet.train algo=ppo env.preset=reference num_envs=1024 total_timesteps=2e6 \\
+        seed=3 num_seeds=4 run_dir=runs/x algo.learning_rate=3e-4
+    python -m jaxfrenet.train resume=runs/x             # continue from the last checkpoint
+    python -m jaxfrenet.train --help                     # every key, its default and meaning
+
+Training runs as jitted chunks of updates (``chunk_updates`` each; the
+learner's ``update`` scanned) inside a short Python loop that logs a row of
+``metrics.csv`` per chunk, updates the progress bar and writes checkpoints.
+``num_seeds > 1`` trains the seeds at once with ``vmap``.  The run directory
+layout is described in :mod:`jaxfrenet.runs`.
+
+Resuming restores the whole runner state (parameters, optimiser and replay
+buffer, environments, PRNG keys) and replays the same chunk schedule, so an
+interrupted run, resumed, ends with the same parameters and metrics as an
+uninterrupted one.  Ctrl-C writes a checkpoint after the chunk in flight and
+exits (status 130).  Bad input exits with status 2 and one line on stderr.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import OmegaConf
+
+from jaxfrenet import config as C
+from jaxfrenet import runs as R
+
+__all__ = ["main", "train"]
+
+# Keys that may change when resuming (they do not change what is computed).
+RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume")
+STEPS_PER_CHUNK = 100_000
+
+
+class _Interrupt:
+    """Turns SIGINT into a flag checked between chunks (a second one aborts at once)."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        self._previous = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            signal.signal(signal.SIGINT, self._previous)
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
+def resolve(args: list[str]):
+    """``(cfg, resuming)`` for command-line arguments (``resume=<dir>`` reloads that run's config)."""
+    overrides = dict(a.split("=", 1) for a in args if "=" in a)
+    resume = overrides.get("resume", "")
+    if not resume:
+        cfg = C.parse(args)
+        if not cfg.run_dir:
+            cfg.run_dir = f"runs/{cfg.algo_name}-{cfg.env.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+        return cfg, False
+    bad = [k for k in overrides if k not in RESUMABLE_OVERRIDES]
+    if bad:
+        raise C.ConfigError(f"resume continues a run with its own config; {bad[0]!r} cannot change "
+                            f"(allowed with resume: {', '.join(k for k in RESUMABLE_OVERRIDES if k != 'resume')})")
+    path = Path(resume) / "config.yaml"
+    if not path.exists():
+        raise C.ConfigError(f"cannot resume {resume!r}: {path} does not exist (not a run directory)")
+    try:
+        saved = OmegaConf.load(path)
+    except Exception as e:
+        raise C.ConfigError(f"cannot resume {resume!r}: {path} is not valid YAML ({e})") from e
+    cfg = C.from_saved(saved, [f"{k}={v}" for k, v in overrides.items() if k != "resume"])
+    cfg.run_dir = str(resume)
+    return cfg, True
+
+
+def _chunk_metrics(metrics: dict) -> dict:
+    """Means over a chunk's updates and seeds (episode statistics weighted by episodes)."""
+    out = {}
+    episodes = np.asarray(metrics.get("episodes", np.zeros(1)), np.float64)
+    per_seed_ep = episodes.sum(axis=0)
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        if k in ("episode_return", "episode_length", "success_rate") and "episodes" in metrics:
+            w = np.where(np.isfinite(v), episodes, 0.0)
+            num = np.nansum(np.where(np.isfinite(v), v, 0.0) * w, axis=0)
+            den = w.sum(axis=0)
+            per_seed = np.where(den > 0, num / np.maximum(den, 1e-12), np.nan)
+            out[k] = float(np.nanmean(per_seed)) if np.isfinite(per_seed).any() else float("nan")
+            out[k + "_per_seed"] = per_seed.tolist()
+        elif k == "env_steps":
+            out[k] = float(v[-1].mean())
+        elif k == "episodes":
+            out[k] = float(per_seed_ep.mean())
+        else:
+            with np.errstate(all="ignore"):
+                out[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+    return out
+
+
+class _Log:
+    """metrics.csv (rewound to the checkpoint on resume), TensorBoard, the learning curve."""
+
+    def __init__(self, run_dir: Path, num_seeds: int, resume_chunk: int | None, tensorboard: bool):
+        self.path = run_dir / "metrics.csv"
+        self.num_seeds = num_seeds
+        self.rows: list[dict] = []
+        if resume_chunk is not None and self.path.exists():
+            with open(self.path) as f:
+                self.rows = [r for r in csv.DictReader(f) if int(r["chunk"]) <= resume_chunk]
+        self.fields: list[str] | None = list(self.rows[0].keys()) if self.rows else None
+        self._rewrite()
+        self.tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+                self.tb = SummaryWriter(str(run_dir))
+            except ImportError:
+                self.tb = None
+
+    def _rewrite(self):
+        if self.fields is None:
+            return
+        lines = [",".join(self.fields)] + [",".join(str(r[k]) for k in self.fields) for r in self.rows]
+        R.atomic_write(self.path, "\n".join(lines) + "\n")
+
+    def add(self, row: dict):
+        flat = {}
+        for k, v in row.items():
+            if isinstance(v, list):
+                if self.num_seeds > 1:
+                    for i, x in enumerate(v):
+                        flat[f"{k.replace('_per_seed', '')}_seed{i}"] = x
+            else:
+                flat[k] = v
+        if self.fields is None:
+            self.fields = list(flat.keys())
+        self.rows.append({k: flat.get(k, "") for k in self.fields})
+        self._rewrite()
+        if self.tb is not None:
+            for k, v in flat.items():
+                if isinstance(v, (int, float)) and math.isfinite(v) and k not in ("chunk",):
+                    self.tb.add_scalar(k, v, int(flat["env_steps"]))
+            self.tb.flush()
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+    def plot(self, path: Path, title: str):
+        try:
+            import matplotlib
+            matplotlib.use("Agg", force=False)
+            import matplotlib.pyplot as plt
+        except ImportError:
+            return None
+        if not self.rows:
+            return None
+        steps = np.asarray([float(r["env_steps"]) for r in self.rows])
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+        for ax, key, label in ((axes[0], "episode_return", "mean episode return"),
+                               (axes[1], "success_rate", "success rate")):
+            seeds = [k for k in self.fields if k.startswith(key + "_seed")]
+            for k in seeds:
+                ax.plot(steps, [float(r[k] or "nan") for r in self.rows], lw=0.8, alpha=0.5)
+            ax.plot(steps, [float(r[key] or "nan") for r in self.rows], lw=2.0, color="k",
+                    label="mean over seeds" if seeds else None)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes[1].set_ylim(-0.02, 1.02)
+        fig.suptitle(title, fontsize=10)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        return path
+
+
+def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
+    """Runs (or resumes) the training a resolved config describes; returns the summary.
+
+    SIGINT at any point (compiling included) lets the chunk in flight finish,
+    writes a checkpoint and returns ``{"interrupted": True}``.
+    """
+    with _Interrupt() as stop:
+        return _train(cfg, resuming, out, stop)
+
+
+def _train(cfg, resuming, out, stop) -> dict:
+    run_dir = Path(cfg.run_dir)
+    env, params, module, acfg, learner = R.build(cfg)
+    num_updates = learner.num_updates
+    if num_updates < 1:
+        raise C.ConfigError(f"total_timesteps={acfg.total_timesteps} is less than one update "
+                            f"({learner.steps_per_update} environment steps)")
+    chunk = int(cfg.chunk_updates) or max(1, round(STEPS_PER_CHUNK / learner.steps_per_update))
+    chunk = min(chunk, num_updates)
+    cfg.chunk_updates = chunk                      # recorded, so that a resumed run replays the same chunks
+    num_chunks = math.ceil(num_updates / chunk)
+    keys = R.seed_keys(cfg)
+    init = jax.jit(jax.vmap(learner.init))
+    ckpt_dir = run_dir / "checkpoints"
+
+    start_chunk, wall_before, best = 0, 0.0, None
+    if resuming:
+        path = R.latest_checkpoint(run_dir)
+        if path is None:
+            raise R.CheckpointError(f"cannot resume {run_dir}: no checkpoint in {ckpt_dir}")
+        template = jax.eval_shape(jax.vmap(learner.init), keys)
+        state, meta = R.load_checkpoint(path, template)
+        start_chunk, wall_before, best = meta["chunk"], meta["wall_s"], meta.get("best")
+        print(f"resuming {run_dir} from {path.name} (chunk {start_chunk}/{num_chunks})", file=out)
+    else:
+        if (run_dir / "config.yaml").exists() and R.latest_checkpoint(run_dir) is not None:
+            raise C.ConfigError(f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
+                                "or choose another run_dir")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        R.atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(cfg))
+        state = init(keys)
+
+    def run_chunk(state, n):
+        return jax.lax.scan(lambda s, _: jax.vmap(learner.update)(s), state, None, length=n)
+
+    t0 = time.perf_counter()
+    compiled = {}
+
+    def chunk_fn(n):
+        if n not in compiled:
+            compiled[n] = jax.jit(run_chunk, static_argnums=1).lower(state, n).compile()
+        return compiled[n]
+
+    print(f"compiling {cfg.algo_name} ({num_updates} updates of {learner.steps_per_update} env steps, "
+          f"{num_chunks} chunks) ...", file=out, flush=True)
+    chunk_fn(chunk)
+    compile_s = time.perf_counter() - t0
+    log = _Log(run_dir, cfg.num_seeds, start_chunk if resuming else None, cfg.tensorboard)
+    steps_total = num_updates * learner.steps_per_update
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+        bar = tqdm(total=steps_total, initial=min(start_chunk * chunk, num_updates) * learner.steps_per_update,
+                   unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr,
+                   desc=f"{cfg.algo_name}/{cfg.env.preset}")
+
+    def checkpoint(c, wall):
+        meta = {"chunk": c, "update": min(c * chunk, num_updates), "wall_s": wall, "best": best,
+                "algo": cfg.algo_name, "env_steps": min(c * chunk, num_updates) * learner.steps_per_update}
+        R.save_checkpoint(ckpt_dir / f"ckpt-{c:06d}.jfc", state, meta)
+        for old in R.list_checkpoints(run_dir)[:-cfg.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+
+    wall = wall_before
+    interrupted = False
+    for c in range(start_chunk, num_chunks):
+        n = min(chunk, num_updates - c * chunk)
+        t = time.perf_counter()
+        state, metrics = chunk_fn(n)(state)
+        metrics = jax.device_get(metrics)
+        dt = time.perf_counter() - t
+        wall += dt
+        row = {"chunk": c + 1, "update": c * chunk + n, "wall_s": round(wall, 3), "chunk_s": round(dt, 3),
+               "steps_per_s": round(n * learner.steps_per_update / dt, 1)}
+        row.update(_chunk_metrics(metrics))
+        row["env_steps"] = (c * chunk + n) * learner.steps_per_update
+        log.add(row)
+        score = (row.get("success_rate", float("nan")), row.get("episode_return", float("nan")))
+        score = tuple(-math.inf if not math.isfinite(x) else x for x in score)
+        if best is None or score > tuple(best["score"]):
+            best = {"score": list(score), "chunk": c + 1}
+            R.save_checkpoint(ckpt_dir / "best.jfc", state, {"chunk": c + 1, "score": list(score)})
+        if bar is not None:
+            bar.update(n * learner.steps_per_update)
+            bar.set_postfix(sps=f"{row['steps_per_s']:,.0f}", ret=f"{row.get('episode_return', float('nan')):.1f}",
+                            succ=f"{row.get('success_rate', float('nan')):.2f}")
+        last = c + 1 == num_chunks
+        if last or (c + 1) % cfg.checkpoint_every == 0 or stop.requested:
+            checkpoint(c + 1, wall)
+        if stop.requested and not last:
+            interrupted = True
+            break
+    if bar is not None:
+        bar.close()
+    log.close()
+    if interrupted:
+        print(f"interrupted: checkpoint written to {ckpt_dir}; continue with "
+              f"python -m jaxfrenet.train resume={run_dir}", file=out)
+        return {"interrupted": True}
+
+    summary = _finish(cfg, env, params, module, acfg, learner, state, log, wall, compile_s, run_dir)
+    print(_one_line(summary), file=out)
+    return summary
+
+
+def _finish(cfg, env, params, module, acfg, learner, state, log, wall, compile_s, run_dir):
+    from jaxfrenet.evaluate import evaluate_policy, summarise
+    last = log.rows[-1] if log.rows else {}
+    steps = int(float(last.get("env_steps", 0)))
+    summary = {
+        "algo": cfg.algo_name, "env_preset": cfg.env.preset, "action_mode": env.action_mode,
+        "num_envs": getattr(acfg, "num_envs", None), "num_seeds": cfg.num_seeds, "env_steps": steps,
+        "wall_s": round(wall, 2), "compile_s": round(compile_s, 2), "steps_per_s": round(steps / max(wall, 1e-9), 1),
+        "final_training": {k: last.get(k) for k in ("episode_return", "episode_length", "success_rate")},
+        "run_dir": str(run_dir),
+    }
+    if cfg.eval_scenarios:
+        per_seed = []
+        for i in range(cfg.num_seeds):
+            one = jax.tree.map(lambda x: x[i], state)
+            act = module.make_policy(one, acfg, env, deterministic=True)
+            scores = evaluate_policy(env, params, lambda s, obs, k: act(obs, k),
+                                     num_scenarios=int(cfg.eval_scenarios))
+            per_seed.append(summarise(scores))
+        mean = {k: float(np.mean([s[k] for s in per_seed])) for k in per_seed[0]}
+        summary["evaluation"] = {"scenarios": int(cfg.eval_scenarios), "test_set": "jaxfrenet.env.scenarios."
+                                 "TEST_SET_SEED", **mean, "per_seed": per_seed}
+    R.atomic_write(run_dir / "summary.json", json.dumps(summary, indent=1))
+    log.plot(run_dir / "learning_curve.png", f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s))")
+    line = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "algo": cfg.algo_name, "env_preset": cfg.env.preset,
+            "env_steps": steps, "wall_s": summary["wall_s"], "steps_per_s": summary["steps_per_s"],
+            "success_rate": summary.get("evaluation", {}).get("success_rate", summary["final_training"]["success_rate"]),
+            "run_dir": str(run_dir)}
+    with open(run_dir.parent / "runs.jsonl", "a") as f:
+        f.write(json.dumps(line) + "\n")
+    return summary
+
+
+def _one_line(s: dict) -> str:
+    ev = s.get("evaluation")
+    tail = (f", test-set success {ev['success_rate']:.1%} (Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / "
+            f"Comfort {ev['comfort']:.0f})" if ev else "")
+    return (f"{s['algo']} on {s['env_preset']}: {s['env_steps']:,} env steps in {s['wall_s']:.0f} s "
+            f"({s['steps_per_s']:,.0f} steps/s){tail} -> {s['run_dir']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help", "help") for a in args):
+        print(C.help_text())
+        return 0
+    try:
+        cfg, resuming = resolve(args)
+        summary = train(cfg, resuming)
+    except C.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except R.CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("aborted (second Ctrl-C): no checkpoint written for the chunk in flight", file=sys.stderr)
+        return 130
+    return 130 if summary.get("interrupted") else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""``python -m jaxfrenet.train`` as a user meets it: subprocesses with tiny budgets.
+
+Every run of a test shares one persistent XLA compilation cache, so the
+repeated runs of the resume tests compile once.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxfrenet import runs as R
+
+# Small but real: every algorithm's own update path, a few chunks, a quick test-set evaluation.
+TINY = {
+    "ppo": ["num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=768"],
+    "a2c": ["num_envs=16", "total_timesteps=800"],
+    "trpo": ["num_envs=16", "algo.num_steps=16", "total_timesteps=1536"],
+    "ddpg": ["num_envs=16", "total_timesteps=1600", "algo.learning_starts=160", "algo.buffer_size=1600"],
+    "dqn": ["num_envs=16", "total_timesteps=1600", "algo.learning_starts=160", "algo.buffer_size=1600"],
+}
+COMMON = ["chunk_updates=2", "eval_scenarios=8", "progress=false", "tensorboard=false"]
+TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("xla-cache")
+
+
+def _env(cache_dir):
+    env = dict(os.environ)
+    env.update(JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
+    return env
+
+
+def train(args, cache_dir, **kw):
+    return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
+                          env=_env(cache_dir), timeout=900, **kw)
+
+
+def test_help_lists_every_key_with_its_default(cache_dir):
+    out = train(["--help"], cache_dir)
+    assert out.returncode == 0
+    text = out.stdout
+    for key in ("num_envs=", "total_timesteps=", "num_seeds=", "resume=", "env.preset='paper'",
+                "env.params.max_steps=100", "algo.learning_rate=", "algo.gamma="):
+        assert key in text, key
+    # Every listed key has a meaning, not just a default.
+    listed = [ln for ln in text.splitlines() if ln.startswith("  ") and "=" in ln.split()[0]]
+    assert len(listed) > 80
+    assert all(len(ln.split(None, 1)) == 2 for ln in listed), [ln for ln in listed if len(ln.split(None, 1)) < 2]
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["algo=ppo", "algo.lerning_rate=1e-3"], "did you mean algo.learning_rate"),
+    (["num_env=64"], "did you mean num_envs"),
+    (["algo=pp0"], "unknown algorithm 'pp0': choose one of ppo, a2c, trpo, ddpg, dqn (did you mean ppo?)"),
+    (["num_envs=many"], "bad value 'many' for num_envs: expected int"),
+    (["num_seeds=0"], "num_seeds: must be >= 1"),
+    (["env.preset=paperr"], "choose one of paper, reference (did you mean paper?)"),
+    (["algo=dqn", "env.action_mode=continuous"], "dqn drives the discrete action mode"),
+    (["algo=ppo", "algo.num_minibatches=7"], "num_minibatches"),
+    (["resume=/nonexistent/run"], "does not exist"),
+])
+def test_bad_input_exits_2_with_one_clear_line(args, expected, cache_dir):
+    out = train(args, cache_dir)
+    assert out.returncode == 2, out.stderr
+    err = out.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert expected in err, err
+
+
+@pytest.mark.parametrize("algo", list(TINY))
+def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
+    run = tmp_path / algo
+    out = train([f"algo={algo}", f"run_dir={run}", *TINY[algo], *COMMON], cache_dir)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for name in ("config.yaml", "metrics.csv", "learning_curve.png", "summary.json"):
+        assert (run / name).exists(), name
+    assert R.best_checkpoint(run) is not None and R.latest_checkpoint(run) is not None
+    summary = json.loads((run / "summary.json").read_text())
+    ev = summary["evaluation"]
+    for k in ("success_rate", "mean_return", "speed", "safety", "comfort", "average"):
+        assert np.isfinite(ev[k]), k
+    assert summary["env_steps"] > 0 and summary["steps_per_s"] > 0
+    line = json.loads((tmp_path / "runs.jsonl").read_text().splitlines()[-1])
+    assert line["algo"] == algo and line["env_steps"] == summary["env_steps"]
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert len(rows) - 1 == int(summary["env_steps"] > 0) * len(rows[1:]) > 0
+
+
+def _state(run):
+    """The final checkpoint's arrays."""
+    path = R.latest_checkpoint(run)
+    header, payload = R._read(path)
+    from flax import serialization
+    data = serialization.msgpack_restore(payload)
+    return [np.asarray(data[str(i)]) for i in range(len(header["leaves"]))]
+
+
+def _metrics(run):
+    lines = (run / "metrics.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    keep = [i for i, h in enumerate(head) if h not in TIMING_COLUMNS]
+    return [[row.split(",")[i] for i in keep] for row in lines[1:]]
+
+
+RESUME_ARGS = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2",
+               "total_timesteps=1536", "chunk_updates=1", "eval_scenarios=0", "progress=false",
+               "tensorboard=false"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, cache_dir):
+    run = tmp_path_factory.mktemp("resume") / "full"
+    out = train([*RESUME_ARGS, f"run_dir={run}"], cache_dir)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return run
+
+
+def _start(run, cache_dir):
+    return subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, f"run_dir={run}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(cache_dir))
+
+
+def _assert_same_run(a, b):
+    sa, sb = _state(a), _state(b)
+    assert len(sa) == len(sb)
+    for x, y in zip(sa, sb):
+        np.testing.assert_array_equal(x, y)
+    assert _metrics(a) == _metrics(b)
+
+
+def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, cache_dir):
+    run = tmp_path / "interrupted"
+    p = _start(run, cache_dir)
+    assert p.stdout.readline().startswith("compiling")      # SIGINT during compilation:
+    p.send_signal(signal.SIGINT)                              # the first chunk runs, then a checkpoint
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 130, err[-2000:]
+    assert "interrupted: checkpoint written" in out and "Traceback" not in err
+    done = len((run / "metrics.csv").read_text().splitlines()) - 1
+    assert 1 <= done < 6 and not (run / "summary.json").exists()
+    resumed = train([f"resume={run}", "progress=false"], cache_dir)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    _assert_same_run(uninterrupted, run)
+
+
+def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path, cache_dir):
+    run = tmp_path / "killed"
+    p = _start(run, cache_dir)
+    first = run / "checkpoints" / "ckpt-000001.jfc"
+    deadline = time.time() + 600
+    while not first.exists() and p.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    p.kill()
+    p.communicate()
+    assert not (run / "summary.json").exists(), "the run finished before it could be killed"
+    resumed = train([f"resume={run}", "progress=false"], cache_dir)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    _assert_same_run(uninterrupted, run)
+
+
+def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path, cache_dir):
+    import shutil
+    run = tmp_path / "corrupt"
+    shutil.copytree(uninterrupted, run)
+    last = R.latest_checkpoint(run)
+    blob = bytearray(last.read_bytes())
+    blob[-100] ^= 0xFF
+    last.write_bytes(bytes(blob))
+    before = (run / "metrics.csv").read_text()
+    out = train([f"resume={run}", "progress=false"], cache_dir)
+    assert out.returncode == 2
+    assert str(last) in out.stderr and "corrupt" in out.stderr and "Traceback" not in out.stderr
+    assert (run / "metrics.csv").read_text() == before        # nothing was overwritten
+    # The same file through the library: a clear error too.
+    with pytest.raises(R.CheckpointError, match="checksum"):
+        R.load_checkpoint(last, None)
+
+
+def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted, cache_dir):
+    out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"], cache_dir)
+    assert out.returncode == 2 and "already holds a run" in out.stderr
