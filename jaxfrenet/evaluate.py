@@ -69,3 +69,213 @@ def summarise(scores: dict) -> dict:
             "success_rate": f("success"), "collision_rate": f("collision"), "offroad_rate": f("offroad"),
             "mean_return": f("episode_return"), "mean_length": f("episode_length"),
             "finished": f("done"), "episodes": int(scores["speed"].shape[0])}
+
+
+# ----------------------------------------------------------------------------- the command
+
+# The paper's Table II (1000 random scenarios) and Table I (case studies 1-3).
+PAPER_TABLE = {
+    "test": {"Safe Baseline": {"speed": 55, "safety": 58, "comfort": 81, "average": 65},
+             "Agile Baseline": {"speed": 81, "safety": 28, "comfort": 47, "average": 52},
+             "Discrete RL": {"speed": 74, "safety": 41, "comfort": 70, "average": 62},
+             "End-to-end RL": {"speed": 76, "safety": 52, "comfort": 78, "average": 69}},
+}
+for _i, _case in enumerate(("case1", "case2", "case3")):
+    _t = {"Safe Baseline": ((76, 70, 63), (60, 65, 64), (90, 97, 94)),
+          "Agile Baseline": ((80, 70, 63), (33, 61, 23), (80, 93, 78)),
+          "Discrete RL": ((93, 72, 72), (48, 62, 25), (72, 98, 78)),
+          "End-to-end RL": ((94, 87, 71), (54, 36, 27), (76, 82, 80))}
+    PAPER_TABLE[_case] = {a: {"speed": v[0][_i], "safety": v[1][_i], "comfort": v[2][_i],
+                              "average": round(sum(x[_i] for x in v) / 3)} for a, v in _t.items()}
+
+ROWS = (("speed", "Speed"), ("safety", "Safety"), ("comfort", "Comfort"), ("average", "Average"),
+        ("success_rate", "Success %"), ("collision_rate", "Collision %"), ("mean_return", "Return"))
+BASELINES = ("safe", "agile")
+SCENARIO_SETS = ("test", "case1", "case2", "case3", "all")
+
+USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
+
+  agents=safe,agile,ddpg:runs/a,dqn:runs/b   what to evaluate: the baselines by name, trained agents as
+                                            label:run_dir (the run's best checkpoint; label:run_dir:last
+                                            for its last one)
+  scenarios=test                            test (the fixed random set), case1, case2, case3, or all
+  num_scenarios=1000                        how many scenarios of the test set
+  out_dir=eval                              where the Markdown, CSV and bar chart go
+  seed=0                                    policy sampling key (the policies are deterministic)
+  render=false                              also draw the agents side by side on the case studies
+"""
+
+
+def _parse(args):
+    from jaxfrenet.config import ConfigError, _suggest
+    allowed = {"agents": "", "scenarios": "test", "num_scenarios": "1000", "out_dir": "eval", "seed": "0",
+               "render": "false"}
+    values = dict(allowed)
+    for a in args:
+        if "=" not in a:
+            raise ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. agents=safe,agile")
+        k, v = a.split("=", 1)
+        if k not in allowed:
+            raise ConfigError(f"unknown key {k!r}: allowed keys are {', '.join(allowed)}" + _suggest(k, allowed))
+        values[k] = v
+    if not values["agents"]:
+        raise ConfigError("agents is required, e.g. agents=safe,agile,ddpg:runs/a")
+    if values["scenarios"] not in SCENARIO_SETS:
+        raise ConfigError(f"bad value {values['scenarios']!r} for scenarios: choose one of "
+                          f"{', '.join(SCENARIO_SETS)}" + _suggest(values["scenarios"], SCENARIO_SETS))
+    for k in ("num_scenarios", "seed"):
+        try:
+            values[k] = int(float(values[k]))
+        except ValueError:
+            raise ConfigError(f"bad value {values[k]!r} for {k}: expected an integer") from None
+    if values["num_scenarios"] < 1:
+        raise ConfigError(f"bad value {values['num_scenarios']} for num_scenarios: must be >= 1")
+    if values["render"] not in ("true", "false"):
+        raise ConfigError(f"bad value {values['render']!r} for render: true or false")
+    agents = []
+    for spec in values["agents"].split(","):
+        spec = spec.strip()
+        if spec in BASELINES:
+            agents.append((spec, None, None))
+            continue
+        parts = spec.split(":")
+        if len(parts) not in (2, 3) or not parts[0] or not parts[1]:
+            raise ConfigError(f"bad agent {spec!r}: use a baseline name ({', '.join(BASELINES)}) or label:run_dir"
+                              + _suggest(spec, BASELINES))
+        which = parts[2] if len(parts) == 3 else "best"
+        if which not in ("best", "last"):
+            raise ConfigError(f"bad agent {spec!r}: the checkpoint is best or last, not {which!r}")
+        agents.append((parts[0], parts[1], which))
+    return values, agents
+
+
+def _policies(agents):
+    """``[(label, policy, env, env_params)]``; baselines drive the paper preset's continuous mode."""
+    from jaxfrenet.agents import baselines as BL
+    from jaxfrenet.env.highway import HighwayEnv
+    from jaxfrenet import runs as R
+    out = []
+    for label, run_dir, which in agents:
+        if run_dir is None:
+            env = HighwayEnv("paper")
+            params = env.default_params
+            act = BL.make_policy(env, params, label)
+            out.append((label, lambda s, o, k, act=act: act(s, k), env, params))
+        else:
+            policy, env, params, cfg = R.load_agent(run_dir, which)
+            out.append((label, policy, env, params))
+    return out
+
+
+def _scenario_states(name, env, params, num):
+    from jaxfrenet.env.scenarios import case_study_state
+    if name == "test":
+        return test_set(env, params, num)[1]
+    return case_study_state(env, name, 1, params)[1]
+
+
+def run(values, agents, out=None):
+    import csv
+    import json
+    from pathlib import Path
+    from jaxfrenet import runs as R
+
+    out = out or print
+    sets = ("test", "case1", "case2", "case3") if values["scenarios"] == "all" else (values["scenarios"],)
+    policies = _policies(agents)
+    out_dir = Path(values["out_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name in sets:
+        results[name] = {}
+        for label, policy, env, params in policies:
+            if env.preset != policies[0][2].preset:
+                from jaxfrenet.config import ConfigError
+                raise ConfigError(f"agent {label!r} was trained on the {env.preset} preset, "
+                                  f"{policies[0][0]!r} on {policies[0][2].preset}: compare agents of one preset")
+            state = _scenario_states(name, env, params, values["num_scenarios"])
+            scores = evaluate_policy(env, params, policy, state=state, key=jax.random.key(values["seed"]))
+            s = summarise(scores)
+            s["success_rate"] *= 100.0
+            s["collision_rate"] *= 100.0
+            results[name][label] = s
+        table = markdown_table(name, results[name])
+        out(table + "\n")
+        (out_dir / f"table-{name}.md").write_text(table + "\n")
+        with open(out_dir / f"table-{name}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["metric"] + list(results[name]) + [f"paper: {a}" for a in PAPER_TABLE.get(name, {})])
+            for key, title in ROWS:
+                w.writerow([title] + [f"{results[name][a][key]:.2f}" for a in results[name]]
+                           + [PAPER_TABLE[name][a].get(key, "") for a in PAPER_TABLE.get(name, {})])
+        bar_chart(name, results[name], out_dir / f"bars-{name}.png")
+    R.atomic_write(out_dir / "results.json", json.dumps(results, indent=1))
+    if values["render"] == "true":
+        from jaxfrenet import render
+        import matplotlib.pyplot as plt
+        fig = render.compare_agents(("case1", "case2", "case3"),
+                                    {label: (policy, env, params) for label, policy, env, params in policies},
+                                    path=out_dir / "case_studies.png")
+        plt.close(fig)
+    out(f"wrote {out_dir}/ (tables as Markdown and CSV, bar charts, results.json)")
+    return results
+
+
+def markdown_table(name, results: dict) -> str:
+    """The paper's layout: a row per metric, a column per agent, then the paper's columns."""
+    paper = PAPER_TABLE.get(name, {})
+    head = ["", *results] + [f"paper {a}" for a in paper]
+    lines = [f"**{name}** ({'1000 random scenarios' if name == 'test' else 'case study'})", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for key, title in ROWS:
+        cells = [f"{results[a][key]:.0f}" if key != "mean_return" else f"{results[a][key]:.1f}" for a in results]
+        ours_best = None
+        if key in ("speed", "safety", "comfort", "average") and results:
+            ours_best = max(results, key=lambda a: results[a][key])
+            cells = [f"**{c}**" if a == ours_best else c for a, c in zip(results, cells)]
+        cells += [str(paper[a][key]) if key in paper[a] else "" for a in paper]
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bar_chart(name, results: dict, path):
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    keys = [k for k, _ in ROWS[:4]]
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    width = 0.8 / max(len(results), 1)
+    for i, (label, s) in enumerate(results.items()):
+        ax.bar(np.arange(4) + i * width, [s[k] for k in keys], width, label=label)
+    ax.set_xticks(np.arange(4) + 0.4 - width / 2)
+    ax.set_xticklabels([t for _, t in ROWS[:4]])
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("%")
+    ax.set_title(f"{name}: per-episode scores (mean)", fontsize=10)
+    ax.legend(fontsize=8, ncol=min(len(results), 4))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    import sys
+    from jaxfrenet.config import ConfigError
+    from jaxfrenet.runs import CheckpointError
+    args = sys.argv[1:] if argv is None else list(argv)
+    if not args or any(a in ("-h", "--help", "help") for a in args):
+        print(USAGE)
+        return 0 if args else 2
+    try:
+        values, agents = _parse(args)
+        run(values, agents)
+    except (ConfigError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

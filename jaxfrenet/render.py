@@ -10,7 +10,7 @@ look like bends.
   candidates: feasible in grey, infeasible in red, the chosen one in green;
 * :func:`rollout_frames` + :func:`animate` -- an episode as a GIF (or MP4
   when ffmpeg is installed);
-* :func:`compare_agents` -- a grid of scenes, one row per scenario and one
+* :func:`compare_agents` -- a grid of scenes, one row per case study and one
   column per agent, with each agent's driven path (the paper's Fig. 6).
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.planner import candidate_grid, evaluate_candidates
 from jaxfrenet.sim.polynomials import polyval
 
-__all__ = ["draw_scene", "rollout_frames", "animate", "compare_agents"]
+__all__ = ["draw_scene", "rollout_frames", "animate", "draw_rollout", "compare_agents"]
 
 EGO_COLOUR = "#d62728"
 CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")      # car, van, truck
@@ -226,31 +226,40 @@ def animate(env, states: Sequence, path, index: int = 0, fps: int = 4, window=(-
     return path
 
 
-def compare_agents(env, params, scenarios: dict, agents: dict, steps: int = 8, path=None,
-                   key=None, window=(-30.0, 140.0)):
-    """Side-by-side figure: rows are scenarios, columns agents.
+def draw_rollout(env, params, state, policy: Callable, steps: int, ax, title: str | None = None,
+                 key=None, window=(-30.0, 140.0)):
+    """Drives ``policy`` for ``steps`` RL steps from ``state`` (environment 0) and draws the
+    starting scene with the driven path and the final ego position (transparent)."""
+    states, infos = rollout_frames(env, params, state, policy, steps, key)
+    s_path = np.concatenate([np.asarray(i["ticks"]["s"][0]) for i in infos])
+    d_path = np.concatenate([np.asarray(i["ticks"]["d"][0]) for i in infos])
+    s0 = float(state.ego.s[0])
+    s_path = s0 + np.asarray(road_lib.delta_s(env.road, s0, s_path))    # unwrap against the start
+    return draw_scene(env, state, 0, ax=ax, window=window, show_plan=False, path=(s_path, d_path),
+                      ghost=(s_path[-1], d_path[-1]), title=title)
+
+
+def compare_agents(cases: Sequence[str], agents: dict, steps: int = 8, path=None, key=None,
+                   window=(-30.0, 140.0)):
+    """The paper's qualitative figure: rows are case studies, columns agents.
 
     Args:
-      scenarios: ``{name: batched state}`` (environment 0 is drawn).
-      agents: ``{name: policy(state, obs, key) -> action}``.
-      steps: RL steps each agent drives before its path and final position are drawn.
+      cases: case-study names (:data:`~jaxfrenet.env.scenarios.CASE_STUDIES`).
+      agents: ``{name: (policy, env, env_params)}``; each agent is drawn in its
+        own environment (the baselines and DQN drive different action modes),
+        with ``policy(state, obs, key) -> action``.
+      steps: RL steps each agent drives.
     Returns:
       The matplotlib figure (saved to ``path`` if given).
     """
+    from jaxfrenet.env.scenarios import case_study_state
     plt = _plt()
-    fig, axes = plt.subplots(len(scenarios), len(agents), figsize=(4.2 * len(agents), 1.25 * len(scenarios)),
+    fig, axes = plt.subplots(len(cases), len(agents), figsize=(4.2 * len(agents), 1.25 * len(cases)),
                              squeeze=False)
-    for r, (sname, state) in enumerate(scenarios.items()):
-        for c, (aname, policy) in enumerate(agents.items()):
-            states, infos = rollout_frames(env, params, state, policy, steps, key)
-            s_path = np.concatenate([np.asarray(i["ticks"]["s"][0]) for i in infos])
-            d_path = np.concatenate([np.asarray(i["ticks"]["d"][0]) for i in infos])
-            # The path is on the track; unwrap it against the start for drawing.
-            s0 = float(state.ego.s[0])
-            s_path = s0 + np.asarray(road_lib.delta_s(env.road, s0, s_path))
-            draw_scene(env, state, 0, ax=axes[r, c], window=window, show_plan=False,
-                       path=(s_path, d_path), ghost=(s_path[-1], d_path[-1]),
-                       title=f"{sname}: {aname}")
+    for c, (aname, (policy, env, params)) in enumerate(agents.items()):
+        for r, case in enumerate(cases):
+            state = case_study_state(env, case, 1, params)[1]
+            draw_rollout(env, params, state, policy, steps, axes[r, c], f"{case}: {aname}", key, window)
     fig.tight_layout(h_pad=0.4, w_pad=0.4)
     if path is not None:
         fig.savefig(path, dpi=130)

@@ -38,3 +38,14 @@ def test_animation_writes_one_frame_per_step(tmp_path):
     path = render.animate(env, states, tmp_path / "ep.gif")
     assert path.suffix == ".gif" and path.exists()
     assert Image.open(path).n_frames == 5
+
+
+def test_case_study_comparison_draws_every_agent_on_every_case(tmp_path):
+    env = make_env("paper")
+    p = env.default_params
+    safe, agile = BL.make_policy(env, p, "safe"), BL.make_policy(env, p, "agile")
+    fig = render.compare_agents(("case1", "case3"), {"safe": (lambda s, o, k: safe(s), env, p),
+                                                    "agile": (lambda s, o, k: agile(s), env, p)},
+                                steps=2, path=tmp_path / "cases.png")
+    assert len(fig.axes) == 4 and (tmp_path / "cases.png").exists()
+    assert [a.get_title() for a in fig.axes] == ["case1: safe", "case1: agile", "case3: safe", "case3: agile"]

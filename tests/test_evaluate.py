@@ -1,0 +1,48 @@
+"""``python -m jaxfrenet.evaluate``: the table, its files, and its errors."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from jaxfrenet.evaluate import PAPER_TABLE, markdown_table
+
+
+def evaluate(args, **kw):
+    return subprocess.run([sys.executable, "-m", "jaxfrenet.evaluate", *args], capture_output=True, text=True,
+                          timeout=900, **kw)
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["agents=safe", "scenarios=tset"], "choose one of test, case1, case2, case3, all (did you mean test?)"),
+    (["agent=safe"], "unknown key 'agent'"),
+    (["agents=sage"], "bad agent 'sage'"),
+    (["agents=ppo:/no/such/run"], "not a run directory"),
+    (["agents=safe", "num_scenarios=0"], "num_scenarios: must be >= 1"),
+])
+def test_bad_input_exits_2_with_one_clear_line(args, expected):
+    out = evaluate(args)
+    assert out.returncode == 2
+    err = out.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1 and expected in err, err
+
+
+def test_baselines_on_a_small_test_set_write_every_output(tmp_path):
+    out = evaluate(["agents=safe,agile", "scenarios=test", "num_scenarios=32", f"out_dir={tmp_path}"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "| Speed |" in out.stdout and "paper Safe Baseline" in out.stdout
+    for name in ("table-test.md", "table-test.csv", "bars-test.png", "results.json"):
+        assert (tmp_path / name).exists(), name
+    res = json.loads((tmp_path / "results.json").read_text())["test"]
+    assert set(res) == {"safe", "agile"}
+    for s in res.values():
+        assert 0 <= s["speed"] <= 100 and 0 <= s["safety"] <= 100 and s["episodes"] == 32
+
+
+def test_markdown_table_has_the_papers_layout():
+    fake = {a: {"speed": 1, "safety": 2, "comfort": 3, "average": 2, "success_rate": 100, "collision_rate": 0,
+                "mean_return": 1.0} for a in ("x", "y")}
+    t = markdown_table("test", fake)
+    assert t.splitlines()[2].startswith("|  | x | y | paper Safe Baseline | paper Agile Baseline")
+    assert "| Average | " in t and "| 65 | 52 | 62 | 69 |" in t
+    assert PAPER_TABLE["case2"]["End-to-end RL"] == {"speed": 87, "safety": 36, "comfort": 82, "average": 68}
