@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
-           "help_text", "algo_config", "make_env", "env_params", "PRESET_DIR"]
+           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -71,6 +71,8 @@ class TrainConfig:
     total_timesteps: int = 0              # environment steps per seed (0: the algorithm's default)
     seed: int = 0                         # base seed; seed i of num_seeds uses seed + i
     num_seeds: int = 1                    # seeds trained at once with vmap
+    num_devices: int = 1                  # devices the environments are split over (0: all); on CPU export XLA_FLAGS=--xla_force_host_platform_device_count=N first
+    distributed: bool = False             # multi-host: call jax.distributed.initialize() and use every host's devices
     run_dir: str = ""                     # where the run is written (default: runs/<algo>-<preset>-<time>)
     resume: str = ""                      # a run directory to continue from its last checkpoint
     chunk_updates: int = 0                # updates per jitted chunk (0: about 100k environment steps a chunk)
@@ -294,6 +296,7 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.total_timesteps >= 0, "total_timesteps", "must be > 0 (0 means the algorithm's default)")
     need(cfg.num_seeds >= 1, "num_seeds", "must be >= 1")
     need(cfg.seed >= 0, "seed", "must be >= 0")
+    need(cfg.num_devices >= 0, "num_devices", "must be >= 1 (0 means every device)")
     need(cfg.chunk_updates >= 0, "chunk_updates", "must be >= 1 (0 means automatic)")
     need(cfg.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "must be >= 1")
@@ -340,12 +343,27 @@ def algo_config(cfg: DictConfig):
     return config
 
 
-def make_env(cfg: DictConfig):
-    """The :class:`~jaxfrenet.env.highway.HighwayEnv` a config describes."""
+def make_mesh(cfg: DictConfig):
+    """The device mesh for ``num_devices`` (None for one device)."""
+    import jax
+    import numpy as np
+    devices = jax.devices()
+    n = int(cfg.num_devices) or len(devices)
+    if n > len(devices):
+        hint = (" (on CPU, export XLA_FLAGS=--xla_force_host_platform_device_count="
+                f"{n} before starting)" if jax.default_backend() == "cpu" else "")
+        raise ConfigError(f"bad value {n} for num_devices: only {len(devices)} device(s) available{hint}")
+    if n == 1:
+        return None
+    return jax.sharding.Mesh(np.asarray(devices[:n]), ("data",))
+
+
+def make_env(cfg: DictConfig, mesh=None):
+    """The :class:`~jaxfrenet.env.highway.HighwayEnv` a config describes (split over ``mesh`` if given)."""
     from jaxfrenet.env.highway import HighwayEnv
     e = cfg.env
     kwargs = dict(action_mode=_action_mode(cfg), lane_planner=e.lane_planner,
-                  traffic_lane_changes=bool(e.traffic_lane_changes))
+                  traffic_lane_changes=bool(e.traffic_lane_changes), mesh=mesh)
     if e.max_vehicles:
         kwargs["max_vehicles"] = int(e.max_vehicles)
     if e.ticks_per_step:

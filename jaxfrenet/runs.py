@@ -59,6 +59,12 @@ def _is_key(x) -> bool:
 def save_checkpoint(path, state, meta: dict) -> Path:
     """Writes ``state`` (any pytree of arrays) and JSON-able ``meta`` to ``path`` atomically."""
     leaves = jax.tree.leaves(state)
+    if any(getattr(x, "is_fully_addressable", True) is False for x in leaves):
+        # Multi-host: every process gathers, process 0 writes.
+        from jax.experimental import multihost_utils
+        leaves = [multihost_utils.process_allgather(x, tiled=True) if not _is_key(x) else x for x in leaves]
+    if jax.process_index() != 0:
+        return Path(path)
     arrays, keys = [], []
     for x in leaves:
         if _is_key(x):
@@ -169,12 +175,12 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0):
     return (lambda s, obs, key: act(obs, key)), env, params, cfg
 
 
-def build(cfg):
+def build(cfg, mesh=None):
     """``(env, env_params, learner module, algo config, learner)`` of a resolved config."""
     import importlib
 
     from jaxfrenet import config as C
-    env = C.make_env(cfg)
+    env = C.make_env(cfg, mesh)
     params = C.env_params(cfg, env)
     module = importlib.import_module(C.ALGORITHMS[cfg.algo_name][0])
     acfg = C.algo_config(cfg)

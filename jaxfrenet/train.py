@@ -204,7 +204,8 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
 
 def _train(cfg, resuming, out, stop) -> dict:
     run_dir = Path(cfg.run_dir)
-    env, params, module, acfg, learner = R.build(cfg)
+    mesh = C.make_mesh(cfg)
+    env, params, module, acfg, learner = R.build(cfg, mesh)
     num_updates = learner.num_updates
     if num_updates < 1:
         raise C.ConfigError(f"total_timesteps={acfg.total_timesteps} is less than one update "
@@ -353,6 +354,9 @@ def main(argv: list[str] | None = None) -> int:
     if any(a in ("-h", "--help", "help") for a in args):
         print(C.help_text())
         return 0
+    if any(a.replace(" ", "") in ("distributed=true", "distributed=True") for a in args):
+        # Before anything touches a JAX backend: one process per host, the same command everywhere.
+        jax.distributed.initialize()
     try:
         cfg, resuming = resolve(args)
         summary = train(cfg, resuming)

@@ -190,3 +190,32 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
 def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted, cache_dir):
     out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"], cache_dir)
     assert out.returncode == 2 and "already holds a run" in out.stderr
+
+
+def test_two_cpu_devices_train_like_one(tmp_path, cache_dir):
+    """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
+    args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
+            "chunk_updates=2", "eval_scenarios=0", "progress=false", "tensorboard=false"]
+    env = _env(cache_dir)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    runs = {}
+    for n in (1, 2):
+        run = tmp_path / f"dev{n}"
+        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args, f"num_devices={n}", f"run_dir={run}"],
+                             capture_output=True, text=True, env=env, timeout=900)
+        assert out.returncode == 0, out.stderr[-3000:]
+        runs[n] = run
+    a, b = _metrics(runs[1]), _metrics(runs[2])
+    head = [h for h in (runs[1] / "metrics.csv").read_text().splitlines()[0].split(",") if h not in TIMING_COLUMNS]
+    for row_a, row_b in zip(a, b):
+        for name, x, y in zip(head, row_a, row_b):
+            if name != "num_devices":
+                np.testing.assert_allclose(float(x), float(y), rtol=1e-4, atol=1e-5, err_msg=name)
+    for x, y in zip(_state(runs[1]), _state(runs[2])):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_asking_for_more_devices_than_exist_is_a_clear_error(cache_dir, tmp_path):
+    out = train(["algo=ppo", "num_devices=64", f"run_dir={tmp_path / 'x'}"], cache_dir)
+    assert out.returncode == 2 and "only 1 device(s) available" in out.stderr
+    assert "xla_force_host_platform_device_count" in out.stderr

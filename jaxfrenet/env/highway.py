@@ -158,6 +158,15 @@ class HighwayEnv:
         RL step, executed as a lateral quintic); off by default, as in the paper.
       observation_noise: draw perception noise (``params.obs_noise`` is its std);
         default on for ``paper``, off for ``reference`` (the code had none).
+      lane_planner: how lane-level commands become trajectories: ``"quintic"``
+        (a lateral quintic at IDM speed, the paper's code) or ``"lattice"``.
+      mesh, mesh_axis: shard the environments over ``mesh[mesh_axis]``
+        (data parallelism).  The batched calls then constrain the state and
+        their outputs to be split along the environment axis and XLA's SPMD
+        partitioner splits whatever consumes them -- a learner's rollout,
+        losses and gradients, with the gradient sums all-reduced -- while the
+        program, its random numbers included, stays the one a single device
+        runs.
     """
 
     def __init__(self, preset: str = "paper", *, action_mode: str = "continuous",
@@ -165,7 +174,8 @@ class HighwayEnv:
                  road: road_lib.Road | None = None, lanes: road_lib.Lanes = road_lib.Lanes(),
                  ego_length: float = 5.0, ego_width: float = 2.0,
                  traffic_lane_changes: bool = False, observation_noise: bool | None = None,
-                 lane_planner: str = "quintic", lattice_grid: LatticeGrid | None = None):
+                 lane_planner: str = "quintic", lattice_grid: LatticeGrid | None = None,
+                 mesh: jax.sharding.Mesh | None = None, mesh_axis: str = "data"):
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
         if action_mode not in ACTION_MODES:
@@ -205,6 +215,7 @@ class HighwayEnv:
         # slots (until traffic changes lanes), which the observation exploits.
         self._lane_blocks = (self.max_vehicles // lanes.num
                              if preset == "paper" and not traffic_lane_changes else None)
+        self.mesh, self.mesh_axis = mesh, mesh_axis
         self._jit_new_state = jax.jit(lambda ego, traffic, seed, params: self._new_state(
             (ego, traffic, seed), params))
         # Which rows of the last-30-ticks window the observation shows, which
@@ -266,7 +277,10 @@ class HighwayEnv:
     def reset_batch(self, key, params: EnvParams | None = None, num_envs: int = 1):
         """Starts ``num_envs`` episodes.  Returns ``(obs [B, ...], state)``."""
         params = self.default_params if params is None else params
-        state = self._reset_state(key, params, int(num_envs))
+        if self.mesh is not None and num_envs % self.mesh.shape[self.mesh_axis]:
+            raise ValueError(f"num_envs={num_envs} must be a multiple of the {self.mesh.shape[self.mesh_axis]} "
+                             f"devices of mesh axis {self.mesh_axis!r}")
+        state = self.shard_state(self._reset_state(key, params, int(num_envs)))
         return self._observe(state.history), state
 
     def step_batch(self, key, state: EnvState, action, params: EnvParams | None = None):
@@ -281,15 +295,38 @@ class HighwayEnv:
           ``info["final_obs"]`` is the observation before any reset.
         """
         params = self.default_params if params is None else params
+        state = self.shard_state(state)
         k_step, k_reset = jax.random.split(key)
         fresh = self._fresh_episodes(k_reset, params, state.step.shape[-1])
         obs, next_state, reward, terminated, truncated, info, gate = self._step(
             k_step, state, action, params)
         done = terminated | truncated
         fresh = self._new_state(fresh, params, gate)
-        next_state = _select_env(done, fresh, next_state)
+        next_state = self.shard_state(_select_env(done, fresh, next_state))
         info["final_obs"] = obs
+        info = self.shard_batch_first(info)
+        reward, terminated, truncated = self.shard_batch_first((reward, terminated, truncated))
         return next_state.history, next_state, reward, terminated, truncated, info
+
+    def shard_state(self, state: EnvState) -> EnvState:
+        """``state`` constrained to be split along the environment axis (no-op without a mesh)."""
+        if self.mesh is None:
+            return state
+        last = lambda x: jax.lax.with_sharding_constraint(x, self._spec(x.ndim, x.ndim - 1))
+        return jax.tree.map(last, state).replace(
+            history=jax.lax.with_sharding_constraint(state.history, self._spec(state.history.ndim, 0)))
+
+    def shard_batch_first(self, tree):
+        """Batch-first arrays constrained to be split along their leading axis (no-op without a mesh)."""
+        if self.mesh is None:
+            return tree
+        return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, self._spec(x.ndim, 0)), tree)
+
+    def _spec(self, ndim: int, axis: int):
+        from jax.sharding import NamedSharding, PartitionSpec
+        parts = [None] * ndim
+        parts[axis] = self.mesh_axis
+        return NamedSharding(self.mesh, PartitionSpec(*parts))
 
     def step_env_batch(self, key, state: EnvState, action, params: EnvParams | None = None):
         """One RL step without auto-reset (gymnax's ``step_env``), batched."""
