@@ -224,13 +224,14 @@ def _collides(s, s_d, d, d_d, t, others, ego_length, ego_width, params):
     Other vehicles are predicted at constant speed along their lanes.  The
     boxes are checked at the K sample times (0 to the horizon) with the
     margins widened by the relative motion over half a sample interval, so
-    that the boxes cannot pass through each other between samples.  The loop
-    over vehicles is unrolled so that XLA keeps the candidate samples in
-    registers and reduces as it goes.
+    that the boxes cannot pass through each other between samples.  The
+    vehicles' overlaps are OR-ed elementwise (unrolled over the vehicles) and
+    reduced over time once: XLA fuses it all into one pass over the candidate
+    samples, where a reduction per vehicle is a pass each (20x the memory traffic).
     """
     ds, d_o, v_o, length, width, active = others
     half_step = 0.5 * t[1]
-    hit = jnp.zeros(s.shape[:1] + s.shape[2:], bool)
+    hit = jnp.zeros(s.shape, bool)
     for j in range(ds.shape[0]):
         s_j = ds[j][None, None] + v_o[j][None, None] * t[None, :, None]          # [1, K, B]
         sweep_s = jnp.abs(s_d - v_o[j][None, None]) * half_step
@@ -239,8 +240,8 @@ def _collides(s, s_d, d, d_d, t, others, ego_length, ego_width, params):
         hw = 0.5 * (ego_width + width[j]) + params.safety_margin
         overlap = ((jnp.abs(s - s_j) < hl[None, None] + sweep_s)
                    & (jnp.abs(d - d_o[j][None, None]) < hw[None, None] + sweep_d))
-        hit = hit | (active[j][None] & jnp.any(overlap, axis=1))
-    return hit
+        hit = hit | (overlap & active[j][None, None])
+    return jnp.any(hit, axis=1)
 
 
 def plan(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
