@@ -1,0 +1,105 @@
+"""Learning benchmark: every learner from its default config, through the real training command.
+
+    python -m benchmarks.learning --budget full                 # all learners, default budgets
+    python -m benchmarks.learning --budget quick                # PPO and DDPG, short runs
+    python -m benchmarks.learning --algos ppo trpo --presets reference
+
+Each run is ``python -m jaxfrenet.train algo=<algo> env.preset=<preset>`` in a
+subprocess (its whole wall-clock is timed, compilation and the final
+test-set evaluation included) writing to ``benchmarks/results/learning/``.
+Reported per run: the learning curve (mean training return and success rate
+per chunk), environment steps per second with learning included, wall-clock,
+the time to reach 80 % training success, and the deterministic policy's
+success rate and return on the fixed test set.  For the reference preset the
+returns sit beside the paper's own training logs
+(``paper_code_training_stats.json``): there "MA100" is a mean over 100
+consecutive episodes; ours is the mean over the thousands of episodes that
+finish in one chunk.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchmarks._common import RESULTS, write
+
+# The paper's logs (PAPER_CODE.md §10): final and best MA100 return, hours of training.
+PAPER_LOGS = {
+    "ddpg": {"final_ma100": 19.2, "best_ma100": 28.0, "hours": 148.6, "note": "500 m track"},
+    "trpo": {"final_ma100": 27.9, "best_ma100": 47.5, "hours": 83.4},
+    "a2c": {"final_ma100": 14.2, "best_ma100": 27.5, "hours": 83.6},
+    "ppo": {"final_ma100": -8.3, "best_ma100": -3.3, "hours": 83.4, "note": "PPO2"},
+}
+ALGOS = ("ppo", "trpo", "ddpg", "a2c", "dqn")
+QUICK = {"ppo": ["total_timesteps=1500000"], "ddpg": ["total_timesteps=300000"]}
+
+
+def run_one(algo: str, preset: str, extra: list[str], out_root: Path) -> dict:
+    run_dir = out_root / f"{algo}-{preset}"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    cmd = [sys.executable, "-m", "jaxfrenet.train", f"algo={algo}", f"env.preset={preset}", f"run_dir={run_dir}",
+           "progress=false", "tensorboard=false", *extra]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    total = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    with open(run_dir / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    num = lambda r, k: float(r[k]) if r.get(k) not in (None, "", "nan") else float("nan")
+    curve = [{"env_steps": num(r, "env_steps"), "wall_s": num(r, "wall_s"), "episode_return": num(r, "episode_return"),
+              "success_rate": num(r, "success_rate")} for r in rows]
+    t80 = next((c["wall_s"] + summary["compile_s"] for c in curve if c["success_rate"] >= 0.8), None)
+    returns = [c["episode_return"] for c in curve if c["episode_return"] == c["episode_return"]]
+    ev = summary.get("evaluation", {})
+    row = {"algo": algo, "preset": preset, "env_steps": summary["env_steps"], "wall_s": total,
+           "train_wall_s": summary["wall_s"], "compile_s": summary["compile_s"], "steps_per_s": summary["steps_per_s"],
+           "time_to_80_s": t80, "success_rate": ev.get("success_rate", float("nan")),
+           "test_return": ev.get("mean_return", float("nan")), "speed": ev.get("speed"), "safety": ev.get("safety"),
+           "comfort": ev.get("comfort"), "average": ev.get("average"),
+           "final_train_return": returns[-1] if returns else float("nan"),
+           "best_train_return": max(returns) if returns else float("nan"), "curve": curve,
+           "overrides": extra, "run_dir": str(run_dir)}
+    if preset == "reference" and algo in PAPER_LOGS:
+        row["paper"] = PAPER_LOGS[algo]
+    if preset == "paper" and algo in PAPER_LOGS:
+        row["paper_hours"] = f"{PAPER_LOGS[algo]['hours']:.0f} h"
+    print(f"{algo:5s} {preset:9s}: {row['env_steps']:>12,} steps in {total:6.0f} s "
+          f"({row['steps_per_s']:9,.0f} steps/s), test-set success {row['success_rate']:.1%}, "
+          f"return {row['test_return']:.1f}, 80 % training success "
+          f"{'after %.0f s' % t80 if t80 is not None else 'not reached'}", flush=True)
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--budget", choices=["quick", "full"], default="full")
+    ap.add_argument("--algos", nargs="+", choices=ALGOS)
+    ap.add_argument("--presets", nargs="+", default=None, choices=["paper", "reference"])
+    ap.add_argument("--out", default="learning")
+    args = ap.parse_args(argv)
+    algos = args.algos or (tuple(QUICK) if args.budget == "quick" else ALGOS)
+    presets = args.presets or (["paper"] if args.budget == "quick" else ["paper", "reference"])
+    out_root = RESULTS / "learning"
+    rows = []
+    for preset in presets:
+        for algo in algos:
+            if preset == "reference" and algo == "dqn":
+                continue           # the reference preset's logs have no DQN
+            extra = list(QUICK.get(algo, [])) if args.budget == "quick" else []
+            extra += ["eval_scenarios=1000"]
+            rows.append(run_one(algo, preset, extra, out_root))
+    print(f"wrote {write(args.out, {'budget': args.budget, 'rows': rows})}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
