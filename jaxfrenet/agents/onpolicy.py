@@ -1,0 +1,201 @@
+"""What the on-policy learners (PPO, A2C, TRPO) share: network, rollout, policy, checks.
+
+The three learners differ only in how they turn a rollout into a parameter
+update; how they act, collect a rollout and bootstrap it is the same, and lives
+here once (SB3 does the same with its ``OnPolicyAlgorithm``):
+
+* :func:`actor_critic` builds the :class:`~jaxfrenet.agents.networks.ActorCritic`
+  a config asks for (the paper's conv encoder for ``[time, features]``
+  observations, an MLP for flat ones).
+* :func:`collect_rollout` runs ``num_steps`` batched environment steps under
+  the Gaussian policy inside one ``lax.scan`` and returns a
+  :class:`Rollout` whose ``next_value`` is ``V(info["final_obs"])``: the value
+  of the state each transition really reached, so a truncated episode is
+  bootstrapped from where it stopped and :func:`~jaxfrenet.agents.common.gae`
+  only has to zero it for terminated ones.
+* :func:`gaussian_policy` is the evaluation policy behind each learner's
+  ``make_policy``.
+
+The learner configs carry the network fields by the same names
+(``network``, ``mlp_hidden``, ``conv_*`` ...); the functions here read them by
+name, so each learner keeps one flat, CleanRL-style dataclass.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxfrenet.agents import networks
+from jaxfrenet.agents.common import episode_metrics
+
+__all__ = ["NETWORKS", "actor_critic", "action_bounds", "Rollout", "collect_rollout",
+           "gaussian_policy", "check_config", "flatten_time"]
+
+NETWORKS = ("auto", "conv", "mlp")
+
+
+# ----------------------------------------------------------------------------- network
+def actor_critic(config, env) -> networks.ActorCritic:
+    """The Gaussian actor-critic a learner config describes, for ``env``'s spaces.
+
+    ``config.network``: ``"conv"`` (the paper's encoder; needs ``[time, features]``
+    observations), ``"mlp"``, or ``"auto"`` (conv for 2-D observations, MLP
+    for flat ones).  Raises ``ValueError`` naming the field at fault.
+    """
+    if env.num_actions is not None or len(env.action_shape) != 1:
+        raise ValueError(f"{type(config).__name__} needs a continuous action space of shape (A,); "
+                         f"{getattr(env, 'name', type(env).__name__)} has action_shape="
+                         f"{env.action_shape}, num_actions={env.num_actions}")
+    obs_shape = tuple(env.observation_shape)
+    kind = config.network
+    if kind not in NETWORKS:
+        raise ValueError(f"network={kind!r}; choose one of {NETWORKS}")
+    if kind == "auto":
+        kind = "conv" if len(obs_shape) == 2 else "mlp"
+    if kind == "conv":
+        if len(obs_shape) != 2:
+            raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
+                             f"{obs_shape} (use network='mlp')")
+        rows = obs_shape[0]
+        if not 1 <= config.conv_kernel <= rows:
+            raise ValueError(f"conv_kernel={config.conv_kernel} must be in [1, {rows}] (the "
+                             f"observation has {rows} time rows)")
+        if config.conv_stride < 1:
+            raise ValueError(f"conv_stride={config.conv_stride} must be >= 1")
+        ego = int(env.ego_features)
+        if not 0 <= ego < obs_shape[1]:
+            raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
+        spec = networks.EncoderSpec(
+            kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
+            ego_conv_features=config.ego_conv_features, kernel=config.conv_kernel,
+            stride=config.conv_stride, hidden=tuple(config.conv_hidden),
+            activation=config.conv_activation)
+    else:
+        spec = networks.EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
+                                    hidden=tuple(config.mlp_hidden),
+                                    activation=config.mlp_activation)
+    if spec.activation not in networks._ACTIVATIONS:
+        raise ValueError(f"{kind}_activation={spec.activation!r}; choose one of "
+                         f"{tuple(networks._ACTIVATIONS)}")
+    return networks.ActorCritic(action_dim=env.action_shape[0], encoder=spec,
+                                shared=bool(config.shared_encoder),
+                                log_std_init=float(config.log_std_init))
+
+
+def action_bounds(env):
+    """``(low, high)`` of the action box; ``(-inf, inf)`` where the space gives none."""
+    space = env.action_space
+    low = -jnp.inf if space.low is None else space.low
+    high = jnp.inf if space.high is None else space.high
+    return low, high
+
+
+# ----------------------------------------------------------------------------- rollout
+class Rollout(NamedTuple):
+    """A rollout, time-major: every field is ``[T, B, ...]`` (T steps of B envs)."""
+
+    obs: jnp.ndarray          # [T, B, *obs_shape] the observation acted on
+    action: jnp.ndarray       # [T, B, A] the raw Gaussian sample (before clipping)
+    log_prob: jnp.ndarray     # [T, B] log pi_old(action | obs) of the raw sample
+    mean: jnp.ndarray         # [T, B, A] the policy mean (TRPO's KL needs pi_old)
+    value: jnp.ndarray        # [T, B] V(obs)
+    next_value: jnp.ndarray   # [T, B] V(final_obs): V(next obs), or V(last obs) where it ended
+    reward: jnp.ndarray       # [T, B] reward x reward_scale
+    terminated: jnp.ndarray   # [T, B] bool, ended in a terminal state (no bootstrap)
+    done: jnp.ndarray         # [T, B] bool, terminated or truncated
+
+
+def collect_rollout(network, params, env, env_params, env_state, obs, key, num_steps: int,
+                    reward_scale: float = 1.0):
+    """``num_steps`` steps of all envs under the Gaussian policy, in one ``lax.scan``.
+
+    Args:
+      network: the :class:`ActorCritic` module; params: its variables.
+      env, env_params, env_state: a batched environment (``step_batch`` API) and its state.
+      obs: [B, *obs_shape] the current observations.
+      key: PRNG key (split into one action key and one env key per step).
+      num_steps: T, static.
+      reward_scale: multiplies the rewards the learner sees (not the reported returns).
+    Returns:
+      ``(env_state, obs, rollout, episodes)``: the state and observations after
+      the last step, a :class:`Rollout`, and :func:`episode_metrics` sums over
+      the episodes that ended during the rollout.
+
+    Actions are sampled raw from ``N(mean, exp(log_std))`` and clipped to the
+    action box only on their way into the env, so the stored log-probabilities
+    are those of the sample the policy really drew.
+    """
+    low, high = action_bounds(env)
+
+    def step(carry, step_key):
+        env_state, obs = carry
+        k_act, k_env = jax.random.split(step_key)
+        mean, log_std, value = network.apply(params, obs)
+        action, log_prob = networks.gaussian(mean, log_std).sample_and_log_prob(seed=k_act)
+        next_obs, env_state, reward, terminated, truncated, info = env.step_batch(
+            k_env, env_state, jnp.clip(action, low, high), env_params)
+        # V(final_obs) equals V(next_obs) wherever the episode goes on, so one
+        # critic pass on final_obs gives every transition its bootstrap value;
+        # XLA drops the actor half of this call (its outputs are unused).
+        next_value = network.apply(params, info["final_obs"])[2]
+        done = terminated | truncated
+        out = Rollout(obs, action, log_prob, mean, value, next_value,
+                      reward.astype(jnp.float32) * reward_scale, terminated, done)
+        return (env_state, next_obs), (out, episode_metrics(info))
+
+    (env_state, obs), (rollout, episodes) = jax.lax.scan(
+        step, (env_state, obs), jax.random.split(key, num_steps))
+    return env_state, obs, rollout, jax.tree.map(lambda x: x.sum(0), episodes)
+
+
+def flatten_time(tree, batch_size: int):
+    """``[T, B, ...] -> [T * B, ...]`` for every leaf (one sample axis for minibatching)."""
+    return jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), tree)
+
+
+# ----------------------------------------------------------------------------- policy
+def gaussian_policy(network, params, env, deterministic: bool = True):
+    """``act(obs [..., *obs_shape], key) -> action [..., A]``, clipped to the action box.
+
+    ``deterministic=True`` acts with the mean (evaluation); ``False`` samples.
+    """
+    low, high = action_bounds(env)
+
+    def act(obs, key=None):
+        mean, log_std, _ = network.apply(params, obs)
+        if deterministic:
+            action = mean
+        else:
+            if key is None:
+                raise ValueError("a stochastic policy needs a key")
+            action = networks.gaussian(mean, log_std).sample(seed=key)
+        return jnp.clip(action, low, high)
+
+    return act
+
+
+# ----------------------------------------------------------------------------- checks
+def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
+    """Raises ``ValueError`` naming the first field that is out of range.
+
+    ``positive_ints``: integers >= 1; ``positive``: numbers > 0; ``unit``:
+    numbers in [0, 1]; ``nonnegative``: numbers >= 0.
+    """
+    def value(name) -> Any:
+        return getattr(config, name)
+
+    for name in positive_ints:
+        v = value(name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name}={v!r} must be a positive integer")
+    for name in positive:
+        if not value(name) > 0:
+            raise ValueError(f"{name}={value(name)!r} must be > 0")
+    for name in unit:
+        if not 0.0 <= value(name) <= 1.0:
+            raise ValueError(f"{name}={value(name)!r} must be in [0, 1]")
+    for name in nonnegative:
+        if not value(name) >= 0:
+            raise ValueError(f"{name}={value(name)!r} must be >= 0")

@@ -1,0 +1,212 @@
+"""PPO (Schulman et al. 2017), clipped objective, Gaussian policy, many parallel envs.
+
+Read top to bottom: the config with its published defaults, then
+``make_learner`` (derived sizes, ``init``, one ``update`` = rollout + GAE +
+epochs x minibatches of clipped-surrogate steps), ``make_train`` and
+``make_policy``.  Everything inside ``update`` is ``lax.scan``: no Python
+loop touches data, shapes are static, so ``jax.jit(jax.vmap(train))(keys)``
+trains several seeds at once.
+
+::
+
+    env = HighwayEnv("paper")
+    train = jax.jit(make_train(PPOConfig(), env, env.default_params))
+    runner_state, metrics = train(jax.random.key(0))
+    act = make_policy(runner_state, PPOConfig(), env)       # act(obs [B, 30, 30], key) -> [B, 3]
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxfrenet.agents import networks
+from jaxfrenet.agents.common import Learner, finish_episode_metrics, gae, linear_schedule, train_from
+from jaxfrenet.agents.onpolicy import (actor_critic, check_config, collect_rollout, flatten_time,
+                                       gaussian_policy)
+
+__all__ = ["PPOConfig", "RunnerState", "make_learner", "make_train", "make_policy"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters: CleanRL / PureJaxRL defaults, adapted to many parallel envs.
+
+    Published defaults (CleanRL ``ppo.py`` / PureJaxRL): clip 0.2, GAE lambda 0.95,
+    gamma 0.99, 4 epochs x 4 minibatches, entropy 0.01, value coefficient 0.5,
+    grad-norm clip 0.5, Adam 2.5e-4 (eps 1e-5) annealed linearly to 0.
+    """
+
+    total_timesteps: int = 10_000_000   # env steps over all envs
+    # -- many parallel envs (CleanRL: 8 envs x 128 steps).  4096 envs keep the
+    # batched simulator efficient; 16 steps then give a 65 536-sample batch, so
+    # each update still sees ~2 000 finished episodes, and GAE's 0.95 x 0.99
+    # horizon (~17 steps) is covered by the rollout plus the bootstrap.
+    num_envs: int = 4096
+    num_steps: int = 16
+    num_epochs: int = 4
+    num_minibatches: int = 4            # 16 384 samples each
+    # 2.5e-4 was tuned for 1 024-sample minibatches; ours are 16x larger, i.e.
+    # far less noisy, and take 16x fewer steps per env step, so a larger step
+    # is safe and needed (Brax's PPO uses 3e-4 .. 1e-3 for the same reason).
+    learning_rate: float = 1e-3
+    anneal_lr: bool = True
+    adam_eps: float = 1e-5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    clip_value: bool = True             # CleanRL's clip_vloss: value clipped with clip_eps too
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    normalize_advantages: bool = True   # per minibatch, as CleanRL
+    # The highway pays ~10 per step (returns ~350): x0.1 keeps the value targets
+    # O(10), the scale vf_coef 0.5 and the 0.5 grad-norm clip were tuned at,
+    # so the value loss does not swamp the shared encoder (Brax's reward_scaling).
+    reward_scale: float = 0.1
+    # -- network: "auto" = the paper's conv encoder for [time, features]
+    # observations, an MLP for flat ones.
+    network: str = "auto"
+    # The released PPO2 shared one extractor between policy and value; sharing
+    # also halves the encoder's cost, which dominates an update on CPU.
+    shared_encoder: bool = True
+    # Conv along time with kernel = stride = 10 rows = one RL step of the paper
+    # preset (10 ticks): three non-overlapping windows over the 30-tick
+    # history.  Measured on 2 CPU cores: a kernel-3 stride-1 32-filter conv +
+    # 256 dense costs ~8x more per sample and would cap PPO far below 20k steps/s.
+    conv_features: int = 16
+    ego_conv_features: int = 4
+    conv_kernel: int = 10
+    conv_stride: int = 10
+    conv_hidden: tuple[int, ...] = (64,)
+    conv_activation: str = "relu"       # the paper's extractor used ReLU
+    mlp_hidden: tuple[int, ...] = (64, 64)
+    mlp_activation: str = "tanh"
+    log_std_init: float = 0.0
+
+
+class RunnerState(NamedTuple):
+    """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
+
+    params: Any           # ActorCritic variables
+    opt_state: Any        # optax state
+    env_state: Any        # batched env state
+    obs: jnp.ndarray      # [num_envs, *obs_shape] observations to act on next
+    rng: jnp.ndarray      # PRNG key
+    update: jnp.ndarray   # int32, updates done
+    env_steps: jnp.ndarray  # int32, env steps done (all envs)
+
+
+def _validate(config: PPOConfig):
+    check_config(config, positive_ints=("total_timesteps", "num_envs", "num_steps", "num_epochs",
+                                        "num_minibatches"),
+                 positive=("learning_rate", "adam_eps", "clip_eps", "max_grad_norm", "reward_scale"),
+                 unit=("gamma", "gae_lambda"), nonnegative=("ent_coef", "vf_coef"))
+    batch = config.num_envs * config.num_steps
+    if batch % config.num_minibatches:
+        raise ValueError(f"num_minibatches={config.num_minibatches} must divide the batch "
+                         f"num_envs * num_steps = {batch}")
+    if config.total_timesteps < batch:
+        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
+                         f"num_envs * num_steps = {batch}")
+
+
+def make_learner(config: PPOConfig, env, env_params) -> Learner:
+    """PPO as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
+    _validate(config)
+    # -- derived sizes, once ---------------------------------------------------
+    num_envs, num_steps = config.num_envs, config.num_steps
+    batch_size = num_envs * num_steps
+    minibatch_size = batch_size // config.num_minibatches
+    num_updates = config.total_timesteps // batch_size
+    grad_steps = num_updates * config.num_epochs * config.num_minibatches
+
+    network = actor_critic(config, env)
+    lr = linear_schedule(config.learning_rate, 0.0, grad_steps) if config.anneal_lr else config.learning_rate
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                     optax.adam(lr, eps=config.adam_eps))
+
+    def init(key) -> RunnerState:
+        k_net, k_env, rng = jax.random.split(key, 3)
+        obs, env_state = env.reset_batch(k_env, env_params, num_envs)
+        params = network.init(k_net, obs[:1])
+        return RunnerState(params, tx.init(params), env_state, obs, rng, jnp.int32(0), jnp.int32(0))
+
+    def loss_fn(params, mb):
+        """Clipped surrogate + value + entropy on one minibatch ``[M, ...]``."""
+        obs, action, old_log_prob, old_value, adv, ret = mb
+        mean, log_std, value = network.apply(params, obs)
+        dist = networks.gaussian(mean, log_std)
+        log_ratio = dist.log_prob(action) - old_log_prob
+        ratio = jnp.exp(log_ratio)
+        if config.normalize_advantages:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg_loss = jnp.maximum(-adv * ratio,
+                              -adv * jnp.clip(ratio, 1.0 - config.clip_eps, 1.0 + config.clip_eps)).mean()
+        if config.clip_value:
+            clipped = old_value + jnp.clip(value - old_value, -config.clip_eps, config.clip_eps)
+            v_loss = 0.5 * jnp.maximum((value - ret) ** 2, (clipped - ret) ** 2).mean()
+        else:
+            v_loss = 0.5 * ((value - ret) ** 2).mean()
+        # State-independent log-std: the entropy is the same for every sample.
+        entropy = dist.entropy().mean()
+        loss = pg_loss + config.vf_coef * v_loss - config.ent_coef * entropy
+        stats = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
+                 # CleanRL's low-variance estimator of KL(old || new).
+                 "approx_kl": ((ratio - 1.0) - log_ratio).mean(),
+                 "clip_fraction": (jnp.abs(ratio - 1.0) > config.clip_eps).mean()}
+        return loss, stats
+
+    grad_fn = jax.grad(loss_fn, has_aux=True)
+
+    def minibatch_step(carry, idx, batch):
+        """One Adam step on the samples ``idx [M]`` of ``batch`` (leaves ``[N, ...]``)."""
+        params, opt_state = carry
+        # Gathering each minibatch here, rather than permuting the whole batch
+        # per epoch, writes the 16 k samples into a buffer XLA reuses across
+        # iterations instead of a fresh 230 MB one: 4 epochs cost ~36 instead
+        # of ~46 us per sample on 2 cores (fresh pages are slow to touch).
+        grads, stats = grad_fn(params, jax.tree.map(lambda x: x[idx], batch))
+        updates, opt_state = tx.update(grads, opt_state, params)
+        stats["grad_norm"] = optax.tree.norm(grads)
+        return (optax.apply_updates(params, updates), opt_state), stats
+
+    def update(runner: RunnerState):
+        rng, k_roll, k_epochs = jax.random.split(runner.rng, 3)
+        env_state, obs, traj, episodes = collect_rollout(
+            network, runner.params, env, env_params, runner.env_state, runner.obs, k_roll,
+            num_steps, config.reward_scale)
+        adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
+                       config.gamma, config.gae_lambda)
+        batch = flatten_time((traj.obs, traj.action, traj.log_prob, traj.value, adv, ret), batch_size)
+
+        def epoch(carry, key):
+            perm = jax.random.permutation(key, batch_size).reshape(config.num_minibatches, minibatch_size)
+            return jax.lax.scan(functools.partial(minibatch_step, batch=batch), carry, perm)
+
+        (params, opt_state), stats = jax.lax.scan(
+            epoch, (runner.params, runner.opt_state), jax.random.split(k_epochs, config.num_epochs))
+        env_steps = runner.env_steps + batch_size
+        metrics = {**finish_episode_metrics(episodes),
+                   **jax.tree.map(jnp.mean, stats),
+                   "value_mean": traj.value.mean(),
+                   "learning_rate": jnp.asarray(lr(runner.update * config.num_epochs * config.num_minibatches)
+                                                if callable(lr) else lr, jnp.float32),
+                   "env_steps": env_steps}
+        return RunnerState(params, opt_state, env_state, obs, rng, runner.update + 1, env_steps), metrics
+
+    return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=batch_size)
+
+
+def make_train(config: PPOConfig, env, env_params):
+    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
+    return train_from(make_learner(config, env, env_params))
+
+
+def make_policy(runner_state: RunnerState, config: PPOConfig, env, deterministic: bool = True):
+    """``act(obs [..., *obs_shape], key) -> action [..., A]`` in the action box (mean if deterministic)."""
+    return gaussian_policy(actor_critic(config, env), runner_state.params, env, deterministic)
