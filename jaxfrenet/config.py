@@ -105,12 +105,17 @@ GLOSSARY = {
     "policy_frequency": "critic updates per actor update", "exploration_noise": "std of the Gaussian action noise",
     "noise": "exploration noise: gaussian or ou (Ornstein-Uhlenbeck)", "ou_sigma": "Ornstein-Uhlenbeck noise scale",
     "ou_theta": "Ornstein-Uhlenbeck mean reversion", "ou_dt": "Ornstein-Uhlenbeck time step",
-    "target_update_interval": "updates between target-network copies", "epsilon_start": "initial exploration rate",
-    "epsilon_end": "final exploration rate", "exploration_fraction": "fraction of training the epsilon decays over",
+    "target_update_interval": "updates between target-network copies",
+    "exploration_fraction": "fraction of training the epsilon decays over",
     "max_kl": "TRPO trust region (mean KL bound)", "cg_iters": "conjugate-gradient iterations",
     "cg_damping": "damping added to the Fisher-vector product", "vf_iters": "value-function passes per update",
     "vf_lr": "value-function learning rate", "line_search_steps": "backtracking line-search steps",
     "rmsprop_alpha": "RMSprop decay", "rmsprop_eps": "RMSprop epsilon",
+    "cg_residual_tol": "stop conjugate gradient below this residual",
+    "line_search_shrink": "step shrink factor per line-search step",
+    "loss": "TD loss: huber or mse", "huber_delta": "Huber loss threshold",
+    "start_e": "initial exploration rate (epsilon)", "end_e": "final exploration rate (epsilon)",
+    "q_hidden": "hidden layers of the Q head",
 }
 
 

@@ -1,0 +1,410 @@
+"""DDPG (Lillicrap et al. 2016): deterministic tanh actor, Q critic, replay, many parallel envs.
+
+Read top to bottom: the config with its published defaults and how each is
+adapted to many envs, then ``make_learner`` (derived sizes, ``init``, one
+``update`` = one batched environment step of all ``num_envs`` envs, its
+transitions into the replay buffer, then ``gradient_steps`` gradient steps),
+``make_train`` and ``make_policy``.  Everything is ``lax.scan`` / ``lax.cond``
+on static shapes, so ``jax.jit(jax.vmap(train))(keys)`` trains several seeds
+at once.
+
+::
+
+    env = HighwayEnv("paper")
+    train = jax.jit(make_train(DDPGConfig(), env, env.default_params))
+    runner_state, metrics = train(jax.random.key(0))
+    act = make_policy(runner_state, DDPGConfig(), env)      # act(obs [B, 30, 30], key) -> [B, 3]
+
+**Targets.**  ``y = r + gamma * (1 - terminated) * Q'(s', mu'(s'))`` with ``s'``
+the transition's true next observation (``info["final_obs"]``), so a
+*truncated* episode is bootstrapped from where it stopped and only a
+*terminated* one is not.  With ``n_step > 1`` the stored transitions are
+n-step ones (:func:`~jaxfrenet.agents.replay.nstep_push`):
+``y = sum_k gamma^k r_k + gamma^m (1 - terminated) Q'(s_m, mu'(s_m))``.
+
+**Exploration.**  Uniform random actions until ``learning_starts`` env steps
+(CleanRL / SB3), then the actor plus Gaussian noise (CleanRL, ``noise="gaussian"``)
+or an Ornstein-Uhlenbeck process per environment, reset when its episode
+ends (the paper's run, ``noise="ou"``), clipped to the action box.
+
+**Sharing with DQN.**  :func:`encoder_spec` and :func:`check_config` are the
+one place the off-policy learners turn config fields into an encoder and
+validate numbers; :mod:`jaxfrenet.agents.dqn` imports them.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxfrenet.agents import networks, replay
+from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
+                                     polyak, train_from)
+
+__all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy",
+           "encoder_spec", "check_config", "NETWORKS", "NOISES"]
+
+NETWORKS = ("auto", "conv", "mlp")
+NOISES = ("gaussian", "ou")
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG hyper-parameters: CleanRL defaults (the paper's where noted), adapted to many envs.
+
+    Published defaults -- CleanRL ``ddpg_continuous_action.py``: gamma 0.99,
+    tau 0.005, Adam 3e-4 for actor and critic, batch 256, buffer 1e6,
+    learning starts 25 000, Gaussian exploration noise 0.1, actor and target
+    update every 2nd critic step, one gradient step per env step.  The paper's
+    run (SB2): OU noise sigma 0.5 (theta 0.15, dt 0.01), tau 0.001, batch 128,
+    buffer 50 000, actor 1e-4 / critic 1e-3 (Lillicrap et al.'s values).
+
+    The defaults train the paper preset to >= 80 % success in about 10 minutes
+    on 2 CPU cores (``python -m jaxfrenet.train algo=ddpg``).
+    """
+
+    # ~5-9 min of training on 2 shared CPU cores at 6-10k env steps/s; the
+    # deterministic policy passes 80 % success after ~0.5-1M steps.
+    total_timesteps: int = 3_000_000    # env steps over all envs
+    # -- many parallel envs.  One update = one step of every env (num_envs
+    # transitions) + gradient_steps gradient steps.  On CPU the gradient
+    # steps, not the env, bound wall-clock learning: 256 envs keep an env
+    # step cheap (~3 ms), and 4 critic steps x 256 samples per 256 new
+    # transitions replay each transition 4x (CleanRL: 1x), which learned
+    # faster per second than 2 steps in our runs.
+    num_envs: int = 256
+    gradient_steps: int = 4
+    batch_size: int = 256
+    # 1e6 (CleanRL) would be 3.6 GB of paper transitions even in float16 and
+    # ~4 000 updates stale; 2**18 holds the last ~1 000 updates (~1/10 of a
+    # run, the paper's 50k buffer was ~1/3 of its 170k steps) in 0.95 GB.
+    # Rounded up to a multiple of num_envs.
+    buffer_size: int = 262_144
+    learning_starts: int = 25_000       # env steps of uniform random actions before learning (CleanRL)
+    obs_dtype: str = replay.DEFAULT_OBS_DTYPE   # replay storage of observations (see replay.py)
+    max_replay_gib: float = 4.0         # refuse buffers above this (all seeds together)
+    num_seeds: int = 1                  # seeds trained at once under vmap: only budgets replay memory
+    # gamma 0.95, not 0.99: the paper reward pays r_v > 0 for every step alive
+    # (even at standstill) and the 100-step limit is a truncation, so with
+    # 0.99 the bootstrapped value of crawling below 5 m/s "forever"
+    # (r_v / (1 - gamma) ~ 520) beats arriving (~350): a converged 0.99 agent
+    # learns *not* to finish (measured: 94 % truncated, 0 % success).  0.95
+    # (a ~20 s horizon, ample to anticipate a collision) makes driving near
+    # the target speed and arriving optimal.
+    gamma: float = 0.95
+    # 3-step returns (Rainbow's n; D4PG uses 5): the -10 of a collision
+    # reaches the decisions 3 s before it 3x faster.  n = 5 with gamma 0.99
+    # found the crawling optimum above within 2 minutes.
+    n_step: int = 3
+    tau: float = 0.005                  # per actor/target update (CleanRL)
+    actor_lr: float = 1e-4              # the paper's / Lillicrap's: a slow actor, a fast critic;
+    critic_lr: float = 1e-3             # CleanRL's 3e-4 for both learned ~2x slower here
+    # Linear decay to 0 over the run (CleanRL / PureJaxRL PPO's anneal_lr):
+    # DDPG's policy oscillates (deterministic success swung 78-95 % between
+    # evaluations 25 s apart); annealing lets the final policy settle.
+    anneal_lr: bool = True
+    policy_frequency: int = 2           # critic steps per actor + target update; divides gradient_steps
+    max_grad_norm: float = 0.0          # 0 = no clipping (CleanRL / SB2 clip_norm=None)
+    # The highway pays ~10 per step: x0.1 keeps the critic's targets O(10)
+    # for a head initialised at +-3e-3 (Brax's reward_scaling).  Q metrics
+    # are in scaled units; reported returns are not.
+    reward_scale: float = 0.1
+    # -- exploration
+    noise: str = "gaussian"             # "gaussian" (CleanRL) or "ou" (the paper's run)
+    exploration_noise: float = 0.1      # Gaussian std, in action units ([-1, 1] box)
+    ou_sigma: float = 0.5               # the paper's OU process (reset at each episode start)
+    ou_theta: float = 0.15
+    ou_dt: float = 0.01
+    # -- networks: "auto" = the paper's conv encoder for [time, features]
+    # observations, an MLP for flat ones.  Actor and critic have their own
+    # encoders (the paper's DDPG: each had its own extractor copy).
+    network: str = "auto"
+    # Conv along time with kernel = stride = 10 rows = one RL step of the
+    # paper preset: three windows over the 30-tick history.  Measured on 2
+    # CPU cores: an update (256 envs, 4 critic + 2 actor steps) takes ~24 ms
+    # with it, ~100 ms with a kernel-3 stride-1 32-filter conv + 256 dense,
+    # which would leave only a quarter of the gradient steps in 10 minutes.
+    conv_features: int = 16
+    ego_conv_features: int = 4
+    conv_kernel: int = 10
+    conv_stride: int = 10
+    conv_hidden: tuple[int, ...] = (64,)
+    conv_activation: str = "relu"       # the paper's extractor used ReLU
+    mlp_hidden: tuple[int, ...] = (256,)
+    mlp_activation: str = "relu"
+    actor_hidden: tuple[int, ...] = (64, 64)    # the paper's heads
+    critic_hidden: tuple[int, ...] = (64, 64)
+
+
+class RunnerState(NamedTuple):
+    """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
+
+    actor_params: Any
+    critic_params: Any
+    actor_target: Any
+    critic_target: Any
+    actor_opt: Any
+    critic_opt: Any
+    buffer: replay.ReplayBuffer
+    window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
+    env_state: Any
+    obs: jnp.ndarray          # [num_envs, *obs_shape] observations to act on next
+    noise: jnp.ndarray        # [num_envs, A] OU state (zeros for Gaussian noise)
+    rng: jnp.ndarray          # PRNG key
+    env_steps: jnp.ndarray    # int32, env steps done (all envs)
+    grad_steps: jnp.ndarray   # int32, critic gradient steps done
+
+
+# ----------------------------------------------------------------------------- shared helpers
+def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
+    """Raises ``ValueError`` naming the first field out of range.
+
+    ``positive_ints``: integers >= 1; ``positive``: numbers > 0; ``unit``: in
+    [0, 1]; ``nonnegative``: numbers >= 0.
+    """
+    for name in positive_ints:
+        v = getattr(config, name)
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name}={v!r} must be a positive integer")
+    for name in positive:
+        if not getattr(config, name) > 0:
+            raise ValueError(f"{name}={getattr(config, name)!r} must be > 0")
+    for name in unit:
+        if not 0.0 <= getattr(config, name) <= 1.0:
+            raise ValueError(f"{name}={getattr(config, name)!r} must be in [0, 1]")
+    for name in nonnegative:
+        if not getattr(config, name) >= 0:
+            raise ValueError(f"{name}={getattr(config, name)!r} must be >= 0")
+    if config.obs_dtype not in replay.OBS_DTYPES:
+        raise ValueError(f"obs_dtype={config.obs_dtype!r}; choose one of {tuple(replay.OBS_DTYPES)}")
+
+
+def encoder_spec(config, env) -> networks.EncoderSpec:
+    """The encoder the config's network fields describe, for ``env``'s observations.
+
+    ``config.network``: ``"conv"`` (the paper's, needs ``[time, features]``
+    observations), ``"mlp"``, or ``"auto"`` (conv for 2-D observations, MLP
+    for flat ones).  Raises ``ValueError`` naming the field at fault.
+    """
+    obs_shape = tuple(env.observation_shape)
+    kind = config.network
+    if kind not in NETWORKS:
+        raise ValueError(f"network={kind!r}; choose one of {NETWORKS}")
+    if kind == "auto":
+        kind = "conv" if len(obs_shape) == 2 else "mlp"
+    activation = config.conv_activation if kind == "conv" else config.mlp_activation
+    if activation not in networks._ACTIVATIONS:
+        field = "conv_activation" if kind == "conv" else "mlp_activation"
+        raise ValueError(f"{field}={activation!r}; choose one of {tuple(networks._ACTIVATIONS)}")
+    if kind == "mlp":
+        return networks.EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
+                                    hidden=tuple(config.mlp_hidden), activation=activation)
+    if len(obs_shape) != 2:
+        raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
+                         f"{obs_shape} (use network='mlp')")
+    if not 1 <= config.conv_kernel <= obs_shape[0]:
+        raise ValueError(f"conv_kernel={config.conv_kernel} must be in [1, {obs_shape[0]}] (the "
+                         f"observation has {obs_shape[0]} time rows)")
+    if config.conv_stride < 1:
+        raise ValueError(f"conv_stride={config.conv_stride} must be >= 1")
+    ego = int(env.ego_features)
+    if not 0 <= ego < obs_shape[1]:
+        raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
+    return networks.EncoderSpec(
+        kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
+        ego_conv_features=config.ego_conv_features, kernel=config.conv_kernel,
+        stride=config.conv_stride, hidden=tuple(config.conv_hidden), activation=activation)
+
+
+def _networks(config: DDPGConfig, env):
+    space = env.action_space
+    if space.n is not None or len(env.action_shape) != 1:
+        raise ValueError(f"DDPG needs a continuous action space of shape (A,); "
+                         f"{getattr(env, 'name', type(env).__name__)} has action_shape="
+                         f"{env.action_shape}, num_actions={env.num_actions}")
+    if space.low is None or space.high is None:
+        raise ValueError("DDPG needs a bounded action box (action_space.low / high)")
+    spec = encoder_spec(config, env)
+    actor = networks.DeterministicActor(env.action_shape[0], spec, tuple(config.actor_hidden))
+    critic = networks.QCritic(spec, tuple(config.critic_hidden))
+    return actor, critic
+
+
+def _to_env(action, env):
+    """Maps the actor's [-1, 1] box affinely onto the env's action box."""
+    low, high = env.action_space.low, env.action_space.high
+    return low + 0.5 * (action + 1.0) * (high - low)
+
+
+def _validate(config: DDPGConfig):
+    check_config(config, positive_ints=("total_timesteps", "num_envs", "gradient_steps", "batch_size",
+                                        "buffer_size", "policy_frequency", "num_seeds", "n_step"),
+                 positive=("actor_lr", "critic_lr", "max_replay_gib", "reward_scale"),
+                 unit=("gamma", "tau"),
+                 nonnegative=("learning_starts", "exploration_noise", "ou_sigma", "ou_theta", "ou_dt",
+                              "max_grad_norm"))
+    if config.noise not in NOISES:
+        raise ValueError(f"noise={config.noise!r}; choose one of {NOISES}")
+    if config.gradient_steps % config.policy_frequency:
+        raise ValueError(f"policy_frequency={config.policy_frequency} must divide "
+                         f"gradient_steps={config.gradient_steps}")
+    if config.total_timesteps < config.num_envs:
+        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
+                         f"num_envs={config.num_envs} env steps")
+
+
+def _adam(lr, max_grad_norm, anneal_steps: int | None):
+    """Adam, optionally with the learning rate annealed linearly to 0 over ``anneal_steps``."""
+    if anneal_steps is not None:
+        lr = linear_schedule(lr, 0.0, anneal_steps)
+    if max_grad_norm > 0:
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
+    return optax.adam(lr)
+
+
+# ----------------------------------------------------------------------------- the learner
+def make_learner(config: DDPGConfig, env, env_params) -> Learner:
+    """DDPG as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
+    _validate(config)
+    # -- derived sizes, once ---------------------------------------------------
+    num_envs = config.num_envs
+    num_updates = config.total_timesteps // num_envs
+    capacity = replay.round_capacity(config.buffer_size, num_envs)
+    inner_steps = config.gradient_steps // config.policy_frequency   # actor updates per update
+    actor, critic = _networks(config, env)
+    action_dim = env.action_shape[0]
+    obs_shape = tuple(env.observation_shape)
+    example = replay.transition_example(obs_shape, replay.OBS_DTYPES[config.obs_dtype],
+                                        (action_dim,), jnp.float32)
+    replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
+    # Updates that take gradient steps: those whose env step count reaches learning_starts.
+    learning_updates = max(num_updates - max(-(-config.learning_starts // num_envs), 1) + 1, 1)
+    anneal = config.anneal_lr
+    actor_tx = _adam(config.actor_lr, config.max_grad_norm,
+                     learning_updates * inner_steps if anneal else None)
+    critic_tx = _adam(config.critic_lr, config.max_grad_norm,
+                      learning_updates * config.gradient_steps if anneal else None)
+    ou = config.noise == "ou"
+
+    def init(key) -> RunnerState:
+        k_actor, k_critic, k_env, rng = jax.random.split(key, 4)
+        obs, env_state = env.reset_batch(k_env, env_params, num_envs)
+        obs = obs.astype(jnp.float32)
+        actor_params = actor.init(k_actor, obs[:1])
+        critic_params = critic.init(k_critic, obs[:1], jnp.zeros((1, action_dim)))
+        return RunnerState(
+            actor_params, critic_params, actor_params, critic_params,
+            actor_tx.init(actor_params), critic_tx.init(critic_params),
+            replay.init(example, capacity), replay.nstep_init(example, config.n_step, num_envs),
+            env_state, obs,
+            jnp.zeros((num_envs, action_dim)), rng, jnp.int32(0), jnp.int32(0))
+
+    # -- losses ------------------------------------------------------------------
+    def critic_loss(critic_params, actor_target, critic_target, batch):
+        """Mean squared TD error on a batch; returns ``(loss, mean Q(s, a))``."""
+        next_action = actor.apply(actor_target, batch.next_obs)
+        next_q = critic.apply(critic_target, batch.next_obs, next_action)
+        y = batch.reward * config.reward_scale + batch.discount * next_q
+        q = critic.apply(critic_params, batch.obs, batch.action)
+        return jnp.mean((q - jax.lax.stop_gradient(y)) ** 2), q.mean()
+
+    def actor_loss(actor_params, critic_params, batch):
+        return -critic.apply(critic_params, batch.obs, actor.apply(actor_params, batch.obs)).mean()
+
+    def learn(nets, buffer, key):
+        """``gradient_steps`` critic steps, an actor + target update after every ``policy_frequency``."""
+        def critic_step(carry, key):
+            ap, cp, at, ct, ao, co = carry
+            batch = replay.as_float32(replay.sample(buffer, key, config.batch_size))
+            (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(cp, at, ct, batch)
+            updates, co = critic_tx.update(grads, co, cp)
+            cp = optax.apply_updates(cp, updates)
+            return (ap, cp, at, ct, ao, co), (batch, loss, q)
+
+        def block(carry, key):
+            carry, (batches, c_loss, q) = jax.lax.scan(
+                critic_step, carry, jax.random.split(key, config.policy_frequency))
+            ap, cp, at, ct, ao, co = carry
+            batch = jax.tree.map(lambda x: x[-1], batches)    # CleanRL: the last critic batch
+            a_loss, grads = jax.value_and_grad(actor_loss)(ap, cp, batch)
+            updates, ao = actor_tx.update(grads, ao, ap)
+            ap = optax.apply_updates(ap, updates)
+            at, ct = polyak(at, ap, config.tau), polyak(ct, cp, config.tau)
+            return (ap, cp, at, ct, ao, co), (c_loss.mean(), a_loss, q.mean())
+
+        nets, (c_loss, a_loss, q) = jax.lax.scan(block, nets, jax.random.split(key, inner_steps))
+        return nets, {"critic_loss": c_loss.mean(), "actor_loss": a_loss.mean(), "q_mean": q.mean()}
+
+    def skip(nets, buffer, key):
+        nan = jnp.float32(jnp.nan)
+        return nets, {"critic_loss": nan, "actor_loss": nan, "q_mean": nan}
+
+    # -- one update: one step of all envs, then the gradient steps ----------------
+    def update(rs: RunnerState):
+        rng, k_rand, k_noise, k_env, k_learn = jax.random.split(rs.rng, 5)
+        warm = rs.env_steps < config.learning_starts
+        mu = actor.apply(rs.actor_params, rs.obs)
+        eps = jax.random.normal(k_noise, mu.shape)
+        if ou:
+            # dx = theta (0 - x) dt + sigma sqrt(dt) dW  (the paper's SB2 process)
+            noise = rs.noise - config.ou_theta * rs.noise * config.ou_dt \
+                + config.ou_sigma * np.sqrt(config.ou_dt) * eps
+        else:
+            noise = config.exploration_noise * eps
+        explore = jnp.clip(mu + noise, -1.0, 1.0)
+        uniform = jax.random.uniform(k_rand, mu.shape, minval=-1.0, maxval=1.0)
+        action = jnp.where(warm, uniform, explore)
+        obs, env_state, reward, terminated, truncated, info = env.step_batch(
+            k_env, rs.env_state, _to_env(action, env), env_params)
+        done = info["episode_done"]
+        if ou:
+            noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
+        window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
+                                                      info["final_obs"], terminated, done, config.gamma)
+        buffer = replay.add(rs.buffer, transition, valid)
+        env_steps = rs.env_steps + num_envs
+        nets = (rs.actor_params, rs.critic_params, rs.actor_target, rs.critic_target,
+                rs.actor_opt, rs.critic_opt)
+        # The counter is never batched (not even under vmap over seeds), so
+        # this stays a real branch: no gradient work during the warm-up.
+        nets, losses = jax.lax.cond(env_steps >= config.learning_starts, learn, skip,
+                                    nets, buffer, k_learn)
+        learning = env_steps >= config.learning_starts
+        grad_steps = rs.grad_steps + jnp.where(learning, config.gradient_steps, 0).astype(jnp.int32)
+        new = RunnerState(*nets, buffer, window, env_state, obs.astype(jnp.float32), noise, rng, env_steps,
+                          grad_steps)
+        metrics = {**finish_episode_metrics(episode_metrics(info)), **losses,
+                   "env_steps": env_steps, "grad_steps": grad_steps}
+        return new, metrics
+
+    return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
+
+
+def make_train(config: DDPGConfig, env, env_params):
+    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
+    return train_from(make_learner(config, env, env_params))
+
+
+def make_policy(runner_state: RunnerState, config: DDPGConfig, env, deterministic: bool = True):
+    """``act(obs [..., *obs_shape], key=None) -> action [..., A]`` in the env's action box.
+
+    ``deterministic=True`` acts with the actor (evaluation); ``False`` adds
+    Gaussian noise of std ``exploration_noise`` (whatever the training noise)
+    and clips.
+    """
+    actor, _ = _networks(config, env)
+    params = runner_state.actor_params
+
+    def act(obs, key=None):
+        a = actor.apply(params, jnp.asarray(obs, jnp.float32))
+        if not deterministic:
+            if key is None:
+                raise ValueError("a stochastic policy needs a key")
+            a = jnp.clip(a + config.exploration_noise * jax.random.normal(key, a.shape), -1.0, 1.0)
+        return _to_env(a, env)
+
+    return act

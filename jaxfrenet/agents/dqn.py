@@ -1,0 +1,301 @@
+"""Double DQN (van Hasselt et al. 2016) with experience replay, many parallel envs.
+
+The paper's "Discrete RL" agent: double DQN with replay and the same network as
+the continuous agent, driving the env's discrete action mode
+(``HighwayEnv(..., action_mode="discrete")``: 0 keep, 1 left, 2 right).
+
+Read top to bottom: the config with its published defaults and how each is
+adapted to many envs, then ``make_learner`` (derived sizes, ``init``, one
+``update`` = one epsilon-greedy step of all ``num_envs`` envs, its transitions
+into the replay buffer, then ``gradient_steps`` gradient steps),
+``make_train`` and ``make_policy``.  ``lax.scan`` / ``lax.cond`` on static
+shapes throughout, so ``jax.jit(jax.vmap(train))(keys)`` trains several seeds
+at once.
+
+::
+
+    env = HighwayEnv("paper", action_mode="discrete")
+    train = jax.jit(make_train(DQNConfig(), env, env.default_params))
+    runner_state, metrics = train(jax.random.key(0))
+    act = make_policy(runner_state, DQNConfig(), env)       # act(obs [B, 30, 30], key) -> [B] int32
+
+**Targets** (:func:`double_q_target`): the online network picks the next
+action, the target network evaluates it,
+``y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))``,
+with ``s'`` the true next observation (``info["final_obs"]``): truncated
+episodes are bootstrapped, terminated ones are not.  ``n_step > 1`` stores
+n-step transitions (:func:`~jaxfrenet.agents.replay.nstep_push`) and the
+target becomes ``sum_k gamma^k r_k + gamma^m (1 - terminated) Q_target(...)``.
+``double_q=False`` gives the original DQN target ``max_a Q_target(s', a)``.
+
+**Loss.**  Huber (``loss="huber"``, delta 1; SB2 / SB3, which the paper's code
+base used) by default: a TD error beyond delta gets a constant-size gradient,
+so the rare large errors of a collision (-10) or of a stale target do not
+dominate a batch.  ``loss="mse"`` is CleanRL's choice.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxfrenet.agents import networks, replay
+from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
+                                     polyak, train_from)
+from jaxfrenet.agents.ddpg import check_config, encoder_spec
+
+__all__ = ["DQNConfig", "RunnerState", "make_learner", "make_train", "make_policy", "double_q_target",
+           "LOSSES"]
+
+LOSSES = ("huber", "mse")
+
+
+@dataclasses.dataclass(frozen=True)
+class DQNConfig:
+    """Double-DQN hyper-parameters: CleanRL / SB defaults, adapted to many parallel envs.
+
+    Published defaults -- CleanRL ``dqn.py``: Adam 2.5e-4, gamma 0.99, buffer
+    10 000, batch 128, learning starts 10 000, one gradient step every 10 env
+    steps, hard target copy every 500 env steps (= every 50 gradient steps),
+    epsilon 1 -> 0.05 over half the run, MSE loss.  SB2 (the paper's code
+    base): Adam 5e-4, buffer 50 000, batch 32, double Q, target every 500
+    steps, Huber loss, epsilon 1 -> 0.02 over 10 % of the run.
+    """
+
+    total_timesteps: int = 2_000_000    # env steps over all envs (~5 min on 2 CPU cores)
+    # -- many parallel envs.  One update = one epsilon-greedy step of every env
+    # (num_envs transitions) + gradient_steps gradient steps of batch_size:
+    # 256 envs and 2 x 256 samples replay each transition twice (CleanRL's
+    # 128 samples per 10 env steps: 13x) -- on the highway transitions are
+    # cheap and gradient steps are what a CPU second buys.
+    num_envs: int = 256
+    gradient_steps: int = 2
+    batch_size: int = 256
+    # 10 000 (CleanRL) would hold only 40 updates of 256 envs; 2**18 holds
+    # ~1 000 updates in 0.95 GB (float16 observations).  Rounded up to a
+    # multiple of num_envs.
+    buffer_size: int = 262_144
+    learning_starts: int = 10_000       # env steps before the first gradient step (CleanRL)
+    obs_dtype: str = replay.DEFAULT_OBS_DTYPE   # replay storage of observations (see replay.py)
+    max_replay_gib: float = 4.0         # refuse buffers above this (all seeds together)
+    num_seeds: int = 1                  # seeds trained at once under vmap: only budgets replay memory
+    learning_rate: float = 2.5e-4
+    # 0.99 (unlike DDPG's 0.95): the discrete mode's speed comes from the IDM,
+    # so the agent cannot crawl to avoid arriving (see DDPGConfig.gamma).
+    gamma: float = 0.99
+    n_step: int = 3                     # n-step returns (Rainbow's 3; 1 = DQN's one-step target)
+    # Target update every target_update_interval *gradient* steps (CleanRL:
+    # every 500 env steps at one gradient step per 10 = every 50), polyak with
+    # tau (1 = the hard copy of CleanRL / SB).
+    target_update_interval: int = 50
+    tau: float = 1.0
+    double_q: bool = True               # the paper's "double DQN"
+    loss: str = "huber"
+    huber_delta: float = 1.0
+    max_grad_norm: float = 10.0         # SB3's DQN default; 0 = no clipping
+    # The highway pays ~10 per step: x0.1 keeps Q O(10), the scale the Huber
+    # delta and the gradient clip assume.  Q metrics are in scaled units;
+    # reported returns are not.
+    reward_scale: float = 0.1
+    # -- epsilon-greedy, linear over env steps
+    start_e: float = 1.0
+    end_e: float = 0.05
+    exploration_fraction: float = 0.5
+    # -- network: the same encoder as the continuous agent (the paper; the
+    # same fields and defaults as DDPGConfig), then Q over the actions.
+    # "auto" = the conv encoder for [time, features] observations, an MLP
+    # for flat ones.
+    network: str = "auto"
+    conv_features: int = 16
+    ego_conv_features: int = 4
+    conv_kernel: int = 10
+    conv_stride: int = 10
+    conv_hidden: tuple[int, ...] = (64,)
+    conv_activation: str = "relu"
+    mlp_hidden: tuple[int, ...] = (256,)
+    mlp_activation: str = "relu"
+    q_hidden: tuple[int, ...] = (64,)
+
+
+class RunnerState(NamedTuple):
+    """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
+
+    params: Any               # online QNetwork variables
+    target_params: Any
+    opt_state: Any
+    buffer: replay.ReplayBuffer
+    window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
+    env_state: Any
+    obs: jnp.ndarray          # [num_envs, *obs_shape] observations to act on next
+    rng: jnp.ndarray
+    env_steps: jnp.ndarray    # int32, env steps done (all envs)
+    grad_steps: jnp.ndarray   # int32, gradient steps done
+
+
+def double_q_target(reward, discount, next_q_online, next_q_target):
+    """Double-Q targets ``r + discount * Q_target(s', argmax_a Q_online(s', a))``.
+
+    Args:
+      reward: [B] (n-step) rewards.
+      discount: [B] ``gamma^n``, or 0 where the episode terminated (no bootstrap).
+      next_q_online: [B, A] online-network Q of the next observations (picks the action).
+      next_q_target: [B, A] target-network Q of the same observations (evaluates it).
+    Returns:
+      [B] targets (not stop-gradiented; the caller treats them as constants).
+    """
+    best = jnp.argmax(next_q_online, axis=-1)
+    next_v = jnp.take_along_axis(next_q_target, best[..., None], axis=-1)[..., 0]
+    return reward + discount * next_v
+
+
+def _network(config: DQNConfig, env) -> networks.QNetwork:
+    space = env.action_space
+    if space.n is None or tuple(env.action_shape) != ():
+        raise ValueError(f"DQN needs a discrete action space (action_mode='discrete'); "
+                         f"{getattr(env, 'name', type(env).__name__)} has action_shape="
+                         f"{env.action_shape}, num_actions={env.num_actions}")
+    return networks.QNetwork(int(space.n), encoder_spec(config, env), tuple(config.q_hidden))
+
+
+def _validate(config: DQNConfig):
+    check_config(config, positive_ints=("total_timesteps", "num_envs", "gradient_steps", "batch_size",
+                                        "buffer_size", "target_update_interval", "num_seeds", "n_step"),
+                 positive=("learning_rate", "max_replay_gib", "reward_scale", "huber_delta"),
+                 unit=("gamma", "tau", "start_e", "end_e", "exploration_fraction"),
+                 nonnegative=("learning_starts", "max_grad_norm"))
+    if config.loss not in LOSSES:
+        raise ValueError(f"loss={config.loss!r}; choose one of {LOSSES}")
+    if config.tau == 0:
+        raise ValueError("tau=0 would never update the target network; use (0, 1]")
+    if config.total_timesteps < config.num_envs:
+        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
+                         f"num_envs={config.num_envs} env steps")
+
+
+def make_learner(config: DQNConfig, env, env_params) -> Learner:
+    """Double DQN as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
+    _validate(config)
+    # -- derived sizes, once ---------------------------------------------------
+    num_envs = config.num_envs
+    num_updates = config.total_timesteps // num_envs
+    capacity = replay.round_capacity(config.buffer_size, num_envs)
+    network = _network(config, env)
+    num_actions = int(env.action_space.n)
+    obs_shape = tuple(env.observation_shape)
+    obs_dtype = replay.OBS_DTYPES[config.obs_dtype]
+    example = replay.transition_example(obs_shape, obs_dtype, (), jnp.int32)
+    replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
+    epsilon = linear_schedule(config.start_e, config.end_e,
+                              config.exploration_fraction * config.total_timesteps)
+    tx = optax.adam(config.learning_rate)
+    if config.max_grad_norm > 0:
+        tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), tx)
+
+    def init(key) -> RunnerState:
+        k_net, k_env, rng = jax.random.split(key, 3)
+        obs, env_state = env.reset_batch(k_env, env_params, num_envs)
+        obs = obs.astype(jnp.float32)
+        params = network.init(k_net, obs[:1])
+        return RunnerState(params, params, tx.init(params), replay.init(example, capacity),
+                           replay.nstep_init(example, config.n_step, num_envs), env_state, obs, rng,
+                           jnp.int32(0), jnp.int32(0))
+
+    def loss_fn(params, target_params, batch):
+        """TD loss on a batch; returns ``(loss, mean Q(s, a))``."""
+        next_q_target = network.apply(target_params, batch.next_obs)
+        if config.double_q:
+            next_q_online = network.apply(params, batch.next_obs)
+        else:
+            next_q_online = next_q_target                  # argmax of the target itself: max
+        y = double_q_target(batch.reward * config.reward_scale, batch.discount, next_q_online,
+                            next_q_target)
+        q = jnp.take_along_axis(network.apply(params, batch.obs), batch.action[:, None], axis=-1)[:, 0]
+        td = q - jax.lax.stop_gradient(y)
+        if config.loss == "huber":
+            loss = optax.huber_loss(td, delta=config.huber_delta).mean()
+        else:
+            loss = 0.5 * jnp.mean(td ** 2)
+        return loss, q.mean()
+
+    def learn(nets, buffer, grad_steps, key):
+        """``gradient_steps`` steps; the target follows every ``target_update_interval``-th."""
+        def step(carry, key):
+            params, target_params, opt_state, count = carry
+            batch = replay.as_float32(replay.sample(buffer, key, config.batch_size))
+            (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, target_params, batch)
+            updates, opt_state = tx.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            count = count + 1
+            target_params = jax.tree.map(
+                lambda new, old: jnp.where(count % config.target_update_interval == 0, new, old),
+                polyak(target_params, params, config.tau), target_params)
+            return (params, target_params, opt_state, count), (loss, q)
+
+        (params, target_params, opt_state, _), (loss, q) = jax.lax.scan(
+            step, (*nets, grad_steps), jax.random.split(key, config.gradient_steps))
+        return (params, target_params, opt_state), {"loss": loss.mean(), "q_mean": q.mean()}
+
+    def skip(nets, buffer, grad_steps, key):
+        nan = jnp.float32(jnp.nan)
+        return nets, {"loss": nan, "q_mean": nan}
+
+    # -- one update: one epsilon-greedy step of all envs, then the gradient steps --
+    def update(rs: RunnerState):
+        rng, k_explore, k_random, k_env, k_learn = jax.random.split(rs.rng, 5)
+        eps = epsilon(rs.env_steps)
+        greedy = jnp.argmax(network.apply(rs.params, rs.obs), axis=-1).astype(jnp.int32)
+        random = jax.random.randint(k_random, (num_envs,), 0, num_actions, jnp.int32)
+        action = jnp.where(jax.random.uniform(k_explore, (num_envs,)) < eps, random, greedy)
+        obs, env_state, reward, terminated, truncated, info = env.step_batch(
+            k_env, rs.env_state, action, env_params)
+        window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
+                                                      info["final_obs"], terminated,
+                                                      info["episode_done"], config.gamma)
+        buffer = replay.add(rs.buffer, transition, valid)
+        env_steps = rs.env_steps + num_envs
+        learning = env_steps >= config.learning_starts
+        # The counters are never batched (not even under vmap over seeds), so
+        # this stays a real branch: no gradient work before learning starts.
+        (params, target_params, opt_state), losses = jax.lax.cond(
+            learning, learn, skip, (rs.params, rs.target_params, rs.opt_state), buffer,
+            rs.grad_steps, k_learn)
+        grad_steps = rs.grad_steps + jnp.where(learning, config.gradient_steps, 0).astype(jnp.int32)
+        new = RunnerState(params, target_params, opt_state, buffer, window, env_state,
+                          obs.astype(jnp.float32),
+                          rng, env_steps, grad_steps)
+        metrics = {**finish_episode_metrics(episode_metrics(info)), **losses, "epsilon": eps,
+                   "env_steps": env_steps, "grad_steps": grad_steps}
+        return new, metrics
+
+    return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
+
+
+def make_train(config: DQNConfig, env, env_params):
+    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
+    return train_from(make_learner(config, env, env_params))
+
+
+def make_policy(runner_state: RunnerState, config: DQNConfig, env, deterministic: bool = True):
+    """``act(obs [..., *obs_shape], key=None) -> action [...]`` int32.
+
+    ``deterministic=True`` is greedy (evaluation); ``False`` is epsilon-greedy
+    with the final ``end_e``.
+    """
+    network = _network(config, env)
+    params = runner_state.params
+    num_actions = int(env.action_space.n)
+
+    def act(obs, key=None):
+        greedy = jnp.argmax(network.apply(params, jnp.asarray(obs, jnp.float32)), axis=-1).astype(jnp.int32)
+        if deterministic:
+            return greedy
+        if key is None:
+            raise ValueError("a stochastic policy needs a key")
+        k_explore, k_random = jax.random.split(key)
+        random = jax.random.randint(k_random, greedy.shape, 0, num_actions, jnp.int32)
+        return jnp.where(jax.random.uniform(k_explore, greedy.shape) < config.end_e, random, greedy)
+
+    return act
