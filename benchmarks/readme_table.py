@@ -3,8 +3,10 @@
     python -m benchmarks.readme_table            # updates README.md in place
     python -m benchmarks.readme_table --print    # prints the section instead
 
-The section sits between ``<!-- benchmarks:start -->`` and
-``<!-- benchmarks:end -->``; every number in it comes from a results file.
+The sections sit between ``<!-- benchmarks:start/end -->``,
+``<!-- learning-curve:start/end -->`` (the main job's run, ``results/main_job/``)
+and ``<!-- evaluation:start/end -->`` (``python -m jaxfrenet.evaluate``'s
+output, ``results/evaluation/``); every number in them comes from a results file.
 """
 from __future__ import annotations
 
@@ -77,15 +79,65 @@ def section() -> str:
         out.append("")
     learn = _load("learning")
     if learn:
-        out.append("| learner (paper preset) | env steps | wall-clock | env steps/s incl. learning | "
+        out.append("| learner (preset) | env steps | wall-clock | env steps/s incl. learning | "
                    "test-set success | time to 80 % success | the paper's run |")
         out.append("|---|---:|---:|---:|---:|---:|---:|")
         for r in learn["rows"]:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
-            out.append(f"| {r['algo']} | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | {_fmt(r['steps_per_s'])} | "
+            out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | {_fmt(r['steps_per_s'])} | "
                        f"{r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} |")
         out.append("")
     return "\n".join(out).rstrip() + "\n"
+
+
+def learning_curve() -> str:
+    """The main job's run: its learning curve and final evaluation (``results/main_job/``)."""
+    d = RESULTS / "main_job"
+    if not (d / "summary.json").exists():
+        return ""
+    s = json.loads((d / "summary.json").read_text())
+    ev = s.get("evaluation", {})
+    cmd = s.get("command", f"python -m jaxfrenet.train algo={s['algo']}")
+    lines = [f"`{cmd}` on this machine: {s['env_steps']:,} environment steps in "
+             f"{s['wall_s'] + s['compile_s']:.0f} s ({s['compile_s']:.0f} s of it compiling), "
+             f"{s['steps_per_s']:,.0f} environment steps per second with learning"
+             + (f"; the whole command, with start-up, checkpoints and the final evaluation, took "
+                f"{s['wall_clock_s'] / 60:.1f} min and peaked at {s['peak_rss_mib'] / 1024:.1f} GiB of memory."
+                if "wall_clock_s" in s else ".")]
+    if ev:
+        lines.append(f"On the {ev['scenarios']} fixed test scenarios its deterministic policy reaches the "
+                     f"end of the 500 m in {ev['success_rate']:.1%} of them (collisions {ev['collision_rate']:.1%}; "
+                     f"Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / Comfort {ev['comfort']:.0f}).")
+    if (d / "time_to_80.json").exists():
+        t = json.loads((d / "time_to_80.json").read_text())
+        lines.append(f"Training success (exploring) first passed 80 % after {t['env_steps']:,} environment steps, "
+                     f"{t['seconds']:.0f} s into the run (compile included).")
+    if (d / "learning_curve.png").exists():
+        lines.append("\n![learning curve of the main job](benchmarks/results/main_job/learning_curve.png)")
+    return "\n".join(lines) + "\n"
+
+
+def evaluation() -> str:
+    """The Table II comparison written by ``python -m jaxfrenet.evaluate`` (``results/evaluation/``)."""
+    d = RESULTS / "evaluation"
+    if not (d / "table-test.md").exists():
+        return ""
+    out = []
+    if (d / "agents.md").exists():
+        out.append((d / "agents.md").read_text().strip() + "\n")
+    out.append((d / "table-test.md").read_text().strip() + "\n")
+    if (d / "bars-test.png").exists():
+        out.append("![Table II as bars](benchmarks/results/evaluation/bars-test.png)\n")
+    return "\n".join(out)
+
+
+def _fill(text: str, name: str, body: str) -> str:
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    if start not in text or end not in text:
+        sys.exit(f"{README} has no {start} ... {end} markers")
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{start}\n{body}{end}{tail}"
 
 
 def main(argv=None):
@@ -94,14 +146,12 @@ def main(argv=None):
     args = ap.parse_args(argv)
     body = section()
     if args.print_only:
-        print(body)
+        print(body + "\n" + learning_curve() + "\n" + evaluation())
         return
-    text = README.read_text()
-    if START not in text or END not in text:
-        sys.exit(f"{README} has no {START} ... {END} markers")
-    head, rest = text.split(START, 1)
-    _, tail = rest.split(END, 1)
-    README.write_text(f"{head}{START}\n{body}{END}{tail}")
+    text = _fill(README.read_text(), "benchmarks", body)
+    text = _fill(text, "learning-curve", learning_curve())
+    text = _fill(text, "evaluation", evaluation())
+    README.write_text(text)
     print(f"updated {README}")
 
 

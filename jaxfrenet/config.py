@@ -76,8 +76,8 @@ class TrainConfig:
     run_dir: str = ""                     # where the run is written (default: runs/<algo>-<preset>-<time>)
     resume: str = ""                      # a run directory to continue from its last checkpoint
     chunk_updates: int = 0                # updates per jitted chunk (0: about 100k environment steps a chunk)
-    checkpoint_every: int = 1             # chunks between checkpoints
-    keep_checkpoints: int = 3             # most recent checkpoints kept (plus the best)
+    checkpoint_every_s: float = 60.0      # seconds of training between checkpoints (0: after every chunk); always one at the end and on Ctrl-C
+    keep_checkpoints: int = 2             # most recent checkpoints kept (plus best.jfc, which holds no replay buffer)
     eval_scenarios: int = 1000            # final evaluation on this many scenarios of the fixed test set (0: none)
     tensorboard: bool = True              # write TensorBoard events when tensorboardX is installed
     progress: bool = True                 # show a progress bar
@@ -303,7 +303,7 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.seed >= 0, "seed", "must be >= 0")
     need(cfg.num_devices >= 0, "num_devices", "must be >= 1 (0 means every device)")
     need(cfg.chunk_updates >= 0, "chunk_updates", "must be >= 1 (0 means automatic)")
-    need(cfg.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
+    need(cfg.checkpoint_every_s >= 0, "checkpoint_every_s", "must be >= 0 (0 means after every chunk)")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "must be >= 1")
     need(cfg.eval_scenarios >= 0, "eval_scenarios", "must be >= 0")
     from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, PRESETS

@@ -8,6 +8,7 @@ Speed / Safety / Comfort scores of :mod:`jaxfrenet.metrics`.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -17,7 +18,7 @@ import numpy as np
 from jaxfrenet import metrics as M
 from jaxfrenet.env.scenarios import TEST_SET_SIZE, test_set_key
 
-__all__ = ["evaluate_policy", "test_set", "summarise"]
+__all__ = ["evaluate_policy", "test_set", "summarise", "compare", "load_policies", "markdown_table"]
 
 
 def test_set(env, params, num_scenarios: int = TEST_SET_SIZE):
@@ -46,20 +47,25 @@ def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: in
     num = state.step.shape[-1]
     steps = int(params.max_steps) if max_steps is None else int(max_steps)
     key = jax.random.key(1) if key is None else key
+    out = _episodes(state, obs, key, params, metric_params, env=env, policy=policy, steps=steps, num=num)
+    return {k: np.asarray(v) for k, v in out.items()}
 
-    @jax.jit
-    def run(state, obs, key):
-        def body(carry, k):
-            state, obs, acc = carry
-            k_act, k_step = jax.random.split(k)
-            action = policy(state, obs, k_act)
-            obs, state, r, te, tr, info = env.step_batch(k_step, state, action, params)
-            return (state, obs, M.update(acc, info, metric_params)), None
 
-        (state, obs, acc), _ = jax.lax.scan(body, (state, obs, M.init(num)), jax.random.split(key, steps))
-        return M.scores(acc, metric_params)
+@functools.partial(jax.jit, static_argnames=("env", "policy", "steps", "num"))
+def _episodes(state, obs, key, params, metric_params, *, env, policy, steps, num):
+    """The scores of ``steps`` steps of ``policy``; compiled once per (env, policy, steps, batch).
 
-    return {k: np.asarray(v) for k, v in run(state, obs, key).items()}
+    Scenario sets of the same size (the three case studies) share one compilation.
+    """
+    def body(carry, k):
+        state, obs, acc = carry
+        k_act, k_step = jax.random.split(k)
+        action = policy(state, obs, k_act)
+        obs, state, r, te, tr, info = env.step_batch(k_step, state, action, params)
+        return (state, obs, M.update(acc, info, metric_params)), None
+
+    (state, obs, acc), _ = jax.lax.scan(body, (state, obs, M.init(num)), jax.random.split(key, steps))
+    return M.scores(acc, metric_params)
 
 
 def summarise(scores: dict) -> dict:
@@ -98,7 +104,8 @@ USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
   agents=safe,agile,ddpg:runs/a,dqn:runs/b   what to evaluate: the baselines by name, trained agents as
                                             label:run_dir (the run's best checkpoint; label:run_dir:last
                                             for its last one)
-  scenarios=test                            test (the fixed random set), case1, case2, case3, or all
+  scenarios=test                            test (the fixed random set), case1, case2, case3, all, or a
+                                            comma-separated list (case1,case2)
   num_scenarios=1000                        how many scenarios of the test set
   out_dir=eval                              where the Markdown, CSV and bar chart go
   seed=0                                    policy sampling key (the policies are deterministic)
@@ -120,9 +127,11 @@ def _parse(args):
         values[k] = v
     if not values["agents"]:
         raise ConfigError("agents is required, e.g. agents=safe,agile,ddpg:runs/a")
-    if values["scenarios"] not in SCENARIO_SETS:
-        raise ConfigError(f"bad value {values['scenarios']!r} for scenarios: choose one of "
-                          f"{', '.join(SCENARIO_SETS)}" + _suggest(values["scenarios"], SCENARIO_SETS))
+    for name in values["scenarios"].split(","):
+        if name not in SCENARIO_SETS:
+            raise ConfigError(f"bad value {name!r} for scenarios: choose one of "
+                              f"{', '.join(SCENARIO_SETS)}" + _suggest(name, SCENARIO_SETS)
+                              + " (several: comma-separated)")
     for k in ("num_scenarios", "seed"):
         try:
             values[k] = int(float(values[k]))
@@ -149,7 +158,7 @@ def _parse(args):
     return values, agents
 
 
-def _policies(agents):
+def load_policies(agents):
     """``[(label, policy, env, env_params)]``; baselines drive the paper preset's continuous mode."""
     from jaxfrenet.agents import baselines as BL
     from jaxfrenet.env.highway import HighwayEnv
@@ -181,8 +190,12 @@ def run(values, agents, out=None):
     from jaxfrenet import runs as R
 
     out = out or print
-    sets = ("test", "case1", "case2", "case3") if values["scenarios"] == "all" else (values["scenarios"],)
-    policies = _policies(agents)
+    sets = []
+    for name in values["scenarios"].split(","):
+        for one in (("test", "case1", "case2", "case3") if name == "all" else (name,)):
+            if one not in sets:
+                sets.append(one)
+    policies = load_policies(agents)
     out_dir = Path(values["out_dir"])
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -239,11 +252,10 @@ def markdown_table(name, results: dict) -> str:
 
 
 def bar_chart(name, results: dict, path):
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure          # no pyplot: leaves a notebook's backend alone
     keys = [k for k, _ in ROWS[:4]]
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig = Figure(figsize=(7, 3.2))
+    ax = fig.subplots()
     width = 0.8 / max(len(results), 1)
     for i, (label, s) in enumerate(results.items()):
         ax.bar(np.arange(4) + i * width, [s[k] for k in keys], width, label=label)
@@ -256,7 +268,19 @@ def bar_chart(name, results: dict, path):
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
+
+
+def compare(agents: str, scenarios: str = "test", num_scenarios: int = 1000, out_dir="eval", seed: int = 0,
+            render: bool = False, out=print) -> dict:
+    """The command's work from Python: ``compare("safe,agile,ddpg:runs/a", "all")``.
+
+    Arguments as the command's keys (see ``python -m jaxfrenet.evaluate --help``);
+    ``out`` receives each table as Markdown.  Returns
+    ``{scenario set: {agent: summary}}`` with success and collision in percent.
+    """
+    values, parsed = _parse([f"agents={agents}", f"scenarios={scenarios}", f"num_scenarios={num_scenarios}",
+                             f"out_dir={out_dir}", f"seed={seed}", f"render={str(bool(render)).lower()}"])
+    return run(values, parsed, out)
 
 
 def main(argv=None) -> int:

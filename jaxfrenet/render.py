@@ -15,6 +15,7 @@ look like bends.
 """
 from __future__ import annotations
 
+import functools
 import shutil
 from pathlib import Path
 from typing import Callable, Sequence
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfrenet.env.highway import env_slice
+from jaxfrenet.env.highway import _as_batch_of_one, env_slice
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.planner import candidate_grid, evaluate_candidates
 from jaxfrenet.sim.polynomials import polyval
@@ -36,9 +37,7 @@ CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")      # car, van, truck
 
 def _plt():
     try:
-        import matplotlib
-        matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt      # the session's backend (Agg on a headless machine)
     except ImportError as e:                                        # pragma: no cover
         raise ImportError("jaxfrenet.render needs matplotlib: pip install matplotlib") from e
     return plt
@@ -78,11 +77,12 @@ def _plan_path(ego, steps=40):
 
 def draw_scene(env, state, index: int = 0, *, ax=None, window=(-30.0, 110.0), show_plan: bool = True,
                candidates=None, title: str | None = None, path=None, ghost=None):
-    """Draws one environment of a batched state.
+    """Draws one environment of a state.
 
     Args:
       env: the :class:`~jaxfrenet.env.highway.HighwayEnv`.
-      state: a batched ``EnvState``; ``index`` picks the environment.
+      state: a batched ``EnvState`` (``index`` picks the environment) or one
+        environment's (from ``env.reset`` / ``env.step``).
       window: (behind, ahead) metres of road around the ego.
       show_plan: draw the ego's current trajectory plan.
       candidates: a :class:`~jaxfrenet.agents.baselines.BaselineParams` to draw
@@ -93,6 +93,8 @@ def draw_scene(env, state, index: int = 0, *, ax=None, window=(-30.0, 110.0), sh
       The matplotlib axes.
     """
     plt = _plt()
+    if np.ndim(state.step) == 0:                  # one environment: make it a batch of one
+        state, index = _as_batch_of_one(state), 0
     one = env_slice(state, index)
     ego, tr = one.ego, one.traffic
     s_e, d_e = float(ego.s), float(ego.d)
@@ -175,6 +177,13 @@ def _draw_candidates(ax, view, env, state, index, baseline):
         ax.plot(x, y, color=colour, lw=lw, zorder=z, alpha=0.9)
 
 
+@functools.partial(jax.jit, static_argnames=("env", "policy"))
+def _advance(key, state, obs, params, *, env, policy):
+    """One policy decision and environment step (compiled once per env and policy)."""
+    k_act, k_step = jax.random.split(key)
+    return env.step_batch(k_step, state, policy(state, obs, k_act), params)
+
+
 def rollout_frames(env, params, state, policy: Callable, steps: int, key=None, index: int = 0,
                    stop_at_end: bool = True):
     """Runs ``policy(state, obs, key) -> action [B, ...]`` and keeps every step's state.
@@ -184,13 +193,11 @@ def rollout_frames(env, params, state, policy: Callable, steps: int, key=None, i
     ``index``'s first episode ends, unless ``stop_at_end=False``.
     """
     key = jax.random.key(0) if key is None else key
-    step = jax.jit(lambda k, s, a: env.step_batch(k, s, a, params))
     obs = env.observe(state)
     states, infos = [state], []
     for t in range(steps):
-        key, k_act, k_step = jax.random.split(key, 3)
-        action = policy(state, obs, k_act)
-        obs, nxt, r, te, tr, info = step(k_step, state, action)
+        key, k = jax.random.split(key)
+        obs, nxt, r, te, tr, info = _advance(k, state, obs, params, env=env, policy=policy)
         infos.append(info)
         done = bool((te | tr)[index])
         states.append(state if done else nxt)      # keep the final pre-reset state on screen

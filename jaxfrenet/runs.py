@@ -30,7 +30,7 @@ import numpy as np
 from flax import serialization
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
-           "best_checkpoint", "atomic_write", "load_agent"]
+           "best_checkpoint", "atomic_write", "load_agent", "policy_state"]
 
 MAGIC = b"JAXFRENET-CHECKPOINT\n"
 VERSION = 1
@@ -148,6 +148,30 @@ def best_checkpoint(run_dir) -> Path | None:
     return p if p.exists() else None
 
 
+def policy_state(state, batch_dims: int = 1):
+    """``state`` with every replay buffer's storage cut to zero slots: what a policy needs.
+
+    The best checkpoint (``best.jfc``) is written from this, so an off-policy
+    run does not write its replay buffer (up to gigabytes) twice.  Works on
+    arrays and on ``jax.ShapeDtypeStruct`` templates alike (through
+    ``jax.eval_shape``).  ``batch_dims``: the leading axes before a buffer's
+    slot axis (1: the seed axis of the trainer's vmapped state).
+    """
+    from jaxfrenet.agents.replay import ReplayBuffer
+
+    def slim(x):
+        if isinstance(x, ReplayBuffer):
+            cut = lambda d: jax.lax.slice_in_dim(d, 0, 0, axis=batch_dims)
+            return x._replace(data=jax.tree.map(cut, x.data))
+        return x
+
+    is_buffer = lambda x: isinstance(x, ReplayBuffer)
+    apply = lambda s: jax.tree.map(slim, s, is_leaf=is_buffer)
+    if all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(state)):
+        return jax.eval_shape(apply, state)
+    return apply(state)
+
+
 def load_agent(run_dir, which: str = "best", seed_index: int = 0):
     """A trained agent from a run directory.
 
@@ -169,6 +193,8 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0):
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")
     env, params, module, acfg, learner = build(cfg)
     template = jax.eval_shape(jax.vmap(learner.init), seed_keys(cfg))
+    if path.name == "best.jfc":
+        template = policy_state(template)
     state, meta = load_checkpoint(path, template)
     one = jax.tree.map(lambda x: x[seed_index], state)
     act = module.make_policy(one, acfg, env, deterministic=True)

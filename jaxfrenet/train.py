@@ -165,15 +165,14 @@ class _Log:
 
     def plot(self, path: Path, title: str):
         try:
-            import matplotlib
-            matplotlib.use("Agg", force=False)
-            import matplotlib.pyplot as plt
+            from matplotlib.figure import Figure      # no pyplot: leaves a notebook's backend alone
         except ImportError:
             return None
         if not self.rows:
             return None
         steps = np.asarray([float(r["env_steps"]) for r in self.rows])
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+        fig = Figure(figsize=(10, 3.4))
+        axes = fig.subplots(1, 2)
         for ax, key, label in ((axes[0], "episode_return", "mean episode return"),
                                (axes[1], "success_rate", "success rate")):
             seeds = [k for k in self.fields if k.startswith(key + "_seed")]
@@ -188,8 +187,17 @@ class _Log:
         fig.suptitle(title, fontsize=10)
         fig.tight_layout()
         fig.savefig(path, dpi=120)
-        plt.close(fig)
         return path
+
+
+def run(overrides=(), out=sys.stdout) -> dict:
+    """The command from Python: ``run(["algo=ppo", "total_timesteps=1e6"])`` -> the run's summary.
+
+    Takes the command's ``key=value`` overrides (``resume=<run_dir>`` included);
+    raises :class:`~jaxfrenet.config.ConfigError` on bad input.
+    """
+    cfg, resuming = resolve(list(overrides))
+    return train(cfg, resuming, out)
 
 
 def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
@@ -266,7 +274,7 @@ def _train(cfg, resuming, out, stop) -> dict:
         for old in R.list_checkpoints(run_dir)[:-cfg.keep_checkpoints]:
             old.unlink(missing_ok=True)
 
-    wall = wall_before
+    wall = saved_at = wall_before
     interrupted = False
     for c in range(start_chunk, num_chunks):
         n = min(chunk, num_updates - c * chunk)
@@ -284,14 +292,16 @@ def _train(cfg, resuming, out, stop) -> dict:
         score = tuple(-math.inf if not math.isfinite(x) else x for x in score)
         if best is None or score > tuple(best["score"]):
             best = {"score": list(score), "chunk": c + 1}
-            R.save_checkpoint(ckpt_dir / "best.jfc", state, {"chunk": c + 1, "score": list(score)})
+            R.save_checkpoint(ckpt_dir / "best.jfc", R.policy_state(state),
+                              {"chunk": c + 1, "score": list(score), "policy_only": True})
         if bar is not None:
             bar.update(n * learner.steps_per_update)
             bar.set_postfix(sps=f"{row['steps_per_s']:,.0f}", ret=f"{row.get('episode_return', float('nan')):.1f}",
                             succ=f"{row.get('success_rate', float('nan')):.2f}")
         last = c + 1 == num_chunks
-        if last or (c + 1) % cfg.checkpoint_every == 0 or stop.requested:
+        if last or stop.requested or wall - saved_at >= cfg.checkpoint_every_s:
             checkpoint(c + 1, wall)
+            saved_at = wall
         if stop.requested and not last:
             interrupted = True
             break

@@ -81,15 +81,22 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected, cache_dir):
 @pytest.mark.parametrize("algo", list(TINY))
 def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
     run = tmp_path / algo
-    out = train([f"algo={algo}", f"run_dir={run}", *TINY[algo], *COMMON], cache_dir)
+    # The final evaluation for one learner of each policy kind (Gaussian, deterministic, Q);
+    # A2C and TRPO share PPO's policy code, and skipping theirs saves two compilations.
+    evaluated = algo in ("ppo", "ddpg", "dqn")
+    extra = [] if evaluated else ["eval_scenarios=0"]
+    out = train([f"algo={algo}", f"run_dir={run}", *TINY[algo], *COMMON, *extra], cache_dir)
     assert out.returncode == 0, out.stderr[-3000:]
     for name in ("config.yaml", "metrics.csv", "learning_curve.png", "summary.json"):
         assert (run / name).exists(), name
     assert R.best_checkpoint(run) is not None and R.latest_checkpoint(run) is not None
     summary = json.loads((run / "summary.json").read_text())
-    ev = summary["evaluation"]
-    for k in ("success_rate", "mean_return", "speed", "safety", "comfort", "average"):
-        assert np.isfinite(ev[k]), k
+    if evaluated:
+        ev = summary["evaluation"]
+        for k in ("success_rate", "mean_return", "speed", "safety", "comfort", "average"):
+            assert np.isfinite(ev[k]), k
+    else:
+        assert "evaluation" not in summary
     assert summary["env_steps"] > 0 and summary["steps_per_s"] > 0
     line = json.loads((tmp_path / "runs.jsonl").read_text().splitlines()[-1])
     assert line["algo"] == algo and line["env_steps"] == summary["env_steps"]
@@ -114,8 +121,8 @@ def _metrics(run):
 
 
 RESUME_ARGS = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2",
-               "total_timesteps=1536", "chunk_updates=1", "eval_scenarios=0", "progress=false",
-               "tensorboard=false"]
+               "total_timesteps=1536", "chunk_updates=1", "checkpoint_every_s=0", "eval_scenarios=0",
+               "progress=false", "tensorboard=false"]
 
 
 @pytest.fixture(scope="module")

@@ -67,9 +67,11 @@ class DDPGConfig:
     on 2 CPU cores (``python -m jaxfrenet.train algo=ddpg``).
     """
 
-    # ~5-9 min of training on 2 shared CPU cores at 6-10k env steps/s; the
-    # deterministic policy passes 80 % success after ~0.5-1M steps.
-    total_timesteps: int = 3_000_000    # env steps over all envs
+    # ~2.5 min of training at ~10k env steps/s on 2 CPU cores.  Measured
+    # (seed 0, 1000 test scenarios): 1.5M steps gave 88.6 % success and
+    # Speed / Safety / Comfort 78 / 81 / 90; 3M steps 89.0 % but 68 / 81 / 39
+    # -- the longer run kept its success and learned jerkier trajectories.
+    total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
     # steps, not the env, bound wall-clock learning: 256 envs keep an env

@@ -1,0 +1,110 @@
+num_envs: 0
+total_timesteps: 0
+seed: 0
+num_seeds: 1
+num_devices: 1
+distributed: false
+run_dir: /tmp/runs/ddpg_default
+resume: ''
+chunk_updates: 391
+checkpoint_every_s: 60.0
+keep_checkpoints: 2
+eval_scenarios: 1000
+tensorboard: true
+progress: false
+env:
+  preset: paper
+  action_mode: auto
+  lane_planner: quintic
+  max_vehicles: 0
+  ticks_per_step: 0
+  traffic_lane_changes: false
+  observation_noise: auto
+  params:
+    dt: 0.1
+    v_target: 13.89
+    v_max: 25.0
+    episode_distance: 500.0
+    max_steps: 100
+    w_speed: 10.0
+    w_speed_width: 5.0
+    w_lc_plus: 0.07
+    w_lc_minus: 0.2
+    lc_gain_threshold: 0.08
+    collision_reward: -10.0
+    offroad_reward: -10.0
+    ego_a_max: 4.0
+    ego_b_max: 8.0
+    ego_v_init_min: 6.0
+    ego_v_init_max: 14.0
+    v_f_min: 0.0
+    v_f_max: 25.0
+    d_f_min: -5.25
+    d_f_max: 8.75
+    t_f_min: 3.0
+    t_f_max: 6.0
+    lane_change_duration: 4.0
+    lane_threshold: 0.33
+    lattice_lookahead: 1.0
+    sensing_range: 100.0
+    obs_noise: 0.01
+    ref_s_scale: 3000.0
+    ref_speed_scale: 25.0
+    density_min: 0.5
+    density_max: 1.0
+    lane_speed_min: 7.0
+    lane_speed_max: 13.0
+    speed_jitter: 0.8
+    spawn_behind: 60.0
+    spawn_ahead: 240.0
+    spawn_jitter: 0.5
+    spawn_clear_behind: 25.0
+    spawn_clear_ahead: 35.0
+    traffic_idm_delta: 4.0
+    traffic_max_decel: 9.0
+    traffic_lane_change_duration: 3.0
+    lateral_margin: 0.3
+    ref_v0_min: 8.33
+    ref_v0_max: 11.11
+algo:
+  total_timesteps: 3000000
+  num_envs: 256
+  gradient_steps: 4
+  batch_size: 256
+  buffer_size: 262144
+  learning_starts: 25000
+  obs_dtype: float16
+  max_replay_gib: 4.0
+  num_seeds: 1
+  gamma: 0.95
+  n_step: 3
+  tau: 0.005
+  actor_lr: 0.0001
+  critic_lr: 0.001
+  anneal_lr: true
+  policy_frequency: 2
+  max_grad_norm: 0.0
+  reward_scale: 0.1
+  noise: gaussian
+  exploration_noise: 0.1
+  ou_sigma: 0.5
+  ou_theta: 0.15
+  ou_dt: 0.01
+  network: auto
+  conv_features: 16
+  ego_conv_features: 4
+  conv_kernel: 10
+  conv_stride: 10
+  conv_hidden:
+  - 64
+  conv_activation: relu
+  mlp_hidden:
+  - 256
+  mlp_activation: relu
+  actor_hidden:
+  - 64
+  - 64
+  critic_hidden:
+  - 64
+  - 64
+algo_name: ddpg
