@@ -4,7 +4,7 @@ seed: 0
 num_seeds: 1
 num_devices: 1
 distributed: false
-run_dir: /tmp/runs/ddpg_default
+run_dir: /tmp/runs/main
 resume: ''
 chunk_updates: 391
 checkpoint_every_s: 60.0
@@ -67,7 +67,7 @@ env:
     ref_v0_min: 8.33
     ref_v0_max: 11.11
 algo:
-  total_timesteps: 3000000
+  total_timesteps: 1500000
   num_envs: 256
   gradient_steps: 4
   batch_size: 256
