@@ -3,7 +3,8 @@
     python -m benchmarks.env_throughput                # both presets, 1 .. 16384 envs
     python -m benchmarks.env_throughput --envs 4096 --presets paper
 
-Random actions are drawn inside the compiled loop; compile time is measured
+Random actions are drawn inside the compiled loop, and the loop consumes each
+observation (as a learner does; XLA would drop unused ones); compile time is measured
 apart from run time.  Reports the median of ``--repeats`` runs (and the best).
 """
 from __future__ import annotations
@@ -24,7 +25,9 @@ def rollout_fn(env, params, num_envs: int, steps: int):
             ka, ks = jax.random.split(k)
             action = env.action_space.sample(ka, (num_envs,))
             obs, state, reward, terminated, truncated, info = env.step_batch(ks, state, action, params)
-            return state, reward.mean()
+            # Consume the observation as a learner would: otherwise XLA drops its
+            # computation from the loop (measured: 157k instead of 97k steps/s).
+            return state, (reward.mean(), obs.mean())
         return jax.lax.scan(body, state, jax.random.split(key, steps))
     return jax.jit(run)
 
