@@ -102,6 +102,13 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
     assert line["algo"] == algo and line["env_steps"] == summary["env_steps"]
     rows = (run / "metrics.csv").read_text().splitlines()
     assert len(rows) - 1 == int(summary["env_steps"] > 0) * len(rows[1:]) > 0
+    if algo in ("ddpg", "dqn"):
+        # best.jfc holds the agent without its replay buffer, and loads as one.
+        best, last = R.best_checkpoint(run), R.latest_checkpoint(run)
+        assert best.stat().st_size < last.stat().st_size / 2
+        policy, env, params, _ = R.load_agent(run, "best")
+        obs, state = env.reset_batch(jax.random.key(0), params, 2)
+        assert policy(state, obs, jax.random.key(1)).shape[0] == 2
 
 
 def _state(run):
