@@ -63,7 +63,7 @@ class DDPGConfig:
     run (SB2): OU noise sigma 0.5 (theta 0.15, dt 0.01), tau 0.001, batch 128,
     buffer 50 000, actor 1e-4 / critic 1e-3 (Lillicrap et al.'s values).
 
-    The defaults train the paper preset to >= 80 % success in about 10 minutes
+    The defaults train the paper preset to >= 80 % success in about 4 minutes
     on 2 CPU cores (``python -m jaxfrenet.train algo=ddpg``).
     """
 
