@@ -25,6 +25,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["Learner", "train_from", "gae", "polyak", "linear_schedule", "episode_metrics",
            "EPISODE_KEYS"]
@@ -134,4 +135,25 @@ def finish_episode_metrics(sums: dict) -> dict:
     return out
 
 
-__all__ += ["finish_episode_metrics"]
+__all__ += ["finish_episode_metrics", "check_config"]
+
+
+def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
+    """Raises ``ValueError`` naming the first field out of range.
+
+    ``positive_ints``: integers >= 1; ``positive``: numbers > 0; ``unit``: in
+    [0, 1]; ``nonnegative``: numbers >= 0.
+    """
+    for name in positive_ints:
+        v = getattr(config, name)
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name}={v!r} must be a positive integer")
+    for name in positive:
+        if not getattr(config, name) > 0:
+            raise ValueError(f"{name}={getattr(config, name)!r} must be > 0")
+    for name in unit:
+        if not 0.0 <= getattr(config, name) <= 1.0:
+            raise ValueError(f"{name}={getattr(config, name)!r} must be in [0, 1]")
+    for name in nonnegative:
+        if not getattr(config, name) >= 0:
+            raise ValueError(f"{name}={getattr(config, name)!r} must be >= 0")

@@ -27,9 +27,10 @@ n-step ones (:func:`~jaxfrenet.agents.replay.nstep_push`):
 or an Ornstein-Uhlenbeck process per environment, reset when its episode
 ends (the paper's run, ``noise="ou"``), clipped to the action box.
 
-**Sharing with DQN.**  :func:`encoder_spec` and :func:`check_config` are the
-one place the off-policy learners turn config fields into an encoder and
-validate numbers; :mod:`jaxfrenet.agents.dqn` imports them.
+**Sharing.**  Config fields become an encoder through
+:func:`jaxfrenet.agents.networks.encoder_spec` and numbers are validated by
+:func:`check_config` (the shared one plus ``obs_dtype``), as in every learner;
+:mod:`jaxfrenet.agents.dqn` imports it from here.
 """
 from __future__ import annotations
 
@@ -41,14 +42,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxfrenet.agents import networks, replay
+from jaxfrenet.agents import common, networks, replay
 from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
                                      polyak, train_from)
 
 __all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy",
-           "encoder_spec", "check_config", "NETWORKS", "NOISES"]
+           "check_config", "NETWORKS", "NOISES"]
 
-NETWORKS = ("auto", "conv", "mlp")
+NETWORKS = networks.NETWORKS
 NOISES = ("gaussian", "ou")
 
 
@@ -162,64 +163,11 @@ class RunnerState(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- shared helpers
-def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
-    """Raises ``ValueError`` naming the first field out of range.
-
-    ``positive_ints``: integers >= 1; ``positive``: numbers > 0; ``unit``: in
-    [0, 1]; ``nonnegative``: numbers >= 0.
-    """
-    for name in positive_ints:
-        v = getattr(config, name)
-        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-            raise ValueError(f"{name}={v!r} must be a positive integer")
-    for name in positive:
-        if not getattr(config, name) > 0:
-            raise ValueError(f"{name}={getattr(config, name)!r} must be > 0")
-    for name in unit:
-        if not 0.0 <= getattr(config, name) <= 1.0:
-            raise ValueError(f"{name}={getattr(config, name)!r} must be in [0, 1]")
-    for name in nonnegative:
-        if not getattr(config, name) >= 0:
-            raise ValueError(f"{name}={getattr(config, name)!r} must be >= 0")
+def check_config(config, **ranges) -> None:
+    """:func:`~jaxfrenet.agents.common.check_config` plus the replay storage dtype (``obs_dtype``)."""
+    common.check_config(config, **ranges)
     if config.obs_dtype not in replay.OBS_DTYPES:
         raise ValueError(f"obs_dtype={config.obs_dtype!r}; choose one of {tuple(replay.OBS_DTYPES)}")
-
-
-def encoder_spec(config, env) -> networks.EncoderSpec:
-    """The encoder the config's network fields describe, for ``env``'s observations.
-
-    ``config.network``: ``"conv"`` (the paper's, needs ``[time, features]``
-    observations), ``"mlp"``, or ``"auto"`` (conv for 2-D observations, MLP
-    for flat ones).  Raises ``ValueError`` naming the field at fault.
-    """
-    obs_shape = tuple(env.observation_shape)
-    kind = config.network
-    if kind not in NETWORKS:
-        raise ValueError(f"network={kind!r}; choose one of {NETWORKS}")
-    if kind == "auto":
-        kind = "conv" if len(obs_shape) == 2 else "mlp"
-    activation = config.conv_activation if kind == "conv" else config.mlp_activation
-    if activation not in networks._ACTIVATIONS:
-        field = "conv_activation" if kind == "conv" else "mlp_activation"
-        raise ValueError(f"{field}={activation!r}; choose one of {tuple(networks._ACTIVATIONS)}")
-    if kind == "mlp":
-        return networks.EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
-                                    hidden=tuple(config.mlp_hidden), activation=activation)
-    if len(obs_shape) != 2:
-        raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
-                         f"{obs_shape} (use network='mlp')")
-    if not 1 <= config.conv_kernel <= obs_shape[0]:
-        raise ValueError(f"conv_kernel={config.conv_kernel} must be in [1, {obs_shape[0]}] (the "
-                         f"observation has {obs_shape[0]} time rows)")
-    if config.conv_stride < 1:
-        raise ValueError(f"conv_stride={config.conv_stride} must be >= 1")
-    ego = int(env.ego_features)
-    if not 0 <= ego < obs_shape[1]:
-        raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
-    return networks.EncoderSpec(
-        kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
-        ego_conv_features=config.ego_conv_features, kernel=config.conv_kernel,
-        stride=config.conv_stride, hidden=tuple(config.conv_hidden), activation=activation)
 
 
 def _networks(config: DDPGConfig, env):
@@ -230,7 +178,7 @@ def _networks(config: DDPGConfig, env):
                          f"{env.action_shape}, num_actions={env.num_actions}")
     if space.low is None or space.high is None:
         raise ValueError("DDPG needs a bounded action box (action_space.low / high)")
-    spec = encoder_spec(config, env)
+    spec = networks.encoder_spec(config, env)
     actor = networks.DeterministicActor(env.action_shape[0], spec, tuple(config.actor_hidden))
     critic = networks.QCritic(spec, tuple(config.critic_hidden))
     return actor, critic

@@ -45,7 +45,7 @@ import optax
 from jaxfrenet.agents import networks, replay
 from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
                                      polyak, train_from)
-from jaxfrenet.agents.ddpg import check_config, encoder_spec
+from jaxfrenet.agents.ddpg import check_config
 
 __all__ = ["DQNConfig", "RunnerState", "make_learner", "make_train", "make_policy", "double_q_target",
            "LOSSES"]
@@ -157,7 +157,7 @@ def _network(config: DQNConfig, env) -> networks.QNetwork:
         raise ValueError(f"DQN needs a discrete action space (action_mode='discrete'); "
                          f"{getattr(env, 'name', type(env).__name__)} has action_shape="
                          f"{env.action_shape}, num_actions={env.num_actions}")
-    return networks.QNetwork(int(space.n), encoder_spec(config, env), tuple(config.q_hidden))
+    return networks.QNetwork(int(space.n), networks.encoder_spec(config, env), tuple(config.q_hidden))
 
 
 def _validate(config: DQNConfig):

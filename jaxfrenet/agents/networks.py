@@ -29,7 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["EncoderSpec", "Conv1D", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
-           "QCritic", "QNetwork", "gaussian"]
+           "QCritic", "QNetwork", "gaussian", "encoder_spec", "NETWORKS"]
+
+NETWORKS = ("auto", "conv", "mlp")     # the learners' ``network`` field
 
 _ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
 
@@ -227,3 +229,41 @@ class QNetwork(nn.Module):
         for i, h in enumerate(self.hidden):
             x = nn.relu(_dense(h, name=f"dense_{i}")(x))
         return _dense(self.num_actions, 1.0, name="q")(x)
+
+
+# ----------------------------------------------------------------------------- from a config
+def encoder_spec(config, env) -> EncoderSpec:
+    """The encoder the config's network fields describe, for ``env``'s observations.
+
+    ``config.network``: ``"conv"`` (the paper's, needs ``[time, features]``
+    observations), ``"mlp"``, or ``"auto"`` (conv for 2-D observations, MLP
+    for flat ones).  Raises ``ValueError`` naming the field at fault.
+    """
+    obs_shape = tuple(env.observation_shape)
+    kind = config.network
+    if kind not in NETWORKS:
+        raise ValueError(f"network={kind!r}; choose one of {NETWORKS}")
+    if kind == "auto":
+        kind = "conv" if len(obs_shape) == 2 else "mlp"
+    activation = config.conv_activation if kind == "conv" else config.mlp_activation
+    if activation not in _ACTIVATIONS:
+        field = "conv_activation" if kind == "conv" else "mlp_activation"
+        raise ValueError(f"{field}={activation!r}; choose one of {tuple(_ACTIVATIONS)}")
+    if kind == "mlp":
+        return EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
+                                    hidden=tuple(config.mlp_hidden), activation=activation)
+    if len(obs_shape) != 2:
+        raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
+                         f"{obs_shape} (use network='mlp')")
+    if not 1 <= config.conv_kernel <= obs_shape[0]:
+        raise ValueError(f"conv_kernel={config.conv_kernel} must be in [1, {obs_shape[0]}] (the "
+                         f"observation has {obs_shape[0]} time rows)")
+    if config.conv_stride < 1:
+        raise ValueError(f"conv_stride={config.conv_stride} must be >= 1")
+    ego = int(env.ego_features)
+    if not 0 <= ego < obs_shape[1]:
+        raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
+    return EncoderSpec(
+        kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
+        ego_conv_features=config.ego_conv_features, kernel=config.conv_kernel,
+        stride=config.conv_stride, hidden=tuple(config.conv_hidden), activation=activation)

@@ -22,18 +22,18 @@ name, so each learner keeps one flat, CleanRL-style dataclass.
 """
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jaxfrenet.agents import networks
-from jaxfrenet.agents.common import episode_metrics
+from jaxfrenet.agents.common import check_config, episode_metrics  # noqa: F401 (check_config: re-exported)
 
 __all__ = ["NETWORKS", "actor_critic", "action_bounds", "Rollout", "collect_rollout",
            "gaussian_policy", "check_config", "flatten_time"]
 
-NETWORKS = ("auto", "conv", "mlp")
+NETWORKS = networks.NETWORKS
 
 
 # ----------------------------------------------------------------------------- network
@@ -48,37 +48,7 @@ def actor_critic(config, env) -> networks.ActorCritic:
         raise ValueError(f"{type(config).__name__} needs a continuous action space of shape (A,); "
                          f"{getattr(env, 'name', type(env).__name__)} has action_shape="
                          f"{env.action_shape}, num_actions={env.num_actions}")
-    obs_shape = tuple(env.observation_shape)
-    kind = config.network
-    if kind not in NETWORKS:
-        raise ValueError(f"network={kind!r}; choose one of {NETWORKS}")
-    if kind == "auto":
-        kind = "conv" if len(obs_shape) == 2 else "mlp"
-    if kind == "conv":
-        if len(obs_shape) != 2:
-            raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
-                             f"{obs_shape} (use network='mlp')")
-        rows = obs_shape[0]
-        if not 1 <= config.conv_kernel <= rows:
-            raise ValueError(f"conv_kernel={config.conv_kernel} must be in [1, {rows}] (the "
-                             f"observation has {rows} time rows)")
-        if config.conv_stride < 1:
-            raise ValueError(f"conv_stride={config.conv_stride} must be >= 1")
-        ego = int(env.ego_features)
-        if not 0 <= ego < obs_shape[1]:
-            raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
-        spec = networks.EncoderSpec(
-            kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
-            ego_conv_features=config.ego_conv_features, kernel=config.conv_kernel,
-            stride=config.conv_stride, hidden=tuple(config.conv_hidden),
-            activation=config.conv_activation)
-    else:
-        spec = networks.EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
-                                    hidden=tuple(config.mlp_hidden),
-                                    activation=config.mlp_activation)
-    if spec.activation not in networks._ACTIVATIONS:
-        raise ValueError(f"{kind}_activation={spec.activation!r}; choose one of "
-                         f"{tuple(networks._ACTIVATIONS)}")
+    spec = networks.encoder_spec(config, env)
     return networks.ActorCritic(action_dim=env.action_shape[0], encoder=spec,
                                 shared=bool(config.shared_encoder),
                                 log_std_init=float(config.log_std_init))
@@ -174,28 +144,3 @@ def gaussian_policy(network, params, env, deterministic: bool = True):
         return jnp.clip(action, low, high)
 
     return act
-
-
-# ----------------------------------------------------------------------------- checks
-def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
-    """Raises ``ValueError`` naming the first field that is out of range.
-
-    ``positive_ints``: integers >= 1; ``positive``: numbers > 0; ``unit``:
-    numbers in [0, 1]; ``nonnegative``: numbers >= 0.
-    """
-    def value(name) -> Any:
-        return getattr(config, name)
-
-    for name in positive_ints:
-        v = value(name)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ValueError(f"{name}={v!r} must be a positive integer")
-    for name in positive:
-        if not value(name) > 0:
-            raise ValueError(f"{name}={value(name)!r} must be > 0")
-    for name in unit:
-        if not 0.0 <= value(name) <= 1.0:
-            raise ValueError(f"{name}={value(name)!r} must be in [0, 1]")
-    for name in nonnegative:
-        if not value(name) >= 0:
-            raise ValueError(f"{name}={value(name)!r} must be >= 0")
