@@ -127,3 +127,32 @@ def test_grid_has_the_documented_shape_and_marks_lanes_off_the_road():
     d = np.asarray(d_f)
     assert set(np.round(d[:, 0], 3)) == {3.5, 7.0, 10.5} and not np.asarray(on_road)[d[:, 0] > 9, 0].any()
     assert set(np.round(np.asarray(t_f)[:, 0], 3)) == {3.0, 4.5, 6.0}
+
+
+def test_factored_lattice_and_chunking_match_the_per_candidate_evaluation():
+    """plan() works the lattice out per axis and in chunks; neither may change a number."""
+    import dataclasses
+    from jaxfrenet.sim.planner import _evaluate_grid
+    rng = np.random.default_rng(3)
+    ego, others, ego_lane = _random_scene(rng, B=300)
+    v_target = jnp.asarray(rng.uniform(5, 14, 300), jnp.float32)
+    lane = jnp.asarray(ego_lane)
+    cost, ok, lon, lat, on_road, _ = _evaluate_grid(*ego, v_target, lane, others, EGO_L, EGO_W, LANES, P, GRID)
+    v_f, d_f, t_f, on_road_ref = candidate_grid(v_target, lane, LANES, P, GRID)
+    cost_ref, ok_ref, lon_ref, lat_ref = evaluate_candidates(
+        *ego, v_f, d_f, t_f, v_target, lane.astype(jnp.float32) * LANES.width, others, EGO_L, EGO_W, P, GRID)
+    np.testing.assert_array_equal(np.asarray(ok), np.asarray(ok_ref))
+    np.testing.assert_array_equal(np.asarray(on_road), np.asarray(on_road_ref))
+    np.testing.assert_allclose(np.asarray(cost), np.asarray(cost_ref), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(lon), np.asarray(lon_ref), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(lat), np.asarray(lat_ref), rtol=1e-6)
+    assert 0.05 < np.asarray(ok).mean() < 0.95           # both outcomes are exercised
+    # 300 environments = 2 full chunks of 128 and a padded one of 44.
+    whole = plan(*ego, v_target, lane, others, EGO_L, EGO_W, LANES, P, dataclasses.replace(GRID, chunk=0))
+    chunked = plan(*ego, v_target, lane, others, EGO_L, EGO_W, LANES, P, dataclasses.replace(GRID, chunk=128))
+    for name, x, y in zip(whole._fields, whole, chunked):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.dtype.kind == "f":          # compiled apart: the last bits of a float may differ
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)

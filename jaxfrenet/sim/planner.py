@@ -30,13 +30,19 @@ The plan is the feasible candidate of least cost; where none is feasible the
 fallback brakes in lane (``v_f = 0``, ``d_f`` = the current lane centre,
 ``t_f = t_min``).  All candidates of all environments are one array
 computation: candidate arrays are ``[C, B]`` and vehicle arrays ``[N, B]``
-(environment axis last, like the simulator's state).
+(environment axis last, like the simulator's state).  :func:`plan` works the
+lattice out per axis (``s(t)`` depends only on ``(v_f, t_f)``, ``d(t)`` only on
+``(d_f, t_f)``), packs each axis's overlap with the N vehicles into the bits
+of a uint32 per sample, so a candidate's collision test is one AND per sample,
+and goes through large batches ``LatticeGrid.chunk`` environments at a time
+so that its intermediates stay in cache.
 """
 from __future__ import annotations
 
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 
@@ -54,6 +60,11 @@ class LatticeGrid:
     lanes_around: int = 1
     num_times: int = 3
     horizon_points: int = 20
+    # Environments planned at a time (0: all at once).  Larger batches are
+    # planned in sequential chunks of this size so that the [C, K, chunk]
+    # intermediates stay in the core's cache: at 4096 environments on a 2-core
+    # EPYC, chunks of 128 plan ~5x faster than one pass over all of them.
+    chunk: int = 128
 
     @property
     def num_lanes(self) -> int:
@@ -127,22 +138,118 @@ def candidate_grid(v_target, target_lane, lanes, params: LatticeParams, grid: La
     return flat(v_f), flat(d_f), flat(tt), flat(on_road[None, :, None, None])
 
 
-def _trajectory(lon, lat, t_f, t):
-    """Values and derivatives of candidates [C, B] on times t [K]: each [C, K, B]."""
-    T = t_f[:, None, :]
-    tk = t[None, :, None]
+def _samples(coeffs, t_f, t, moving: bool):
+    """Position, speed, acceleration and jerk of polynomials on times ``t`` [K].
+
+    ``coeffs`` is [n, ..., B] and ``t_f`` [..., B]; each result is [..., K, B].
+    After ``t_f`` a trajectory holds its end state: ``moving`` (``s(t)``) goes on
+    at its end speed, otherwise (``d(t)``, whose end speed is 0) it stays put;
+    acceleration and jerk are 0.
+    """
+    T = t_f[..., None, :]
+    tk = t[:, None]
     tau = jnp.minimum(tk, T)
     after = tk > T
-    ev = lambda c, order, at: polyval(c[:, :, None, :], at, order, axis=0)
-    s = ev(lon, 0, tau) + jnp.where(after, ev(lon, 1, T) * (tk - T), 0.0)
-    s_d = ev(lon, 1, tau)
-    s_dd = jnp.where(after, 0.0, ev(lon, 2, tau))
-    s_ddd = jnp.where(after, 0.0, ev(lon, 3, tau))
-    d = ev(lat, 0, tau)
-    d_d = jnp.where(after, 0.0, ev(lat, 1, tau))
-    d_dd = jnp.where(after, 0.0, ev(lat, 2, tau))
-    d_ddd = jnp.where(after, 0.0, ev(lat, 3, tau))
-    return s, s_d, s_dd, s_ddd, d, d_d, d_dd, d_ddd
+    c = coeffs[:, ..., None, :]
+    x, x_d, x_dd, x_ddd = (polyval(c, tau, order, axis=0) for order in range(4))
+    if moving:
+        x = x + jnp.where(after, polyval(c, T, 1, axis=0) * (tk - T), 0.0)
+    else:
+        x_d = jnp.where(after, 0.0, x_d)
+    return x, x_d, jnp.where(after, 0.0, x_dd), jnp.where(after, 0.0, x_ddd)
+
+
+def _words(n: int) -> int:
+    return -(-n // 32)
+
+
+def _overlap_bits(pos, vel, pos_o, vel_o, half_size, half_step, active=None):
+    """Per-sample overlap of one axis with every other vehicle, packed as bits.
+
+    ``pos, vel`` [..., K, B] are the ego's along one Frenet axis, ``pos_o``
+    [N, K, B] the other vehicles' predicted positions and ``vel_o`` [N, 1, B]
+    their speeds along it, ``half_size`` [N, 1, B] the summed half extents plus
+    margins.  Bit ``j % 32`` of word ``j // 32`` is set where
+    ``|pos - pos_o[j]| < half_size[j] + |vel - vel_o[j]| * half_step`` (and
+    ``active[j]``).  Returns a list of uint32 [..., K, B] words.
+    """
+    n = pos_o.shape[0]
+    words = []
+    for w in range(_words(n)):
+        acc = None
+        for j in range(32 * w, min(n, 32 * w + 32)):
+            hit = jnp.abs(pos - pos_o[j]) < half_size[j] + jnp.abs(vel - vel_o[j]) * half_step
+            if active is not None:
+                hit = hit & active[j]
+            bit = jnp.left_shift(hit.astype(jnp.uint32), jnp.uint32(j - 32 * w))
+            acc = bit if acc is None else acc | bit
+        words.append(acc)
+    return words
+
+
+def _longitudinal(v, a, v_f, t_f, t, v_target, others, ego_length, params):
+    """Everything about a set of quartics ``s(t)`` that does not need ``d(t)``.
+
+    ``v, a`` are [B], ``v_f, t_f`` [..., B].  Returns ``(coeffs [5, ..., B],
+    (s_d, s_dd) [..., K, B], cost [..., B], bounds_ok [..., B], bits)``: the
+    speed, acceleration and jerk terms of the cost, the speed and acceleration
+    bounds, and the longitudinal half of the overlap test (with ``active``).
+    """
+    lon = quartic_coefficients(0.0, v, a, v_f, 0.0, t_f, axis=0)
+    s, s_d, s_dd, s_ddd = _samples(lon, t_f, t, moving=True)
+    mean_t = lambda x: jnp.mean(x, axis=-2)
+    cost = (params.w_speed * mean_t((s_d - v_target) ** 2)
+            + params.w_accel * mean_t(s_dd * s_dd) + params.w_jerk * mean_t(s_ddd * s_ddd))
+    v_lo, v_hi, a_abs = _quartic_bounds(lon, t_f)
+    ok = (v_lo >= params.v_min - 1e-3) & (v_hi <= params.v_max + 1e-3) & (a_abs <= params.a_max + 1e-3)
+    ds, _, v_o, length, _, active = others
+    s_o = ds[:, None] + v_o[:, None] * t[:, None]                      # [N, K, B]
+    half = 0.5 * (ego_length + length[:, None]) + params.safety_margin
+    bits = _overlap_bits(s, s_d, s_o, v_o[:, None], half, 0.5 * t[1], active[:, None])
+    return lon, (s_d, s_dd), cost, ok, bits
+
+
+def _lateral(d, d_dot, d_ddot, d_f, t_f, t, d_target, others, ego_width, params):
+    """Everything about a set of quintics ``d(t)`` that does not need ``s(t)``.
+
+    ``d, d_dot, d_ddot`` are [B], ``d_f, t_f`` [..., B].  Returns ``(coeffs
+    [6, ..., B], (d_d, d_dd) [..., K, B], cost [..., B], bits)``: the offset,
+    acceleration and jerk terms of the cost and the lateral half of the
+    overlap test (other vehicles keep their ``d``).
+    """
+    lat = quintic_coefficients(d, d_dot, d_ddot, d_f, 0.0, 0.0, t_f, axis=0)
+    dd_, d_d, d_dd, d_ddd = _samples(lat, t_f, t, moving=False)
+    mean_t = lambda x: jnp.mean(x, axis=-2)
+    cost = (params.w_offset * mean_t((dd_ - d_target) ** 2)
+            + params.w_accel * mean_t(d_dd * d_dd) + params.w_jerk * mean_t(d_ddd * d_ddd))
+    _, d_o, _, _, width, _ = others
+    half = 0.5 * (ego_width + width[:, None]) + params.safety_margin
+    bits = _overlap_bits(dd_, d_d, jnp.broadcast_to(d_o[:, None], (d_o.shape[0],) + dd_.shape[-2:]),
+                         jnp.zeros_like(d_o)[:, None], half, 0.5 * t[1])
+    return lat, (d_d, d_dd), cost, bits
+
+
+def _coupled(lon_part, lat_part, params):
+    """The terms that need both axes, on broadcast shapes: ``(yaw cost, ok)``.
+
+    ``ok`` is the curvature bound at the samples and the absence of a sample
+    where one vehicle overlaps on both axes (the AND of the packed bits).
+    """
+    (s_d, s_dd), lon_bits = lon_part
+    (d_d, d_dd), lat_bits = lat_part
+    speed_sq = jnp.maximum(s_d * s_d + d_d * d_d, 1.0)
+    cross = s_d * d_dd - d_d * s_dd
+    yaw_rate = cross / speed_sq
+    yaw_cost = params.w_yaw_rate * jnp.mean(yaw_rate * yaw_rate, axis=-2)
+    ok = jnp.all(jnp.abs(cross) <= params.kappa_max * speed_sq ** 1.5, axis=-2)
+    for lo, la in zip(lon_bits, lat_bits):
+        ok = ok & ~jnp.any((lo & la) != 0, axis=-2)
+    return yaw_cost, ok
+
+
+def _times(params, grid):
+    k = grid.horizon_points
+    return params.horizon * (jnp.arange(k, dtype=jnp.float32) / (k - 1))      # 0 .. horizon
 
 
 def evaluate_candidates(v, a, d, d_dot, d_ddot, v_f, d_f, t_f, v_target, d_target, others,
@@ -160,26 +267,13 @@ def evaluate_candidates(v, a, d, d_dot, d_ddot, v_f, d_f, t_f, v_target, d_targe
       ``(cost [C, B], feasible [C, B], lon_coeffs [5, C, B], lat_coeffs [6, C, B])``;
       the cost is finite everywhere (feasibility is reported apart).
     """
-    lon = quartic_coefficients(0.0, v, a, v_f, 0.0, t_f, axis=0)            # [5, C, B]
-    lat = quintic_coefficients(d, d_dot, d_ddot, d_f, 0.0, 0.0, t_f, axis=0)  # [6, C, B]
-    k = grid.horizon_points
-    t = params.horizon * (jnp.arange(k, dtype=jnp.float32) / (k - 1))      # 0 .. horizon
-    s, s_d, s_dd, s_ddd, dd_, d_d, d_dd, d_ddd = _trajectory(lon, lat, t_f, t)
-
-    mean_t = lambda x: jnp.mean(x, axis=1)
-    speed_sq = s_d * s_d + d_d * d_d
-    yaw_rate = (s_d * d_dd - d_d * s_dd) / jnp.maximum(speed_sq, 1.0)
-    cost = (params.w_offset * mean_t((dd_ - d_target[None, None]) ** 2)
-            + params.w_speed * mean_t((s_d - v_target[None, None]) ** 2)
-            + params.w_accel * mean_t(s_dd * s_dd + d_dd * d_dd)
-            + params.w_jerk * mean_t(s_ddd * s_ddd + d_ddd * d_ddd)
-            + params.w_yaw_rate * mean_t(yaw_rate * yaw_rate))
-    curvature = jnp.abs(s_d * d_dd - d_d * s_dd) / jnp.maximum(speed_sq, 1.0) ** 1.5
-    v_lo, v_hi, a_abs = _quartic_bounds(lon, t_f)
-    ok = ((v_lo >= params.v_min - 1e-3) & (v_hi <= params.v_max + 1e-3) & (a_abs <= params.a_max + 1e-3)
-          & jnp.all(curvature <= params.kappa_max, axis=1))
-    ok = ok & ~_collides(s, s_d, dd_, d_d, t, others, ego_length, ego_width, params)
-    return cost, ok, lon, lat
+    t = _times(params, grid)
+    lon, lon_kin, lon_cost, lon_ok, lon_bits = _longitudinal(v, a, v_f, t_f, t, v_target, others,
+                                                             ego_length, params)
+    lat, lat_kin, lat_cost, lat_bits = _lateral(d, d_dot, d_ddot, d_f, t_f, t, d_target, others,
+                                                ego_width, params)
+    yaw_cost, ok = _coupled((lon_kin, lon_bits), (lat_kin, lat_bits), params)
+    return lon_cost + lat_cost + yaw_cost, ok & lon_ok, lon, lat
 
 
 def _quartic_bounds(lon, t_f):
@@ -218,30 +312,42 @@ def _quartic_bounds(lon, t_f):
     return v_lo, v_hi, a_abs
 
 
-def _collides(s, s_d, d, d_d, t, others, ego_length, ego_width, params):
-    """Whether each candidate [C, K, B] meets a predicted box, [C, B].
+def _evaluate_grid(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
+                   params, grid):
+    """:func:`evaluate_candidates` on the whole lattice, factored by axis.
 
-    Other vehicles are predicted at constant speed along their lanes.  The
-    boxes are checked at the K sample times (0 to the horizon) with the
-    margins widened by the relative motion over half a sample interval, so
-    that the boxes cannot pass through each other between samples.  The
-    vehicles' overlaps are OR-ed elementwise (unrolled over the vehicles) and
-    reduced over time once: XLA fuses it all into one pass over the candidate
-    samples, where a reduction per vehicle is a pass each (20x the memory traffic).
+    A lattice candidate's ``s(t)`` depends only on its ``(v_f, t_f)`` and its
+    ``d(t)`` only on its ``(d_f, t_f)``, so the longitudinal half (quartics, the
+    speed/acceleration/jerk costs and bounds, the along-road overlap bits) is
+    worked out for ``num_speeds x num_times`` trajectories and the lateral half
+    for ``num_lanes x num_offsets x num_times``; only the yaw-rate cost, the
+    curvature bound and the AND of the two overlap bit sets are per candidate.
+    Returns the same values as :func:`evaluate_candidates` on
+    :func:`candidate_grid` (flattened in its order), plus ``on_road`` and the
+    grid's end states.
     """
-    ds, d_o, v_o, length, width, active = others
-    half_step = 0.5 * t[1]
-    hit = jnp.zeros(s.shape, bool)
-    for j in range(ds.shape[0]):
-        s_j = ds[j][None, None] + v_o[j][None, None] * t[None, :, None]          # [1, K, B]
-        sweep_s = jnp.abs(s_d - v_o[j][None, None]) * half_step
-        sweep_d = jnp.abs(d_d) * half_step
-        hl = 0.5 * (ego_length + length[j]) + params.safety_margin
-        hw = 0.5 * (ego_width + width[j]) + params.safety_margin
-        overlap = ((jnp.abs(s - s_j) < hl[None, None] + sweep_s)
-                   & (jnp.abs(d - d_o[j][None, None]) < hw[None, None] + sweep_d))
-        hit = hit | (overlap & active[j][None, None])
-    return jnp.any(hit, axis=1)
+    v_f, d_f, t_f, on_road = candidate_grid(v_target, target_lane, lanes, params, grid)
+    nv, nlat, nt = grid.num_speeds, grid.num_lanes * grid.num_offsets, grid.num_times
+    shape = (nv, nlat, nt) + v_f.shape[1:]
+    grid_of = lambda x: x.reshape(shape)
+    v_lon, t_lon = grid_of(v_f)[:, 0], grid_of(t_f)[:, 0]          # [nv, nt, B]
+    d_lat, t_lat = grid_of(d_f)[0], grid_of(t_f)[0]                # [nlat, nt, B]
+    d_target = jnp.asarray(target_lane, jnp.float32) * lanes.width
+    t = _times(params, grid)
+    lon, (s_d, s_dd), lon_cost, lon_ok, lon_bits = _longitudinal(v, a, v_lon, t_lon, t, v_target, others,
+                                                                 ego_length, params)
+    lat, (d_d, d_dd), lat_cost, lat_bits = _lateral(d, d_dot, d_ddot, d_lat, t_lat, t, d_target, others,
+                                                    ego_width, params)
+    as_lon = lambda x: x[:, None]                                   # [nv, 1, nt, ...]
+    as_lat = lambda x: x[None]                                      # [1, nlat, nt, ...]
+    yaw_cost, ok = _coupled(((as_lon(s_d), as_lon(s_dd)), [as_lon(w) for w in lon_bits]),
+                            ((as_lat(d_d), as_lat(d_dd)), [as_lat(w) for w in lat_bits]), params)
+    flat = lambda x: jnp.broadcast_to(x, shape).reshape(v_f.shape)
+    cost = flat(as_lon(lon_cost) + as_lat(lat_cost) + yaw_cost)
+    ok = flat(ok & as_lon(lon_ok))
+    coeffs = lambda c, put: jnp.broadcast_to(put(c), (c.shape[0],) + shape).reshape((c.shape[0],) + v_f.shape)
+    return (cost, ok, coeffs(lon, lambda c: c[:, :, None]), coeffs(lat, lambda c: c[:, None]), on_road,
+            (v_f, d_f, t_f))
 
 
 def plan(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
@@ -253,11 +359,34 @@ def plan(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_
       v_target: [B] the behaviour planner's speed [m/s]; target_lane: [B] int its lane.
       others: ``(ds, d, v, length, width, active)``, each [N, B].
       lanes: the static :class:`~jaxfrenet.sim.road.Lanes`.
+    Batches larger than ``grid.chunk`` are planned ``grid.chunk`` environments
+    at a time (``lax.map``); the result does not depend on the chunking.
     """
-    v_f, d_f, t_f, on_road = candidate_grid(v_target, target_lane, lanes, params, grid)
-    d_target = jnp.asarray(target_lane, jnp.float32) * lanes.width
-    cost, ok, lon, lat = evaluate_candidates(v, a, d, d_dot, d_ddot, v_f, d_f, t_f, v_target, d_target,
-                                             others, ego_length, ego_width, params, grid)
+    ego = jnp.broadcast_arrays(*(jnp.asarray(x, jnp.float32) for x in (v, a, d, d_dot, d_ddot, v_target)))
+    lane = jnp.broadcast_to(jnp.asarray(target_lane, jnp.int32), ego[0].shape)
+    inputs = (tuple(ego), lane, tuple(others))
+    run = lambda x: _plan(*x[0][:5], x[0][5], x[1], x[2], ego_length, ego_width, lanes, params, grid)
+    size = ego[0].shape[-1] if ego[0].ndim else 1
+    if not grid.chunk or ego[0].ndim != 1 or size <= grid.chunk:
+        return run(inputs)
+    n = -(-size // grid.chunk)
+    pad = n * grid.chunk - size
+
+    def split(x):       # [..., B] -> [n, ..., chunk], padded with the last environment
+        x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)], mode="edge")
+        return jnp.moveaxis(x.reshape(x.shape[:-1] + (n, grid.chunk)), -2, 0)
+
+    def merge(x):       # [n, ..., chunk] -> [..., B]
+        x = jnp.moveaxis(x, 0, -2)
+        return x.reshape(x.shape[:-2] + (n * grid.chunk,))[..., :size]
+
+    return jax.tree.map(merge, jax.lax.map(run, jax.tree.map(split, inputs)))
+
+
+def _plan(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
+          params: LatticeParams, grid: LatticeGrid) -> Plan:
+    cost, ok, lon, lat, on_road, (v_f, d_f, t_f) = _evaluate_grid(
+        v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes, params, grid)
     ok = ok & on_road
     masked = jnp.where(ok, cost, jnp.inf)
     best = jnp.argmin(masked, axis=0).astype(jnp.int32)
