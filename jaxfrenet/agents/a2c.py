@@ -56,7 +56,9 @@ class A2CConfig:
     anneal_lr: bool = False             # SB3: constant
     rmsprop_alpha: float = 0.99
     rmsprop_eps: float = 1e-5
-    gamma: float = 0.99
+    # gamma 0.95, not the published 0.99: under 0.99 crawling "forever" is
+    # worth more than arriving in the paper reward (see DDPGConfig.gamma).
+    gamma: float = 0.95
     gae_lambda: float = 1.0
     ent_coef: float = 0.0
     vf_coef: float = 0.5

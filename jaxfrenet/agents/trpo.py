@@ -63,7 +63,9 @@ class TRPOConfig:
     # gradient and Fisher estimates), still several updates per second.
     num_envs: int = 1024
     num_steps: int = 8
-    gamma: float = 0.99
+    # gamma 0.95, not the published 0.99: under 0.99 crawling "forever" is
+    # worth more than arriving in the paper reward (see DDPGConfig.gamma).
+    gamma: float = 0.95
     gae_lambda: float = 0.98
     max_kl: float = 0.01
     cg_iters: int = 10
