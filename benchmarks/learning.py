@@ -2,7 +2,7 @@
 
     python -m benchmarks.learning --budget full                 # all learners, default budgets
     python -m benchmarks.learning --budget quick                # PPO and DDPG, short runs
-    python -m benchmarks.learning --algos ppo trpo --presets reference
+    python -m benchmarks.learning --algos ppo trpo --presets reference   # replaces those rows only
 
 Each run is ``python -m jaxfrenet.train algo=<algo> env.preset=<preset>`` in a
 subprocess (its whole wall-clock is timed, compilation and the final
@@ -51,6 +51,13 @@ def run_one(algo: str, preset: str, extra: list[str], out_root: Path) -> dict:
     total = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    (run_dir / "command.json").write_text(json.dumps({"cmd": cmd, "wall_s": total}, indent=1))
+    return collect(algo, preset, extra, run_dir)
+
+
+def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
+    """The benchmark row of a finished run directory (``--collect`` rebuilds rows without training)."""
+    total = json.loads((run_dir / "command.json").read_text())["wall_s"]
     summary = json.loads((run_dir / "summary.json").read_text())
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
@@ -85,6 +92,8 @@ def main(argv=None):
     ap.add_argument("--algos", nargs="+", choices=ALGOS)
     ap.add_argument("--presets", nargs="+", default=None, choices=["paper", "reference"])
     ap.add_argument("--out", default="learning")
+    ap.add_argument("--collect", action="store_true",
+                    help="rebuild the rows from the run directories already in results/learning/")
     args = ap.parse_args(argv)
     algos = args.algos or (tuple(QUICK) if args.budget == "quick" else ALGOS)
     presets = args.presets or (["paper"] if args.budget == "quick" else ["paper", "reference"])
@@ -96,7 +105,22 @@ def main(argv=None):
                 continue           # the reference preset's logs have no DQN
             extra = list(QUICK.get(algo, [])) if args.budget == "quick" else []
             extra += ["eval_scenarios=1000"]
+            if args.collect:
+                run_dir = out_root / f"{algo}-{preset}"
+                if (run_dir / "command.json").exists():
+                    rows.append(collect(algo, preset, extra, run_dir))
+                continue
             rows.append(run_one(algo, preset, extra, out_root))
+    # A run of some learners or presets replaces their rows and keeps the others.
+    previous = RESULTS / f"{args.out}.json"
+    if previous.exists():
+        try:
+            old = json.loads(previous.read_text())
+        except json.JSONDecodeError:
+            old = {}
+        if old.get("budget") == args.budget:
+            done = {(r["algo"], r["preset"]) for r in rows}
+            rows = [r for r in old.get("rows", []) if (r["algo"], r["preset"]) not in done] + rows
     print(f"wrote {write(args.out, {'budget': args.budget, 'rows': rows})}")
     return rows
 

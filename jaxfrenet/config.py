@@ -95,7 +95,7 @@ GLOSSARY = {
     "normalize_advantages": "normalise advantages per minibatch", "reward_scale": "multiplies rewards for learning",
     "network": "encoder: conv (the paper's), mlp, or auto", "shared_encoder": "actor and critic share one encoder",
     "conv_features": "filters of the vehicles' 1-D convolution", "ego_conv_features": "filters of the ego's 1-D convolution",
-    "conv_kernel": "convolution width along time (rows)", "conv_stride": "convolution stride along time (rows)",
+    "conv_kernel": "convolution width along time (rows; 0 = auto)", "conv_stride": "convolution stride along time (rows; 0 = auto)",
     "conv_hidden": "dense layers after the convolutions", "conv_activation": "activation of the conv encoder",
     "mlp_hidden": "hidden layers of the MLP encoder", "mlp_activation": "activation of the MLP encoder",
     "log_std_init": "initial log standard deviation of the Gaussian policy",

@@ -232,3 +232,22 @@ def test_conv_kernel_longer_than_the_history_is_rejected():
 def test_discrete_env_is_rejected():
     with pytest.raises(ValueError, match="continuous"):
         ppo.make_learner(CFG, probes.ActionReward("discrete"), None)
+
+
+def test_auto_conv_window_fits_both_presets():
+    """conv_kernel = conv_stride = 0: a window per RL step on the paper preset's 30 rows, the
+    released code's kernel 2, stride 1 on the reference preset's 5 (the default config of every
+    learner must build on both)."""
+    from jaxfrenet import HighwayEnv
+    from jaxfrenet.agents import a2c, ddpg, dqn, networks, trpo
+    want = {"paper": (10, 10), "reference": (2, 1)}
+    for preset, window in want.items():
+        for mode, configs in (("continuous", (ppo.PPOConfig(), a2c.A2CConfig(), trpo.TRPOConfig(), ddpg.DDPGConfig())),
+                              ("discrete", (dqn.DQNConfig(),))):
+            env = HighwayEnv(preset, action_mode=mode)
+            for config in configs:
+                spec = networks.encoder_spec(config, env)
+                assert (spec.kernel, spec.stride) == window, (preset, type(config).__name__)
+    # An explicit window is kept.
+    spec = networks.encoder_spec(dataclasses.replace(ppo.PPOConfig(), conv_kernel=3, conv_stride=2), HighwayEnv())
+    assert (spec.kernel, spec.stride) == (3, 2)

@@ -76,8 +76,11 @@ class A2CConfig:
     # preset: three non-overlapping windows over the 30-tick history (cheap on CPU).
     conv_features: int = 16
     ego_conv_features: int = 4
-    conv_kernel: int = 10
-    conv_stride: int = 10
+    # 0 = auto (networks.encoder_spec): kernel = stride = one RL step of rows
+    # where the history has a row per tick (the paper preset: 10), else the
+    # released code's kernel 2, stride 1 (the reference preset's 5 rows).
+    conv_kernel: int = 0
+    conv_stride: int = 0
     conv_hidden: tuple[int, ...] = (64,)
     conv_activation: str = "relu"
     mlp_hidden: tuple[int, ...] = (64, 64)

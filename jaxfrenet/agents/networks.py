@@ -232,6 +232,19 @@ class QNetwork(nn.Module):
 
 
 # ----------------------------------------------------------------------------- from a config
+def _auto_window(rows: int, ticks_per_step: int | None) -> tuple[int, int]:
+    """``conv_kernel = conv_stride = 0``: the conv window for a history of ``rows``.
+
+    Where the history holds a whole number (> 1) of RL steps of one row per
+    tick (the paper preset: 30 rows, 10 ticks per step), one non-overlapping
+    window per step; otherwise (the reference preset's 5 sampled rows) the
+    released code's kernel 2, stride 1 (PAPER_CODE.md §8.1).
+    """
+    if ticks_per_step and rows > ticks_per_step and rows % ticks_per_step == 0:
+        return ticks_per_step, ticks_per_step
+    return min(2, rows), 1
+
+
 def encoder_spec(config, env) -> EncoderSpec:
     """The encoder the config's network fields describe, for ``env``'s observations.
 
@@ -255,15 +268,19 @@ def encoder_spec(config, env) -> EncoderSpec:
     if len(obs_shape) != 2:
         raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
                          f"{obs_shape} (use network='mlp')")
-    if not 1 <= config.conv_kernel <= obs_shape[0]:
-        raise ValueError(f"conv_kernel={config.conv_kernel} must be in [1, {obs_shape[0]}] (the "
-                         f"observation has {obs_shape[0]} time rows)")
-    if config.conv_stride < 1:
-        raise ValueError(f"conv_stride={config.conv_stride} must be >= 1")
+    kernel, stride = config.conv_kernel, config.conv_stride
+    if kernel == 0 or stride == 0:
+        auto_kernel, auto_stride = _auto_window(obs_shape[0], getattr(env, "ticks_per_step", None))
+        kernel, stride = kernel or auto_kernel, stride or auto_stride
+    if not 1 <= kernel <= obs_shape[0]:
+        raise ValueError(f"conv_kernel={kernel} must be in [1, {obs_shape[0]}] (the "
+                         f"observation has {obs_shape[0]} time rows; 0 picks one)")
+    if stride < 1:
+        raise ValueError(f"conv_stride={stride} must be >= 1 (0 picks one)")
     ego = int(env.ego_features)
     if not 0 <= ego < obs_shape[1]:
         raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
     return EncoderSpec(
         kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
-        ego_conv_features=config.ego_conv_features, kernel=config.conv_kernel,
-        stride=config.conv_stride, hidden=tuple(config.conv_hidden), activation=activation)
+        ego_conv_features=config.ego_conv_features, kernel=kernel,
+        stride=stride, hidden=tuple(config.conv_hidden), activation=activation)
