@@ -97,11 +97,15 @@ for _i, _case in enumerate(("case1", "case2", "case3")):
 ROWS = (("speed", "Speed"), ("safety", "Safety"), ("comfort", "Comfort"), ("average", "Average"),
         ("success_rate", "Success %"), ("collision_rate", "Collision %"), ("mean_return", "Return"))
 BASELINES = ("safe", "agile")
+# Uniform random actions in the paper preset: the floor "clearly beats the random policy" is
+# measured against (continuous: the trajectory actions; discrete: keep / left / right).
+RANDOM = {"random": "continuous", "random-discrete": "discrete"}
 SCENARIO_SETS = ("test", "case1", "case2", "case3", "all")
 
 USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
 
-  agents=safe,agile,ddpg:runs/a,dqn:runs/b   what to evaluate: the baselines by name, trained agents as
+  agents=safe,agile,ddpg:runs/a,dqn:runs/b   what to evaluate: the baselines (safe, agile, and random or
+                                            random-discrete: uniform actions) by name, trained agents as
                                             label:run_dir (the run's best checkpoint; label:run_dir:last
                                             for its last one)
   scenarios=test                            test (the fixed random set), case1, case2, case3, all, or a
@@ -144,13 +148,13 @@ def _parse(args):
     agents = []
     for spec in values["agents"].split(","):
         spec = spec.strip()
-        if spec in BASELINES:
+        if spec in BASELINES or spec in RANDOM:
             agents.append((spec, None, None))
             continue
         parts = spec.split(":")
         if len(parts) not in (2, 3) or not parts[0] or not parts[1]:
-            raise ConfigError(f"bad agent {spec!r}: use a baseline name ({', '.join(BASELINES)}) or label:run_dir"
-                              + _suggest(spec, BASELINES))
+            raise ConfigError(f"bad agent {spec!r}: use a baseline name ({', '.join(BASELINES + tuple(RANDOM))}) "
+                              "or label:run_dir" + _suggest(spec, BASELINES + tuple(RANDOM)))
         which = parts[2] if len(parts) == 3 else "best"
         if which not in ("best", "last"):
             raise ConfigError(f"bad agent {spec!r}: the checkpoint is best or last, not {which!r}")
@@ -165,7 +169,12 @@ def load_policies(agents):
     from jaxfrenet import runs as R
     out = []
     for label, run_dir, which in agents:
-        if run_dir is None:
+        if label in RANDOM and run_dir is None:
+            env = HighwayEnv("paper", action_mode=RANDOM[label])
+            space = env.action_space
+            out.append((label, lambda s, o, k, space=space: space.sample(k, (o.shape[0],)), env,
+                        env.default_params))
+        elif run_dir is None:
             env = HighwayEnv("paper")
             params = env.default_params
             act = BL.make_policy(env, params, label)

@@ -28,15 +28,16 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected):
 
 
 def test_baselines_on_a_small_test_set_write_every_output(tmp_path):
-    out = evaluate(["agents=safe,agile", "scenarios=test", "num_scenarios=32", f"out_dir={tmp_path}"])
+    out = evaluate(["agents=safe,agile,random", "scenarios=test", "num_scenarios=32", f"out_dir={tmp_path}"])
     assert out.returncode == 0, out.stderr[-2000:]
     assert "| Speed |" in out.stdout and "paper Safe Baseline" in out.stdout
     for name in ("table-test.md", "table-test.csv", "bars-test.png", "results.json"):
         assert (tmp_path / name).exists(), name
     res = json.loads((tmp_path / "results.json").read_text())["test"]
-    assert set(res) == {"safe", "agile"}
+    assert set(res) == {"safe", "agile", "random"}
     for s in res.values():
         assert 0 <= s["speed"] <= 100 and 0 <= s["safety"] <= 100 and s["episodes"] == 32
+    assert res["random"]["success_rate"] < res["safe"]["success_rate"]     # uniform actions drive badly
 
 
 def test_markdown_table_has_the_papers_layout():
