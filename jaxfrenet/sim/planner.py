@@ -172,6 +172,12 @@ def _overlap_bits(pos, vel, pos_o, vel_o, half_size, half_step, active=None):
     margins.  Bit ``j % 32`` of word ``j // 32`` is set where
     ``|pos - pos_o[j]| < half_size[j] + |vel - vel_o[j]| * half_step`` (and
     ``active[j]``).  Returns a list of uint32 [..., K, B] words.
+
+    The other vehicles are predicted at constant speed along their lanes; the
+    ``|vel - vel_o| * half_step`` term widens the margin by the relative motion
+    over half a sample interval, so that two boxes cannot pass through each
+    other between samples.  A candidate collides where the longitudinal and
+    the lateral words share a bit at one sample (one vehicle, both axes).
     """
     n = pos_o.shape[0]
     words = []
