@@ -434,7 +434,7 @@ class HighwayEnv:
 
         seen = jax.tree.map(lambda x: _take_static(x, self._row_ticks), seen)
         seed = crng.seed_from_key(key)
-        rows = _materialise(gate, lambda: self._rows(seen, traffic, params, seed))
+        rows = _materialise(gate, lambda: self._rows(seen, traffic, params, seed, gate))
         rows = _batch_first(gate, rows)                                        # [B, t, F]
         history = self._push_history(state.history, rows)
         lane = self.lanes.index(ego.d)
@@ -481,7 +481,7 @@ class HighwayEnv:
         num_envs = ego.s.shape[-1]
         ds, dd = self._offsets(ego, traffic)
         seen = (ds[None], dd[None], ego.d[None], ego.v[None], ego.distance[None])
-        row = _batch_first(gate, _materialise(gate, lambda: self._rows(seen, traffic, params, seed)))
+        row = _batch_first(gate, _materialise(gate, lambda: self._rows(seen, traffic, params, seed, gate)))
         history = jnp.broadcast_to(row, (num_envs, self._stored_rows, self._num_features))
         return EnvState(ego=ego, traffic=traffic, history=history,
                         step=jnp.zeros((num_envs,), jnp.int32),
@@ -500,12 +500,15 @@ class HighwayEnv:
         """Gap [m] and speed of the ego's leader (reduces the vehicle axis)."""
         hl, hw = self._half_sums(traffic)
         gaps = leader_gaps(ds, dd, hl, hw, traffic.active, params.lateral_margin)
-        gap = jnp.min(gaps, axis=0)
-        v = jnp.max(jnp.where(gaps == gap, traffic.v, -jnp.inf), axis=0)
+        gap = _over_vehicles(jnp.minimum, gaps)
+        v = _over_vehicles(jnp.maximum, jnp.where(gaps == gap, traffic.v, -jnp.inf))
         return gap, jnp.where(jnp.isinf(gap), 0.0, v)
 
-    def _rows(self, seen, traffic, params, seed):
-        """Observation rows [t, F, B] for the per-tick ``seen`` values (each [t, ...])."""
+    def _rows(self, seen, traffic, params, seed, gate=None):
+        """Observation rows [t, F, B] for the per-tick ``seen`` values (each [t, ...]).
+
+        ``gate``: see :func:`_materialise` (inner fusion barriers; ``None`` on cold paths).
+        """
         ds, dd, ego_d, ego_v, distance = seen
         if self.preset == "paper":
             noise = None
@@ -513,7 +516,8 @@ class HighwayEnv:
                 noise = crng.normal(seed, (2, len(obs_lib.PAPER_REGIONS)) + ego_d.shape, _NOISE_STREAM)
             hl, _ = self._half_sums(traffic)
             return obs_lib.paper_rows(distance, ego_d, ds, dd, hl, traffic.active, params, self.lanes, noise,
-                                      lane_blocks=self._lane_blocks)
+                                      lane_blocks=self._lane_blocks,
+                                      materialise=functools.partial(_materialise, gate))
         noise = None
         if self.observation_noise:
             noise = crng.normal(seed, (len(obs_lib.REFERENCE_REGIONS),) + ego_d.shape, _NOISE_STREAM)
@@ -724,7 +728,7 @@ class HighwayEnv:
         # --- one ego-versus-traffic pass on the new state -----------------------------
         ds, dd = self._offsets(new_ego, new_traffic)
         hl, hw = self._half_sums(new_traffic)
-        hit = jnp.any(new_traffic.active & (jnp.abs(ds) < hl) & (jnp.abs(dd) < hw), axis=0)
+        hit = _over_vehicles(jnp.logical_or, new_traffic.active & (jnp.abs(ds) < hl) & (jnp.abs(dd) < hw))
         lead_gap, lead_v = self._ego_leader(new_traffic, ds, dd, params)
         if self.preset == "paper":
             right_edge, left_edge = self.lanes.edges
@@ -801,6 +805,20 @@ def _select_env(done, fresh: EnvState, current: EnvState) -> EnvState:
         history=jnp.where(done[:, None, None], fresh.history, current.history),
         step=sel(fresh.step, current.step), episode_return=sel(fresh.episode_return, current.episode_return),
         lane=sel(fresh.lane, current.lane))
+
+
+def _over_vehicles(op, x):
+    """Reduces the vehicle axis (axis 0) of ``x [N, B]`` with the binary ``op``.
+
+    Unrolled into ``N - 1`` elementwise ops: XLA-CPU emits a reduction over a
+    major axis as a slow strided loop (measured: ``jnp.any`` of the tick's
+    collision test took 14 % of an RL step), while the elementwise chain fuses
+    into one pass vectorised over environments.  Exact: ``op`` is min, max or or.
+    """
+    out = x[0]
+    for j in range(1, x.shape[0]):
+        out = op(out, x[j])
+    return out
 
 
 def _take_static(x, indices: tuple[int, ...]):

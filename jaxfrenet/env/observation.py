@@ -82,16 +82,38 @@ def nearest_in_regions(region, ds, dd, num_regions: int):
     return jnp.isfinite(best), best_s, best_d
 
 
-def _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes, per_lane: int):
+def _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes, per_lane: int,
+                           materialise=None):
     """The 14 paper regions when slot ``j`` always holds a vehicle of lane ``j // per_lane``.
 
     Searches each lane's ``per_lane`` slots for its nearest vehicle in five
     categories (ahead, behind, alongside, up, down), then maps lanes to the
     ego-relative regions: ~2.3x fewer operations than searching all vehicles
     for every region.  Same result as the general search for traffic at its
-    lanes' centres.
+    lanes' centres.  ``materialise(fn)`` (optional) computes the per-lane
+    search into a buffer of its own; without it XLA-CPU fuses the whole search
+    into each of the 28 feature outputs (measured: ~20 % of an RL step).
     """
-    categories = ("front", "back", "along", "up", "down")
+    search = lambda: _search_lane_blocks(ds, dd, half_length_sum, active, lanes, per_lane)
+    per_block = search() if materialise is None else materialise(search)
+    region_cat = [0, 1] + [2, 3, 4] * 4
+    e = ego_lane - lanes.min_index
+    out = [jnp.full(ego_lane.shape, jnp.inf, jnp.float32), jnp.zeros(ego_lane.shape, jnp.float32),
+           jnp.zeros(ego_lane.shape, jnp.float32)]
+    results = [[], [], []]
+    for r, rel in enumerate(_PAPER_REGION_LANE.astype(int)):
+        vals = list(out)
+        for a in range(lanes.num):
+            here = (e + rel) == a
+            vals = [jnp.where(here, per_block[a][q][region_cat[r]], vals[q]) for q in range(3)]
+        for q in range(3):
+            results[q].append(vals[q])
+    best, s_sel, d_sel = (jnp.stack(x) for x in results)
+    return jnp.isfinite(best), s_sel, d_sel
+
+
+def _search_lane_blocks(ds, dd, half_length_sum, active, lanes, per_lane: int):
+    """Per lane: ``(|Δs|, Δs, Δd)`` of its nearest vehicle per category, each [5, ..., B]."""
     per_block = []
     for a in range(lanes.num):
         lo = a * per_lane
@@ -109,24 +131,11 @@ def _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes, per
             best_s = jnp.where(better, bds[..., j, :], best_s)
             best_d = jnp.where(better, bdd[..., j, :], best_d)
         per_block.append((best, best_s, best_d))
-    region_cat = [0, 1] + [2, 3, 4] * 4
-    e = ego_lane - lanes.min_index
-    out = [jnp.full(ego_lane.shape, jnp.inf, jnp.float32), jnp.zeros(ego_lane.shape, jnp.float32),
-           jnp.zeros(ego_lane.shape, jnp.float32)]
-    results = [[], [], []]
-    for r, rel in enumerate(_PAPER_REGION_LANE.astype(int)):
-        vals = list(out)
-        for a in range(lanes.num):
-            here = (e + rel) == a
-            vals = [jnp.where(here, per_block[a][q][region_cat[r]], vals[q]) for q in range(3)]
-        for q in range(3):
-            results[q].append(vals[q])
-    best, s_sel, d_sel = (jnp.stack(x) for x in results)
-    return jnp.isfinite(best), s_sel, d_sel
+    return per_block
 
 
 def paper_rows(distance, ego_d, ds, dd, half_length_sum, active, params, lanes, noise=None,
-               lane_blocks: int | None = None):
+               lane_blocks: int | None = None, materialise=None):
     """``paper``-layout rows.
 
     Args:
@@ -140,6 +149,8 @@ def paper_rows(distance, ego_d, ds, dd, half_length_sum, active, params, lanes, 
       lane_blocks: static; if set, slot ``j`` holds a vehicle of lane
         ``min_index + j // lane_blocks`` (the paper scenario layout), which
         allows a cheaper search.
+      materialise: optional ``fn -> fn()`` that computes ``fn`` into buffers
+        of its own (the env's fusion barrier), applied to the lane-block search.
     Returns:
       rows [..., 30, B].
     """
@@ -147,7 +158,7 @@ def paper_rows(distance, ego_d, ds, dd, half_length_sum, active, params, lanes, 
     ego_lane = jnp.clip(jnp.round(ego_d / lw), lanes.min_index, lanes.max_index)
     if lane_blocks:
         occ, s_sel, d_sel = _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes,
-                                                   lane_blocks)
+                                                   lane_blocks, materialise)
     else:
         rel = jnp.round((ego_d[..., None, :] + dd) / lw) - ego_lane[..., None, :]
         ahead = ds > 0.0
