@@ -12,6 +12,24 @@ from jaxfrenet import HighwayEnv
 
 B = 64          # batch used by the contract tests
 
+# The longest tests, measured (seconds, one process): run first, so that with
+# ``pytest -n 2`` neither worker is left with one of them at the end while the
+# other idles (longest-first scheduling).
+_LONGEST_FIRST = (
+    "tests/test_notebooks.py::test_every_notebook_runs_top_to_bottom",       # 283
+    "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 27-58 each
+    "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 56
+    "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 39
+    "tests/test_evaluate.py::test_baselines_on_a_small_test_set",            # 37
+    "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 33
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = lambda item: next((i for i, p in enumerate(_LONGEST_FIRST) if item.nodeid.startswith(p)),
+                             len(_LONGEST_FIRST))
+    items.sort(key=rank)      # stable: the rest keep their collection order
+
 
 @functools.lru_cache(maxsize=None)
 def make_env(preset="paper", action_mode="continuous", **kw):

@@ -1,0 +1,93 @@
+"""The paper's "best MA100" statistic, taken on a trained agent's own episodes.
+
+    python -m benchmarks.ma100 benchmarks/results/learning/trpo-reference
+
+The paper's logs report the maximum of a 100-episode moving average of the
+training returns over a whole run (13,653 episodes for its TRPO).  That is an
+extreme value: the larger the spread of the returns and the more windows, the
+further it sits above the mean.  This script plays the final deterministic
+policy of a run on fresh random scenarios, collects ``--episodes`` returns,
+and reports the same maximum over shuffled orders (the episodes are i.i.d.,
+but the order in which a synchronised batch finishes them is not: fast
+episodes finish first), beside the mean and standard deviation.
+"""
+from __future__ import annotations
+
+import argparse
+
+import jax
+import numpy as np
+
+from benchmarks._common import write
+from jaxfrenet.runs import load_agent
+
+WINDOW = 100
+
+
+def episode_returns(run_dir: str, episodes: int, num_envs: int = 1024, seed: int = 12345):
+    """At least ``episodes`` returns of the run's policy, and their lengths (steps)."""
+    policy, env, params, _ = load_agent(run_dir)
+
+    def play(key, steps):
+        obs, state = env.reset_batch(key, params, num_envs)
+
+        def body(carry, k):
+            obs, state = carry
+            ka, ks = jax.random.split(k)
+            obs, state, _, _, _, info = env.step_batch(ks, state, policy(None, obs, ka), params)
+            return (obs, state), (info["episode_done"], info["episode_return"], info["episode_length"])
+
+        return jax.lax.scan(body, (obs, state), jax.random.split(key, steps))[1]
+
+    rollout = jax.jit(play, static_argnums=1)
+    steps = int(params.max_steps)
+    returns, lengths = [], []
+    key = jax.random.key(seed)
+    while sum(r.size for r in returns) < episodes:
+        key, k = jax.random.split(key)
+        done, ret, length = map(np.asarray, rollout(k, steps))
+        # Each env's first episode ends within max_steps (truncation), so it is
+        # always complete; later ones that finish inside the window are biased
+        # towards short episodes.  Keep the first only.
+        if not done.any(axis=0).all():
+            raise RuntimeError("an episode outlived max_steps: the truncation did not fire")
+        first = np.argmax(done, axis=0)
+        envs = np.arange(num_envs)
+        returns.append(ret[first, envs])
+        lengths.append(length[first, envs])
+    return np.concatenate(returns), np.concatenate(lengths)
+
+
+def best_moving_average(returns: np.ndarray, episodes: int, shuffles: int, seed: int = 0) -> np.ndarray:
+    """Max of the WINDOW-episode moving average over ``episodes`` shuffled returns, per shuffle."""
+    rng = np.random.default_rng(seed)
+    kernel = np.ones(WINDOW) / WINDOW
+    return np.asarray([np.convolve(rng.permutation(returns)[:episodes], kernel, "valid").max()
+                       for _ in range(shuffles)])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir")
+    ap.add_argument("--episodes", type=int, default=13653, help="the paper's TRPO run had 13,653")
+    ap.add_argument("--shuffles", type=int, default=20)
+    ap.add_argument("--out", default="ma100")
+    args = ap.parse_args(argv)
+    if args.episodes < WINDOW:
+        raise SystemExit(f"--episodes must be at least {WINDOW}, got {args.episodes}")
+    returns, lengths = episode_returns(args.run_dir, args.episodes)
+    best = best_moving_average(returns, args.episodes, args.shuffles)
+    row = {"run_dir": args.run_dir, "episodes": args.episodes, "collected": int(returns.size),
+           "mean_return": float(returns.mean()), "std_return": float(returns.std()),
+           "mean_length": float(lengths.mean()), "best_ma100_median": float(np.median(best)),
+           "best_ma100_min": float(best.min()), "best_ma100_max": float(best.max()),
+           "shuffles": args.shuffles}
+    print(f"{returns.size} episodes: mean return {row['mean_return']:.1f} (std {row['std_return']:.1f}, "
+          f"{row['mean_length']:.1f} steps); best MA{WINDOW} over {args.episodes} shuffled episodes: "
+          f"median {row['best_ma100_median']:.1f} (range {row['best_ma100_min']:.1f}-{row['best_ma100_max']:.1f} "
+          f"over {args.shuffles} shuffles)")
+    print("wrote", write(args.out, {"rows": [row]}))
+
+
+if __name__ == "__main__":
+    main()
