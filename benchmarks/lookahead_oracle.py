@@ -10,8 +10,9 @@ with ``horizon`` steps of a base policy, and takes the command whose simulated
 return is highest.  Base policies: ``keep`` (never change lanes) and
 ``greedy`` (move to the adjacent lane whose nearest vehicle ahead is farthest,
 when it beats the current lane by 5 m and nobody is alongside).  Horizon 0 runs
-the base policy alone.  Each env's first episode is scored (it always ends by
-``max_steps``, so none is cut off and short episodes are not favoured).
+the base policy alone.  Each env's first episode is scored (``evaluate_policy``:
+it always ends by ``max_steps``, so none is cut off and short episodes are not
+favoured).
 
 This is not a learner: it reads the true state and plans with the true model.
 It bounds from below what a policy can reach, beside the learners' returns in
@@ -27,6 +28,7 @@ import numpy as np
 
 from benchmarks._common import machine, table, write
 from jaxfrenet import HighwayEnv
+from jaxfrenet.evaluate import evaluate_policy
 from jaxfrenet.sim import road as road_lib
 
 COMMANDS = (-1.0, 0.0, 1.0)          # right, keep, left (the code's 1-D lateral action)
@@ -85,24 +87,14 @@ def make_run(env: HighwayEnv, params, num_envs: int, horizon: int, base: str):
         return (jnp.argmax(values, axis=0).astype(jnp.float32) - 1.0)[:, None]
 
     def run(key):
-        _, state = env.reset_batch(key, params, num_envs)
+        state = jax.jit(lambda k: env.reset_batch(k, params, num_envs)[1])(key)
+        # A step's key only seeds perception noise (none in this preset) and
+        # auto-resets (none within the first episode), so the lookahead is exact
+        # whatever keys it uses.
+        scores = evaluate_policy(env, params, lambda s, obs, k: act(s, k), state=state, key=key)
+        return scores["done"], scores["episode_return"], scores["success"]
 
-        def body(carry, k):
-            state, first_done, ret, success = carry
-            # The planner's key is the step's key: with no perception noise the
-            # lookahead then reproduces the step exactly.
-            _, state, _, _, _, info = env.step_batch(k, state, act(state, k), params)
-            new = info["episode_done"] & ~first_done
-            ret = jnp.where(new, info["episode_return"], ret)
-            success = jnp.where(new, info["success"], success)
-            return (state, first_done | info["episode_done"], ret, success), None
-
-        zeros = jnp.zeros((num_envs,), jnp.float32)
-        init = (state, jnp.zeros((num_envs,), bool), zeros, jnp.zeros((num_envs,), bool))
-        (_, done, ret, success), _ = jax.lax.scan(body, init, jax.random.split(key, int(params.max_steps)))
-        return done, ret, success
-
-    return jax.jit(run)
+    return run
 
 
 def main(argv=None):

@@ -19,42 +19,30 @@ import jax
 import numpy as np
 
 from benchmarks._common import write
+from jaxfrenet.evaluate import evaluate_policy
 from jaxfrenet.runs import load_agent
 
 WINDOW = 100
 
 
 def episode_returns(run_dir: str, episodes: int, num_envs: int = 1024, seed: int = 12345):
-    """At least ``episodes`` returns of the run's policy, and their lengths (steps)."""
+    """At least ``episodes`` returns of the run's policy, and their lengths (steps).
+
+    Each batch of ``num_envs`` fresh random scenarios is scored on its first
+    episode (``evaluate_policy``): it always ends by ``max_steps``, so none is
+    cut off and short episodes are not favoured.
+    """
     policy, env, params, _ = load_agent(run_dir)
-
-    def play(key, steps):
-        obs, state = env.reset_batch(key, params, num_envs)
-
-        def body(carry, k):
-            obs, state = carry
-            ka, ks = jax.random.split(k)
-            obs, state, _, _, _, info = env.step_batch(ks, state, policy(None, obs, ka), params)
-            return (obs, state), (info["episode_done"], info["episode_return"], info["episode_length"])
-
-        return jax.lax.scan(body, (obs, state), jax.random.split(key, steps))[1]
-
-    rollout = jax.jit(play, static_argnums=1)
-    steps = int(params.max_steps)
+    reset = jax.jit(lambda k: env.reset_batch(k, params, num_envs)[1])
     returns, lengths = [], []
     key = jax.random.key(seed)
     while sum(r.size for r in returns) < episodes:
-        key, k = jax.random.split(key)
-        done, ret, length = map(np.asarray, rollout(k, steps))
-        # Each env's first episode ends within max_steps (truncation), so it is
-        # always complete; later ones that finish inside the window are biased
-        # towards short episodes.  Keep the first only.
-        if not done.any(axis=0).all():
+        key, k_reset, k_run = jax.random.split(key, 3)
+        scores = evaluate_policy(env, params, policy, state=reset(k_reset), key=k_run)
+        if not scores["done"].all():
             raise RuntimeError("an episode outlived max_steps: the truncation did not fire")
-        first = np.argmax(done, axis=0)
-        envs = np.arange(num_envs)
-        returns.append(ret[first, envs])
-        lengths.append(length[first, envs])
+        returns.append(scores["episode_return"])
+        lengths.append(scores["episode_length"])
     return np.concatenate(returns), np.concatenate(lengths)
 
 
