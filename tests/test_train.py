@@ -233,3 +233,26 @@ def test_asking_for_more_devices_than_exist_is_a_clear_error(cache_dir, tmp_path
     out = train(["algo=ppo", "num_devices=64", f"run_dir={tmp_path / 'x'}"], cache_dir)
     assert out.returncode == 2 and "only 1 device(s) available" in out.stderr
     assert "xla_force_host_platform_device_count" in out.stderr
+
+
+def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path, cache_dir):
+    """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
+    every time (all threads parked, 0 % CPU); ``jaxfrenet/__init__.py`` switches it off."""
+    args = ["algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128", "total_timesteps=1280",
+            "eval_scenarios=0", "progress=false", "tensorboard=false", f"run_dir={tmp_path / 'run'}"]
+    try:
+        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
+                             env=_env(cache_dir), timeout=300)
+    except subprocess.TimeoutExpired:
+        pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
+def test_the_scheduler_workaround_keeps_the_users_xla_flags():
+    code = "import jaxfrenet, os; print(os.environ['XLA_FLAGS'])"
+    run = lambda flags: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                                       env={**os.environ, "XLA_FLAGS": flags}).stdout.split()
+    assert run("--xla_force_host_platform_device_count=2") == [
+        "--xla_force_host_platform_device_count=2", "--xla_cpu_enable_concurrency_optimized_scheduler=false"]
+    assert run("--xla_cpu_enable_concurrency_optimized_scheduler=true") == [
+        "--xla_cpu_enable_concurrency_optimized_scheduler=true"]
