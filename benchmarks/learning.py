@@ -101,8 +101,6 @@ def main(argv=None):
     rows = []
     for preset in presets:
         for algo in algos:
-            if preset == "reference" and algo == "dqn":
-                continue           # the reference preset's logs have no DQN
             extra = list(QUICK.get(algo, [])) if args.budget == "quick" else []
             extra += ["eval_scenarios=1000"]
             if args.collect:

@@ -87,16 +87,16 @@ def section() -> str:
             out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | {_fmt(r['steps_per_s'])} | "
                        f"{r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} |")
         out.append("")
-        ref = [r for r in learn["rows"] if r["preset"] == "reference" and r.get("paper")]
+        ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:
             out.append("| reference preset | test-set return | last chunk's training return | best chunk's | "
                        "paper: final MA100 | paper: best MA100 | paper: hours |")
             out.append("|---|---:|---:|---:|---:|---:|---:|")
             for r in ref:
-                p = r["paper"]
+                p = r.get("paper")          # the paper's logs have no DQN
+                paper = (f"{p['final_ma100']:.1f} | {p['best_ma100']:.1f} | {p['hours']:.0f}" if p else " | | ")
                 out.append(f"| {r['algo']} | {r['test_return']:.1f} | {r['final_train_return']:.1f} | "
-                           f"{r['best_train_return']:.1f} | {p['final_ma100']:.1f} | {p['best_ma100']:.1f} | "
-                           f"{p['hours']:.0f} |")
+                           f"{r['best_train_return']:.1f} | {paper} |")
             out.append("")
     return "\n".join(out).rstrip() + "\n"
 
