@@ -6,13 +6,14 @@ with a pure-functional, jit/vmap-compiled simulator.
 """
 import os as _os
 
-# XLA-CPU (jaxlib 0.10.x) can deadlock -- every thread parked, the computation
+# XLA-CPU (jaxlib 0.10.2) can deadlock -- every thread parked, the computation
 # never finishing -- when its concurrency-optimised thunk scheduler runs some
 # of our programs: double DQN on the reference preset with num_seeds >= 2 and
-# 256 envs hangs in its first chunk, every time.  The default scheduler costs
-# 1-4 % of env throughput and runs them all.  XLA reads XLA_FLAGS when its CPU
-# backend starts, so this must precede the first JAX computation of the
-# process; set the flag yourself (``=true``) to keep XLA's choice.
+# 128 or 256 envs hangs in its first chunk, every time.  The default scheduler
+# runs them all, with bit-identical results; it costs 1-5 % of env throughput
+# at 4096 envs and is faster at 64-512 (README, "Scaling out").  XLA reads
+# XLA_FLAGS when its CPU backend starts, so this must precede the first JAX
+# computation of the process; set the flag yourself (``=true``) to keep XLA's.
 _FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} {_FLAG}=false".strip()
