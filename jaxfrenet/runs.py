@@ -172,12 +172,14 @@ def policy_state(state, batch_dims: int = 1):
     return apply(state)
 
 
-def load_agent(run_dir, which: str = "best", seed_index: int = 0):
+def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic: bool = True):
     """A trained agent from a run directory.
 
     Returns ``(policy, env, env_params, cfg)`` where ``policy(state, obs, key)
-    -> action`` is the learner's deterministic evaluation policy.  ``which`` is
-    ``"best"`` (falling back to the last) or ``"last"``.
+    -> action`` is the learner's deterministic evaluation policy, or with
+    ``deterministic=False`` its exploring one (the policy that produced its
+    training episodes: Gaussian samples, DDPG's action noise, DQN's final
+    epsilon).  ``which`` is ``"best"`` (falling back to the last) or ``"last"``.
     """
     from omegaconf import OmegaConf
 
@@ -197,7 +199,7 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0):
         template = policy_state(template)
     state, meta = load_checkpoint(path, template)
     one = jax.tree.map(lambda x: x[seed_index], state)
-    act = module.make_policy(one, acfg, env, deterministic=True)
+    act = module.make_policy(one, acfg, env, deterministic=deterministic)
     return (lambda s, obs, key: act(obs, key)), env, params, cfg
 
 
