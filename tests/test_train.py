@@ -108,7 +108,14 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
         assert best.stat().st_size < last.stat().st_size / 2
         policy, env, params, _ = R.load_agent(run, "best")
         obs, state = env.reset_batch(jax.random.key(0), params, 2)
-        assert policy(state, obs, jax.random.key(1)).shape[0] == 2
+        greedy = policy(state, obs, jax.random.key(1))
+        assert greedy.shape[0] == 2
+        # The exploring policy (the one of the training episodes) loads too.
+        explore, *_ = R.load_agent(run, "best", deterministic=False)
+        noisy = explore(state, obs, jax.random.key(1))
+        assert noisy.shape == greedy.shape
+        if algo == "ddpg":        # Gaussian action noise moves every continuous action
+            assert not np.allclose(np.asarray(noisy), np.asarray(greedy))
 
 
 def _state(run):
