@@ -107,6 +107,43 @@ def test_truncation_is_bootstrapped_with_3_step_returns():
     np.testing.assert_allclose(_q(rs, config, env, [0.0]), 1.0 / (1.0 - GAMMA), rtol=0.1)
 
 
+def test_td3_twin_critics_both_learn_the_discounted_values():
+    """TD3 (twin critics, target smoothing, delayed actor) on the two-step probe: Q_1 = Q_2 = gamma, then 1."""
+    env = probes.TwoStep()
+    config = dataclasses.replace(CFG, twin_critics=True, target_noise=0.2, target_noise_clip=0.5,
+                                 policy_frequency=2)
+    _, rs, metrics = _trained(env, config)
+    assert isinstance(rs.critic_params, tuple) and len(rs.critic_params) == 2
+    actor, critic = ddpg._networks(config, env)
+    obs = jnp.array([[0.0], [1.0]])
+    action = actor.apply(rs.actor_params, obs)
+    for i in range(2):
+        q = critic.apply(rs.critic_params[i], obs, action)
+        np.testing.assert_allclose(np.asarray(q), [GAMMA, 1.0], atol=0.1)
+    assert np.all(np.isfinite(metrics["critic_loss"][-10:]))
+
+
+def test_td_target_takes_the_smaller_critic():
+    reward = jnp.array([1.0, -10.0, 2.0])
+    discount = jnp.array([0.9, 0.0, 0.81])            # gamma^m (1 - terminated)
+    next_q = jnp.array([[3.0, 5.0, -1.0], [4.0, 1.0, -2.0]])
+    np.testing.assert_allclose(np.asarray(ddpg.td_target(reward, discount, next_q, 0.1)),
+                               [0.1 + 0.9 * 3.0, -1.0, 0.2 + 0.81 * -2.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ddpg.td_target(reward, discount, next_q[:1], 1.0)),
+                               [1.0 + 0.9 * 3.0, -10.0, 2.0 - 0.81], rtol=1e-6)
+
+
+def test_smoothed_action_noise_is_clipped_and_stays_in_the_box():
+    action = jnp.tile(jnp.array([[0.95, -0.2, 0.0]]), (20000, 1))
+    out = np.asarray(ddpg.smoothed_action(action, jax.random.key(3), 1.0, 0.5))
+    eps = out - np.asarray(action)
+    assert out.min() >= -1.0 and out.max() <= 1.0 and out[:, 0].max() == 1.0
+    assert np.abs(eps).max() <= 0.5 + 1e-6
+    # Away from the box edge the noise is N(0, 1) clipped at 0.5: P(|x| > 0.5) = 0.617.
+    np.testing.assert_allclose(np.mean(np.abs(eps[:, 2]) > 0.5 - 1e-6), 0.617, atol=0.02)
+    assert abs(eps[:, 2].mean()) < 0.02
+
+
 def test_action_reward_finds_the_best_action(action_reward):
     env, _, rs, metrics = action_reward
     act = ddpg.make_policy(rs, CFG, env)
@@ -180,6 +217,7 @@ def test_stochastic_policy_needs_a_key_and_stays_in_bounds(action_reward):
     ("network", "conv", "network='conv' needs"),
     ("buffer_size", 10**9, "replay memory estimate"),
     ("total_timesteps", 8, "total_timesteps=8 is less than"),
+    ("target_noise", -0.2, "target_noise=-0.2 must be >= 0"),
 ])
 def test_bad_config_raises_naming_the_field(field, value, match):
     config = dataclasses.replace(CFG, policy_frequency=2, **{field: value})

@@ -22,6 +22,11 @@ the transition's true next observation (``info["final_obs"]``), so a
 n-step ones (:func:`~jaxfrenet.agents.replay.nstep_push`):
 ``y = sum_k gamma^k r_k + gamma^m (1 - terminated) Q'(s_m, mu'(s_m))``.
 
+**TD3.**  ``twin_critics=True`` learns two critics and takes the smaller
+target, ``target_noise > 0`` adds clipped noise to the target action, and
+with the default delayed actor (``policy_frequency=2``) both make TD3
+(Fujimoto et al. 2018); the actor follows the first critic.
+
 **Exploration.**  Uniform random actions until ``learning_starts`` env steps
 (CleanRL / SB3), then the actor plus Gaussian noise (CleanRL, ``noise="gaussian"``)
 or an Ornstein-Uhlenbeck process per environment, reset when its episode
@@ -47,7 +52,7 @@ from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_me
                                      polyak, train_from)
 
 __all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy",
-           "check_config", "NETWORKS", "NOISES"]
+           "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES"]
 
 NETWORKS = networks.NETWORKS
 NOISES = ("gaussian", "ou")
@@ -72,6 +77,7 @@ class DDPGConfig:
     # (seed 0, 1000 test scenarios): 1.5M steps gave 88.6 % success and
     # Speed / Safety / Comfort 78 / 81 / 90; 3M steps 89.0 % but 68 / 81 / 39
     # -- the longer run kept its success and learned jerkier trajectories.
+    # Seed 0 is the lucky one: seeds 1 and 2 reach 63.4 % and 64.6 %.
     total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -122,6 +128,11 @@ class DDPGConfig:
     ou_sigma: float = 0.5               # the paper's OU process (reset at each episode start)
     ou_theta: float = 0.15
     ou_dt: float = 0.01
+    # -- TD3 (Fujimoto et al. 2018), each off by default.  With policy_frequency
+    # 2 (already the default, TD3's delayed actor) all three make TD3.
+    twin_critics: bool = False          # clipped double Q: the target takes the min of two critics
+    target_noise: float = 0.0           # target policy smoothing std in action units (TD3: 0.2); 0 = off
+    target_noise_clip: float = 0.5      # |smoothing noise| clip (TD3: 0.5)
     # -- networks: "auto" = the paper's conv encoder for [time, features]
     # observations, an MLP for flat ones.  Actor and critic have their own
     # encoders (the paper's DDPG: each had its own extractor copy).
@@ -199,7 +210,7 @@ def _validate(config: DDPGConfig):
                  positive=("actor_lr", "critic_lr", "max_replay_gib", "reward_scale"),
                  unit=("gamma", "tau"),
                  nonnegative=("learning_starts", "exploration_noise", "ou_sigma", "ou_theta", "ou_dt",
-                              "max_grad_norm"))
+                              "max_grad_norm", "target_noise", "target_noise_clip"))
     if config.noise not in NOISES:
         raise ValueError(f"noise={config.noise!r}; choose one of {NOISES}")
     if config.gradient_steps % config.policy_frequency:
@@ -208,6 +219,21 @@ def _validate(config: DDPGConfig):
     if config.total_timesteps < config.num_envs:
         raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
                          f"num_envs={config.num_envs} env steps")
+
+
+def smoothed_action(action, key, std: float, clip: float):
+    """TD3's target policy smoothing: ``clip(action + clip(N(0, std^2), -clip, clip), -1, 1)``."""
+    eps = jnp.clip(std * jax.random.normal(key, action.shape), -clip, clip)
+    return jnp.clip(action + eps, -1.0, 1.0)
+
+
+def td_target(reward, discount, next_q, reward_scale: float):
+    """``reward_scale r + discount min_i Q'_i`` with ``next_q`` ``[num_critics, B]``.
+
+    ``discount`` is ``gamma^m (1 - terminated)`` of the (n-step) transition;
+    with one critic this is DDPG's target, with two TD3's clipped double Q.
+    """
+    return reward * reward_scale + discount * next_q.min(axis=0)
 
 
 def _adam(lr, max_grad_norm, anneal_steps: int | None):
@@ -242,13 +268,33 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
     critic_tx = _adam(config.critic_lr, config.max_grad_norm,
                       learning_updates * config.gradient_steps if anneal else None)
     ou = config.noise == "ou"
+    num_critics = 2 if config.twin_critics else 1
+
+    # Twin critics' parameters are a pair (critic 1, critic 2), applied one
+    # after the other; a single critic keeps plain DDPG's parameters (and its
+    # checkpoints).  (Stacking the pair and vmapping the critic over it
+    # deadlocks XLA-CPU under vmap over seeds, like the DQN case in
+    # jaxfrenet/__init__.py, even with that workaround.)
+    def q_values(critic_params, obs, action):
+        """``[num_critics, B]``: every critic's Q."""
+        if num_critics == 1:
+            return critic.apply(critic_params, obs, action)[None]
+        return jnp.stack([critic.apply(p, obs, action) for p in critic_params])
+
+    def first_critic(critic_params):
+        return critic_params if num_critics == 1 else critic_params[0]
+
+    def init_critic(key, obs, action):
+        if num_critics == 1:
+            return critic.init(key, obs, action)
+        return tuple(critic.init(k, obs, action) for k in jax.random.split(key, num_critics))
 
     def init(key) -> RunnerState:
         k_actor, k_critic, k_env, rng = jax.random.split(key, 4)
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
         obs = obs.astype(jnp.float32)
         actor_params = actor.init(k_actor, obs[:1])
-        critic_params = critic.init(k_critic, obs[:1], jnp.zeros((1, action_dim)))
+        critic_params = init_critic(k_critic, obs[:1], jnp.zeros((1, action_dim)))
         return RunnerState(
             actor_params, critic_params, actor_params, critic_params,
             actor_tx.init(actor_params), critic_tx.init(critic_params),
@@ -257,23 +303,33 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
             jnp.zeros((num_envs, action_dim)), rng, jnp.int32(0), jnp.int32(0))
 
     # -- losses ------------------------------------------------------------------
-    def critic_loss(critic_params, actor_target, critic_target, batch):
-        """Mean squared TD error on a batch; returns ``(loss, mean Q(s, a))``."""
+    def critic_loss(critic_params, actor_target, critic_target, batch, key):
+        """Mean squared TD error on a batch (summed over the critics); returns ``(loss, mean Q(s, a))``.
+
+        The target is ``min`` over the target critics (one critic: plain DDPG)
+        at the target actor's action, plus clipped Gaussian noise when
+        ``target_noise > 0`` (TD3's target policy smoothing).
+        """
         next_action = actor.apply(actor_target, batch.next_obs)
-        next_q = critic.apply(critic_target, batch.next_obs, next_action)
-        y = batch.reward * config.reward_scale + batch.discount * next_q
-        q = critic.apply(critic_params, batch.obs, batch.action)
-        return jnp.mean((q - jax.lax.stop_gradient(y)) ** 2), q.mean()
+        if config.target_noise > 0:
+            next_action = smoothed_action(next_action, key, config.target_noise, config.target_noise_clip)
+        y = td_target(batch.reward, batch.discount, q_values(critic_target, batch.next_obs, next_action),
+                      config.reward_scale)
+        q = q_values(critic_params, batch.obs, batch.action)
+        return jnp.mean((q - jax.lax.stop_gradient(y)) ** 2) * num_critics, q.mean()
 
     def actor_loss(actor_params, critic_params, batch):
-        return -critic.apply(critic_params, batch.obs, actor.apply(actor_params, batch.obs)).mean()
+        """``-Q_1(s, mu(s))``: the first critic only (TD3)."""
+        return -critic.apply(first_critic(critic_params), batch.obs, actor.apply(actor_params, batch.obs)).mean()
 
     def learn(nets, buffer, key):
         """``gradient_steps`` critic steps, an actor + target update after every ``policy_frequency``."""
         def critic_step(carry, key):
             ap, cp, at, ct, ao, co = carry
-            batch = replay.as_float32(replay.sample(buffer, key, config.batch_size))
-            (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(cp, at, ct, batch)
+            # (no split without smoothing: plain DDPG keeps its sampling stream)
+            k_sample, k_smooth = jax.random.split(key) if config.target_noise > 0 else (key, key)
+            batch = replay.as_float32(replay.sample(buffer, k_sample, config.batch_size))
+            (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(cp, at, ct, batch, k_smooth)
             updates, co = critic_tx.update(grads, co, cp)
             cp = optax.apply_updates(cp, updates)
             return (ap, cp, at, ct, ao, co), (batch, loss, q)
