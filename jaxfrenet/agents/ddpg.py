@@ -77,7 +77,8 @@ class DDPGConfig:
     # (seed 0, 1000 test scenarios): 1.5M steps gave 88.6 % success and
     # Speed / Safety / Comfort 78 / 81 / 90; 3M steps 89.0 % but 68 / 81 / 39
     # -- the longer run kept its success and learned jerkier trajectories.
-    # Seed 0 is the lucky one: seeds 1 and 2 reach 63.4 % and 64.6 %.
+    # Seed 0 is the lucky one: seeds 1 and 2 reach 63.4 % and 64.6 %.  (See
+    # exploration_noise: 0.2 was not reliably better.)
     total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -124,7 +125,10 @@ class DDPGConfig:
     reward_scale: float = 0.1
     # -- exploration
     noise: str = "gaussian"             # "gaussian" (CleanRL) or "ou" (the paper's run)
-    exploration_noise: float = 0.1      # Gaussian std, in action units ([-1, 1] box)
+    # Gaussian std in action units ([-1, 1] box).  0.2 is not a fix for the
+    # seeds above: seeds 0-2 of one vmapped run reached 86.6 / 88.6 / 92.4 %
+    # test-set success, but seed 0 trained alone 63.9 % (Comfort 0).
+    exploration_noise: float = 0.1
     ou_sigma: float = 0.5               # the paper's OU process (reset at each episode start)
     ou_theta: float = 0.15
     ou_dt: float = 0.01
