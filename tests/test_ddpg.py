@@ -108,7 +108,7 @@ def test_truncation_is_bootstrapped_with_3_step_returns():
 
 
 def test_td3_twin_critics_both_learn_the_discounted_values():
-    """TD3 (twin critics, target smoothing, delayed actor) on the two-step probe: Q_1 = Q_2 = gamma, then 1."""
+    """TD3 (twin critics, target smoothing, delayed actor), two-step probe: Q_1 = Q_2 = gamma, then 1."""
     env = probes.TwoStep()
     config = dataclasses.replace(CFG, twin_critics=True, target_noise=0.2, target_noise_clip=0.5,
                                  policy_frequency=2)

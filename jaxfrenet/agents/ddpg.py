@@ -324,7 +324,8 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
 
     def actor_loss(actor_params, critic_params, batch):
         """``-Q_1(s, mu(s))``: the first critic only (TD3)."""
-        return -critic.apply(first_critic(critic_params), batch.obs, actor.apply(actor_params, batch.obs)).mean()
+        action = actor.apply(actor_params, batch.obs)
+        return -critic.apply(first_critic(critic_params), batch.obs, action).mean()
 
     def learn(nets, buffer, key):
         """``gradient_steps`` critic steps, an actor + target update after every ``policy_frequency``."""
