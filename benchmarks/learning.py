@@ -119,6 +119,10 @@ def main(argv=None):
         if old.get("budget") == args.budget:
             done = {(r["algo"], r["preset"]) for r in rows}
             rows = [r for r in old.get("rows", []) if (r["algo"], r["preset"]) not in done] + rows
+    # The table's order, whichever rows were rerun: by preset, then learner.
+    order = lambda r: (("paper", "reference").index(r["preset"]) if r["preset"] in ("paper", "reference") else 2,
+                       ALGOS.index(r["algo"]) if r["algo"] in ALGOS else len(ALGOS))
+    rows.sort(key=order)
     print(f"wrote {write(args.out, {'budget': args.budget, 'rows': rows})}")
     return rows
 

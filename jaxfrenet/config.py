@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
+           "upgrade_saved", "LEGACY_DEFAULTS",
            "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
@@ -277,8 +278,25 @@ def parse(args: list[str]) -> DictConfig:
     return cfg
 
 
+# Learner fields added with a default that differs from what runs saved
+# before them were trained with: a saved config.yaml without the field means
+# this value, so that those runs still load, evaluate and resume as trained.
+LEGACY_DEFAULTS = {
+    "ddpg": {"critic_layer_norm": False},     # default True since 2026-12-14
+}
+
+
+def upgrade_saved(saved: DictConfig) -> DictConfig:
+    """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`) set to their old values."""
+    algo = saved.get("algo") if isinstance(saved, DictConfig) else None
+    legacy = LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}) if algo is not None else {}
+    missing = {k: v for k, v in legacy.items() if k not in algo}
+    return OmegaConf.merge(saved, {"algo": missing}) if missing else saved
+
+
 def from_saved(saved: DictConfig, overrides: list[str] = ()) -> DictConfig:
     """A saved run's config (its ``config.yaml``) validated against today's schema, plus overrides."""
+    saved = upgrade_saved(saved)
     cfg = schema(saved.algo_name, saved.env.preset)
     try:
         cfg = OmegaConf.merge(cfg, saved)

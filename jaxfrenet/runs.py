@@ -189,7 +189,7 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
     cfg_path = run_dir / "config.yaml"
     if not cfg_path.exists():
         raise CheckpointError(f"{run_dir} is not a run directory: {cfg_path} is missing")
-    cfg = OmegaConf.load(cfg_path)
+    cfg = C.upgrade_saved(OmegaConf.load(cfg_path))
     path = (best_checkpoint(run_dir) if which == "best" else None) or latest_checkpoint(run_dir)
     if path is None:
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")

@@ -116,6 +116,30 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
         assert noisy.shape == greedy.shape
         if algo == "ddpg":        # Gaussian action noise moves every continuous action
             assert not np.allclose(np.asarray(noisy), np.asarray(greedy))
+            # A config.yaml without critic_layer_norm is a run from before it existed
+            # (no LayerNorm): this run's LayerNorm checkpoint no longer fits it.
+            text = (run / "config.yaml").read_text()
+            assert "critic_layer_norm: true" in text
+            (run / "config.yaml").write_text(text.replace("  critic_layer_norm: true\n", ""))
+            with pytest.raises(R.CheckpointError, match="arrays"):
+                R.load_agent(run, "best")
+
+
+def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
+    """Runs saved before DDPG's critic_layer_norm (default True) existed were trained without it."""
+    from omegaconf import OmegaConf
+
+    from jaxfrenet import config as C
+    cfg = C.parse(["algo=ddpg"])
+    assert cfg.algo.critic_layer_norm is True
+    saved = OmegaConf.create(OmegaConf.to_container(cfg))
+    assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
+    del saved.algo["critic_layer_norm"]
+    old = C.from_saved(saved)
+    assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
+    assert "critic_layer_norm" in C.LEGACY_DEFAULTS["ddpg"]
+    ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
+    assert C.upgrade_saved(ppo) == ppo
 
 
 def _state(run):

@@ -74,11 +74,10 @@ class DDPGConfig:
     """
 
     # ~2.5 min of training at ~10k env steps/s on 2 CPU cores.  Measured
-    # (seed 0, 1000 test scenarios): 1.5M steps gave 88.6 % success and
-    # Speed / Safety / Comfort 78 / 81 / 90; 3M steps 89.0 % but 68 / 81 / 39
-    # -- the longer run kept its success and learned jerkier trajectories.
-    # Seed 0 is the lucky one: seeds 1 and 2 reach 63.4 % and 64.6 %.  (See
-    # exploration_noise: 0.2 was not reliably better.)
+    # (1000 test scenarios): seed 0 reaches 97.1 % success, Speed / Safety /
+    # Comfort 73 / 92 / 92; seeds 0-2 trained together (num_seeds=3) 98.3,
+    # 96.4 and 94.0 %.  (See critic_layer_norm: without it seed 0 reached
+    # 88.6 % but seeds 1 and 2 only 63.4 and 64.6 %.)
     total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -125,9 +124,9 @@ class DDPGConfig:
     reward_scale: float = 0.1
     # -- exploration
     noise: str = "gaussian"             # "gaussian" (CleanRL) or "ou" (the paper's run)
-    # Gaussian std in action units ([-1, 1] box).  0.2 is not a fix for the
-    # seeds above: seeds 0-2 of one vmapped run reached 86.6 / 88.6 / 92.4 %
-    # test-set success, but seed 0 trained alone 63.9 % (Comfort 0).
+    # Gaussian std in action units ([-1, 1] box).  (Without critic_layer_norm,
+    # 0.2 did not mend the seed spread: seeds 0-2 of one vmapped run reached
+    # 86.6 / 88.6 / 92.4 % test-set success, seed 0 trained alone 63.9 %.)
     exploration_noise: float = 0.1
     ou_sigma: float = 0.5               # the paper's OU process (reset at each episode start)
     ou_theta: float = 0.15
@@ -159,6 +158,13 @@ class DDPGConfig:
     mlp_activation: str = "relu"
     actor_hidden: tuple[int, ...] = (64, 64)    # the paper's heads
     critic_hidden: tuple[int, ...] = (64, 64)
+    # LayerNorm before each of the critic's hidden ReLUs (RLPD, BRO; not in
+    # the paper or CleanRL).  It made DDPG reliable here (test-set success,
+    # 1.5M steps): off, seed 0 88.6 % but seeds 1-2 63.4 / 64.6 % (their
+    # training success stuck at 0.63-0.65 from 500k steps on); on, seed 0
+    # 97.1 % and seeds 0-2 (vmapped) 98.3 / 96.4 / 94.0 %, past 80 %
+    # training success within 30 s.
+    critic_layer_norm: bool = True
 
 
 class RunnerState(NamedTuple):
@@ -198,7 +204,7 @@ def _networks(config: DDPGConfig, env):
         raise ValueError("DDPG needs a bounded action box (action_space.low / high)")
     spec = networks.encoder_spec(config, env)
     actor = networks.DeterministicActor(env.action_shape[0], spec, tuple(config.actor_hidden))
-    critic = networks.QCritic(spec, tuple(config.critic_hidden))
+    critic = networks.QCritic(spec, tuple(config.critic_hidden), config.critic_layer_norm)
     return actor, critic
 
 

@@ -201,18 +201,30 @@ class DeterministicActor(nn.Module):
 
 
 class QCritic(nn.Module):
-    """DDPG critic ``Q(s, a)``: encoder, a dense layer, the action joins, a dense layer, Q."""
+    """DDPG critic ``Q(s, a)``: encoder, a dense layer, the action joins, a dense layer, Q.
+
+    ``layer_norm=True`` normalises every hidden dense layer before its ReLU
+    (LayerNorm critics: Ball et al. 2023, RLPD; Nauman et al. 2024, BRO),
+    which bounds the features a Q extrapolates from.
+    """
 
     encoder: EncoderSpec = EncoderSpec()
     hidden: Sequence[int] = (64, 64)
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
+        def hidden(x, h, i):
+            x = _dense(h, name=f"dense_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+            return nn.relu(x)
+
         x = self.encoder.build(name="encoder")(obs)
-        x = nn.relu(_dense(self.hidden[0], name="dense_0")(x))
+        x = hidden(x, self.hidden[0], 0)
         x = jnp.concatenate([x, action], axis=-1)
         for i, h in enumerate(self.hidden[1:], start=1):
-            x = nn.relu(_dense(h, name=f"dense_{i}")(x))
+            x = hidden(x, h, i)
         return nn.Dense(1, kernel_init=_symmetric_uniform(3e-3), name="q")(x)[..., 0]
 
 

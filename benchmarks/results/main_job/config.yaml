@@ -90,11 +90,14 @@ algo:
   ou_sigma: 0.5
   ou_theta: 0.15
   ou_dt: 0.01
+  twin_critics: false
+  target_noise: 0.0
+  target_noise_clip: 0.5
   network: auto
   conv_features: 16
   ego_conv_features: 4
-  conv_kernel: 10
-  conv_stride: 10
+  conv_kernel: 0
+  conv_stride: 0
   conv_hidden:
   - 64
   conv_activation: relu
@@ -107,4 +110,5 @@ algo:
   critic_hidden:
   - 64
   - 64
+  critic_layer_norm: true
 algo_name: ddpg
