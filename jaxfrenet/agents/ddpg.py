@@ -76,8 +76,9 @@ class DDPGConfig:
     # ~2.5 min of training at ~10k env steps/s on 2 CPU cores.  Measured
     # (1000 test scenarios): seed 0 reaches 97.1 % success, Speed / Safety /
     # Comfort 73 / 92 / 92; seeds 0-2 trained together (num_seeds=3) 98.3,
-    # 96.4 and 94.0 %.  (See critic_layer_norm: without it seed 0 reached
-    # 88.6 % but seeds 1 and 2 only 63.4 and 64.6 %.)
+    # 96.4 and 94.0 %, seeds 1 and 2 alone 95.2 and 98.6 %.  (See
+    # critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1 and 2
+    # only 63.4 and 64.6 %.)
     total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -162,8 +163,8 @@ class DDPGConfig:
     # the paper or CleanRL).  It made DDPG reliable here (test-set success,
     # 1.5M steps): off, seed 0 88.6 % but seeds 1-2 63.4 / 64.6 % (their
     # training success stuck at 0.63-0.65 from 500k steps on); on, seed 0
-    # 97.1 % and seeds 0-2 (vmapped) 98.3 / 96.4 / 94.0 %, past 80 %
-    # training success within 30 s.
+    # 97.1 %, seeds 1-2 95.2 / 98.6 %, and seeds 0-2 vmapped 98.3 / 96.4 /
+    # 94.0 %, past 80 % training success within 30 s of training.
     critic_layer_norm: bool = True
 
 
