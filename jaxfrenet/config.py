@@ -288,9 +288,8 @@ LEGACY_DEFAULTS = {
 
 def upgrade_saved(saved: DictConfig) -> DictConfig:
     """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`) set to their old values."""
-    algo = saved.get("algo") if isinstance(saved, DictConfig) else None
-    legacy = LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}) if algo is not None else {}
-    missing = {k: v for k, v in legacy.items() if k not in algo}
+    algo = saved.get("algo") or {}
+    missing = {k: v for k, v in LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}).items() if k not in algo}
     return OmegaConf.merge(saved, {"algo": missing}) if missing else saved
 
 

@@ -123,31 +123,29 @@ def test_td3_twin_critics_both_learn_the_discounted_values():
     assert np.all(np.isfinite(metrics["critic_loss"][-10:]))
 
 
+def _scaled(params, layer, factor):
+    """``params`` with every array of the layer named ``layer`` multiplied by ``factor``."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, x: x * factor if f"'{layer}'" in jax.tree_util.keystr(path) else x, params)
+
+
 def test_layer_norm_critic_ignores_the_scale_of_its_hidden_layers():
     """LayerNorm(c x) = LayerNorm(x) for c > 0: scaling a hidden layer's weights leaves Q unchanged."""
     assert CFG.critic_layer_norm        # the default
-    _, critic = ddpg._networks(CFG, probes.ConstantReward())
     obs = jax.random.normal(jax.random.key(0), (64, 1))
     action = jax.random.uniform(jax.random.key(1), (64, 1), minval=-1.0, maxval=1.0)
-    params = critic.init(jax.random.key(2), obs, action)
-    assert {"norm_0", "norm_1"} <= set(params["params"])
-    # A head that does not start at +-3e-3, so that a change would show.
-    params = jax.tree_util.tree_map_with_path(
-        lambda path, x: x * 300.0 if "q" in jax.tree_util.keystr(path) else x, params)
-    scaled = jax.tree_util.tree_map_with_path(
-        lambda path, x: x * 7.0 if "dense_1" in jax.tree_util.keystr(path) else x, params)
-    q, q_scaled = (np.asarray(critic.apply(p, obs, action)) for p in (params, scaled))
-    np.testing.assert_allclose(q_scaled, q, rtol=1e-4, atol=1e-5)
-    assert np.std(q) > 0.1
+    q = {}
+    for norm in (True, False):
+        _, critic = ddpg._networks(dataclasses.replace(CFG, critic_layer_norm=norm), probes.ConstantReward())
+        # A head that does not start at +-3e-3, so that a change would show.
+        params = _scaled(critic.init(jax.random.key(2), obs, action), "q", 300.0)
+        assert ("norm_0" in params["params"]) == norm and ("norm_1" in params["params"]) == norm
+        q[norm] = [np.asarray(critic.apply(p, obs, action)) for p in (params, _scaled(params, "dense_1", 7.0))]
+        bias = np.asarray(params["params"]["q"]["bias"])     # kept from the plain critic, the last
+    np.testing.assert_allclose(q[True][1], q[True][0], rtol=1e-4, atol=1e-5)
+    assert np.std(q[True][0]) > 0.1
     # Without LayerNorm the same scaling scales the ReLU features, and Q with them.
-    _, plain = ddpg._networks(dataclasses.replace(CFG, critic_layer_norm=False), probes.ConstantReward())
-    p0 = jax.tree_util.tree_map_with_path(lambda path, x: x * 300.0 if "q" in jax.tree_util.keystr(path) else x,
-                                          plain.init(jax.random.key(2), obs, action))
-    p7 = jax.tree_util.tree_map_with_path(lambda path, x: x * 7.0 if "dense_1" in jax.tree_util.keystr(path)
-                                          else x, p0)
-    q0, q7 = (np.asarray(plain.apply(p, obs, action)) for p in (p0, p7))
-    bias = np.asarray(p0["params"]["q"]["bias"])
-    np.testing.assert_allclose(q7 - bias, 7.0 * (q0 - bias), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(q[False][1] - bias, 7.0 * (q[False][0] - bias), rtol=1e-4, atol=1e-5)
 
 
 def test_plain_critic_without_layer_norm_learns_the_discounted_values():
