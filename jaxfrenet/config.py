@@ -282,7 +282,8 @@ def parse(args: list[str]) -> DictConfig:
 # before them were trained with: a saved config.yaml without the field means
 # this value, so that those runs still load, evaluate and resume as trained.
 LEGACY_DEFAULTS = {
-    "ddpg": {"critic_layer_norm": False},     # default True since 2026-12-14
+    "ddpg": {"critic_layer_norm": False,      # default True since 2026-12-14
+             "bootstrap_at_goal": False},     # default True since 2026-12-14 (8th session)
 }
 
 

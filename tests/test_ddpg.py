@@ -15,7 +15,9 @@ from jaxfrenet.agents import ddpg
 
 GAMMA = 0.9
 # Probe config: small MLPs, 16 envs, 2 critic steps (and 2 actor steps) per update.
-CFG = ddpg.DDPGConfig(
+# The probes' episodes end in a terminal state, success or not, so the
+# default bootstrap_at_goal is off here (its own test turns it on).
+CFG = ddpg.DDPGConfig(bootstrap_at_goal=False,
     total_timesteps=16 * 400, num_envs=16, batch_size=64, gradient_steps=2, policy_frequency=1,
     buffer_size=2048, learning_starts=256, gamma=GAMMA, tau=0.05, actor_lr=3e-3, critic_lr=3e-3,
     reward_scale=1.0, exploration_noise=0.2, n_step=1, anneal_lr=False, network="mlp",
@@ -105,6 +107,25 @@ def test_truncation_is_bootstrapped_with_3_step_returns():
     config = dataclasses.replace(CFG, total_timesteps=16 * 600, n_step=3)
     _, rs, _ = _trained(env, config)
     np.testing.assert_allclose(_q(rs, config, env, [0.0]), 1.0 / (1.0 - GAMMA), rtol=0.1)
+
+
+class _ConstantFailure(probes.ConstantReward):
+    """ConstantReward whose episodes all end without reaching the goal."""
+
+    def success(self, ret):
+        return jnp.zeros_like(ret, bool)
+
+
+def test_bootstrap_at_goal_bootstraps_a_success_but_not_a_failure():
+    """Both probes pay 1 and end after one step.  Where the step reaches the
+    goal it is bootstrapped from the final observation (the same obs 0):
+    Q = 1 / (1 - gamma) = 10.  Where it does not, the episode terminated: Q = 1."""
+    assert ddpg.DDPGConfig().bootstrap_at_goal          # the default
+    config = dataclasses.replace(CFG, bootstrap_at_goal=True)
+    for env, want in ((probes.ConstantReward(), 1.0 / (1.0 - GAMMA)), (_ConstantFailure(), 1.0)):
+        _, rs, _ = _trained(env, config)
+        for a in (-0.5, None):
+            np.testing.assert_allclose(_q(rs, config, env, [0.0], a), want, rtol=0.1)
 
 
 def test_td3_twin_critics_both_learn_the_discounted_values():

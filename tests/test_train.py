@@ -126,7 +126,8 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
 
 
 def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
-    """Runs saved before DDPG's critic_layer_norm (default True) existed were trained without it."""
+    """Runs saved before DDPG's critic_layer_norm and bootstrap_at_goal (both default True)
+    existed were trained without them."""
     from omegaconf import OmegaConf
 
     from jaxfrenet import config as C
@@ -134,10 +135,13 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert cfg.algo.critic_layer_norm is True
     saved = OmegaConf.create(OmegaConf.to_container(cfg))
     assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
-    del saved.algo["critic_layer_norm"]
+    for key in C.LEGACY_DEFAULTS["ddpg"]:
+        assert cfg.algo[key] is True                                    # today's default
+        del saved.algo[key]
     old = C.from_saved(saved)
     assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
-    assert "critic_layer_norm" in C.LEGACY_DEFAULTS["ddpg"]
+    assert old.algo.bootstrap_at_goal is False and C.algo_config(old).bootstrap_at_goal is False
+    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal"}
     ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
     assert C.upgrade_saved(ppo) == ppo
 

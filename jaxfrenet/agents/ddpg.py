@@ -21,6 +21,9 @@ the transition's true next observation (``info["final_obs"]``), so a
 *terminated* one is not.  With ``n_step > 1`` the stored transitions are
 n-step ones (:func:`~jaxfrenet.agents.replay.nstep_push`):
 ``y = sum_k gamma^k r_k + gamma^m (1 - terminated) Q'(s_m, mu'(s_m))``.
+With ``bootstrap_at_goal`` an episode that ends by reaching its goal
+(``info["success"]``) is bootstrapped too, like a truncated one: only a
+collision or leaving the road ends the return.
 
 **TD3.**  ``twin_critics=True`` learns two critics and takes the smaller
 target, ``target_noise > 0`` adds clipped noise to the target action, and
@@ -104,7 +107,8 @@ class DDPGConfig:
     # (r_v / (1 - gamma) ~ 520) beats arriving (~350): a converged 0.99 agent
     # learns *not* to finish (measured: 94 % truncated, 0 % success).  0.95
     # (a ~20 s horizon, ample to anticipate a collision) makes driving near
-    # the target speed and arriving optimal.
+    # the target speed and arriving optimal.  (bootstrap_at_goal, below,
+    # removes the crawling optimum itself; 0.95 still drives faster there.)
     gamma: float = 0.95
     # 3-step returns (Rainbow's n; D4PG uses 5): the -10 of a collision
     # reaches the decisions 3 s before it 3x faster.  n = 5 with gamma 0.99
@@ -166,6 +170,17 @@ class DDPGConfig:
     # 97.1 %, seeds 1-2 95.2 / 98.6 %, and seeds 0-2 vmapped 98.3 / 96.4 /
     # 94.0 %, past 80 % training success within 30 s of training.
     critic_layer_norm: bool = True
+    # Bootstrap the step that reaches the goal (500 m) as if truncated: the
+    # finish line ends the evaluation, not the driving (Pardo et al. 2018,
+    # "Time Limits in Reinforcement Learning", on limits that are not part of
+    # the task).  The paper reward pays r_v > 0 every step alive, so where
+    # arriving ends the return an agent earns more by arriving later; here
+    # only a collision (or leaving the road) ends it.  Measured (1000 test
+    # scenarios, Table II Average): seed 0 85.6 -> 87.1 (Speed 73 -> 79,
+    # collisions 2.5 -> 4.4 %), seeds 1-2 (vmapped) 85.0 / 84.3 -> 87.0 /
+    # 88.4 (success 97.4 / 99.7 %).  With it gamma 0.99 no longer crawls
+    # (97.9 % success) but drives slower: Speed 67, Average 86.6.
+    bootstrap_at_goal: bool = True
 
 
 class RunnerState(NamedTuple):
@@ -384,6 +399,8 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         done = info["episode_done"]
         if ou:
             noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
+        if config.bootstrap_at_goal:
+            terminated = terminated & ~info["success"]
         window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
                                                       info["final_obs"], terminated, done, config.gamma)
         buffer = replay.add(rs.buffer, transition, valid)
