@@ -76,12 +76,12 @@ class DDPGConfig:
     on 2 CPU cores (``python -m jaxfrenet.train algo=ddpg``).
     """
 
-    # ~2.5 min of training at ~10k env steps/s on 2 CPU cores.  Measured
-    # (1000 test scenarios): seed 0 reaches 97.1 % success, Speed / Safety /
-    # Comfort 73 / 92 / 92; seeds 0-2 trained together (num_seeds=3) 98.3,
-    # 96.4 and 94.0 %, seeds 1 and 2 alone 95.2 and 98.6 %.  (See
-    # critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1 and 2
-    # only 63.4 and 64.6 %.)
+    # ~2.5 min of training at ~9k env steps/s on 2 CPU cores.  Measured
+    # (1000 test scenarios): seed 0 reaches 99.1 % success, Speed / Safety /
+    # Comfort 77 / 96 / 93; seeds 1 and 2 (one vmapped run) 98.4 and 97.6 %.
+    # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
+    # and 2 only 63.4 and 64.6 %.)  Twice the budget drives slower (gamma
+    # 0.95: Speed 68, Average 84.3 against 79 and 87.1).
     total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -101,15 +101,18 @@ class DDPGConfig:
     obs_dtype: str = replay.DEFAULT_OBS_DTYPE   # replay storage of observations (see replay.py)
     max_replay_gib: float = 4.0         # refuse buffers above this (all seeds together)
     num_seeds: int = 1                  # seeds trained at once under vmap: only budgets replay memory
-    # gamma 0.95, not 0.99: the paper reward pays r_v > 0 for every step alive
-    # (even at standstill) and the 100-step limit is a truncation, so with
-    # 0.99 the bootstrapped value of crawling below 5 m/s "forever"
-    # (r_v / (1 - gamma) ~ 520) beats arriving (~350): a converged 0.99 agent
-    # learns *not* to finish (measured: 94 % truncated, 0 % success).  0.95
-    # (a ~20 s horizon, ample to anticipate a collision) makes driving near
-    # the target speed and arriving optimal.  (bootstrap_at_goal, below,
-    # removes the crawling optimum itself; 0.95 still drives faster there.)
-    gamma: float = 0.95
+    # gamma 0.97, not 0.99.  The paper reward pays r_v > 0 for every step
+    # alive (even at standstill) and the 100-step limit is a truncation:
+    # where arriving ended the return (bootstrap_at_goal off), the
+    # bootstrapped value of crawling below 5 m/s "forever" under 0.99
+    # (r_v / (1 - gamma) ~ 520) beat arriving (~350), and a converged agent
+    # learned *not* to finish (measured: 94 % truncated, 0 % success), so
+    # 0.95 was the default.  With bootstrap_at_goal 0.99 finishes (97.9 %)
+    # but drives slowly (Speed 67, Average 86.6).  Table II Average, seeds
+    # 0 / 1 / 2 (seeds 1-2 in one vmapped run): 0.95 87.1 / 87.0 / 88.4
+    # (success 95.2 / 97.4 / 99.7 %), 0.97 88.7 / 86.7 / 87.7 (99.1 / 98.4
+    # / 97.6 %): the same within the seed spread, with fewer collisions.
+    gamma: float = 0.97
     # 3-step returns (Rainbow's n; D4PG uses 5): the -10 of a collision
     # reaches the decisions 3 s before it 3x faster.  n = 5 with gamma 0.99
     # found the crawling optimum above within 2 minutes.
@@ -165,7 +168,7 @@ class DDPGConfig:
     critic_hidden: tuple[int, ...] = (64, 64)
     # LayerNorm before each of the critic's hidden ReLUs (RLPD, BRO; not in
     # the paper or CleanRL).  It made DDPG reliable here (test-set success,
-    # 1.5M steps): off, seed 0 88.6 % but seeds 1-2 63.4 / 64.6 % (their
+    # 1.5M steps, gamma 0.95, bootstrap_at_goal off): off, seed 0 88.6 % but seeds 1-2 63.4 / 64.6 % (their
     # training success stuck at 0.63-0.65 from 500k steps on); on, seed 0
     # 97.1 %, seeds 1-2 95.2 / 98.6 %, and seeds 0-2 vmapped 98.3 / 96.4 /
     # 94.0 %, past 80 % training success within 30 s of training.
@@ -175,11 +178,9 @@ class DDPGConfig:
     # "Time Limits in Reinforcement Learning", on limits that are not part of
     # the task).  The paper reward pays r_v > 0 every step alive, so where
     # arriving ends the return an agent earns more by arriving later; here
-    # only a collision (or leaving the road) ends it.  Measured (1000 test
-    # scenarios, Table II Average): seed 0 85.6 -> 87.1 (Speed 73 -> 79,
-    # collisions 2.5 -> 4.4 %), seeds 1-2 (vmapped) 85.0 / 84.3 -> 87.0 /
-    # 88.4 (success 97.4 / 99.7 %).  With it gamma 0.99 no longer crawls
-    # (97.9 % success) but drives slower: Speed 67, Average 86.6.
+    # only a collision (or leaving the road) ends it.  Measured with gamma
+    # 0.95 (1000 test scenarios, Table II Average): seed 0 85.6 -> 87.1
+    # (Speed 73 -> 79), seeds 1-2 (vmapped) 85.0 / 84.3 -> 87.0 / 88.4.
     bootstrap_at_goal: bool = True
 
 

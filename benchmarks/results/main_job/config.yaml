@@ -111,4 +111,5 @@ algo:
   - 64
   - 64
   critic_layer_norm: true
+  bootstrap_at_goal: true
 algo_name: ddpg
