@@ -76,7 +76,7 @@ algo:
   obs_dtype: float16
   max_replay_gib: 4.0
   num_seeds: 1
-  gamma: 0.95
+  gamma: 0.97
   n_step: 3
   tau: 0.005
   actor_lr: 0.0001
