@@ -283,7 +283,7 @@ def parse(args: list[str]) -> DictConfig:
 # this value, so that those runs still load, evaluate and resume as trained.
 LEGACY_DEFAULTS = {
     "ddpg": {"critic_layer_norm": False,      # default True since 2026-12-14
-             "bootstrap_at_goal": False},     # default True since 2026-12-14 (8th session)
+             "bootstrap_at_goal": False},     # default True since 2026-12-14
 }
 
 

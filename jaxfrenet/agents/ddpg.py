@@ -81,7 +81,7 @@ class DDPGConfig:
     # Comfort 77 / 96 / 93; seeds 1 and 2 (one vmapped run) 98.4 and 97.6 %.
     # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
     # and 2 only 63.4 and 64.6 %.)  Twice the budget drives slower (gamma
-    # 0.95: Speed 68, Average 84.3 against 79 and 87.1).
+    # 0.95: Speed 68, Average 84.5 against 79 and 87.1).
     total_timesteps: int = 1_500_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -90,7 +90,7 @@ class DDPGConfig:
     # transitions replay each transition 4x (CleanRL: 1x), which learned
     # faster per second than 2 steps in our runs.
     num_envs: int = 256
-    gradient_steps: int = 4
+    gradient_steps: int = 4             # (6: Average 81.8 against 88.7, and 35 % slower)
     batch_size: int = 256
     # 1e6 (CleanRL) would be 3.6 GB of paper transitions even in float16 and
     # ~4 000 updates stale; 2**18 holds the last ~1 000 updates (~1/10 of a
@@ -115,7 +115,8 @@ class DDPGConfig:
     gamma: float = 0.97
     # 3-step returns (Rainbow's n; D4PG uses 5): the -10 of a collision
     # reaches the decisions 3 s before it 3x faster.  n = 5 with gamma 0.99
-    # found the crawling optimum above within 2 minutes.
+    # found the crawling optimum above within 2 minutes (the goal terminal);
+    # with the defaults n = 1 gives Average 83.6 and n = 5 86.9 (n = 3: 88.7).
     n_step: int = 3
     tau: float = 0.005                  # per actor/target update (CleanRL)
     actor_lr: float = 1e-4              # the paper's / Lillicrap's: a slow actor, a fast critic;
@@ -168,10 +169,11 @@ class DDPGConfig:
     critic_hidden: tuple[int, ...] = (64, 64)
     # LayerNorm before each of the critic's hidden ReLUs (RLPD, BRO; not in
     # the paper or CleanRL).  It made DDPG reliable here (test-set success,
-    # 1.5M steps, gamma 0.95, bootstrap_at_goal off): off, seed 0 88.6 % but seeds 1-2 63.4 / 64.6 % (their
-    # training success stuck at 0.63-0.65 from 500k steps on); on, seed 0
-    # 97.1 %, seeds 1-2 95.2 / 98.6 %, and seeds 0-2 vmapped 98.3 / 96.4 /
-    # 94.0 %, past 80 % training success within 30 s of training.
+    # 1.5M steps, gamma 0.95, bootstrap_at_goal off): off, seed 0 88.6 % but
+    # seeds 1-2 63.4 / 64.6 % (their training success stuck at 0.63-0.65
+    # from 500k steps on); on, seed 0 97.1 %, seeds 1-2 95.2 / 98.6 %, and
+    # seeds 0-2 vmapped 98.3 / 96.4 / 94.0 %, past 80 % training success
+    # within 30 s of training.
     critic_layer_norm: bool = True
     # Bootstrap the step that reaches the goal (500 m) as if truncated: the
     # finish line ends the evaluation, not the driving (Pardo et al. 2018,
