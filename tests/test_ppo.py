@@ -87,6 +87,24 @@ def test_truncation_is_bootstrapped():
 
 
 # ----------------------------------------------------------------------------- actions
+def test_rollout_bootstraps_a_goal_only_when_asked():
+    """One-step ActionReward episodes succeed where |a - 0.5| < 0.1: with
+    bootstrap_at_goal those are stored as not terminated (GAE then bootstraps
+    them from V(final_obs)), the failures stay terminated; every step is done."""
+    from jaxfrenet.agents.onpolicy import collect_rollout
+    env = probes.ActionReward()
+    net = actor_critic(CFG, env)
+    obs, state = env.reset_batch(jax.random.key(0), None, 256)
+    params = net.init(jax.random.key(1), obs)
+    rollout = jax.jit(collect_rollout, static_argnums=(0, 2, 7, 8, 9))
+    for goal in (False, True):
+        *_, traj, _ = rollout(net, params, env, None, state, obs, jax.random.key(2), 2, 1.0, goal)
+        success = np.asarray(traj.reward) > 0.99
+        assert 0 < success.sum() < success.size                 # both kinds occur
+        assert np.asarray(traj.done).all()
+        np.testing.assert_array_equal(np.asarray(traj.terminated), ~success if goal else True)
+
+
 def test_action_reward_finds_the_best_action():
     env, _, rs, metrics = _run(probes.ActionReward)
     mean, std, _ = _policy_value(rs, CFG, env, [0.0])

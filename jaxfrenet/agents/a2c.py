@@ -67,6 +67,9 @@ class A2CConfig:
     # The highway pays ~10 per step (returns ~350): x0.1 keeps the value targets
     # O(10), the scale vf_coef and the 0.5 grad-norm clip were tuned at.
     reward_scale: float = 0.1
+    # Bootstrap an episode that reaches its goal like a truncated one (see
+    # DDPGConfig.bootstrap_at_goal); off: the goal is terminal, as in the paper.
+    bootstrap_at_goal: bool = False
     # -- network: "auto" = the paper's conv encoder for [time, features]
     # observations, an MLP for flat ones.  Separate actor and critic encoders,
     # as the released A2C (tanh 64-64 MLPs) had.
@@ -149,7 +152,7 @@ def make_learner(config: A2CConfig, env, env_params) -> Learner:
         rng, k_roll = jax.random.split(runner.rng)
         env_state, obs, traj, episodes = collect_rollout(
             network, runner.params, env, env_params, runner.env_state, runner.obs, k_roll,
-            num_steps, config.reward_scale)
+            num_steps, config.reward_scale, config.bootstrap_at_goal)
         # lambda = 1: each step's n-step return up to the rollout end (or the
         # episode end), bootstrapped from V(final_obs) on truncation.
         adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,

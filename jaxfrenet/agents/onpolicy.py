@@ -78,7 +78,7 @@ class Rollout(NamedTuple):
 
 
 def collect_rollout(network, params, env, env_params, env_state, obs, key, num_steps: int,
-                    reward_scale: float = 1.0):
+                    reward_scale: float = 1.0, bootstrap_at_goal: bool = False):
     """``num_steps`` steps of all envs under the Gaussian policy, in one ``lax.scan``.
 
     Args:
@@ -88,6 +88,9 @@ def collect_rollout(network, params, env, env_params, env_state, obs, key, num_s
       key: PRNG key (split into one action key and one env key per step).
       num_steps: T, static.
       reward_scale: multiplies the rewards the learner sees (not the reported returns).
+      bootstrap_at_goal: store an episode that ended by reaching its goal
+        (``info["success"]``) as not terminated, so that it is bootstrapped
+        from ``V(final_obs)`` like a truncated one (see ``DDPGConfig``).
     Returns:
       ``(env_state, obs, rollout, episodes)``: the state and observations after
       the last step, a :class:`Rollout`, and :func:`episode_metrics` sums over
@@ -111,6 +114,8 @@ def collect_rollout(network, params, env, env_params, env_state, obs, key, num_s
         # XLA drops the actor half of this call (its outputs are unused).
         next_value = network.apply(params, info["final_obs"])[2]
         done = terminated | truncated
+        if bootstrap_at_goal:
+            terminated = terminated & ~info["success"]
         out = Rollout(obs, action, log_prob, mean, value, next_value,
                       reward.astype(jnp.float32) * reward_scale, terminated, done)
         return (env_state, next_obs), (out, episode_metrics(info))

@@ -73,6 +73,11 @@ class PPOConfig:
     # O(10), the scale vf_coef 0.5 and the 0.5 grad-norm clip were tuned at,
     # so the value loss does not swamp the shared encoder (Brax's reward_scaling).
     reward_scale: float = 0.1
+    # Bootstrap an episode that reaches its goal like a truncated one (see
+    # DDPGConfig.bootstrap_at_goal); off: the goal is terminal, as in the paper.
+    # On did not help PPO (seed 0, 10M steps, 1000 test scenarios): 91.8 %
+    # success, Table II Average 77.0, against 92.5 % and 78.2 off.
+    bootstrap_at_goal: bool = False
     # -- network: "auto" = the paper's conv encoder for [time, features]
     # observations, an MLP for flat ones.
     network: str = "auto"
@@ -187,7 +192,7 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
         rng, k_roll, k_epochs = jax.random.split(runner.rng, 3)
         env_state, obs, traj, episodes = collect_rollout(
             network, runner.params, env, env_params, runner.env_state, runner.obs, k_roll,
-            num_steps, config.reward_scale)
+            num_steps, config.reward_scale, config.bootstrap_at_goal)
         adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
                        config.gamma, config.gae_lambda)
         batch = flatten_time((traj.obs, traj.action, traj.log_prob, traj.value, adv, ret), batch_size)

@@ -85,6 +85,9 @@ class TRPOConfig:
     # The highway pays ~10 per step (returns ~350): x0.1 keeps the value targets
     # O(10), where Adam's 3e-4 steps can follow them.
     reward_scale: float = 0.1
+    # Bootstrap an episode that reaches its goal like a truncated one (see
+    # DDPGConfig.bootstrap_at_goal); off: the goal is terminal, as in the paper.
+    bootstrap_at_goal: bool = False
     # -- network: "auto" = the paper's conv encoder for [time, features]
     # observations, an MLP for flat ones.  The policy and the value function
     # have their own encoders (the released TRPO: separate tanh 64-64 MLPs);
@@ -330,7 +333,7 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
         rng, k_roll, k_vf = jax.random.split(runner.rng, 3)
         env_state, obs, traj, episodes = collect_rollout(
             network, runner.params, env, env_params, runner.env_state, runner.obs, k_roll,
-            num_steps, config.reward_scale)
+            num_steps, config.reward_scale, config.bootstrap_at_goal)
         adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
                        config.gamma, config.gae_lambda)
         b_obs, b_action, b_log_prob, b_mean, b_adv, b_ret = flatten_time(
