@@ -15,7 +15,7 @@ import pytest
 
 import probes
 from jaxfrenet.agents import networks, ppo
-from jaxfrenet.agents.onpolicy import actor_critic
+from jaxfrenet.agents.onpolicy import actor_critic, collect_rollout
 
 GAMMA = 0.9
 FAST = {"xla_backend_optimization_level": 0}
@@ -86,12 +86,10 @@ def test_truncation_is_bootstrapped():
     np.testing.assert_allclose(_policy_value(rs, CFG, env, [0.0])[2], 1.0 / (1.0 - GAMMA), rtol=0.1)
 
 
-# ----------------------------------------------------------------------------- actions
 def test_rollout_bootstraps_a_goal_only_when_asked():
     """One-step ActionReward episodes succeed where |a - 0.5| < 0.1: with
     bootstrap_at_goal those are stored as not terminated (GAE then bootstraps
     them from V(final_obs)), the failures stay terminated; every step is done."""
-    from jaxfrenet.agents.onpolicy import collect_rollout
     env = probes.ActionReward()
     net = actor_critic(CFG, env)
     obs, state = env.reset_batch(jax.random.key(0), None, 256)
@@ -105,6 +103,7 @@ def test_rollout_bootstraps_a_goal_only_when_asked():
         np.testing.assert_array_equal(np.asarray(traj.terminated), ~success if goal else True)
 
 
+# ----------------------------------------------------------------------------- actions
 def test_action_reward_finds_the_best_action():
     env, _, rs, metrics = _run(probes.ActionReward)
     mean, std, _ = _policy_value(rs, CFG, env, [0.0])
