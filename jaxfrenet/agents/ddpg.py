@@ -90,7 +90,7 @@ class DDPGConfig:
     # transitions replay each transition 4x (CleanRL: 1x), which learned
     # faster per second than 2 steps in our runs.
     num_envs: int = 256
-    gradient_steps: int = 4             # (6: Average 81.8 against 88.7, and 35 % slower)
+    gradient_steps: int = 4             # gradient steps per update (6: Average 81.8 against 88.7, 35 % slower)
     batch_size: int = 256
     # 1e6 (CleanRL) would be 3.6 GB of paper transitions even in float16 and
     # ~4 000 updates stale; 2**18 holds the last ~1 000 updates (~1/10 of a

@@ -83,7 +83,7 @@ class DQNConfig:
     max_replay_gib: float = 4.0         # refuse buffers above this (all seeds together)
     num_seeds: int = 1                  # seeds trained at once under vmap: only budgets replay memory
     learning_rate: float = 2.5e-4
-    # 0.99 (unlike DDPG's 0.95): the discrete mode's speed comes from the IDM,
+    # 0.99 (unlike DDPG's 0.97): the discrete mode's speed comes from the IDM,
     # so the agent cannot crawl to avoid arriving (see DDPGConfig.gamma).
     gamma: float = 0.99
     n_step: int = 3                     # n-step returns (Rainbow's 3; 1 = DQN's one-step target)
