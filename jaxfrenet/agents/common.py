@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Learner", "train_from", "gae", "polyak", "linear_schedule", "episode_metrics",
+__all__ = ["Learner", "train_from", "gae", "no_bootstrap", "polyak", "linear_schedule", "episode_metrics",
            "EPISODE_KEYS"]
 
 
@@ -80,6 +80,13 @@ def gae(rewards, values, next_values, terminated, done, gamma, lam):
 
     _, adv = jax.lax.scan(body, jnp.zeros_like(deltas[0]), (deltas, not_done), reverse=True)
     return adv, adv + values
+
+
+def no_bootstrap(terminated, info, bootstrap_at_goal: bool):
+    """Where a transition's target must not bootstrap: ``terminated``, less the
+    episodes that ended by reaching their goal (``info["success"]``) when
+    ``bootstrap_at_goal`` -- those are bootstrapped like truncated ones."""
+    return terminated & ~info["success"] if bootstrap_at_goal else terminated
 
 
 def polyak(target, online, tau):

@@ -402,8 +402,7 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         done = info["episode_done"]
         if ou:
             noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
-        if config.bootstrap_at_goal:
-            terminated = terminated & ~info["success"]
+        terminated = common.no_bootstrap(terminated, info, config.bootstrap_at_goal)
         window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
                                                       info["final_obs"], terminated, done, config.gamma)
         buffer = replay.add(rs.buffer, transition, valid)

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxfrenet.agents import networks
-from jaxfrenet.agents.common import check_config, episode_metrics  # noqa: F401 (check_config: re-exported)
+from jaxfrenet.agents.common import check_config, episode_metrics, no_bootstrap  # noqa: F401 (check_config: re-exported)
 
 __all__ = ["NETWORKS", "actor_critic", "action_bounds", "Rollout", "collect_rollout",
            "gaussian_policy", "check_config", "flatten_time"]
@@ -114,8 +114,7 @@ def collect_rollout(network, params, env, env_params, env_state, obs, key, num_s
         # XLA drops the actor half of this call (its outputs are unused).
         next_value = network.apply(params, info["final_obs"])[2]
         done = terminated | truncated
-        if bootstrap_at_goal:
-            terminated = terminated & ~info["success"]
+        terminated = no_bootstrap(terminated, info, bootstrap_at_goal)
         out = Rollout(obs, action, log_prob, mean, value, next_value,
                       reward.astype(jnp.float32) * reward_scale, terminated, done)
         return (env_state, next_obs), (out, episode_metrics(info))
