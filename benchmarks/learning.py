@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks._common import RESULTS, write
+from benchmarks._common import RESULTS, machine, write
 
 # The paper's logs (PAPER_CODE.md §10): final and best MA100 return, hours of training.
 PAPER_LOGS = {
@@ -51,13 +51,14 @@ def run_one(algo: str, preset: str, extra: list[str], out_root: Path) -> dict:
     total = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
-    (run_dir / "command.json").write_text(json.dumps({"cmd": cmd, "wall_s": total}, indent=1))
+    (run_dir / "command.json").write_text(json.dumps({"cmd": cmd, "wall_s": total, "machine": machine()}, indent=1))
     return collect(algo, preset, extra, run_dir)
 
 
 def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
     """The benchmark row of a finished run directory (``--collect`` rebuilds rows without training)."""
-    total = json.loads((run_dir / "command.json").read_text())["wall_s"]
+    command = json.loads((run_dir / "command.json").read_text())
+    total = command["wall_s"]
     summary = json.loads((run_dir / "summary.json").read_text())
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
@@ -74,7 +75,9 @@ def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
            "comfort": ev.get("comfort"), "average": ev.get("average"),
            "final_train_return": returns[-1] if returns else float("nan"),
            "best_train_return": max(returns) if returns else float("nan"), "curve": curve,
-           "overrides": extra, "run_dir": str(run_dir)}
+           "overrides": extra, "run_dir": str(run_dir),
+           # Learned outcomes differ between CPUs (XLA's floating-point paths do), so each row names its own.
+           "cpu": command.get("machine", {}).get("cpu", machine()["cpu"])}
     if preset == "reference" and algo in PAPER_LOGS:
         row["paper"] = PAPER_LOGS[algo]
     if preset == "paper" and algo in PAPER_LOGS:
@@ -118,7 +121,10 @@ def main(argv=None):
             old = {}
         if old.get("budget") == args.budget:
             done = {(r["algo"], r["preset"]) for r in rows}
-            rows = [r for r in old.get("rows", []) if (r["algo"], r["preset"]) not in done] + rows
+            kept = [r for r in old.get("rows", []) if (r["algo"], r["preset"]) not in done]
+            for r in kept:                  # rows from before rows named their CPU: the file's
+                r.setdefault("cpu", old.get("machine", {}).get("cpu"))
+            rows = kept + rows
     # The table's order, whichever rows were rerun: by preset, then learner.
     order = lambda r: (("paper", "reference").index(r["preset"]) if r["preset"] in ("paper", "reference") else 2,
                        ALGOS.index(r["algo"]) if r["algo"] in ALGOS else len(ALGOS))

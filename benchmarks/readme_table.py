@@ -25,6 +25,12 @@ def _load(name):
     return json.loads(p.read_text()) if p.exists() else None
 
 
+def _cpu(name: str) -> str:
+    """A CPU's model name, short: "Intel(R) Xeon(R) Processor" -> "Intel Xeon"."""
+    words = name.replace("(R)", "").replace("(TM)", "").replace("Processor", "").split()
+    return " ".join(words[:2])
+
+
 def _fmt(x, spec=",.0f"):
     return format(x, spec) if isinstance(x, (int, float)) else str(x)
 
@@ -80,12 +86,13 @@ def section() -> str:
     learn = _load("learning")
     if learn:
         out.append("| learner (preset) | env steps | wall-clock | env steps/s incl. learning | "
-                   "test-set success | time to 80 % success | the paper's run |")
-        out.append("|---|---:|---:|---:|---:|---:|---:|")
+                   "test-set success | time to 80 % success | the paper's run | measured on |")
+        out.append("|---|---:|---:|---:|---:|---:|---:|---|")
         for r in learn["rows"]:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
+            cpu = r.get("cpu") or learn.get("machine", {}).get("cpu", "")
             out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | {_fmt(r['steps_per_s'])} | "
-                       f"{r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} |")
+                       f"{r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} | {_cpu(cpu)} |")
         out.append("")
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:
@@ -109,16 +116,29 @@ def learning_curve() -> str:
     s = json.loads((d / "summary.json").read_text())
     ev = s.get("evaluation", {})
     cmd = s.get("command", f"python -m jaxfrenet.train algo={s['algo']}")
-    lines = [f"`{cmd}` on this machine: {s['env_steps']:,} environment steps in "
+    m = s.get("machine")
+    where = f"on {_cpu(m['cpu'])} ({m['cores']} cores, jax {m['jax']})" if m else "on this machine"
+    lines = [f"`{cmd}` {where}: {s['env_steps']:,} environment steps in "
              f"{s['wall_s'] + s['compile_s']:.0f} s ({s['compile_s']:.0f} s of it compiling), "
              f"{s['steps_per_s']:,.0f} environment steps per second with learning"
-             + (f"; the whole command, with start-up, checkpoints and the final evaluation, took "
-                f"{s['wall_clock_s'] / 60:.1f} min and peaked at {s['peak_rss_mib'] / 1024:.1f} GiB of memory."
-                if "wall_clock_s" in s else ".")]
+             + (f"; the whole command, with start-up, {s['validation_s']:.0f} s of validation, checkpoints and "
+                f"the final evaluation, took {s['wall_clock_s'] / 60:.1f} min and peaked at "
+                f"{s['peak_rss_mib'] / 1024:.1f} GiB of memory."
+                if "wall_clock_s" in s and "validation_s" in s else ".")]
+    best = s.get("best")
     if ev:
-        lines.append(f"On the {ev['scenarios']} fixed test scenarios its deterministic policy reaches the "
+        which = (f"its best checkpoint (chunk {best['chunk']} of {best['of_chunks']}, validation Average "
+                 f"{best['score'][0]:.1f})" if best and best["by"] == "validation average"
+                 else "its deterministic policy")
+        lines.append(f"On the {ev['scenarios']} fixed test scenarios {which} reaches the "
                      f"end of the 500 m in {ev['success_rate']:.1%} of them (collisions {ev['collision_rate']:.1%}; "
-                     f"Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / Comfort {ev['comfort']:.0f}).")
+                     f"Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / Comfort {ev['comfort']:.0f}, "
+                     f"Average {ev['average']:.1f}).")
+    last = s.get("evaluation_last")
+    if last:
+        lines.append(f"The last chunk's policy: {last['success_rate']:.1%} (collisions {last['collision_rate']:.1%}; "
+                     f"Speed {last['speed']:.0f} / Safety {last['safety']:.0f} / Comfort {last['comfort']:.0f}, "
+                     f"Average {last['average']:.1f}).")
     if (d / "time_to_80.json").exists():
         t = json.loads((d / "time_to_80.json").read_text())
         lines.append(f"Training success (exploring) first passed 80 % after {t['env_steps']:,} environment steps, "

@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
-           "upgrade_saved", "LEGACY_DEFAULTS",
+           "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS",
            "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
@@ -80,6 +80,12 @@ class TrainConfig:
     checkpoint_every_s: float = 60.0      # seconds of training between checkpoints (0: after every chunk); always one at the end and on Ctrl-C
     keep_checkpoints: int = 2             # most recent checkpoints kept (plus best.jfc, which holds no replay buffer)
     eval_scenarios: int = 1000            # final evaluation on this many scenarios of the fixed test set (0: none)
+    # best.jfc (what evaluate loads) is the validated chunk whose deterministic
+    # policy has the best Table II Average on the fixed validation set, which
+    # is drawn like the test set from another key, so that no choice made in
+    # training looks at the test set.
+    validation_scenarios: int = 1000      # scenarios of the validation set that pick best.jfc by Average (0: pick by training success, then return)
+    validations: int = 15                 # validation points, evenly spaced over the chunks (the last chunk is always one)
     tensorboard: bool = True              # write TensorBoard events when tensorboardX is installed
     progress: bool = True                 # show a progress bar
 
@@ -287,11 +293,20 @@ LEGACY_DEFAULTS = {
 }
 
 
+# The same for the run's own keys (TrainConfig): a run saved before
+# validation picked best.jfc by training success, and resumes doing so.
+LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # default 1000 since 2026-12-14
+
+
 def upgrade_saved(saved: DictConfig) -> DictConfig:
-    """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`) set to their old values."""
+    """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`,
+    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values."""
     algo = saved.get("algo") or {}
     missing = {k: v for k, v in LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}).items() if k not in algo}
-    return OmegaConf.merge(saved, {"algo": missing}) if missing else saved
+    top = {k: v for k, v in LEGACY_TRAIN_DEFAULTS.items() if k not in saved}
+    if missing:
+        top["algo"] = missing
+    return OmegaConf.merge(saved, top) if top else saved
 
 
 def from_saved(saved: DictConfig, overrides: list[str] = ()) -> DictConfig:
@@ -324,6 +339,8 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.checkpoint_every_s >= 0, "checkpoint_every_s", "must be >= 0 (0 means after every chunk)")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "must be >= 1")
     need(cfg.eval_scenarios >= 0, "eval_scenarios", "must be >= 0")
+    need(cfg.validation_scenarios >= 0, "validation_scenarios", "must be >= 0 (0 picks best.jfc by training success)")
+    need(cfg.validations >= 1, "validations", "must be >= 1")
     from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, PRESETS
     need(cfg.env.preset in PRESETS, "env.preset", f"choose one of {', '.join(PRESETS)}"
          + _suggest(cfg.env.preset, PRESETS))

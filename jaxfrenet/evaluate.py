@@ -16,14 +16,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfrenet import metrics as M
-from jaxfrenet.env.scenarios import TEST_SET_SIZE, test_set_key
+from jaxfrenet.env.scenarios import TEST_SET_SIZE, test_set_key, validation_set_key
 
-__all__ = ["evaluate_policy", "test_set", "summarise", "compare", "load_policies", "markdown_table"]
+__all__ = ["evaluate_policy", "make_evaluator", "test_set", "validation_set", "summarise", "compare",
+           "load_policies", "markdown_table"]
 
 
 def test_set(env, params, num_scenarios: int = TEST_SET_SIZE):
     """``(obs, state)`` of the fixed test scenarios (the same for every agent)."""
     return jax.jit(lambda k: env.reset_batch(k, params, num_scenarios))(test_set_key())
+
+
+def validation_set(env, params, num_scenarios: int = TEST_SET_SIZE):
+    """``(obs, state)`` of the fixed validation scenarios: drawn as the test set is, from another key.
+
+    Training picks its best checkpoint on these (``validation_scenarios``), so
+    the test set plays no part in any choice made while training.
+    """
+    return jax.jit(lambda k: env.reset_batch(k, params, num_scenarios))(validation_set_key())
 
 
 def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: int = TEST_SET_SIZE,
@@ -51,12 +61,44 @@ def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: in
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None,
+                   metric_params: M.MetricParams | None = None):
+    """``scores(agent, state, obs, key=None)``: :func:`evaluate_policy` for policies built from data.
+
+    ``make_act(agent) -> policy(state, obs, key)`` builds the policy inside the
+    compiled function from ``agent`` (a runner state, or anything that holds
+    the parameters), so the checkpoints of one run share one compilation per
+    scenario batch size, where :func:`evaluate_policy` compiles every new
+    policy closure anew.  ``state`` / ``obs`` are a batched initial state and
+    its observation (:func:`test_set`, :func:`validation_set`); ``key``
+    defaults to :func:`evaluate_policy`'s.  Returns its per-episode arrays.
+    """
+    metric_params = M.MetricParams(target_speed=float(params.v_target)) if metric_params is None else metric_params
+    steps = int(params.max_steps) if max_steps is None else int(max_steps)
+
+    @jax.jit
+    def run(agent, state, obs, key):
+        return _scores(state, obs, key, params, metric_params, env=env, policy=make_act(agent), steps=steps,
+                       num=state.step.shape[-1])
+
+    def scores(agent, state, obs, key=None):
+        key = jax.random.key(1) if key is None else key
+        return {k: np.asarray(v) for k, v in run(agent, state, obs, key).items()}
+
+    return scores
+
+
 @functools.partial(jax.jit, static_argnames=("env", "policy", "steps", "num"))
 def _episodes(state, obs, key, params, metric_params, *, env, policy, steps, num):
     """The scores of ``steps`` steps of ``policy``; compiled once per (env, policy, steps, batch).
 
     Scenario sets of the same size (the three case studies) share one compilation.
     """
+    return _scores(state, obs, key, params, metric_params, env=env, policy=policy, steps=steps, num=num)
+
+
+def _scores(state, obs, key, params, metric_params, *, env, policy, steps, num):
+    """Runs ``steps`` steps of ``policy`` from ``(state, obs)``; the episodes' scores (traced)."""
     def body(carry, k):
         state, obs, acc = carry
         k_act, k_step = jax.random.split(k)
@@ -100,7 +142,7 @@ BASELINES = ("safe", "agile")
 # Uniform random actions in the paper preset: the floor "clearly beats the random policy" is
 # measured against (continuous: the trajectory actions; discrete: keep / left / right).
 RANDOM = {"random": "continuous", "random-discrete": "discrete"}
-SCENARIO_SETS = ("test", "case1", "case2", "case3", "all")
+SCENARIO_SETS = ("test", "validation", "case1", "case2", "case3", "all")
 
 USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
 
@@ -108,9 +150,10 @@ USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
                                             random-discrete: uniform actions) by name, trained agents as
                                             label:run_dir (the run's best checkpoint; label:run_dir:last
                                             for its last one)
-  scenarios=test                            test (the fixed random set), case1, case2, case3, all, or a
-                                            comma-separated list (case1,case2)
-  num_scenarios=1000                        how many scenarios of the test set
+  scenarios=test                            test (the fixed random set), validation (another fixed set,
+                                            the one training selects on), case1, case2, case3, all
+                                            (test and the cases), or a comma-separated list (case1,case2)
+  num_scenarios=1000                        how many scenarios of the test (or validation) set
   out_dir=eval                              where the Markdown, CSV and bar chart go
   seed=0                                    policy sampling key (the policies are deterministic)
   render=false                              also draw the agents side by side on the case studies
@@ -189,6 +232,8 @@ def _scenario_states(name, env, params, num):
     from jaxfrenet.env.scenarios import case_study_state
     if name == "test":
         return test_set(env, params, num)[1]
+    if name == "validation":
+        return validation_set(env, params, num)[1]
     return case_study_state(env, name, 1, params)[1]
 
 
@@ -247,7 +292,10 @@ def markdown_table(name, results: dict) -> str:
     """The paper's layout: a row per metric, a column per agent, then the paper's columns."""
     paper = PAPER_TABLE.get(name, {})
     head = ["", *results] + [f"paper {a}" for a in paper]
-    lines = [f"**{name}** ({'1000 random scenarios' if name == 'test' else 'case study'})", "",
+    count = next(iter(results.values()), {}).get("episodes")
+    kind = (f"{count} random scenarios" if count else "random scenarios") if name in ("test", "validation") \
+        else "case study"
+    lines = [f"**{name}** ({kind})", "",
              "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
     for key, title in ROWS:
         cells = [f"{results[a][key]:.0f}" if key != "mean_return" else f"{results[a][key]:.1f}" for a in results]

@@ -267,6 +267,9 @@ def _train(cfg, resuming, out, stop) -> dict:
                    unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr,
                    desc=f"{cfg.algo_name}/{cfg.env.preset}")
 
+    evaluator = _Evaluator(cfg, env, params, module, acfg, num_chunks)
+    best_agent = None                              # the policy state of best.jfc, once this process wrote it
+
     def checkpoint(c, wall):
         meta = {"chunk": c, "update": min(c * chunk, num_updates), "wall_s": wall, "best": best,
                 "algo": cfg.algo_name, "env_steps": min(c * chunk, num_updates) * learner.steps_per_update}
@@ -275,6 +278,7 @@ def _train(cfg, resuming, out, stop) -> dict:
             old.unlink(missing_ok=True)
 
     wall = saved_at = wall_before
+    validation_s = 0.0                             # this process's validation time (compilation included), not in wall
     interrupted = False
     for c in range(start_chunk, num_chunks):
         n = min(chunk, num_updates - c * chunk)
@@ -287,13 +291,22 @@ def _train(cfg, resuming, out, stop) -> dict:
                "steps_per_s": round(n * learner.steps_per_update / dt, 1)}
         row.update(_chunk_metrics(metrics))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
+        if evaluator.validating:
+            t = time.perf_counter()
+            row.update(evaluator.validate(state) if c + 1 in evaluator.chunks else evaluator.blank())
+            validation_s += time.perf_counter() - t
+            score = (row["val_average"],)          # mean over seeds; NaN where this chunk was not validated
+        else:
+            score = (row.get("success_rate", float("nan")), row.get("episode_return", float("nan")))
         log.add(row)
-        score = (row.get("success_rate", float("nan")), row.get("episode_return", float("nan")))
-        score = tuple(-math.inf if not math.isfinite(x) else x for x in score)
-        if best is None or score > tuple(best["score"]):
-            best = {"score": list(score), "chunk": c + 1}
-            R.save_checkpoint(ckpt_dir / "best.jfc", R.policy_state(state),
-                              {"chunk": c + 1, "score": list(score), "policy_only": True})
+        if all(math.isfinite(x) for x in score) or not evaluator.validating:
+            score = tuple(-math.inf if not math.isfinite(x) else x for x in score)
+            if best is None or score > tuple(best["score"]):
+                best = {"score": list(score), "chunk": c + 1, "by": evaluator.criterion}
+                best_agent = R.policy_state(state)
+                R.save_checkpoint(ckpt_dir / "best.jfc", best_agent,
+                                  {"chunk": c + 1, "score": list(score), "by": evaluator.criterion,
+                                   "policy_only": True})
         if bar is not None:
             bar.update(n * learner.steps_per_update)
             bar.set_postfix(sps=f"{row['steps_per_s']:,.0f}", ret=f"{row.get('episode_return', float('nan')):.1f}",
@@ -313,13 +326,74 @@ def _train(cfg, resuming, out, stop) -> dict:
               f"python -m jaxfrenet.train resume={run_dir}", file=out)
         return {"interrupted": True}
 
-    summary = _finish(cfg, env, params, module, acfg, learner, state, log, wall, compile_s, run_dir)
+    if best_agent is None and best is not None:    # resumed after best.jfc was written: read it back
+        template = R.policy_state(jax.eval_shape(jax.vmap(learner.init), keys))
+        best_agent, _ = R.load_checkpoint(ckpt_dir / "best.jfc", template)
+    summary = _finish(cfg, env, acfg, evaluator, state, (best, best_agent), log, wall, compile_s, validation_s,
+                      run_dir, num_chunks)
     print(_one_line(summary), file=out)
     return summary
 
 
-def _finish(cfg, env, params, module, acfg, learner, state, log, wall, compile_s, run_dir):
-    from jaxfrenet.evaluate import evaluate_policy, summarise
+class _Evaluator:
+    """Table II scores of every seed's deterministic policy, from one compiled function.
+
+    It validates the chunks in :attr:`chunks` on the fixed validation set
+    (``validation_scenarios``; those scores pick best.jfc) and scores the final
+    policies on the test set (``eval_scenarios``).  The policy is built inside
+    the compiled function from the runner state it is given
+    (:func:`~jaxfrenet.evaluate.make_evaluator`), so every chunk reuses one
+    compilation per scenario count.
+    """
+
+    FIELDS = ("speed", "safety", "comfort", "average", "success_rate")
+
+    def __init__(self, cfg, env, params, module, acfg, num_chunks: int):
+        from jaxfrenet.evaluate import make_evaluator
+        self.env, self.params, self.num_seeds = env, params, int(cfg.num_seeds)
+        self.validating = int(cfg.validation_scenarios) > 0
+        self.criterion = "validation average" if self.validating else "training success, then return"
+        k = min(int(cfg.validations), num_chunks)
+        self.chunks = {math.ceil(num_chunks * (i + 1) / k) for i in range(k)}
+        self.num_validation = int(cfg.validation_scenarios)
+
+        def make_act(agent):
+            act = module.make_policy(agent, acfg, env, deterministic=True)
+            return lambda s, obs, key: act(obs, key)
+
+        self.scores = make_evaluator(env, params, make_act)
+        self._sets = {}
+
+    def _set(self, name: str, num: int):
+        from jaxfrenet.evaluate import test_set, validation_set
+        if name not in self._sets:
+            self._sets[name] = (test_set if name == "test" else validation_set)(self.env, self.params, num)
+        return self._sets[name]
+
+    def per_seed(self, agent, name: str, num: int) -> list[dict]:
+        """``summarise`` of each seed of a (policy) state with a leading seed axis."""
+        from jaxfrenet.evaluate import summarise
+        obs, state = self._set(name, num)
+        return [summarise(self.scores(jax.tree.map(lambda x: x[i], agent), state, obs))
+                for i in range(self.num_seeds)]
+
+    def validate(self, state) -> dict:
+        """A metrics row's ``val_*`` columns (means over seeds, and per seed)."""
+        per_seed = self.per_seed(R.policy_state(state), "validation", self.num_validation)
+        out = {}
+        for k in self.FIELDS:
+            vals = [s[k] for s in per_seed]
+            out[f"val_{k}"] = float(np.mean(vals))
+            out[f"val_{k}_per_seed"] = vals
+        return out
+
+    def blank(self) -> dict:
+        nan = float("nan")
+        return {c: v for k in self.FIELDS
+                for c, v in ((f"val_{k}", nan), (f"val_{k}_per_seed", [nan] * self.num_seeds))}
+
+
+def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validation_s, run_dir, num_chunks):
     last = log.rows[-1] if log.rows else {}
     steps = int(float(last.get("env_steps", 0)))
     summary = {
@@ -329,17 +403,25 @@ def _finish(cfg, env, params, module, acfg, learner, state, log, wall, compile_s
         "final_training": {k: last.get(k) for k in ("episode_return", "episode_length", "success_rate")},
         "run_dir": str(run_dir),
     }
+    if evaluator.validating:
+        summary["validation_s"] = round(validation_s, 2)
+    best_meta, best_agent = best
+    if best_meta is not None:
+        summary["best"] = {"chunk": best_meta["chunk"], "of_chunks": num_chunks,
+                           "by": best_meta.get("by", evaluator.criterion), "score": best_meta["score"]}
     if cfg.eval_scenarios:
-        per_seed = []
-        for i in range(cfg.num_seeds):
-            one = jax.tree.map(lambda x: x[i], state)
-            act = module.make_policy(one, acfg, env, deterministic=True)
-            scores = evaluate_policy(env, params, lambda s, obs, k: act(obs, k),
-                                     num_scenarios=int(cfg.eval_scenarios))
-            per_seed.append(summarise(scores))
-        mean = {k: float(np.mean([s[k] for s in per_seed])) for k in per_seed[0]}
-        summary["evaluation"] = {"scenarios": int(cfg.eval_scenarios), "test_set": "jaxfrenet.env.scenarios."
-                                 "TEST_SET_SEED", **mean, "per_seed": per_seed}
+        n = int(cfg.eval_scenarios)
+        # The test-set scores of the policy the run hands on (best.jfc, what
+        # evaluate loads), and of the last one where that is another chunk.
+        policies = [("evaluation", best_agent if best_agent is not None else R.policy_state(state),
+                     best_meta["chunk"] if best_meta is not None else num_chunks)]
+        if best_meta is not None and best_meta["chunk"] != num_chunks:
+            policies.append(("evaluation_last", R.policy_state(state), num_chunks))
+        for key, agent, at in policies:
+            per_seed = evaluator.per_seed(agent, "test", n)
+            mean = {k: float(np.mean([s[k] for s in per_seed])) for k in per_seed[0]}
+            summary[key] = {"scenarios": n, "test_set": "jaxfrenet.env.scenarios.TEST_SET_SEED", "chunk": at,
+                            **mean, "per_seed": per_seed}
     R.atomic_write(run_dir / "summary.json", json.dumps(summary, indent=1))
     log.plot(run_dir / "learning_curve.png", f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s))")
     line = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "algo": cfg.algo_name, "env_preset": cfg.env.preset,
@@ -353,8 +435,10 @@ def _finish(cfg, env, params, module, acfg, learner, state, log, wall, compile_s
 
 def _one_line(s: dict) -> str:
     ev = s.get("evaluation")
-    tail = (f", test-set success {ev['success_rate']:.1%} (Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / "
-            f"Comfort {ev['comfort']:.0f})" if ev else "")
+    best = s.get("best")
+    which = f" of chunk {best['chunk']}/{best['of_chunks']} (best.jfc)" if best else ""
+    tail = (f", test-set success{which} {ev['success_rate']:.1%} (Speed {ev['speed']:.0f} / Safety "
+            f"{ev['safety']:.0f} / Comfort {ev['comfort']:.0f}, Average {ev['average']:.1f})" if ev else "")
     return (f"{s['algo']} on {s['env_preset']}: {s['env_steps']:,} env steps in {s['wall_s']:.0f} s "
             f"({s['steps_per_s']:,.0f} steps/s){tail} -> {s['run_dir']}")
 

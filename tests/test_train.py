@@ -3,6 +3,7 @@
 Every run of a test shares one persistent XLA compilation cache, so the
 repeated runs of the resume tests compile once.
 """
+import csv
 import json
 import os
 import signal
@@ -25,7 +26,8 @@ TINY = {
     "ddpg": ["num_envs=16", "total_timesteps=1600", "algo.learning_starts=160", "algo.buffer_size=1600"],
     "dqn": ["num_envs=16", "total_timesteps=1600", "algo.learning_starts=160", "algo.buffer_size=1600"],
 }
-COMMON = ["chunk_updates=2", "eval_scenarios=8", "progress=false", "tensorboard=false"]
+# The validation set and the test set have the same size: one compiled evaluator serves both.
+COMMON = ["chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "progress=false", "tensorboard=false"]
 TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
 
@@ -84,7 +86,7 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
     # The final evaluation for one learner of each policy kind (Gaussian, deterministic, Q);
     # A2C and TRPO share PPO's policy code, and skipping theirs saves two compilations.
     evaluated = algo in ("ppo", "ddpg", "dqn")
-    extra = [] if evaluated else ["eval_scenarios=0"]
+    extra = [] if evaluated else ["eval_scenarios=0", "validation_scenarios=0"]
     out = train([f"algo={algo}", f"run_dir={run}", *TINY[algo], *COMMON, *extra], cache_dir)
     assert out.returncode == 0, out.stderr[-3000:]
     for name in ("config.yaml", "metrics.csv", "learning_curve.png", "summary.json"):
@@ -95,8 +97,19 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
         ev = summary["evaluation"]
         for k in ("success_rate", "mean_return", "speed", "safety", "comfort", "average"):
             assert np.isfinite(ev[k]), k
+        # best.jfc is the first chunk with the highest validation Average, and the
+        # test-set evaluation is of it (and of the last chunk where that differs).
+        with open(run / "metrics.csv") as f:
+            val = [float(r["val_average"]) for r in csv.DictReader(f)]
+        assert np.isfinite(val[-1]) and np.isfinite(val).sum() == min(15, len(val))
+        chunk = int(np.nanargmax(val)) + 1
+        assert summary["best"] == {"chunk": chunk, "of_chunks": len(val), "by": "validation average",
+                                   "score": [max(v for v in val if np.isfinite(v))]}
+        assert ev["chunk"] == chunk
+        assert ("evaluation_last" in summary) == (chunk != len(val))
     else:
         assert "evaluation" not in summary
+        assert summary["best"]["by"] == "training success, then return"
     assert summary["env_steps"] > 0 and summary["steps_per_s"] > 0
     line = json.loads((tmp_path / "runs.jsonl").read_text().splitlines()[-1])
     assert line["algo"] == algo and line["env_steps"] == summary["env_steps"]
@@ -144,6 +157,10 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal"}
     ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
     assert C.upgrade_saved(ppo) == ppo
+    # A run saved before the validation set picked best.jfc by training success, and still does.
+    assert ppo.validation_scenarios == 1000
+    del ppo["validation_scenarios"]
+    assert C.from_saved(ppo).validation_scenarios == 0
 
 
 def _state(run):
@@ -162,9 +179,10 @@ def _metrics(run):
     return [[row.split(",")[i] for i in keep] for row in lines[1:]]
 
 
+# Validation at every 2nd of 12 chunks: a resumed run must reproduce those columns and best.jfc too.
 RESUME_ARGS = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2",
                "total_timesteps=1536", "chunk_updates=1", "checkpoint_every_s=0", "eval_scenarios=0",
-               "progress=false", "tensorboard=false"]
+               "validation_scenarios=4", "validations=6", "progress=false", "tensorboard=false"]
 
 
 @pytest.fixture(scope="module")
@@ -186,6 +204,9 @@ def _assert_same_run(a, b):
     for x, y in zip(sa, sb):
         np.testing.assert_array_equal(x, y)
     assert _metrics(a) == _metrics(b)
+    assert "val_average" in (a / "metrics.csv").read_text().splitlines()[0]
+    summary = lambda run: json.loads((run / "summary.json").read_text())["best"]
+    assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
 
 
 def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, cache_dir):
@@ -244,7 +265,7 @@ def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted, cache_dir
 def test_two_cpu_devices_train_like_one(tmp_path, cache_dir):
     """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
-            "chunk_updates=2", "eval_scenarios=0", "progress=false", "tensorboard=false"]
+            "chunk_updates=2", "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false"]
     env = _env(cache_dir)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     runs = {}
@@ -274,13 +295,21 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path, cache_di
     """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
     every time (all threads parked, 0 % CPU); ``jaxfrenet/__init__.py`` switches it off."""
     args = ["algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128", "total_timesteps=1280",
-            "eval_scenarios=0", "progress=false", "tensorboard=false", f"run_dir={tmp_path / 'run'}"]
+            "eval_scenarios=0", "validation_scenarios=4", "progress=false", "tensorboard=false",
+            f"run_dir={tmp_path / 'run'}"]
     try:
         out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
                              env=_env(cache_dir), timeout=300)
     except subprocess.TimeoutExpired:
         pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
     assert out.returncode == 0, out.stderr[-3000:]
+    # Each seed is validated; best.jfc is the chunk with the best mean over seeds.
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    per_seed = np.array([[float(r[f"val_average_seed{i}"]) for i in (0, 1)] for r in rows])
+    np.testing.assert_allclose([float(r["val_average"]) for r in rows], per_seed.mean(axis=1), rtol=1e-6)
+    best = json.loads((tmp_path / "run" / "summary.json").read_text())["best"]
+    assert best["chunk"] == int(np.nanargmax(per_seed.mean(axis=1))) + 1
 
 
 def test_the_scheduler_workaround_keeps_the_users_xla_flags():

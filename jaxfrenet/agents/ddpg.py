@@ -77,8 +77,10 @@ class DDPGConfig:
     """
 
     # ~2.5 min of training at ~9k env steps/s on 2 CPU cores.  Measured
-    # (1000 test scenarios): seed 0 reaches 99.1 % success, Speed / Safety /
-    # Comfort 77 / 96 / 93; seeds 1 and 2 (one vmapped run) 98.4 and 97.6 %.
+    # (1000 test scenarios, the last chunk's policy, on an AMD EPYC): seed 0
+    # reaches 99.1 % success, Speed / Safety / Comfort 77 / 96 / 93; seeds 1
+    # and 2 (one vmapped run) 98.4 and 97.6 %.  (On an Intel Xeon seed 0
+    # gives 98.9 %, 70 / 97 / 92: other CPUs, other float paths, other agents.)
     # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
     # and 2 only 63.4 and 64.6 %.)  Twice the budget drives slower (gamma
     # 0.95: Speed 68, Average 84.5 against 79 and 87.1).

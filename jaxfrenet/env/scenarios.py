@@ -45,7 +45,8 @@ from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.polynomials import quartic_coefficients, quintic_coefficients
 
 __all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "REFERENCE_COLUMNS",
-           "TEST_SET_SEED", "TEST_SET_SIZE", "test_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
+           "TEST_SET_SEED", "TEST_SET_SIZE", "test_set_key", "VALIDATION_SET_SEED",
+           "validation_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
 
 REFERENCE_COLUMNS = 11   # the code's cells idx 16..59: columns 4..14, 20..120 m ahead
 
@@ -251,6 +252,18 @@ TEST_SET_SIZE = 1000
 def test_set_key():
     import jax
     return jax.random.key(TEST_SET_SEED)
+
+
+# The validation set's key: the paper's arXiv submission date (2020-11-26).
+# Drawn like the test set but from another key, it is what training selects
+# on (``validation_scenarios``, the run's best.jfc), so the test set stays
+# untouched by every choice made during training.
+VALIDATION_SET_SEED = 20201126
+
+
+def validation_set_key():
+    import jax
+    return jax.random.key(VALIDATION_SET_SEED)
 
 
 class CaseStudy:
