@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
-           "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS",
+           "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
            "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
@@ -86,6 +86,10 @@ class TrainConfig:
     # training looks at the test set.
     validation_scenarios: int = 1000      # scenarios of the validation set that pick best.jfc by Average (0: pick by training success, then return)
     validations: int = 15                 # validation points, evenly spaced over the chunks (the last chunk is always one)
+    # The reference preset is compared by return with the paper's logs; the
+    # paper preset by Table II, whose Average its return does not follow (the
+    # return pays crawling: see the README's Evaluation).
+    select_by: str = "auto"               # what picks best.jfc on the validation set: average, return, success, or auto (average in the paper preset, return in the reference one)
     tensorboard: bool = True              # write TensorBoard events when tensorboardX is installed
     progress: bool = True                 # show a progress bar
 
@@ -293,6 +297,17 @@ LEGACY_DEFAULTS = {
 }
 
 
+# What picks best.jfc on the validation set (TrainConfig.select_by) -> the validation column it maximises.
+SELECT_BY = {"auto": None, "average": "val_average", "return": "val_mean_return", "success": "val_success_rate"}
+
+
+def select_column(cfg) -> str:
+    """The ``metrics.csv`` column whose maximum over the validated chunks is ``best.jfc``."""
+    if cfg.select_by == "auto":
+        return SELECT_BY["return" if cfg.env.preset == "reference" else "average"]
+    return SELECT_BY[cfg.select_by]
+
+
 # The same for the run's own keys (TrainConfig): a run saved before
 # validation picked best.jfc by training success, and resumes doing so.
 LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # default 1000 since 2026-12-14
@@ -341,6 +356,8 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.eval_scenarios >= 0, "eval_scenarios", "must be >= 0")
     need(cfg.validation_scenarios >= 0, "validation_scenarios", "must be >= 0 (0 picks best.jfc by training success)")
     need(cfg.validations >= 1, "validations", "must be >= 1")
+    need(cfg.select_by in SELECT_BY, "select_by", f"choose one of {', '.join(SELECT_BY)}"
+         + _suggest(cfg.select_by, SELECT_BY))
     from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, PRESETS
     need(cfg.env.preset in PRESETS, "env.preset", f"choose one of {', '.join(PRESETS)}"
          + _suggest(cfg.env.preset, PRESETS))

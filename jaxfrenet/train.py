@@ -295,7 +295,7 @@ def _train(cfg, resuming, out, stop) -> dict:
             t = time.perf_counter()
             row.update(evaluator.validate(state) if c + 1 in evaluator.chunks else evaluator.blank())
             validation_s += time.perf_counter() - t
-            score = (row["val_average"],)          # mean over seeds; NaN where this chunk was not validated
+            score = (row[evaluator.column],)       # mean over seeds; NaN where this chunk was not validated
         else:
             score = (row.get("success_rate", float("nan")), row.get("episode_return", float("nan")))
         log.add(row)
@@ -346,13 +346,15 @@ class _Evaluator:
     compilation per scenario count.
     """
 
-    FIELDS = ("speed", "safety", "comfort", "average", "success_rate")
+    FIELDS = ("speed", "safety", "comfort", "average", "success_rate", "mean_return")
 
     def __init__(self, cfg, env, params, module, acfg, num_chunks: int):
         from jaxfrenet.evaluate import make_evaluator
         self.env, self.params, self.num_seeds = env, params, int(cfg.num_seeds)
         self.validating = int(cfg.validation_scenarios) > 0
-        self.criterion = "validation average" if self.validating else "training success, then return"
+        self.column = C.select_column(cfg)                 # e.g. val_average: what best.jfc maximises
+        names = {"val_average": "average", "val_mean_return": "return", "val_success_rate": "success"}
+        self.criterion = f"validation {names[self.column]}" if self.validating else "training success, then return"
         k = min(int(cfg.validations), num_chunks)
         self.chunks = {math.ceil(num_chunks * (i + 1) / k) for i in range(k)}
         self.num_validation = int(cfg.validation_scenarios)

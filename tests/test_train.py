@@ -71,6 +71,7 @@ def test_help_lists_every_key_with_its_default(cache_dir):
     (["algo=dqn", "env.action_mode=continuous"], "dqn drives the discrete action mode"),
     (["algo=ppo", "algo.num_minibatches=7"], "num_minibatches"),
     (["resume=/nonexistent/run"], "does not exist"),
+    (["select_by=averge"], "choose one of auto, average, return, success (did you mean average?)"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected, cache_dir):
     out = train(args, cache_dir)
@@ -303,12 +304,14 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path, cache_di
     except subprocess.TimeoutExpired:
         pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
     assert out.returncode == 0, out.stderr[-3000:]
-    # Each seed is validated; best.jfc is the chunk with the best mean over seeds.
+    # Each seed is validated; best.jfc is the chunk with the best mean over seeds of the
+    # validation return (the reference preset's select_by=auto: it is compared by return).
     with open(tmp_path / "run" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    per_seed = np.array([[float(r[f"val_average_seed{i}"]) for i in (0, 1)] for r in rows])
-    np.testing.assert_allclose([float(r["val_average"]) for r in rows], per_seed.mean(axis=1), rtol=1e-6)
+    per_seed = np.array([[float(r[f"val_mean_return_seed{i}"]) for i in (0, 1)] for r in rows])
+    np.testing.assert_allclose([float(r["val_mean_return"]) for r in rows], per_seed.mean(axis=1), rtol=1e-6)
     best = json.loads((tmp_path / "run" / "summary.json").read_text())["best"]
+    assert best["by"] == "validation return"
     assert best["chunk"] == int(np.nanargmax(per_seed.mean(axis=1))) + 1
 
 
