@@ -22,6 +22,11 @@ __all__ = ["evaluate_policy", "make_evaluator", "test_set", "validation_set", "s
            "load_policies", "markdown_table"]
 
 
+# The key of an evaluation's steps (perception noise; stochastic policies) unless one is given:
+# the command's seed=, evaluate_policy and training's evaluations share it, so that they agree.
+EVAL_SEED = 1
+
+
 def test_set(env, params, num_scenarios: int = TEST_SET_SIZE):
     """``(obs, state)`` of the fixed test scenarios (the same for every agent)."""
     return jax.jit(lambda k: env.reset_batch(k, params, num_scenarios))(test_set_key())
@@ -56,7 +61,7 @@ def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: in
         obs = env.observe(state)
     num = state.step.shape[-1]
     steps = int(params.max_steps) if max_steps is None else int(max_steps)
-    key = jax.random.key(1) if key is None else key
+    key = jax.random.key(EVAL_SEED) if key is None else key
     out = _episodes(state, obs, key, params, metric_params, env=env, policy=policy, steps=steps, num=num)
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -82,7 +87,7 @@ def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None
                        num=state.step.shape[-1])
 
     def scores(agent, state, obs, key=None):
-        key = jax.random.key(1) if key is None else key
+        key = jax.random.key(EVAL_SEED) if key is None else key
         return {k: np.asarray(v) for k, v in run(agent, state, obs, key).items()}
 
     return scores
@@ -155,15 +160,16 @@ USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
                                             (test and the cases), or a comma-separated list (case1,case2)
   num_scenarios=1000                        how many scenarios of the test (or validation) set
   out_dir=eval                              where the Markdown, CSV and bar chart go
-  seed=0                                    policy sampling key (the policies are deterministic)
+  seed=1                                    the key of the episodes' steps (perception noise): 1, as
+                                            training's evaluations use, so that their figures agree
   render=false                              also draw the agents side by side on the case studies
 """
 
 
 def _parse(args):
     from jaxfrenet.config import ConfigError, _suggest
-    allowed = {"agents": "", "scenarios": "test", "num_scenarios": "1000", "out_dir": "eval", "seed": "0",
-               "render": "false"}
+    allowed = {"agents": "", "scenarios": "test", "num_scenarios": "1000", "out_dir": "eval",
+               "seed": str(EVAL_SEED), "render": "false"}
     values = dict(allowed)
     for a in args:
         if "=" not in a:
@@ -327,8 +333,8 @@ def bar_chart(name, results: dict, path):
     fig.savefig(path, dpi=120)
 
 
-def compare(agents: str, scenarios: str = "test", num_scenarios: int = 1000, out_dir="eval", seed: int = 0,
-            render: bool = False, out=print) -> dict:
+def compare(agents: str, scenarios: str = "test", num_scenarios: int = 1000, out_dir="eval",
+            seed: int = EVAL_SEED, render: bool = False, out=print) -> dict:
     """The command's work from Python: ``compare("safe,agile,ddpg:runs/a", "all")``.
 
     Arguments as the command's keys (see ``python -m jaxfrenet.evaluate --help``);
