@@ -309,8 +309,11 @@ def _train(cfg, resuming, out, stop) -> dict:
                                    "policy_only": True})
         if bar is not None:
             bar.update(n * learner.steps_per_update)
-            bar.set_postfix(sps=f"{row['steps_per_s']:,.0f}", ret=f"{row.get('episode_return', float('nan')):.1f}",
-                            succ=f"{row.get('success_rate', float('nan')):.2f}")
+            post = {"sps": f"{row['steps_per_s']:,.0f}", "ret": f"{row.get('episode_return', float('nan')):.1f}",
+                    "succ": f"{row.get('success_rate', float('nan')):.2f}"}
+            if best is not None and evaluator.validating:
+                post["best"] = f"{best['score'][0]:.1f}@{best['chunk']}"     # validation score and chunk
+            bar.set_postfix(post)
         last = c + 1 == num_chunks
         if last or stop.requested or wall - saved_at >= cfg.checkpoint_every_s:
             checkpoint(c + 1, wall)

@@ -10,6 +10,8 @@ chunk_updates: 391
 checkpoint_every_s: 60.0
 keep_checkpoints: 2
 eval_scenarios: 1000
+validation_scenarios: 1000
+validations: 15
 tensorboard: true
 progress: false
 env:
