@@ -81,10 +81,10 @@ class TrainConfig:
     keep_checkpoints: int = 2             # most recent checkpoints kept (plus best.jfc, which holds no replay buffer)
     eval_scenarios: int = 1000            # final evaluation on this many scenarios of the fixed test set (0: none)
     # best.jfc (what evaluate loads) is the validated chunk whose deterministic
-    # policy has the best Table II Average on the fixed validation set, which
-    # is drawn like the test set from another key, so that no choice made in
+    # policy scores best (select_by) on the fixed validation set, which is
+    # drawn like the test set from another key, so that no choice made in
     # training looks at the test set.
-    validation_scenarios: int = 1000      # scenarios of the validation set that pick best.jfc by Average (0: pick by training success, then return)
+    validation_scenarios: int = 1000      # scenarios of the validation set that pick best.jfc by select_by (0: pick by training success, then return)
     validations: int = 15                 # validation points, evenly spaced over the chunks (the last chunk is always one)
     # The reference preset is compared by return with the paper's logs; the
     # paper preset by Table II, whose Average its return does not follow (the

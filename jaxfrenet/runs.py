@@ -5,7 +5,7 @@ A run directory holds::
     config.yaml          the resolved configuration
     metrics.csv          one row per chunk of updates
     checkpoints/         ckpt-<chunk>.jfc (the last K) and best.jfc (the chunk with the best
-                         validation Average, or training success with validation_scenarios=0)
+                         validation score, select_by; training success with validation_scenarios=0)
     learning_curve.png   return and success rate against environment steps
     summary.json         totals and the final evaluation of best.jfc on the fixed test set
     events.*             TensorBoard scalars (when tensorboardX is installed)
