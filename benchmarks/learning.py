@@ -13,8 +13,12 @@ the time to reach 80 % training success, and the deterministic policy's
 success rate and return on the fixed test set.  For the reference preset the
 returns sit beside the paper's own training logs
 (``paper_code_training_stats.json``): there "MA100" is a mean over 100
-consecutive episodes; ours is the mean over the thousands of episodes that
-finish in one chunk.
+consecutive training episodes.  Our chunk returns are means over the
+thousands of episodes that finish in one chunk; for DQN and DDPG, whose
+updates keep their episodes' order, the rows also take the paper's statistic
+on the run's own training episodes (``summary.json``'s ``training_ma100``):
+its final and best value, and its best over the run's last 13,653 episodes,
+as many as the paper's TRPO run had in all.
 """
 from __future__ import annotations
 
@@ -27,7 +31,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks._common import RESULTS, machine, write
+from jaxfrenet.train import episode_moving_average
 
 # The paper's logs (PAPER_CODE.md §10): final and best MA100 return, hours of training.
 PAPER_LOGS = {
@@ -37,6 +44,18 @@ PAPER_LOGS = {
     "ppo": {"final_ma100": -8.3, "best_ma100": -3.3, "hours": 83.4, "note": "PPO2"},
 }
 ALGOS = ("ppo", "trpo", "ddpg", "a2c", "dqn")
+PAPER_TRPO_EPISODES = 13_653          # the paper's TRPO run: its best MA100 is over this many episodes
+
+
+def best_ma100_of_last(run_dir: Path, episodes: int = PAPER_TRPO_EPISODES) -> float | None:
+    """The best MA100 over the run's last ``episodes`` training episodes (seed 0), or None."""
+    path = run_dir / "episodes.npz"
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        ma, ended = episode_moving_average(z["episodes"][:, 0], z["return_sum"][:, 0])
+    last = ended > ended[-1] - episodes
+    return float(np.nanmax(ma[last])) if np.isfinite(ma[last]).any() else None
 QUICK = {"ppo": ["total_timesteps=1500000"], "ddpg": ["total_timesteps=300000"]}
 
 
@@ -76,6 +95,11 @@ def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
            "final_train_return": returns[-1] if returns else float("nan"),
            "best_train_return": max(returns) if returns else float("nan"), "curve": curve,
            "overrides": extra, "run_dir": str(run_dir),
+           # The paper logs' statistic on the run's own training episodes (DQN and DDPG only:
+           # an on-policy update ends its episodes in no order).
+           "training_ma100_final": (summary.get("training_ma100") or {}).get("final", [None])[0],
+           "training_ma100_best": (summary.get("training_ma100") or {}).get("best", [None])[0],
+           "training_ma100_best_last": best_ma100_of_last(run_dir) if summary.get("training_ma100") else None,
            # Learned outcomes differ between CPUs (XLA's floating-point paths do), so each row names its own.
            "cpu": command.get("machine", {}).get("cpu", machine()["cpu"])}
     if preset == "reference" and algo in PAPER_LOGS:

@@ -13,6 +13,10 @@ were) -- collects ``--episodes`` returns of each,
 and reports the same maximum over shuffled orders (the episodes are i.i.d.,
 but the order in which a synchronised batch finishes them is not: fast
 episodes finish first), beside the mean and standard deviation.
+
+A DQN or DDPG run's ``summary.json`` holds the statistic taken on its own
+training episodes, as the paper's logs take it (``training_ma100``; see
+:func:`jaxfrenet.train.episode_moving_average`).
 """
 from __future__ import annotations
 

@@ -97,13 +97,16 @@ def section() -> str:
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:
             out.append("| reference preset | test-set return | last chunk's training return | best chunk's | "
-                       "paper: final MA100 | paper: best MA100 | paper: hours |")
-            out.append("|---|---:|---:|---:|---:|---:|---:|")
+                       "training MA100: final | best | best of the last 13,653 episodes | paper: final MA100 | "
+                       "paper: best MA100 | paper: hours |")
+            out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+            ma = lambda r, k: f"{r[k]:.1f}" if r.get(k) is not None else ""
             for r in ref:
                 p = r.get("paper")          # the paper's logs have no DQN
                 paper = (f"{p['final_ma100']:.1f} | {p['best_ma100']:.1f} | {p['hours']:.0f}" if p else " | | ")
                 out.append(f"| {r['algo']} | {r['test_return']:.1f} | {r['final_train_return']:.1f} | "
-                           f"{r['best_train_return']:.1f} | {paper} |")
+                           f"{r['best_train_return']:.1f} | {ma(r, 'training_ma100_final')} | "
+                           f"{ma(r, 'training_ma100_best')} | {ma(r, 'training_ma100_best_last')} | {paper} |")
             out.append("")
     return "\n".join(out).rstrip() + "\n"
 

@@ -6,6 +6,7 @@ A run directory holds::
     metrics.csv          one row per chunk of updates
     checkpoints/         ckpt-<chunk>.jfc (the last K) and best.jfc (the chunk with the best
                          validation score, select_by; training success with validation_scenarios=0)
+    episodes.npz         per update and seed: training episodes ended and their return sum
     learning_curve.png   return and success rate against environment steps
     summary.json         totals and the final evaluation of best.jfc on the fixed test set
     events.*             TensorBoard scalars (when tensorboardX is installed)

@@ -21,6 +21,7 @@ exits (status 130).  Bad input exits with status 2 and one line on stderr.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import signal
@@ -36,11 +37,14 @@ from omegaconf import OmegaConf
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 
-__all__ = ["main", "train"]
+__all__ = ["main", "train", "episode_moving_average"]
 
 # Keys that may change when resuming (they do not change what is computed).
 RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume")
 STEPS_PER_CHUNK = 100_000
+# The paper's logs judge a run by the moving average of its training episodes'
+# returns over 100 episodes (their monitor.csv "MA100").
+MA_WINDOW = 100
 
 
 class _Interrupt:
@@ -112,6 +116,79 @@ def _chunk_metrics(metrics: dict) -> dict:
             with np.errstate(all="ignore"):
                 out[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
     return out
+
+
+def episode_moving_average(episodes, return_sums, window: int = MA_WINDOW):
+    """The ``window``-episode moving average of training returns at the end of each update.
+
+    ``episodes[t]`` episodes ended in update ``t``, their returns summing to
+    ``return_sums[t]``.  The window holds the last ``window`` episodes to end;
+    episodes that end in the same update end in no order, so where the window
+    covers only part of an update, that part counts at the update's mean.
+    Returns ``(ma [T], episodes ended by the end of each update [T])``, NaN
+    until ``window`` episodes have ended.
+    """
+    n = np.asarray(episodes, np.float64)
+    s = np.asarray(return_sums, np.float64)
+    cn = np.concatenate([[0.0], np.cumsum(n)])
+    cs = np.concatenate([[0.0], np.cumsum(s)])
+    out = np.full(n.shape, np.nan)
+    for t in np.flatnonzero(cn[1:] >= window):
+        j = np.searchsorted(cn, cn[t + 1] - window, side="right") - 1    # the update partly inside
+        inside = cn[t + 1] - cn[j + 1]
+        out[t] = (cs[t + 1] - cs[j + 1] + (window - inside) * s[j] / n[j]) / window
+    return out, cn[1:]
+
+
+class _EpisodeLog:
+    """``episodes.npz``: per update and seed, the training episodes that ended and their return sum.
+
+    Rewound to the checkpoint on resume, like metrics.csv.  It lets a run be
+    judged as the paper's logs judge theirs, by the MA100 of its training
+    episodes (``summary.json``'s ``training_ma100``).  That needs the
+    episodes' order, which an update keeps only where it is one step of every
+    env (DQN, DDPG): an on-policy update ends thousands of episodes at once.
+    """
+
+    def __init__(self, run_dir: Path, resume_chunk: int | None, num_seeds: int):
+        self.path = run_dir / "episodes.npz"
+        self.chunk = np.zeros((0,), np.int32)
+        self.episodes = np.zeros((0, num_seeds), np.float64)
+        self.return_sum = np.zeros((0, num_seeds), np.float64)
+        self.complete = True                       # holds every update of the run so far
+        if resume_chunk is not None:
+            if self.path.exists():
+                with np.load(self.path) as z:
+                    keep = z["chunk"] <= resume_chunk
+                    self.chunk, self.episodes, self.return_sum = (z[k][keep] for k in ("chunk", "episodes",
+                                                                                      "return_sum"))
+            # A run saved before this log existed has none for its first chunks.
+            self.complete = resume_chunk == 0 or (self.chunk.size > 0 and int(self.chunk.min()) == 1)
+
+    def add(self, chunk: int, metrics: dict):
+        if "episodes" not in metrics or "episode_return" not in metrics:
+            return
+        n = np.asarray(metrics["episodes"], np.float64).reshape(len(metrics["episodes"]), -1)
+        ret = np.asarray(metrics["episode_return"], np.float64).reshape(n.shape)
+        self.chunk = np.concatenate([self.chunk, np.full(len(n), chunk, np.int32)])
+        self.episodes = np.concatenate([self.episodes, n])
+        self.return_sum = np.concatenate([self.return_sum, np.where(n > 0, ret * n, 0.0)])
+        buf = io.BytesIO()
+        np.savez(buf, chunk=self.chunk, episodes=self.episodes, return_sum=self.return_sum)
+        R.atomic_write(self.path, buf.getvalue())
+
+    def moving_average(self, steps_per_update: int) -> dict | None:
+        """``training_ma100`` of the summary (per seed), or None without a complete log."""
+        if not self.complete or not len(self.chunk):
+            return None
+        per_seed = [episode_moving_average(self.episodes[:, i], self.return_sum[:, i])
+                    for i in range(self.episodes.shape[1])]
+        final = [float(ma[-1]) for ma, _ in per_seed]
+        best = [float(np.nanmax(ma)) if np.isfinite(ma).any() else float("nan") for ma, _ in per_seed]
+        at = [int((np.nanargmax(ma) + 1) * steps_per_update) if np.isfinite(ma).any() else None
+              for ma, _ in per_seed]
+        return {"window": MA_WINDOW, "episodes": [int(e[-1]) for _, e in per_seed], "final": final,
+                "best": best, "best_at_env_steps": at}
 
 
 class _Log:
@@ -259,6 +336,7 @@ def _train(cfg, resuming, out, stop) -> dict:
     chunk_fn(chunk)
     compile_s = time.perf_counter() - t0
     log = _Log(run_dir, cfg.num_seeds, start_chunk if resuming else None, cfg.tensorboard)
+    episode_log = _EpisodeLog(run_dir, start_chunk if resuming else None, cfg.num_seeds)
     steps_total = num_updates * learner.steps_per_update
     bar = None
     if cfg.progress:
@@ -291,6 +369,7 @@ def _train(cfg, resuming, out, stop) -> dict:
                "steps_per_s": round(n * learner.steps_per_update / dt, 1)}
         row.update(_chunk_metrics(metrics))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
+        episode_log.add(c + 1, metrics)
         if evaluator.validating:
             t = time.perf_counter()
             row.update(evaluator.validate(state) if c + 1 in evaluator.chunks else evaluator.blank())
@@ -332,8 +411,11 @@ def _train(cfg, resuming, out, stop) -> dict:
     if best_agent is None and best is not None:    # resumed after best.jfc was written: read it back
         template = R.policy_state(jax.eval_shape(jax.vmap(learner.init), keys))
         best_agent, _ = R.load_checkpoint(ckpt_dir / "best.jfc", template)
+    # The training episodes' order survives an update only where it is one step of every env.
+    one_step = learner.steps_per_update == getattr(acfg, "num_envs", None)
+    ma = episode_log.moving_average(learner.steps_per_update) if one_step else None
     summary = _finish(cfg, env, acfg, evaluator, state, (best, best_agent), log, wall, compile_s, validation_s,
-                      run_dir, num_chunks)
+                      run_dir, num_chunks, ma)
     print(_one_line(summary), file=out)
     return summary
 
@@ -398,7 +480,8 @@ class _Evaluator:
                 for c, v in ((f"val_{k}", nan), (f"val_{k}_per_seed", [nan] * self.num_seeds))}
 
 
-def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validation_s, run_dir, num_chunks):
+def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validation_s, run_dir, num_chunks,
+            training_ma=None):
     last = log.rows[-1] if log.rows else {}
     steps = int(float(last.get("env_steps", 0)))
     summary = {
@@ -408,6 +491,8 @@ def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, valida
         "final_training": {k: last.get(k) for k in ("episode_return", "episode_length", "success_rate")},
         "run_dir": str(run_dir),
     }
+    if training_ma is not None:
+        summary["training_ma100"] = training_ma
     if evaluator.validating:
         summary["validation_s"] = round(validation_s, 2)
     best_meta, best_agent = best

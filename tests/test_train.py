@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from jaxfrenet import runs as R
+from jaxfrenet.train import episode_moving_average
 
 # Small but real: every algorithm's own update path, a few chunks, a quick test-set evaluation.
 TINY = {
@@ -81,6 +82,38 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected, cache_dir):
     assert expected in err, err
 
 
+def test_episode_moving_average_matches_the_episodes_in_order():
+    # Per-update episode returns (some updates end none), laid out in order:
+    # the window holds the last 100 episodes, and the update it covers only
+    # in part counts at that update's mean.
+    rng = np.random.default_rng(5)
+    counts = rng.integers(0, 40, 60)
+    counts[[3, 17, 18]] = 0
+    per_episode = [rng.normal(30.0, 20.0, c) for c in counts]
+    sums = np.asarray([r.sum() for r in per_episode])
+    got, ended = episode_moving_average(counts, sums)
+    np.testing.assert_array_equal(ended, np.cumsum(counts))
+    flat = np.concatenate(per_episode)
+    ended = ended.astype(int)
+    for t, end in enumerate(ended):
+        if end < 100:
+            assert np.isnan(got[t])
+            continue
+        first = end - 100                                  # the window's oldest episode
+        j = int(np.argmax(ended > first))                  # the update it ended in
+        in_j = ended[j] - first
+        want = (flat[ended[j]:end].sum() + in_j * per_episode[j].mean()) / 100
+        np.testing.assert_allclose(got[t], want, rtol=1e-12)
+
+
+def test_episode_moving_average_equals_a_plain_moving_average_one_episode_per_update():
+    returns = np.random.default_rng(9).normal(0.0, 1.0, 400)
+    got, _ = episode_moving_average(np.ones(400), returns)
+    want = np.convolve(returns, np.ones(100) / 100, "valid")
+    np.testing.assert_allclose(got[99:], want, rtol=1e-10)
+    assert np.isnan(got[:99]).all()
+
+
 @pytest.mark.parametrize("algo", list(TINY))
 def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
     run = tmp_path / algo
@@ -116,6 +149,30 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
     assert line["algo"] == algo and line["env_steps"] == summary["env_steps"]
     rows = (run / "metrics.csv").read_text().splitlines()
     assert len(rows) - 1 == int(summary["env_steps"] > 0) * len(rows[1:]) > 0
+    # episodes.npz: per update, the training episodes that ended and their return sum; each
+    # chunk's totals are metrics.csv's episodes and episode-weighted mean return.
+    with np.load(run / "episodes.npz") as z:
+        chunk, episodes, return_sum = z["chunk"], z["episodes"][:, 0], z["return_sum"][:, 0]
+    with open(run / "metrics.csv") as f:
+        table = list(csv.DictReader(f))
+    assert sorted(set(chunk.tolist())) == list(range(1, len(table) + 1))
+    for c, r in enumerate(table, 1):
+        n = episodes[chunk == c].sum()
+        assert n == float(r["episodes"])
+        if n:
+            np.testing.assert_allclose(return_sum[chunk == c].sum() / n, float(r["episode_return"]), rtol=1e-5)
+    # The paper logs' MA100 where an update is one step of every env (its episodes keep their order).
+    if algo in ("ddpg", "dqn"):
+        ma, ended = episode_moving_average(episodes, return_sum)
+        got = summary["training_ma100"]
+        assert got["window"] == 100 and got["episodes"] == [int(ended[-1])] == [int(episodes.sum())]
+        np.testing.assert_array_equal(got["final"], [ma[-1]])
+        if np.isfinite(ma).any():
+            assert got["best"] == [np.nanmax(ma)]
+        else:
+            assert np.isnan(got["best"][0]) and got["best_at_env_steps"] == [None]
+    else:
+        assert "training_ma100" not in summary
     if algo in ("ddpg", "dqn"):
         # best.jfc holds the agent without its replay buffer, and loads as one.
         best, last = R.best_checkpoint(run), R.latest_checkpoint(run)
@@ -205,6 +262,9 @@ def _assert_same_run(a, b):
     for x, y in zip(sa, sb):
         np.testing.assert_array_equal(x, y)
     assert _metrics(a) == _metrics(b)
+    with np.load(a / "episodes.npz") as za, np.load(b / "episodes.npz") as zb:   # rewound, then extended
+        for k in ("chunk", "episodes", "return_sum"):
+            np.testing.assert_array_equal(za[k], zb[k])
     assert "val_average" in (a / "metrics.csv").read_text().splitlines()[0]
     summary = lambda run: json.loads((run / "summary.json").read_text())["best"]
     assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
