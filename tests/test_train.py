@@ -221,6 +221,19 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert C.from_saved(ppo).validation_scenarios == 0
 
 
+
+def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
+    """jaxfrenet/presets/<algo>-<env preset>.yaml (DDPG on the reference preset trains 4.5M
+    steps); the other pairings keep the dataclass defaults, and the command line still wins."""
+    from jaxfrenet import config as C
+    steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
+    assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
+    assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
+    assert steps("algo=ddpg") == 1_500_000                         # the main job: the paper preset
+    assert steps("algo=dqn", "env.preset=reference") == 2_000_000
+    assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
+    assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6
+
 def _state(run):
     """The final checkpoint's arrays."""
     path = R.latest_checkpoint(run)
