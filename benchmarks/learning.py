@@ -44,6 +44,7 @@ PAPER_LOGS = {
     "ppo": {"final_ma100": -8.3, "best_ma100": -3.3, "hours": 83.4, "note": "PPO2"},
 }
 ALGOS = ("ppo", "trpo", "ddpg", "a2c", "dqn")
+QUICK = {"ppo": ["total_timesteps=1500000"], "ddpg": ["total_timesteps=300000"]}
 PAPER_TRPO_EPISODES = 13_653          # the paper's TRPO run: its best MA100 is over this many episodes
 
 
@@ -56,7 +57,6 @@ def best_ma100_of_last(run_dir: Path, episodes: int = PAPER_TRPO_EPISODES) -> fl
         ma, ended = episode_moving_average(z["episodes"][:, 0], z["return_sum"][:, 0])
     last = ended > ended[-1] - episodes
     return float(np.nanmax(ma[last])) if np.isfinite(ma[last]).any() else None
-QUICK = {"ppo": ["total_timesteps=1500000"], "ddpg": ["total_timesteps=300000"]}
 
 
 def run_one(algo: str, preset: str, extra: list[str], out_root: Path) -> dict:
