@@ -223,8 +223,9 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
 
 
 def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
-    """jaxfrenet/presets/<algo>-<env preset>.yaml (DDPG on the reference preset trains 4.5M
-    steps); the other pairings keep the dataclass defaults, and the command line still wins."""
+    """jaxfrenet/presets/<algo>-<env preset>.yaml (on the reference preset DDPG trains 4.5M
+    steps, PPO rolls out 1024 envs x 8 steps); the other pairings keep the dataclass defaults,
+    and the command line still wins."""
     from jaxfrenet import config as C
     steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
     assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
@@ -233,6 +234,10 @@ def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     assert steps("algo=dqn", "env.preset=reference") == 2_000_000
     assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
     assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6
+    ppo = lambda *args: C.algo_config(C.parse(["algo=ppo", *args]))
+    assert (ppo("env.preset=reference").num_envs, ppo("env.preset=reference").num_steps) == (1024, 8)
+    assert (ppo().num_envs, ppo().num_steps) == (4096, 16)
+    assert ppo("env.preset=reference", "num_envs=64").num_envs == 64
 
 def _state(run):
     """The final checkpoint's arrays."""
