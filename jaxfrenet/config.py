@@ -470,4 +470,15 @@ def help_text() -> str:
         except ImportError:
             continue
         section(f"algo={name} ({mode} actions): algo.<key>", cls, "algo.")
+    files = sorted(PRESET_DIR.glob("*.yaml"))
+    if files:
+        lines.append("tuned settings of one pairing (jaxfrenet/presets/<algo>-<env preset>.yaml; "
+                     "the command line overrides them):")
+
+        def flat(tree, prefix=""):
+            for k, v in tree.items():
+                yield from flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}={v!r}"]
+
+        for f in files:
+            lines.append(f"  {f.stem:<20} " + " ".join(flat(OmegaConf.to_container(OmegaConf.load(f)))))
     return "\n".join(lines)

@@ -54,7 +54,8 @@ def test_help_lists_every_key_with_its_default(cache_dir):
     assert out.returncode == 0
     text = out.stdout
     for key in ("num_envs=", "total_timesteps=", "num_seeds=", "resume=", "env.preset='paper'",
-                "env.params.max_steps=100", "algo.learning_rate=", "algo.gamma="):
+                "env.params.max_steps=100", "algo.learning_rate=", "algo.gamma=",
+                "ddpg-reference       algo.total_timesteps=4500000"):
         assert key in text, key
     # Every listed key has a meaning, not just a default.
     listed = [ln for ln in text.splitlines() if ln.startswith("  ") and "=" in ln.split()[0]]
