@@ -474,11 +474,7 @@ def help_text() -> str:
     if files:
         lines.append("tuned settings of one pairing (jaxfrenet/presets/<algo>-<env preset>.yaml; "
                      "the command line overrides them):")
-
-        def flat(tree, prefix=""):
-            for k, v in tree.items():
-                yield from flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}={v!r}"]
-
         for f in files:
-            lines.append(f"  {f.stem:<20} " + " ".join(flat(OmegaConf.to_container(OmegaConf.load(f)))))
+            tree = OmegaConf.load(f)
+            lines.append(f"  {f.stem:<20} " + " ".join(f"{k}={OmegaConf.select(tree, k)!r}" for k in _all_keys(tree)))
     return "\n".join(lines)

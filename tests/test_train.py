@@ -222,7 +222,6 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert C.from_saved(ppo).validation_scenarios == 0
 
 
-
 def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     """jaxfrenet/presets/<algo>-<env preset>.yaml (on the reference preset DDPG trains 4.5M
     steps, PPO rolls out 1024 envs x 8 steps); the other pairings keep the dataclass defaults,
