@@ -16,7 +16,7 @@ B = 64          # batch used by the contract tests
 # ``pytest -n 2`` neither worker is left with one of them at the end while the
 # other idles (longest-first scheduling).
 _LONGEST_FIRST = (
-    "tests/test_notebooks.py::test_every_notebook_runs_top_to_bottom",       # 283
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 283 for the three
     "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 27-58 each
     "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 56
     "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 39

@@ -1,9 +1,11 @@
 """The notebooks run top to bottom (JAXFRENET_NOTEBOOK_BUDGET=smoke); a failing cell fails the test.
 
-They run in order, each in its own kernel, in one temporary working
-directory (so the runs and figures they write stay out of the checkout, and
-notebook 03 reuses notebook 02's DDPG run as it does for a user).  The
-committed outputs come from the full budget (see notebooks/README.md).
+Each runs as its own test, in its own kernel and temporary working directory
+(so the runs and figures it writes stay out of the checkout, and pytest-xdist
+can spread the three over its workers).  Notebook 03 therefore trains its own
+smoke-budget DDPG run instead of reusing notebook 02's, which it does for a
+user who runs them in order.  The committed outputs come from the full
+budget (see notebooks/README.md).
 """
 from pathlib import Path
 
@@ -29,14 +31,14 @@ def test_the_three_notebooks_are_there_with_their_committed_pictures():
         assert not [o for o in _outputs(book) if o.get("output_type") == "error"], path.name
 
 
-def test_every_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_each_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFRENET_NOTEBOOK_BUDGET", "smoke")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    for path in NOTEBOOKS:
-        book = nbformat.read(path, as_version=4)
-        client = nbclient.NotebookClient(book, timeout=900, kernel_name="python3",
-                                         resources={"metadata": {"path": str(tmp_path)}})
-        client.execute()          # raises CellExecutionError naming the notebook's failing cell
-        assert all(c.get("execution_count") for c in book.cells if c.cell_type == "code"), path.name
-        images = [o for o in _outputs(book) if {"image/png", "image/gif"} & set(o.get("data", {}))]
-        assert images, f"{path.name} drew no figure"
+    book = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(book, timeout=900, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()              # raises CellExecutionError naming the notebook's failing cell
+    assert all(c.get("execution_count") for c in book.cells if c.cell_type == "code"), path.name
+    images = [o for o in _outputs(book) if {"image/png", "image/gif"} & set(o.get("data", {}))]
+    assert images, f"{path.name} drew no figure"
