@@ -1,9 +1,16 @@
 """Shared, session-scoped environments and compiled functions.
 
 Compilation dominates test time on CPU, so every compiled function a test
-needs is built once here and reused.
+needs is built once here and reused.  Across processes -- the pytest-xdist
+workers, the ``python -m jaxfrenet.train`` subprocesses and the notebook
+kernels -- one persistent XLA compilation cache serves the whole session, so
+that a program two of them compile (the notebooks train the same smoke runs
+as the end-to-end train tests) is compiled once.
 """
 import functools
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
@@ -12,21 +19,44 @@ from jaxfrenet import HighwayEnv
 
 B = 64          # batch used by the contract tests
 
-# The longest tests, measured (seconds, one process): run first, so that with
+# The longest tests, measured (seconds, ``pytest -n 2`` on a quiet machine,
+# with the shared compilation cache below): run first, so that with
 # ``pytest -n 2`` neither worker is left with one of them at the end while the
-# other idles (longest-first scheduling).  (* measured with ``-n 2`` under
-# heavy CPU steal, so about twice what a quiet machine takes.)
+# other idles (longest-first scheduling).
 _LONGEST_FIRST = (
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 283 for the three
-    "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 27-58 each
-    "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 56
-    "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps_with_1024_envs",  # 107 + 73 *
-    "tests/test_render.py::test_case_study_comparison_draws_every_agent",    # 99 *
-    "tests/test_render.py::test_animation_writes_one_frame_per_step",        # 80 *
-    "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 39
-    "tests/test_evaluate.py::test_baselines_on_a_small_test_set",            # 37
-    "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 33
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",     # 172
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[03",     # 159
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 64 (01)
+    "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 51
+    "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",      # 45
+    "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 28-39 each
+    "tests/test_evaluate.py::test_baselines_on_a_small_test_set",            # 35
+    "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 34
+    "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps_with_1024_envs",  # 24 + 21
+    "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 23
+    "tests/test_render.py::test_case_study_comparison_draws_every_agent",    # 16
+    "tests/test_render.py::test_animation_writes_one_frame_per_step",        # 13
 )
+
+
+CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+
+
+def pytest_configure(config):
+    """One session-wide compilation cache: created by the first process (the
+    xdist controller), inherited by everything it starts, removed at the end.
+    A cache the caller set (``JAX_COMPILATION_CACHE_DIR``) is used and kept.
+    (JAX writes an entry in place, without a lock; a process that reads one
+    another is still writing fails to load it, warns, and compiles instead.)"""
+    if not os.environ.get(CACHE_ENV):
+        os.environ[CACHE_ENV] = config._jaxfrenet_xla_cache = tempfile.mkdtemp(prefix="jaxfrenet-tests-xla-")
+    jax.config.update("jax_compilation_cache_dir", os.environ[CACHE_ENV])
+
+
+def pytest_unconfigure(config):
+    owned = getattr(config, "_jaxfrenet_xla_cache", None)
+    if owned:
+        shutil.rmtree(owned, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):

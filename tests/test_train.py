@@ -1,7 +1,7 @@
 """``python -m jaxfrenet.train`` as a user meets it: subprocesses with tiny budgets.
 
-Every run of a test shares one persistent XLA compilation cache, so the
-repeated runs of the resume tests compile once.
+Every run shares the session's persistent XLA compilation cache (conftest.py),
+so the repeated runs of the resume tests compile once.
 """
 import csv
 import json
@@ -33,8 +33,8 @@ TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
 
 @pytest.fixture(scope="session")
-def cache_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("xla-cache")
+def cache_dir():
+    return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 
 def _env(cache_dir):
