@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -32,25 +31,21 @@ COMMON = ["chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "prog
 TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
 
-@pytest.fixture(scope="session")
-def cache_dir():
-    return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
-
-
-def _env(cache_dir):
+def _env():
+    """The subprocess's environment: the session's compilation cache (inherited), every program cached."""
     env = dict(os.environ)
-    env.update(JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
     return env
 
 
-def train(args, cache_dir, **kw):
+def train(args, **kw):
     return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                          env=_env(cache_dir), timeout=900, **kw)
+                          env=_env(), timeout=900, **kw)
 
 
-def test_help_lists_every_key_with_its_default(cache_dir):
-    out = train(["--help"], cache_dir)
+def test_help_lists_every_key_with_its_default():
+    out = train(["--help"])
     assert out.returncode == 0
     text = out.stdout
     for key in ("num_envs=", "total_timesteps=", "num_seeds=", "resume=", "env.preset='paper'",
@@ -75,8 +70,8 @@ def test_help_lists_every_key_with_its_default(cache_dir):
     (["resume=/nonexistent/run"], "does not exist"),
     (["select_by=averge"], "choose one of auto, average, return, success (did you mean average?)"),
 ])
-def test_bad_input_exits_2_with_one_clear_line(args, expected, cache_dir):
-    out = train(args, cache_dir)
+def test_bad_input_exits_2_with_one_clear_line(args, expected):
+    out = train(args)
     assert out.returncode == 2, out.stderr
     err = out.stderr.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
@@ -116,13 +111,13 @@ def test_episode_moving_average_equals_a_plain_moving_average_one_episode_per_up
 
 
 @pytest.mark.parametrize("algo", list(TINY))
-def test_every_algorithm_runs_end_to_end(algo, tmp_path, cache_dir):
+def test_every_algorithm_runs_end_to_end(algo, tmp_path):
     run = tmp_path / algo
     # The final evaluation for one learner of each policy kind (Gaussian, deterministic, Q);
     # A2C and TRPO share PPO's policy code, and skipping theirs saves two compilations.
     evaluated = algo in ("ppo", "ddpg", "dqn")
     extra = [] if evaluated else ["eval_scenarios=0", "validation_scenarios=0"]
-    out = train([f"algo={algo}", f"run_dir={run}", *TINY[algo], *COMMON, *extra], cache_dir)
+    out = train([f"algo={algo}", f"run_dir={run}", *TINY[algo], *COMMON, *extra])
     assert out.returncode == 0, out.stderr[-3000:]
     for name in ("config.yaml", "metrics.csv", "learning_curve.png", "summary.json"):
         assert (run / name).exists(), name
@@ -262,16 +257,16 @@ RESUME_ARGS = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatc
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory, cache_dir):
+def uninterrupted(tmp_path_factory):
     run = tmp_path_factory.mktemp("resume") / "full"
-    out = train([*RESUME_ARGS, f"run_dir={run}"], cache_dir)
+    out = train([*RESUME_ARGS, f"run_dir={run}"])
     assert out.returncode == 0, out.stderr[-3000:]
     return run
 
 
-def _start(run, cache_dir):
+def _start(run):
     return subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, f"run_dir={run}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(cache_dir))
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
 
 
 def _assert_same_run(a, b):
@@ -288,9 +283,9 @@ def _assert_same_run(a, b):
     assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
 
 
-def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, cache_dir):
+def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp_path):
     run = tmp_path / "interrupted"
-    p = _start(run, cache_dir)
+    p = _start(run)
     assert p.stdout.readline().startswith("compiling")      # SIGINT during compilation:
     p.send_signal(signal.SIGINT)                              # the first chunk runs, then a checkpoint
     out, err = p.communicate(timeout=600)
@@ -298,14 +293,14 @@ def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp
     assert "interrupted: checkpoint written" in out and "Traceback" not in err
     done = len((run / "metrics.csv").read_text().splitlines()) - 1
     assert 1 <= done < 6 and not (run / "summary.json").exists()
-    resumed = train([f"resume={run}", "progress=false"], cache_dir)
+    resumed = train([f"resume={run}", "progress=false"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     _assert_same_run(uninterrupted, run)
 
 
-def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path, cache_dir):
+def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path):
     run = tmp_path / "killed"
-    p = _start(run, cache_dir)
+    p = _start(run)
     first = run / "checkpoints" / "ckpt-000001.jfc"
     deadline = time.time() + 600
     while not first.exists() and p.poll() is None and time.time() < deadline:
@@ -313,12 +308,12 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
     p.kill()
     p.communicate()
     assert not (run / "summary.json").exists(), "the run finished before it could be killed"
-    resumed = train([f"resume={run}", "progress=false"], cache_dir)
+    resumed = train([f"resume={run}", "progress=false"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     _assert_same_run(uninterrupted, run)
 
 
-def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path, cache_dir):
+def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):
     import shutil
     run = tmp_path / "corrupt"
     shutil.copytree(uninterrupted, run)
@@ -327,7 +322,7 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
     blob[-100] ^= 0xFF
     last.write_bytes(bytes(blob))
     before = (run / "metrics.csv").read_text()
-    out = train([f"resume={run}", "progress=false"], cache_dir)
+    out = train([f"resume={run}", "progress=false"])
     assert out.returncode == 2
     assert str(last) in out.stderr and "corrupt" in out.stderr and "Traceback" not in out.stderr
     assert (run / "metrics.csv").read_text() == before        # nothing was overwritten
@@ -336,16 +331,16 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
         R.load_checkpoint(last, None)
 
 
-def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted, cache_dir):
-    out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"], cache_dir)
+def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted):
+    out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"])
     assert out.returncode == 2 and "already holds a run" in out.stderr
 
 
-def test_two_cpu_devices_train_like_one(tmp_path, cache_dir):
+def test_two_cpu_devices_train_like_one(tmp_path):
     """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
             "chunk_updates=2", "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false"]
-    env = _env(cache_dir)
+    env = _env()
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     runs = {}
     for n in (1, 2):
@@ -364,13 +359,13 @@ def test_two_cpu_devices_train_like_one(tmp_path, cache_dir):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
 
 
-def test_asking_for_more_devices_than_exist_is_a_clear_error(cache_dir, tmp_path):
-    out = train(["algo=ppo", "num_devices=64", f"run_dir={tmp_path / 'x'}"], cache_dir)
+def test_asking_for_more_devices_than_exist_is_a_clear_error(tmp_path):
+    out = train(["algo=ppo", "num_devices=64", f"run_dir={tmp_path / 'x'}"])
     assert out.returncode == 2 and "only 1 device(s) available" in out.stderr
     assert "xla_force_host_platform_device_count" in out.stderr
 
 
-def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path, cache_dir):
+def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
     """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
     every time (all threads parked, 0 % CPU); ``jaxfrenet/__init__.py`` switches it off."""
     args = ["algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128", "total_timesteps=1280",
@@ -378,7 +373,7 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path, cache_di
             f"run_dir={tmp_path / 'run'}"]
     try:
         out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                             env=_env(cache_dir), timeout=300)
+                             env=_env(), timeout=300)
     except subprocess.TimeoutExpired:
         pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
     assert out.returncode == 0, out.stderr[-3000:]
