@@ -151,3 +151,84 @@ def test_env_observation_is_built_from_the_state(preset):
             expect = numpy_reference_row(float(ego.v[e]), float(ego.d[e]), ds[:, e], dd[:, e],
                                          np.asarray(tr_.active)[:, e])
         np.testing.assert_allclose(np.asarray(obs[e, -1]), expect, atol=2e-5, err_msg=f"env {e} done={done[e]}")
+
+
+def numpy_state_features(distance, ego_d, ego_v, ego_a, ego_dd, ego_ddd, ds, dd, dv, hl, active):
+    """The exact-state features for one environment, by loops (lanes -1..2, LW 3.5)."""
+    lw = 3.5
+    ego_lane = int(np.clip(np.round(ego_d / lw), -1, 2))
+    best = {}
+    for j in range(len(ds)):
+        if not active[j]:
+            continue
+        rel = int(np.round((ego_d + dd[j]) / lw)) - ego_lane
+        if rel == 0:
+            region = 0 if ds[j] > 0 else 1
+        elif rel in (1, 2, -1, -2):
+            region = {1: 2, 2: 5, -1: 8, -2: 11}[rel] + (0 if abs(ds[j]) < hl[j] else (1 if ds[j] > 0 else 2))
+        else:
+            continue
+        if region not in best or abs(ds[j]) < abs(best[region][0]):
+            best[region] = (ds[j], dd[j], dv[j])
+    out = [np.clip(distance / 500.0, -1, 1), np.clip((ego_d - 1.75) / 7.0, -1, 1), ego_v / 25.0, ego_a / 3.0,
+           ego_dd / 2.0, ego_ddd / 2.0]
+    rel_of_region = [0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2]
+    for r in range(14):
+        exists = -1 <= ego_lane + rel_of_region[r] <= 2
+        if r in best and exists:
+            s, d, v = best[r]
+            out += [1.0, 1.0, np.clip(s / 100.0, -1, 1), np.clip(d / 7.0, -1, 1), np.clip(v / 10.0, -2, 2)]
+        else:
+            out += [float(exists), 0.0, 0.0, 0.0, 0.0]
+    return np.asarray(out, np.float32)
+
+
+def test_state_features_match_numpy():
+    rng = np.random.default_rng(4)
+    dist, ego_d, ds, dd, hl, active, _ = _random_scene(rng)
+    n, b = ds.shape
+    f32 = lambda x: np.asarray(x, np.float32)
+    ego_v, ego_a = f32(rng.uniform(0, 20, b)), f32(rng.normal(0, 2, b))
+    ego_dd, ego_ddd = f32(rng.normal(0, 1, b)), f32(rng.normal(0, 1, b))
+    dv = f32(rng.uniform(-25, 25, (n, b)))                # some beyond the [-2, 2] clip
+    feats = np.asarray(O.state_features(dist, ego_d, ego_v, ego_a, ego_dd, ego_ddd, ds, dd, dv, hl, active,
+                                        PARAMS, LANES))
+    assert feats.shape == (O.STATE_FEATURES, b) == (76, b)
+    for e in range(b):
+        expect = numpy_state_features(dist[e], ego_d[e], ego_v[e], ego_a[e], ego_dd[e], ego_ddd[e],
+                                      ds[:, e], dd[:, e], dv[:, e], hl[:, e], active[:, e])
+        np.testing.assert_allclose(feats[:, e], expect, atol=1e-6, err_msg=f"env {e}")
+
+
+def test_env_state_features_are_the_state_before_any_reset():
+    """``state_features`` of a state matches NumPy; ``info["final_state_features"]`` is that of the
+    state a step ended in: the next state's where the episode goes on, not the fresh one's after a reset."""
+    env = make_env("paper")
+    p = env.default_params
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    step = compiled_step(env)
+    features = jax.jit(env.state_features)
+    seen_done = False
+    for t in range(12):
+        a = env.action_space.sample(jax.random.key(t), (B,))
+        obs, state, r, te, tr, info = step(jax.random.key(10 + t), state, a, p)
+        done = np.asarray(info["episode_done"])
+        now, final = np.asarray(features(state, p)), np.asarray(info["final_state_features"])
+        np.testing.assert_allclose(final[~done], now[~done], atol=1e-6)      # (fused differently)
+        if done.any():
+            seen_done = True
+            assert not np.allclose(final[done], now[done])
+    assert seen_done                                   # random actions end episodes within 12 steps
+    ego, tr_ = state.ego, state.traffic
+    L = float(env.road.length)
+    ds = np.asarray(tr_.s) - np.asarray(ego.s)[None]
+    ds = ds - L * np.round(ds / L)
+    dd = np.asarray(tr_.d) - np.asarray(ego.d)[None]
+    dv = np.asarray(tr_.v) - np.asarray(ego.v)[None]
+    hl = 0.5 * (np.asarray(tr_.length) + env.ego_length)
+    g = lambda x: np.asarray(x)
+    for e in range(B):
+        expect = numpy_state_features(float(ego.distance[e]), float(ego.d[e]), float(ego.v[e]), float(ego.a[e]),
+                                      float(ego.d_dot[e]), float(ego.d_ddot[e]), ds[:, e], dd[:, e], dv[:, e],
+                                      hl[:, e], g(tr_.active)[:, e])
+        np.testing.assert_allclose(now[e], expect, atol=2e-5, err_msg=f"env {e}")

@@ -60,8 +60,9 @@ world freezes at the tick that ends the episode.
 ``episode_done``; ``episode_return`` and ``episode_length`` (steps), running
 totals, final where ``episode_done``; ``success`` (reached
 ``episode_distance``), ``collision``, ``offroad``; ``distance`` [m];
-``invalid_action`` (a NaN was replaced); ``illegal_lane_change`` (a lane
-request beyond the road); ``lane_changed``; ``reward_terms`` (a dict of the
+``final_state_features`` [B, STATE_FEATURES], the exact state before any reset
+(:meth:`HighwayEnv.state_features`, for asymmetric critics); ``invalid_action``
+(a NaN was replaced); ``illegal_lane_change`` (a lane request beyond the road); ``lane_changed``; ``reward_terms`` (a dict of the
 reward's parts); ``ticks``, a dict of ``[B, ticks_per_step]`` per-tick traces
 for the metrics: ``alive`` (the tick ran: false after the episode ended
 within the step), ``speed`` [m/s], ``accel`` and ``jerk`` (magnitudes of the
@@ -302,6 +303,8 @@ class HighwayEnv:
             k_step, state, action, params)
         done = terminated | truncated
         fresh = self._new_state(fresh, params, gate)
+        # Computed only where a caller uses it (jit drops unused outputs).
+        info["final_state_features"] = self.state_features(next_state, params)
         next_state = self.shard_state(_select_env(done, fresh, next_state))
         info["final_obs"] = obs
         info = self.shard_batch_first(info)
@@ -400,6 +403,25 @@ class HighwayEnv:
     def observe(self, state: EnvState):
         """The observation [B, *observation_shape] of a batched state."""
         return self._observe(state.history)
+
+    @property
+    def state_features_shape(self) -> tuple[int, ...]:
+        return (obs_lib.STATE_FEATURES,)
+
+    def state_features(self, state: EnvState, params: EnvParams | None = None):
+        """The exact state [B, STATE_FEATURES] of a batched state, for asymmetric critics.
+
+        What the agent cannot observe: no noise, no history, the other
+        vehicles' relative speeds (:func:`jaxfrenet.env.observation.state_features`).
+        ``info["final_state_features"]`` holds it for the state before a reset.
+        """
+        params = self.default_params if params is None else params
+        ego, traffic = state.ego, state.traffic
+        ds, dd = self._offsets(ego, traffic)
+        hl, _ = self._half_sums(traffic)
+        f = obs_lib.state_features(ego.distance, ego.d, ego.v, ego.a, ego.d_dot, ego.d_ddot, ds, dd,
+                                   traffic.v - ego.v, hl, traffic.active, params, self.lanes)
+        return f.T
 
     # ------------------------------------------------------------------ single env
     def reset(self, key, params: EnvParams | None = None):

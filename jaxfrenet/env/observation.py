@@ -35,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["HISTORY", "PAPER_FEATURES", "REFERENCE_FEATURES", "PAPER_ROWS", "REFERENCE_ROWS",
-           "PAPER_REGIONS", "REFERENCE_REGIONS", "nearest_in_regions", "paper_rows", "reference_rows"]
+           "PAPER_REGIONS", "REFERENCE_REGIONS", "STATE_FEATURES", "nearest_in_regions", "paper_rows",
+           "reference_rows", "state_features"]
 
 HISTORY = 30
 PAPER_REGIONS = ("front", "back",
@@ -134,6 +135,26 @@ def _search_lane_blocks(ds, dd, half_length_sum, active, lanes, per_lane: int):
     return per_block
 
 
+def _ego_lane(ego_d, lanes):
+    return jnp.clip(jnp.round(ego_d / lanes.width), lanes.min_index, lanes.max_index)
+
+
+def _paper_region(ego_d, ego_lane, ds, dd, half_length_sum, active, lanes):
+    """[..., N, B] paper region id of every vehicle (index into PAPER_REGIONS), ``-1`` for none."""
+    rel = jnp.round((ego_d[..., None, :] + dd) / lanes.width) - ego_lane[..., None, :]
+    ahead = ds > 0.0
+    side = jnp.where(jnp.abs(ds) < half_length_sum, 0, jnp.where(ahead, 1, 2))
+    base = jnp.select([rel == 1, rel == 2, rel == -1, rel == -2], [2, 5, 8, 11], -1)
+    region = jnp.where(rel == 0, jnp.where(ahead, 0, 1), jnp.where(base >= 0, base + side, -1))
+    return jnp.where(active, region, -1).astype(jnp.int32)
+
+
+def _region_lane_exists(ego_lane, lanes):
+    """[R, ..., B] whether each paper region's lane is on the road."""
+    region_lane = ego_lane + _PAPER_REGION_LANE.reshape((-1,) + (1,) * ego_lane.ndim)
+    return (region_lane >= lanes.min_index) & (region_lane <= lanes.max_index)
+
+
 def paper_rows(distance, ego_d, ds, dd, half_length_sum, active, params, lanes, noise=None,
                lane_blocks: int | None = None, materialise=None):
     """``paper``-layout rows.
@@ -155,20 +176,14 @@ def paper_rows(distance, ego_d, ds, dd, half_length_sum, active, params, lanes, 
       rows [..., 30, B].
     """
     lw = lanes.width
-    ego_lane = jnp.clip(jnp.round(ego_d / lw), lanes.min_index, lanes.max_index)
+    ego_lane = _ego_lane(ego_d, lanes)
     if lane_blocks:
         occ, s_sel, d_sel = _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes,
                                                    lane_blocks, materialise)
     else:
-        rel = jnp.round((ego_d[..., None, :] + dd) / lw) - ego_lane[..., None, :]
-        ahead = ds > 0.0
-        side = jnp.where(jnp.abs(ds) < half_length_sum, 0, jnp.where(ahead, 1, 2))
-        base = jnp.select([rel == 1, rel == 2, rel == -1, rel == -2], [2, 5, 8, 11], -1)
-        region = jnp.where(rel == 0, jnp.where(ahead, 0, 1), jnp.where(base >= 0, base + side, -1))
-        region = jnp.where(active, region, -1).astype(jnp.int32)
+        region = _paper_region(ego_d, ego_lane, ds, dd, half_length_sum, active, lanes)
         occ, s_sel, d_sel = nearest_in_regions(region, ds, dd, len(PAPER_REGIONS))
-    region_lane = ego_lane + _PAPER_REGION_LANE.reshape((-1,) + (1,) * ego_lane.ndim)
-    occ = occ & (region_lane >= lanes.min_index) & (region_lane <= lanes.max_index)
+    occ = occ & _region_lane_exists(ego_lane, lanes)
     s_feat = s_sel / params.sensing_range
     d_feat = d_sel / (2.0 * lw)
     if noise is not None:
@@ -221,3 +236,48 @@ def reference_rows(ego_v, ego_d, ds, dd, active, params, lanes, noise=None):
     value = jnp.where(occ & exists, offset, jnp.where(exists, empty, missing))
     speed = (ego_v / params.ref_speed_scale)[None]
     return jnp.moveaxis(jnp.concatenate([speed, value], axis=0), 0, -2)
+
+
+# Scales of the exact-state features (state_features); each feature is O(1).
+STATE_ACCEL_SCALE = 3.0     # m/s^2
+STATE_LATERAL_SCALE = 2.0   # m/s (d_dot) and m/s^2 (d_ddot)
+STATE_SPEED_DIFF_SCALE = 10.0   # m/s, relative speeds, then clipped to [-2, 2]
+STATE_EGO_FEATURES = 6
+STATE_REGION_FEATURES = 5
+STATE_FEATURES = STATE_EGO_FEATURES + STATE_REGION_FEATURES * len(PAPER_REGIONS)
+
+
+def state_features(distance, ego_d, ego_v, ego_a, ego_d_dot, ego_d_ddot, ds, dd, dv, half_length_sum,
+                   active, params, lanes):
+    """The exact state an asymmetric critic learns from, [..., STATE_FEATURES, B].
+
+    Not an observation: no perception noise, no history, and the relative speeds
+    the paper observation leaves the agent to infer from its history.  Ego (6):
+    ``xi_1``, ``xi_2`` (as :func:`paper_rows`), ``v / v_max``, ``a / 3``,
+    ``d_dot / 2``, ``d_ddot / 2``.  Then for each of the 14 paper regions (5):
+    whether its lane is on the road, whether it is occupied, and its nearest
+    vehicle's ``Δs / sensing_range`` and ``Δd / (2 LW)`` (clipped to [-1, 1])
+    and ``Δv / 10`` (``v_other - v_ego``, clipped to [-2, 2]); the last three
+    are 0 for an empty region.
+
+    Args: as :func:`paper_rows` (general region search), plus ``ego_v``,
+    ``ego_a``, ``ego_d_dot``, ``ego_d_ddot`` [..., B] and ``dv`` [..., N, B].
+    """
+    lw = lanes.width
+    ego_lane = _ego_lane(ego_d, lanes)
+    region = _paper_region(ego_d, ego_lane, ds, dd, half_length_sum, active, lanes)
+    occ, s_sel, d_sel = nearest_in_regions(region, ds, dd, len(PAPER_REGIONS))
+    _, _, v_sel = nearest_in_regions(region, ds, dv, len(PAPER_REGIONS))
+    exists = _region_lane_exists(ego_lane, lanes)
+    occ = occ & exists
+    on = occ.astype(jnp.float32)
+    regions = jnp.stack([exists.astype(jnp.float32), on,
+                         on * jnp.clip(s_sel / params.sensing_range, -1.0, 1.0),
+                         on * jnp.clip(d_sel / (2.0 * lw), -1.0, 1.0),
+                         on * jnp.clip(v_sel / STATE_SPEED_DIFF_SCALE, -2.0, 2.0)], axis=1)   # [R, 5, ..., B]
+    regions = regions.reshape((-1,) + regions.shape[2:])
+    ego = jnp.stack([jnp.clip(distance / params.episode_distance, -1.0, 1.0),
+                     jnp.clip((ego_d - lanes.road_centre) / (2.0 * lw), -1.0, 1.0),
+                     ego_v / params.v_max, ego_a / STATE_ACCEL_SCALE,
+                     ego_d_dot / STATE_LATERAL_SCALE, ego_d_ddot / STATE_LATERAL_SCALE])
+    return jnp.moveaxis(jnp.concatenate([ego, regions], axis=0), 0, -2)
