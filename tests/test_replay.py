@@ -148,8 +148,9 @@ def nstep_reference(rewards, terminated, truncated, n, gamma):
     return out
 
 
-@pytest.mark.parametrize("n", [1, 3])
-def test_nstep_transitions_match_brute_force(n):
+@pytest.mark.parametrize("n, paired", [(1, False), (3, False), (3, True)])
+def test_nstep_transitions_match_brute_force(n, paired):
+    """``paired``: observations are (obs, [obs, -obs]) pytrees (an asymmetric critic's pair)."""
     rng = np.random.default_rng(0)
     T, B, gamma = 12, 5, 0.9
     rewards = rng.normal(size=(T, B)).astype(np.float32)
@@ -158,17 +159,25 @@ def test_nstep_transitions_match_brute_force(n):
     obs = np.arange(T * B, dtype=np.float32).reshape(T, B, 1)          # obs id = 5 t + b
     final_obs = 1000 + obs                                              # "final_obs" of step t
     example = replay.transition_example((1,), jnp.float32, (), jnp.int32)
+    pair = lambda o: (o, jnp.concatenate([o, -o], axis=-1)) if paired else o
+    if paired:
+        both = (jax.ShapeDtypeStruct((1,), jnp.float32), jax.ShapeDtypeStruct((2,), jnp.float32))
+        example = example._replace(obs=both, next_obs=both)
     window = replay.nstep_init(example, n, B)
     push = jax.jit(replay.nstep_push, static_argnums=7)
     ref = nstep_reference(rewards, terminated, truncated, n, gamma)
     for t in range(T):
-        window, tr, valid = push(window, jnp.asarray(obs[t]), jnp.full((B,), t, jnp.int32),
-                                 jnp.asarray(rewards[t]), jnp.asarray(final_obs[t]),
+        window, tr, valid = push(window, pair(jnp.asarray(obs[t])), jnp.full((B,), t, jnp.int32),
+                                 jnp.asarray(rewards[t]), pair(jnp.asarray(final_obs[t])),
                                  jnp.asarray(terminated[t]), jnp.asarray(terminated[t] | truncated[t]), gamma)
         assert bool(valid) == (t >= n - 1)
         if t < n - 1:
             continue
         start = t - n + 1
+        if paired:
+            np.testing.assert_array_equal(np.asarray(tr.obs[1]), np.asarray(pair(tr.obs[0])[1]))
+            np.testing.assert_array_equal(np.asarray(tr.next_obs[1]), np.asarray(pair(tr.next_obs[0])[1]))
+            tr = tr._replace(obs=tr.obs[0], next_obs=tr.next_obs[0])
         for b in range(B):
             ret, disc, end = ref[start, b]
             assert float(tr.obs[b, 0]) == obs[start, b, 0] and int(tr.action[b]) == start

@@ -75,7 +75,7 @@ class Transition(NamedTuple):
     The learners' targets are ``reward + discount * V(next_obs)``.
     """
 
-    obs: jnp.ndarray          # [*obs_shape] observation acted on (storage dtype)
+    obs: jnp.ndarray          # [*obs_shape] observation acted on (storage dtype; may be a pytree)
     action: jnp.ndarray       # [*action_shape] the action taken, in the learner's space
     reward: jnp.ndarray       # [] float32, the (n-step discounted) reward
     next_obs: jnp.ndarray     # [*obs_shape] the true observation the bootstrap starts from
@@ -245,7 +245,8 @@ def nstep_init(example: Transition, n: int, num_envs: int) -> NStepWindow:
         raise ValueError(f"n_step must be a positive integer, got {n}")
     ex = jax.tree.map(_leaf_struct, example)
     zeros = lambda s, dtype=None: jnp.zeros((n, b) + tuple(s.shape), dtype or s.dtype)
-    return NStepWindow(zeros(ex.obs), zeros(ex.action), zeros(ex.reward, jnp.float32), zeros(ex.obs),
+    obs = jax.tree.map(zeros, ex.obs)
+    return NStepWindow(obs, zeros(ex.action), zeros(ex.reward, jnp.float32), obs,
                        zeros(ex.reward, jnp.bool_), zeros(ex.reward, jnp.bool_), jnp.zeros((), jnp.int32))
 
 
@@ -271,13 +272,16 @@ def nstep_push(window: NStepWindow, obs, action, reward, next_obs, terminated, d
         return window, Transition(obs, action, reward.astype(jnp.float32), next_obs, discount), \
             jnp.asarray(True)
     slot = window.count % n
-    put = lambda w, x: jax.lax.dynamic_update_index_in_dim(w, x.astype(w.dtype), slot, axis=0)
+    # Observations may be pytrees (e.g. an asymmetric critic's (observation, state) pair).
+    put = lambda w, x: jax.tree.map(
+        lambda wl, xl: jax.lax.dynamic_update_index_in_dim(wl, xl.astype(wl.dtype), slot, axis=0), w, x)
     count = window.count + 1
     window = NStepWindow(put(window.obs, obs), put(window.action, action), put(window.reward, reward),
                          put(window.next_obs, next_obs), put(window.terminated, terminated),
                          put(window.done, done), count)
     oldest = count % n                  # once full, the slot after the newest holds the oldest step
-    at = lambda w, k: jax.lax.dynamic_index_in_dim(w, (oldest + k) % n, axis=0, keepdims=False)
+    at = lambda w, k: jax.tree.map(
+        lambda wl: jax.lax.dynamic_index_in_dim(wl, (oldest + k) % n, axis=0, keepdims=False), w)
     ret = jnp.zeros_like(window.reward[0])
     alive = jnp.ones_like(window.done[0])        # still inside the oldest step's episode
     boot_obs = at(window.next_obs, n - 1)
@@ -286,8 +290,8 @@ def nstep_push(window: NStepWindow, obs, action, reward, next_obs, terminated, d
         r, d, t = at(window.reward, k), at(window.done, k), at(window.terminated, k)
         ret = ret + jnp.where(alive, gamma ** k * r, 0.0)
         ends = alive & (d | (k == n - 1))         # the n-step segment stops at this step
-        expand = lambda m, x: m.reshape(m.shape + (1,) * (x.ndim - 1))
-        boot_obs = jnp.where(expand(ends, boot_obs), at(window.next_obs, k), boot_obs)
+        pick = lambda new, old: jnp.where(ends.reshape(ends.shape + (1,) * (old.ndim - 1)), new, old)
+        boot_obs = jax.tree.map(pick, at(window.next_obs, k), boot_obs)
         discount = jnp.where(ends, gamma ** (k + 1) * (1.0 - t.astype(jnp.float32)), discount)
         alive = alive & ~d
     out = Transition(at(window.obs, 0), at(window.action, 0), ret, boot_obs, discount)
