@@ -293,7 +293,8 @@ def parse(args: list[str]) -> DictConfig:
 # this value, so that those runs still load, evaluate and resume as trained.
 LEGACY_DEFAULTS = {
     "ddpg": {"critic_layer_norm": False,      # default True since 2026-12-14
-             "bootstrap_at_goal": False},     # default True since 2026-12-14
+             "bootstrap_at_goal": False,      # default True since 2026-12-14
+             "critic_input": "observation"},  # default "auto" (the state critic) since 2026-12-15
 }
 
 

@@ -16,6 +16,8 @@ Target              obs = target ~ U(-0.8, 0.8), 1 step,       a = target
                     reward -(a - target)^2
 Truncation          reward 1 every step, never terminates,     V = 1 / (1 - gamma): only if
                     truncated after ``horizon`` steps          truncation is bootstrapped
+HiddenReward        obs 0; state s = +-1 (state_features       an asymmetric critic's
+                    only), 1 step, reward s + 1 - (a - 0.5)^2  Q(s, 0.5) = s + 1
 ==================  =========================================  ==============================
 """
 from __future__ import annotations
@@ -155,3 +157,33 @@ class Truncation(Probe):
 
     def reward(self, obs, action, t):
         return jnp.ones(obs.shape[0])
+
+
+class HiddenReward(Probe):
+    """The observation is always 0; the state holds ``s = +-1``, shown only through
+    ``state_features``; reward ``s + 1 - (a - 0.5)^2``.
+
+    A critic on the state can learn ``Q(s, a) = s + 1 - (a - 0.5)^2``; one on
+    the observation only its mean over ``s``, ``1 - (a - 0.5)^2``.  Either way
+    the best action is 0.5.
+    """
+
+    state_features_shape = (1,)
+
+    def first_obs(self, key, n):                    # the hidden state
+        return jnp.where(jax.random.bernoulli(key, 0.5, (n, 1)), 1.0, -1.0)
+
+    def reward(self, obs, action, t):
+        return obs[:, 0] + 1.0 - (action[:, 0] - 0.5) ** 2
+
+    def state_features(self, state, params=None):
+        return state.obs
+
+    def reset_batch(self, key, params=None, num_envs=1):
+        hidden, state = super().reset_batch(key, params, num_envs)
+        return jnp.zeros_like(hidden), state
+
+    def step_batch(self, key, state, action, params=None):
+        hidden, new, r, terminated, truncated, info = super().step_batch(key, state, action, params)
+        info = {**info, "final_state_features": info["final_obs"], "final_obs": jnp.zeros_like(hidden)}
+        return jnp.zeros_like(hidden), new, r, terminated, truncated, info

@@ -221,6 +221,40 @@ def test_target_probe_acts_on_the_observation_through_the_conv_encoder():
     np.testing.assert_allclose(action, np.asarray(target), atol=0.1)
 
 
+HIDDEN_CFG = dataclasses.replace(CFG, state_critic_hidden=(32, 32, 32))
+
+
+@pytest.fixture(scope="module")
+def hidden_reward():
+    env = probes.HiddenReward()
+    return (env, _trained(env, HIDDEN_CFG)[1],
+            _trained(env, dataclasses.replace(HIDDEN_CFG, critic_input="observation"))[1])
+
+
+def test_state_critic_learns_what_the_observation_hides(hidden_reward):
+    """critic_input="auto" takes the env's state features: Q(s, 0.5) = s + 1 for s = +-1."""
+    env, rs, rs_obs = hidden_reward
+    assert isinstance(rs.obs, tuple) and rs.buffer.data.obs[1].shape[1:] == (1,)
+    _, critic = ddpg._networks(HIDDEN_CFG, env)
+    s = jnp.asarray([[1.0], [-1.0]])
+    a = jnp.full((2, 1), 0.5)
+    np.testing.assert_allclose(np.asarray(critic.apply(rs.critic_params, s, a)), [2.0, 0.0], atol=0.15)
+    # The actor still acts on the observation alone.
+    np.testing.assert_allclose(np.asarray(ddpg.make_policy(rs, HIDDEN_CFG, env)(jnp.zeros((2, 1)))), 0.5,
+                               atol=0.1)
+    # The observation critic sees only 0: its Q is the mean over s, 1.
+    obs_cfg = dataclasses.replace(HIDDEN_CFG, critic_input="observation")
+    _, obs_critic = ddpg._networks(obs_cfg, env)
+    assert not isinstance(rs_obs.obs, tuple)
+    np.testing.assert_allclose(np.asarray(obs_critic.apply(rs_obs.critic_params, jnp.zeros((2, 1)), a)),
+                               1.0, atol=0.15)
+
+
+def test_state_critic_needs_state_features():
+    with pytest.raises(ValueError, match="critic_input='state' needs an env with state_features"):
+        ddpg.make_learner(dataclasses.replace(CFG, critic_input="state"), probes.ConstantReward(), None)
+
+
 def test_vmap_over_seeds_matches_separate_runs(constant):
     config, env, train, _, _ = constant
     keys = jax.random.split(jax.random.key(7), 2)
@@ -274,6 +308,8 @@ def test_stochastic_policy_needs_a_key_and_stays_in_bounds(action_reward):
     ("buffer_size", 10**9, "replay memory estimate"),
     ("total_timesteps", 8, "total_timesteps=8 is less than"),
     ("target_noise", -0.2, "target_noise=-0.2 must be >= 0"),
+    ("critic_input", "oracle", "critic_input='oracle'"),
+    ("state_critic_hidden", (64,), "state_critic_hidden=\\(64,\\) needs at least two"),
 ])
 def test_bad_config_raises_naming_the_field(field, value, match):
     config = dataclasses.replace(CFG, policy_frequency=2, **{field: value})

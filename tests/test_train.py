@@ -194,7 +194,8 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
 
 def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     """Runs saved before DDPG's critic_layer_norm and bootstrap_at_goal (both default True)
-    existed were trained without them."""
+    existed were trained without them, and those saved before critic_input with the
+    observation critic."""
     from omegaconf import OmegaConf
 
     from jaxfrenet import config as C
@@ -202,13 +203,15 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert cfg.algo.critic_layer_norm is True
     saved = OmegaConf.create(OmegaConf.to_container(cfg))
     assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
+    assert cfg.algo.critic_input == "auto"
     for key in C.LEGACY_DEFAULTS["ddpg"]:
-        assert cfg.algo[key] is True                                    # today's default
+        assert cfg.algo[key] in (True, "auto")                          # today's default
         del saved.algo[key]
     old = C.from_saved(saved)
     assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
     assert old.algo.bootstrap_at_goal is False and C.algo_config(old).bootstrap_at_goal is False
-    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal"}
+    assert C.algo_config(old).critic_input == "observation"
+    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input"}
     ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
     assert C.upgrade_saved(ppo) == ppo
     # A run saved before the validation set picked best.jfc by training success, and still does.

@@ -30,6 +30,17 @@ target, ``target_noise > 0`` adds clipped noise to the target action, and
 with the default delayed actor (``policy_frequency=2``) both make TD3
 (Fujimoto et al. 2018); the actor follows the first critic.
 
+**Asymmetric critic.**  With ``critic_input="state"`` (``"auto"``, the
+default, picks it where the env has ``state_features``: the highway) the
+critic learns ``Q(x, a)`` from the env's exact state ``x``
+(:meth:`~jaxfrenet.env.highway.HighwayEnv.state_features`: no perception
+noise, the other vehicles' relative speeds) while the actor still acts on the
+observation and follows ``grad_a Q(x, mu(o))`` (Pinto et al. 2018,
+"Asymmetric Actor Critic").  The replay stores ``(observation, state)`` pairs.
+The critic only trains the actor, so the trained agent drives on what it
+perceives, as the paper's does; ``critic_input="observation"`` is the paper's
+critic on the observation.
+
 **Exploration.**  Uniform random actions until ``learning_starts`` env steps
 (CleanRL / SB3), then the actor plus Gaussian noise (CleanRL, ``noise="gaussian"``)
 or an Ornstein-Uhlenbeck process per environment, reset when its episode
@@ -55,10 +66,11 @@ from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_me
                                      polyak, train_from)
 
 __all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy",
-           "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES"]
+           "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS"]
 
 NETWORKS = networks.NETWORKS
 NOISES = ("gaussian", "ou")
+CRITIC_INPUTS = ("auto", "state", "observation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +93,8 @@ class DDPGConfig:
     # reaches 99.1 % success, Speed / Safety / Comfort 77 / 96 / 93; seeds 1
     # and 2 (one vmapped run) 98.4 and 97.6 %.  (On an Intel Xeon seed 0
     # gives 98.9 %, 70 / 97 / 92: other CPUs, other float paths, other agents.)
+    # With the state critic (critic_input) and actor_lr 3e-4, on the Xeon:
+    # best.jfc 98.9 %, 76 / 96 / 94, in 133 s of training at 11.3k steps/s.
     # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
     # and 2 only 63.4 and 64.6 %.)  Twice the budget drives slower (gamma
     # 0.95: Speed 68, Average 84.5 against 79 and 87.1).
@@ -121,8 +135,11 @@ class DDPGConfig:
     # with the defaults n = 1 gives Average 83.6 and n = 5 86.9 (n = 3: 88.7).
     n_step: int = 3
     tau: float = 0.005                  # per actor/target update (CleanRL)
-    actor_lr: float = 1e-4              # the paper's / Lillicrap's: a slow actor, a fast critic;
-    critic_lr: float = 1e-3             # CleanRL's 3e-4 for both learned ~2x slower here
+    # 3e-4 (CleanRL's), 3x the paper's / Lillicrap's 1e-4: with the state critic
+    # (critic_input) seed 0 scored Average 89.0 against 88.2 with 1e-4 (256-unit
+    # critic; with the observation critic 3e-4 gave 87.5 against 86.8).
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3             # CleanRL's 3e-4 for actor and critic learned ~2x slower here
     # Linear decay to 0 over the run (CleanRL / PureJaxRL PPO's anneal_lr):
     # DDPG's policy oscillates (deterministic success swung 78-95 % between
     # evaluations 25 s apart); annealing lets the final policy settle.
@@ -186,6 +203,20 @@ class DDPGConfig:
     # 0.95 (1000 test scenarios, Table II Average): seed 0 85.6 -> 87.1
     # (Speed 73 -> 79), seeds 1-2 (vmapped) 85.0 / 84.3 -> 87.0 / 88.4.
     bootstrap_at_goal: bool = True
+    # -- asymmetric actor-critic (Pinto et al. 2018): "state" trains the
+    # critic on the env's exact state (``env.state_features``: no perception
+    # noise, no history, the other vehicles' relative speeds), the actor on
+    # the paper observation.  Only the actor drives, in training and
+    # evaluation, so the agent stays end-to-end on what it perceives; the
+    # critic, used only to train it, no longer has to infer speeds from 30
+    # noisy ticks.  "observation": the paper's critic (its own conv encoder).
+    # "auto": "state" where the env has state_features (the highway), else
+    # "observation" (the probe envs).
+    critic_input: str = "auto"          # critic learns from: state (the env's exact state), observation, or auto
+    # The state critic's MLP: the first size is its state layer, the action
+    # joins before the last.  128 units trained as well as 256 in 73 % of the
+    # time (seed 0, actor_lr 1e-4: Average 88.5 against 88.2).
+    state_critic_hidden: tuple[int, ...] = (128, 128, 128)
 
 
 class RunnerState(NamedTuple):
@@ -200,7 +231,8 @@ class RunnerState(NamedTuple):
     buffer: replay.ReplayBuffer
     window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
     env_state: Any
-    obs: jnp.ndarray          # [num_envs, *obs_shape] observations to act on next
+    obs: Any                  # [num_envs, *obs_shape] observations to act on next; with
+                              # critic_input="state" the pair (observations, state features [num_envs, P])
     noise: jnp.ndarray        # [num_envs, A] OU state (zeros for Gaussian noise)
     rng: jnp.ndarray          # PRNG key
     env_steps: jnp.ndarray    # int32, env steps done (all envs)
@@ -225,8 +257,21 @@ def _networks(config: DDPGConfig, env):
         raise ValueError("DDPG needs a bounded action box (action_space.low / high)")
     spec = networks.encoder_spec(config, env)
     actor = networks.DeterministicActor(env.action_shape[0], spec, tuple(config.actor_hidden))
+    if _asymmetric(config, env):
+        hidden = tuple(config.state_critic_hidden)
+        state_spec = networks.EncoderSpec(kind="mlp", obs_ndim=1, hidden=hidden[:1], activation="relu")
+        return actor, networks.QCritic(state_spec, hidden[1:], config.critic_layer_norm)
     critic = networks.QCritic(spec, tuple(config.critic_hidden), config.critic_layer_norm)
     return actor, critic
+
+
+def _asymmetric(config: DDPGConfig, env) -> bool:
+    """Whether the critic learns from ``env.state_features`` (see ``DDPGConfig.critic_input``)."""
+    has = hasattr(env, "state_features")
+    if config.critic_input == "state" and not has:
+        raise ValueError(f"critic_input='state' needs an env with state_features(state, params); "
+                         f"{getattr(env, 'name', type(env).__name__)} has none (use critic_input='observation')")
+    return has and config.critic_input != "observation"
 
 
 def _to_env(action, env):
@@ -244,6 +289,11 @@ def _validate(config: DDPGConfig):
                               "max_grad_norm", "target_noise", "target_noise_clip"))
     if config.noise not in NOISES:
         raise ValueError(f"noise={config.noise!r}; choose one of {NOISES}")
+    if config.critic_input not in CRITIC_INPUTS:
+        raise ValueError(f"critic_input={config.critic_input!r}; choose one of {CRITIC_INPUTS}")
+    if len(config.state_critic_hidden) < 2 or min(config.state_critic_hidden) < 1:
+        raise ValueError(f"state_critic_hidden={tuple(config.state_critic_hidden)} needs at least two "
+                         f"positive layer sizes (the state layer, then the layers the action joins)")
     if config.gradient_steps % config.policy_frequency:
         raise ValueError(f"policy_frequency={config.policy_frequency} must divide "
                          f"gradient_steps={config.gradient_steps}")
@@ -288,8 +338,19 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
     actor, critic = _networks(config, env)
     action_dim = env.action_shape[0]
     obs_shape = tuple(env.observation_shape)
+    asymmetric = _asymmetric(config, env)
     example = replay.transition_example(obs_shape, replay.OBS_DTYPES[config.obs_dtype],
                                         (action_dim,), jnp.float32)
+    if asymmetric:      # observations are (the actor's, the critic's) pairs
+        state = jax.ShapeDtypeStruct(tuple(env.state_features_shape), replay.OBS_DTYPES[config.obs_dtype])
+        pair = (example.obs, state)
+        example = example._replace(obs=pair, next_obs=pair)
+    actor_in = (lambda o: o[0]) if asymmetric else (lambda o: o)
+    critic_in = (lambda o: o[1]) if asymmetric else (lambda o: o)
+
+    def observed(obs, state_features):
+        obs = obs.astype(jnp.float32)
+        return (obs, state_features.astype(jnp.float32)) if asymmetric else obs
     replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
     # Updates that take gradient steps: those whose env step count reaches learning_starts.
     learning_updates = max(num_updates - max(-(-config.learning_starts // num_envs), 1) + 1, 1)
@@ -323,9 +384,10 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
     def init(key) -> RunnerState:
         k_actor, k_critic, k_env, rng = jax.random.split(key, 4)
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
-        obs = obs.astype(jnp.float32)
-        actor_params = actor.init(k_actor, obs[:1])
-        critic_params = init_critic(k_critic, obs[:1], jnp.zeros((1, action_dim)))
+        obs = observed(obs, env.state_features(env_state, env_params) if asymmetric else None)
+        first = jax.tree.map(lambda x: x[:1], obs)
+        actor_params = actor.init(k_actor, actor_in(first))
+        critic_params = init_critic(k_critic, critic_in(first), jnp.zeros((1, action_dim)))
         return RunnerState(
             actor_params, critic_params, actor_params, critic_params,
             actor_tx.init(actor_params), critic_tx.init(critic_params),
@@ -341,18 +403,18 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         at the target actor's action, plus clipped Gaussian noise when
         ``target_noise > 0`` (TD3's target policy smoothing).
         """
-        next_action = actor.apply(actor_target, batch.next_obs)
+        next_action = actor.apply(actor_target, actor_in(batch.next_obs))
         if config.target_noise > 0:
             next_action = smoothed_action(next_action, key, config.target_noise, config.target_noise_clip)
-        y = td_target(batch.reward, batch.discount, q_values(critic_target, batch.next_obs, next_action),
-                      config.reward_scale)
-        q = q_values(critic_params, batch.obs, batch.action)
+        y = td_target(batch.reward, batch.discount,
+                      q_values(critic_target, critic_in(batch.next_obs), next_action), config.reward_scale)
+        q = q_values(critic_params, critic_in(batch.obs), batch.action)
         return jnp.mean((q - jax.lax.stop_gradient(y)) ** 2) * num_critics, q.mean()
 
     def actor_loss(actor_params, critic_params, batch):
         """``-Q_1(s, mu(s))``: the first critic only (TD3)."""
-        action = actor.apply(actor_params, batch.obs)
-        return -critic.apply(first_critic(critic_params), batch.obs, action).mean()
+        action = actor.apply(actor_params, actor_in(batch.obs))
+        return -critic.apply(first_critic(critic_params), critic_in(batch.obs), action).mean()
 
     def learn(nets, buffer, key):
         """``gradient_steps`` critic steps, an actor + target update after every ``policy_frequency``."""
@@ -388,7 +450,7 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
     def update(rs: RunnerState):
         rng, k_rand, k_noise, k_env, k_learn = jax.random.split(rs.rng, 5)
         warm = rs.env_steps < config.learning_starts
-        mu = actor.apply(rs.actor_params, rs.obs)
+        mu = actor.apply(rs.actor_params, actor_in(rs.obs))
         eps = jax.random.normal(k_noise, mu.shape)
         if ou:
             # dx = theta (0 - x) dt + sigma sqrt(dt) dW  (the paper's SB2 process)
@@ -405,8 +467,9 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         if ou:
             noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
         terminated = common.no_bootstrap(terminated, info, config.bootstrap_at_goal)
+        final = observed(info["final_obs"], info["final_state_features"] if asymmetric else None)
         window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
-                                                      info["final_obs"], terminated, done, config.gamma)
+                                                      final, terminated, done, config.gamma)
         buffer = replay.add(rs.buffer, transition, valid)
         env_steps = rs.env_steps + num_envs
         nets = (rs.actor_params, rs.critic_params, rs.actor_target, rs.critic_target,
@@ -417,8 +480,8 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
                                     nets, buffer, k_learn)
         learning = env_steps >= config.learning_starts
         grad_steps = rs.grad_steps + jnp.where(learning, config.gradient_steps, 0).astype(jnp.int32)
-        new = RunnerState(*nets, buffer, window, env_state, obs.astype(jnp.float32), noise, rng, env_steps,
-                          grad_steps)
+        obs = observed(obs, env.state_features(env_state, env_params) if asymmetric else None)
+        new = RunnerState(*nets, buffer, window, env_state, obs, noise, rng, env_steps, grad_steps)
         metrics = {**finish_episode_metrics(episode_metrics(info)), **losses,
                    "env_steps": env_steps, "grad_steps": grad_steps}
         return new, metrics
