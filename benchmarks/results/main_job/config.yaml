@@ -4,7 +4,7 @@ seed: 0
 num_seeds: 1
 num_devices: 1
 distributed: false
-run_dir: /tmp/runs/main
+run_dir: /tmp/s13/main
 resume: ''
 chunk_updates: 391
 checkpoint_every_s: 60.0
@@ -12,6 +12,7 @@ keep_checkpoints: 2
 eval_scenarios: 1000
 validation_scenarios: 1000
 validations: 15
+select_by: auto
 tensorboard: true
 progress: false
 env:
@@ -81,7 +82,7 @@ algo:
   gamma: 0.97
   n_step: 3
   tau: 0.005
-  actor_lr: 0.0001
+  actor_lr: 0.0003
   critic_lr: 0.001
   anneal_lr: true
   policy_frequency: 2
@@ -114,4 +115,9 @@ algo:
   - 64
   critic_layer_norm: true
   bootstrap_at_goal: true
+  critic_input: auto
+  state_critic_hidden:
+  - 128
+  - 128
+  - 128
 algo_name: ddpg
