@@ -28,6 +28,10 @@ take the environment axis **last** and the vehicle axis second to last:
   alongside window and fill constants (PAPER_CODE.md §2.2-2.3), mirrored to
   our d-positive-left convention.  The observation samples rows at ticks
   -30, -22, -14, -6, -1.
+
+:func:`state_features` is not an observation: the exact state of one moment
+(the paper regions' nearest vehicles without noise, with relative speeds),
+which DDPG's asymmetric critic learns from while its actor sees the rows above.
 """
 from __future__ import annotations
 
