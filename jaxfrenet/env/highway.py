@@ -62,13 +62,13 @@ totals, final where ``episode_done``; ``success`` (reached
 ``episode_distance``), ``collision``, ``offroad``; ``distance`` [m];
 ``final_state_features`` [B, STATE_FEATURES], the exact state before any reset
 (:meth:`HighwayEnv.state_features`, for asymmetric critics); ``invalid_action``
-(a NaN was replaced); ``illegal_lane_change`` (a lane request beyond the road); ``lane_changed``; ``reward_terms`` (a dict of the
-reward's parts); ``ticks``, a dict of ``[B, ticks_per_step]`` per-tick traces
-for the metrics: ``alive`` (the tick ran: false after the episode ended
-within the step), ``speed`` [m/s], ``accel`` and ``jerk`` (magnitudes of the
-(s, d) vectors, [m/s^2], [m/s^3]), ``yaw_rate`` [rad/s, Cartesian],
-``ttc`` [s] to the ego's leader (inf when not closing), ``lead_gap`` [m],
-``s`` and ``d`` [m].
+(a NaN was replaced); ``illegal_lane_change`` (a lane request beyond the road);
+``lane_changed``; ``reward_terms`` (a dict of the reward's parts); ``ticks``, a
+dict of ``[B, ticks_per_step]`` per-tick traces for the metrics: ``alive`` (the
+tick ran: false after the episode ended within the step), ``speed`` [m/s],
+``accel`` and ``jerk`` (magnitudes of the (s, d) vectors, [m/s^2], [m/s^3]),
+``yaw_rate`` [rad/s, Cartesian], ``ttc`` [s] to the ego's leader (inf when not
+closing), ``lead_gap`` [m], ``s`` and ``d`` [m].
 """
 from __future__ import annotations
 
