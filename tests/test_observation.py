@@ -12,10 +12,14 @@ LANES = Lanes()
 PARAMS = make_env("paper").default_params
 
 
-def numpy_paper_row(distance, ego_d, ds, dd, hl, active, lane_of=None):
-    """The paper layout for one environment and tick, by loops.
+REL_OF_REGION = [0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2]   # lane of each paper region
 
-    ``lane_of[j]`` overrides a vehicle's lane (the lane-block layout)."""
+
+def numpy_nearest(ego_d, ds, dd, hl, active, lane_of=None, extra=None):
+    """By loops, for one environment: ``(ego_lane, {region: (Δs, Δd[, extra])})`` of each paper
+    region's nearest vehicle (lanes -1..2, LW 3.5).
+
+    ``lane_of[j]`` overrides a vehicle's lane (the lane-block layout); ``extra[j]`` is carried along."""
     lw = 3.5
     ego_lane = int(np.clip(np.round(ego_d / lw), -1, 2))
     best = {}
@@ -32,11 +36,18 @@ def numpy_paper_row(distance, ego_d, ds, dd, hl, active, lane_of=None):
         else:
             continue
         if region not in best or abs(ds[j]) < abs(best[region][0]):
-            best[region] = (ds[j], dd[j])
+            best[region] = (ds[j], dd[j]) + (() if extra is None else (extra[j],))
+    return ego_lane, best
+
+
+def numpy_paper_row(distance, ego_d, ds, dd, hl, active, lane_of=None):
+    """The paper layout for one environment and tick, by loops.
+
+    ``lane_of[j]`` overrides a vehicle's lane (the lane-block layout)."""
+    ego_lane, best = numpy_nearest(ego_d, ds, dd, hl, active, lane_of)
     row = [np.clip(distance / 500.0, -1, 1), np.clip((ego_d - 1.75) / 7.0, -1, 1)]
-    rel_of_region = [0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2]
     for r in range(14):
-        exists = -1 <= ego_lane + rel_of_region[r] <= 2
+        exists = -1 <= ego_lane + REL_OF_REGION[r] <= 2
         if r in best and exists:
             row += [np.clip(best[r][0] / 100.0, -1, 1), np.clip(best[r][1] / 7.0, -1, 1)]
         else:
@@ -155,26 +166,11 @@ def test_env_observation_is_built_from_the_state(preset):
 
 def numpy_state_features(distance, ego_d, ego_v, ego_a, ego_dd, ego_ddd, ds, dd, dv, hl, active):
     """The exact-state features for one environment, by loops (lanes -1..2, LW 3.5)."""
-    lw = 3.5
-    ego_lane = int(np.clip(np.round(ego_d / lw), -1, 2))
-    best = {}
-    for j in range(len(ds)):
-        if not active[j]:
-            continue
-        rel = int(np.round((ego_d + dd[j]) / lw)) - ego_lane
-        if rel == 0:
-            region = 0 if ds[j] > 0 else 1
-        elif rel in (1, 2, -1, -2):
-            region = {1: 2, 2: 5, -1: 8, -2: 11}[rel] + (0 if abs(ds[j]) < hl[j] else (1 if ds[j] > 0 else 2))
-        else:
-            continue
-        if region not in best or abs(ds[j]) < abs(best[region][0]):
-            best[region] = (ds[j], dd[j], dv[j])
+    ego_lane, best = numpy_nearest(ego_d, ds, dd, hl, active, extra=dv)
     out = [np.clip(distance / 500.0, -1, 1), np.clip((ego_d - 1.75) / 7.0, -1, 1), ego_v / 25.0, ego_a / 3.0,
            ego_dd / 2.0, ego_ddd / 2.0]
-    rel_of_region = [0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2]
     for r in range(14):
-        exists = -1 <= ego_lane + rel_of_region[r] <= 2
+        exists = -1 <= ego_lane + REL_OF_REGION[r] <= 2
         if r in best and exists:
             s, d, v = best[r]
             out += [1.0, 1.0, np.clip(s / 100.0, -1, 1), np.clip(d / 7.0, -1, 1), np.clip(v / 10.0, -2, 2)]
