@@ -74,6 +74,22 @@ def test_sampling_after_wrap_covers_the_whole_ring():
     assert set(ids.tolist()) == set(range(5, 13))
 
 
+def test_slots_name_the_env_of_contiguous_adds():
+    """``sample_with_slots``: the slots are where the rows came from, and with contiguous adds of
+    one row of n envs (capacity a multiple of n, after wrapping) slot i holds env i % n."""
+    n, capacity = 4, 12
+    buf = replay.init(_example(), capacity)
+    for k in range(5):                                  # wraps once: ids encode (add k, env e)
+        buf = replay.add(buf, _batch(10 * np.arange(k, k + 1).repeat(n) + np.arange(n) + 1))
+    out, slots = jax.jit(replay.sample_with_slots, static_argnums=2)(buf, jax.random.key(2), 500)
+    ids, slots = np.asarray(out["id"]), np.asarray(slots)
+    np.testing.assert_array_equal(ids, np.asarray(buf.data["id"])[slots])
+    np.testing.assert_array_equal((ids - 1) % 10, slots % n)
+    assert set(slots.tolist()) == set(range(capacity))
+    same = replay.sample(buf, jax.random.key(2), 500)   # the same draw as sample's
+    np.testing.assert_array_equal(np.asarray(same["id"]), ids)
+
+
 def test_float16_storage_round_trip_and_upcast():
     ex = {"obs": jax.ShapeDtypeStruct((3,), jnp.float16), "reward": jax.ShapeDtypeStruct((), jnp.float32)}
     buf = replay.init(ex, 4)

@@ -62,7 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["ReplayBuffer", "Transition", "NStepWindow", "init", "add", "sample", "nstep_init",
-           "nstep_push", "transition_example", "nbytes", "transition_nbytes", "check_memory",
+           "nstep_push", "sample_with_slots", "transition_example", "nbytes", "transition_nbytes", "check_memory",
            "round_capacity", "as_float32", "DEFAULT_OBS_DTYPE", "OBS_DTYPES"]
 
 DEFAULT_OBS_DTYPE = "float16"
@@ -212,8 +212,17 @@ def sample(buffer: ReplayBuffer, key, batch_size: int):
     (see :func:`as_float32`).  The buffer must hold at least one transition
     (an empty buffer returns its zero-filled slot 0).
     """
+    return sample_with_slots(buffer, key, batch_size)[0]
+
+
+def sample_with_slots(buffer: ReplayBuffer, key, batch_size: int):
+    """:func:`sample`, and the slots drawn (``[batch_size]`` int32).
+
+    With contiguous adds of ``n`` transitions (the learners' one row of
+    ``num_envs``), slot ``i`` holds a transition of env ``i % n``.
+    """
     idx = jax.random.randint(key, (int(batch_size),), 0, jnp.maximum(buffer.size, 1), jnp.int32)
-    return jax.tree.map(lambda d: d.at[idx].get(mode="promise_in_bounds"), buffer.data)
+    return jax.tree.map(lambda d: d.at[idx].get(mode="promise_in_bounds"), buffer.data), idx
 
 
 def as_float32(batch):
