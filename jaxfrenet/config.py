@@ -294,7 +294,8 @@ def parse(args: list[str]) -> DictConfig:
 LEGACY_DEFAULTS = {
     "ddpg": {"critic_layer_norm": False,      # default True since 2026-12-14
              "bootstrap_at_goal": False,      # default True since 2026-12-14
-             "critic_input": "observation"},  # default "auto" (the state critic) since 2026-12-15
+             "critic_input": "observation",   # default "auto" (the state critic) since 2026-12-15
+             "demo": "none"},                 # default "auto" (the safe baseline's demonstrations) since 2026-12-15
 }
 
 

@@ -18,6 +18,9 @@ Truncation          reward 1 every step, never terminates,     V = 1 / (1 - gamm
                     truncated after ``horizon`` steps          truncation is bootstrapped
 HiddenReward        obs 0; state s = +-1 (state_features       an asymmetric critic's
                     only), 1 step, reward s + 1 - (a - 0.5)^2  Q(s, 0.5) = s + 1
+TwoPeaks            1 step, reward 1 + max(0.6 - 0.5 (a +      a = 0.7, which the local
+                    0.5)^2, 1 - 10 (a - 0.7)^2): a broad peak  gradient from a = 0 misses
+                    at -0.5, a narrower higher one at 0.7      (demonstrations find it)
 ==================  =========================================  ==============================
 """
 from __future__ import annotations
@@ -146,6 +149,12 @@ class Target(Probe):
 
     def success(self, ret):
         return ret > -0.01
+
+
+class TwoPeaks(Probe):
+    def reward(self, obs, action, t):
+        a = action[:, 0]
+        return 1.0 + jnp.maximum(0.6 - 0.5 * (a + 0.5) ** 2, 1.0 - 10.0 * (a - 0.7) ** 2)
 
 
 class Truncation(Probe):

@@ -51,8 +51,8 @@ class AsTimeSeries:
         return self._show(obs), state, r, term, trunc, {**info, "final_obs": self._show(info["final_obs"])}
 
 
-def _trained(env, config=CFG, seed=0):
-    train = jax.jit(ddpg.make_train(config, env, None))
+def _trained(env, config=CFG, seed=0, demonstrator=None):
+    train = jax.jit(ddpg.make_train(config, env, None, demonstrator))
     runner_state, metrics = train(jax.random.key(seed))
     return train, runner_state, jax.device_get(metrics)
 
@@ -255,6 +255,71 @@ def test_state_critic_needs_state_features():
         ddpg.make_learner(dataclasses.replace(CFG, critic_input="state"), probes.ConstantReward(), None)
 
 
+DEMO_CFG = dataclasses.replace(CFG, demo="custom", demo_fraction=0.25, bc_weight=10.0)   # 4 of 16 envs
+
+
+@pytest.fixture(scope="module")
+def two_peaks():
+    """TwoPeaks trained by DDPG alone, and with 4 of 16 envs demonstrating 0.7 (better) or -1 (worse)."""
+    env = probes.TwoPeaks()
+    const = lambda a: (lambda state: jnp.full((4, 1), a))
+    return env, {name: _trained(env, cfg, demonstrator=dem)
+                 for name, cfg, dem in [("none", CFG, None), ("better", DEMO_CFG, const(0.7)),
+                                        ("worse", DEMO_CFG, const(-1.0))]}
+
+
+def test_demonstrations_lead_the_actor_to_the_peak_its_gradient_misses(two_peaks):
+    env, runs = two_peaks
+    act = lambda name, cfg: float(ddpg.make_policy(runs[name][1], cfg, env)(jnp.zeros((1, 1)))[0, 0])
+    assert abs(act("none", CFG) + 0.5) < 0.15         # DPG alone: the broad local peak
+    assert abs(act("better", DEMO_CFG) - 0.7) < 0.05  # the Q-filtered cloning crosses the valley
+    # The critic rates -1 (reward 1.475) below the actor's -0.5 (1.6): the Q-filter
+    # clones none of it; unfiltered, bc_weight 10 would pull the actor to about -0.94.
+    assert abs(act("worse", DEMO_CFG) + 0.5) < 0.15
+    buffer = runs["better"][1].buffer
+    slot_env = np.arange(buffer.capacity) % DEMO_CFG.num_envs
+    actions = np.asarray(buffer.data.action[:, 0])
+    np.testing.assert_allclose(actions[slot_env < 4], 0.7)   # the demonstrator's envs, in every slot
+    assert np.abs(actions[slot_env >= 4] - 0.7).min() > 0    # the actor's, with its noise
+    bc = runs["better"][2]["bc_fraction"]
+    assert np.isnan(bc[0]) and 0.0 < np.nanmean(bc) <= 0.25   # at most the demonstrated quarter
+    np.testing.assert_array_equal(runs["worse"][2]["bc_fraction"][-50:], 0.0)
+
+
+def test_demo_needs_its_demonstrator():
+    with pytest.raises(ValueError, match="demonstrator argument goes with demo='custom'"):
+        ddpg.make_learner(DEMO_CFG, probes.ConstantReward(), None)
+    with pytest.raises(ValueError, match="demo='safe' needs the highway env"):
+        ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo="safe"), probes.ConstantReward(), None)
+    with pytest.raises(ValueError, match=r"demo_fraction=1.0 must be in \(0, 1\)"):
+        ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo_fraction=1.0), probes.ConstantReward(), None,
+                          lambda state: None)
+    with pytest.raises(ValueError, match="demo='custom' needs num_envs >= 2"):
+        ddpg.make_learner(dataclasses.replace(DEMO_CFG, num_envs=1, total_timesteps=400),
+                          probes.ConstantReward(), None, lambda state: None)
+    assert ddpg._demo_envs(CFG, probes.ConstantReward()) == 0          # auto: no baselines here
+
+
+def test_safe_baseline_drives_the_highway_demo_envs():
+    """On the paper preset ``demo="auto"`` is the safe baseline: after one update the replay's
+    slots of envs [0, 2) hold its actions on their states, the other envs' do not."""
+    from conftest import make_env
+    from jaxfrenet.agents import baselines
+    from jaxfrenet.env.highway import env_slice
+    env = make_env("paper")
+    params = env.default_params
+    config = dataclasses.replace(CFG, num_envs=8, total_timesteps=8 * 4, learning_starts=10**6)
+    assert ddpg._demo_envs(config, env) == 2
+    assert ddpg._demo_envs(config, make_env("reference")) == 0       # no baselines there
+    learner = ddpg.make_learner(config, env, params)
+    rs = learner.init(jax.random.key(3))
+    new, _ = jax.jit(learner.update)(rs)
+    expert = baselines.make_policy(env, params, "safe")(env_slice(rs.env_state, slice(0, 2)))
+    stored = np.asarray(new.buffer.data.action[:8])
+    np.testing.assert_allclose(stored[:2], np.asarray(expert), atol=1e-6)
+    assert np.abs(stored[2:, None] - np.asarray(expert)[None]).max(axis=-1).min() > 1e-3
+
+
 def test_vmap_over_seeds_matches_separate_runs(constant):
     config, env, train, _, _ = constant
     keys = jax.random.split(jax.random.key(7), 2)
@@ -310,6 +375,8 @@ def test_stochastic_policy_needs_a_key_and_stays_in_bounds(action_reward):
     ("target_noise", -0.2, "target_noise=-0.2 must be >= 0"),
     ("critic_input", "oracle", "critic_input='oracle'"),
     ("state_critic_hidden", (64,), "state_critic_hidden=\\(64,\\) needs at least two"),
+    ("demo", "expert", "demo='expert'; choose one of"),
+    ("bc_weight", -1.0, "bc_weight=-1.0 must be >= 0"),
 ])
 def test_bad_config_raises_naming_the_field(field, value, match):
     config = dataclasses.replace(CFG, policy_frequency=2, **{field: value})

@@ -194,8 +194,8 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
 
 def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     """Runs saved before DDPG's critic_layer_norm and bootstrap_at_goal (both default True)
-    existed were trained without them, and those saved before critic_input with the
-    observation critic."""
+    existed were trained without them, those saved before critic_input with the
+    observation critic, and those saved before demo without demonstrations."""
     from omegaconf import OmegaConf
 
     from jaxfrenet import config as C
@@ -211,7 +211,8 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
     assert old.algo.bootstrap_at_goal is False and C.algo_config(old).bootstrap_at_goal is False
     assert C.algo_config(old).critic_input == "observation"
-    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input"}
+    assert C.algo_config(old).demo == "none"
+    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input", "demo"}
     ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
     assert C.upgrade_saved(ppo) == ppo
     # A run saved before the validation set picked best.jfc by training success, and still does.
@@ -228,7 +229,7 @@ def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
     assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
     assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
-    assert steps("algo=ddpg") == 1_500_000                         # the main job: the paper preset
+    assert steps("algo=ddpg") == 3_000_000                         # the main job: the paper preset
     assert steps("algo=dqn", "env.preset=reference") == 2_000_000
     assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
     assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6

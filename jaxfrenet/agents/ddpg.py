@@ -41,6 +41,20 @@ The critic only trains the actor, so the trained agent drives on what it
 perceives, as the paper's does; ``critic_input="observation"`` is the paper's
 critic on the observation.
 
+**Demonstrations.**  With ``demo="safe"`` or ``"agile"`` (DDPGfD, Vecerik
+et al. 2017; the default ``"auto"`` is ``"safe"`` wherever the baselines
+drive the env, i.e. the paper preset) that baseline of
+:mod:`jaxfrenet.agents.baselines` drives the first ``round(demo_fraction *
+num_envs)`` envs on their exact state, without noise, for the whole run, and
+its transitions go into the one replay beside the actor's (slot ``i`` holds
+env ``i % num_envs``, so a sampled slot tells whose it is).  The critic learns
+from both; the actor's loss adds behaviour cloning towards a demonstrated
+action only where the critic rates it above the actor's own (the Q-filter of
+Nair et al. 2018), so the actor follows the demonstrator across the valleys of
+Q that the deterministic policy gradient, local in the action, cannot cross
+(another lane) and ignores it where it has learned better.  The baseline
+only teaches: the trained agent drives on the observation alone.
+
 **Exploration.**  Uniform random actions until ``learning_starts`` env steps
 (CleanRL / SB3), then the actor plus Gaussian noise (CleanRL, ``noise="gaussian"``)
 or an Ornstein-Uhlenbeck process per environment, reset when its episode
@@ -61,16 +75,19 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxfrenet.agents import common, networks, replay
+from jaxfrenet.agents import baselines, common, networks, replay
 from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
                                      polyak, train_from)
+from jaxfrenet.env.highway import env_slice
 
 __all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy",
-           "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS"]
+           "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS",
+           "DEMOS"]
 
 NETWORKS = networks.NETWORKS
 NOISES = ("gaussian", "ou")
 CRITIC_INPUTS = ("auto", "state", "observation")
+DEMOS = ("auto", "none", "safe", "agile", "custom")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,9 +113,12 @@ class DDPGConfig:
     # With the state critic (critic_input) and actor_lr 3e-4, on the Xeon:
     # best.jfc 98.9 %, 76 / 96 / 94, in 133 s of training at 11.3k steps/s.
     # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
-    # and 2 only 63.4 and 64.6 %.)  Twice the budget drives slower (gamma
-    # 0.95: Speed 68, Average 84.5 against 79 and 87.1).
-    total_timesteps: int = 1_500_000    # env steps over all envs
+    # and 2 only 63.4 and 64.6 %.)  Without demonstrations twice the budget
+    # drove slower (gamma 0.95: Speed 68, Average 84.5 against 79 and 87.1);
+    # with the safe baseline's (demo, the default) it drives faster: seed 0's
+    # Table II Average 90.4 at 1.5M steps (seeds 1-2 90.5 / 90.2), 90.9 at
+    # 3M (Speed 82 -> 85), the validation Average still rising at both ends.
+    total_timesteps: int = 3_000_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
     # steps, not the env, bound wall-clock learning: 256 envs keep an env
@@ -217,6 +237,19 @@ class DDPGConfig:
     # joins before the last.  128 units trained as well as 256 in 73 % of the
     # time (seed 0, actor_lr 1e-4: Average 88.5 against 88.2).
     state_critic_hidden: tuple[int, ...] = (128, 128, 128)
+    # -- demonstrations (DDPGfD, Vecerik et al. 2017; the Q-filter of Nair et
+    # al. 2018): "safe" or "agile" drives the first demo_envs = round(
+    # demo_fraction * num_envs) envs with that baseline (jaxfrenet.agents.
+    # baselines, on the env's state) for the whole run, so a quarter of the
+    # replay shows how it changes lanes; the actor's loss
+    # adds bc_weight * mean|Q| * |mu(o) - a|^2 on those transitions where the
+    # critic rates the demonstrated action above the actor's.  "none": DDPG.
+    # "custom": make_learner's demonstrator argument (envs without baselines).
+    # "auto": "safe" where the baselines drive the env (the paper preset's
+    # continuous trajectories), else "none" (the reference preset, probes).
+    demo: str = "auto"                  # baseline whose driving fills part of the replay: auto, none, safe or agile
+    demo_fraction: float = 0.25         # share of the envs the demonstrator drives (0.5: the same Average)
+    bc_weight: float = 0.4              # Q-filtered behaviour cloning weight (TD3+BC's 1 / alpha = 1 / 2.5)
 
 
 class RunnerState(NamedTuple):
@@ -274,6 +307,25 @@ def _asymmetric(config: DDPGConfig, env) -> bool:
     return has and config.critic_input != "observation"
 
 
+def _demo(config: DDPGConfig, env) -> str:
+    """The demonstrator ``demo`` names on ``env``: ``"auto"`` is ``"safe"`` where the baselines drive it."""
+    if config.demo != "auto":
+        return config.demo
+    return "safe" if getattr(env, "action_is_trajectory", False) else "none"
+
+
+def _demo_envs(config: DDPGConfig, env) -> int:
+    """How many envs the demonstrator drives: ``round(demo_fraction * num_envs)``, at least 1, the
+    actor at least one; 0 without demonstrations (and for ``"auto"`` with a single env)."""
+    n = config.num_envs
+    if _demo(config, env) == "none" or (config.demo == "auto" and n < 2):
+        return 0
+    if n < 2:
+        raise ValueError(f"demo={config.demo!r} needs num_envs >= 2 (one for the demonstrator, one "
+                         f"for the actor); num_envs={n}")
+    return int(min(max(round(config.demo_fraction * n), 1), n - 1))
+
+
 def _to_env(action, env):
     """Maps the actor's [-1, 1] box affinely onto the env's action box."""
     low, high = env.action_space.low, env.action_space.high
@@ -286,7 +338,7 @@ def _validate(config: DDPGConfig):
                  positive=("actor_lr", "critic_lr", "max_replay_gib", "reward_scale"),
                  unit=("gamma", "tau"),
                  nonnegative=("learning_starts", "exploration_noise", "ou_sigma", "ou_theta", "ou_dt",
-                              "max_grad_norm", "target_noise", "target_noise_clip"))
+                              "max_grad_norm", "target_noise", "target_noise_clip", "bc_weight"))
     if config.noise not in NOISES:
         raise ValueError(f"noise={config.noise!r}; choose one of {NOISES}")
     if config.critic_input not in CRITIC_INPUTS:
@@ -294,6 +346,11 @@ def _validate(config: DDPGConfig):
     if len(config.state_critic_hidden) < 2 or min(config.state_critic_hidden) < 1:
         raise ValueError(f"state_critic_hidden={tuple(config.state_critic_hidden)} needs at least two "
                          f"positive layer sizes (the state layer, then the layers the action joins)")
+    if config.demo not in DEMOS:
+        raise ValueError(f"demo={config.demo!r}; choose one of {DEMOS}")
+    if not 0.0 < config.demo_fraction < 1.0:
+        raise ValueError(f"demo_fraction={config.demo_fraction} must be in (0, 1): the demonstrator "
+                         f"drives that share of the envs, the actor the others")
     if config.gradient_steps % config.policy_frequency:
         raise ValueError(f"policy_frequency={config.policy_frequency} must divide "
                          f"gradient_steps={config.gradient_steps}")
@@ -327,9 +384,18 @@ def _adam(lr, max_grad_norm, anneal_steps: int | None):
 
 
 # ----------------------------------------------------------------------------- the learner
-def make_learner(config: DDPGConfig, env, env_params) -> Learner:
-    """DDPG as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
+def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Learner:
+    """DDPG as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API).
+
+    ``demonstrator`` (only with ``demo="custom"``): ``act(env_state) ->
+    [demo_envs, *action_shape]`` actions in [-1, 1] for envs ``[0, demo_envs)``
+    of the batched env state; ``demo="safe"`` / ``"agile"`` build it from
+    :mod:`jaxfrenet.agents.baselines`.
+    """
     _validate(config)
+    if (demonstrator is not None) != (config.demo == "custom"):
+        raise ValueError(f"demo={config.demo!r} with demonstrator={demonstrator!r}: a demonstrator "
+                         f"argument goes with demo='custom', and only with it")
     # -- derived sizes, once ---------------------------------------------------
     num_envs = config.num_envs
     num_updates = config.total_timesteps // num_envs
@@ -361,6 +427,18 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
                       learning_updates * config.gradient_steps if anneal else None)
     ou = config.noise == "ou"
     num_critics = 2 if config.twin_critics else 1
+    demo_envs = _demo_envs(config, env)
+    demo = demo_envs > 0
+    if demo:            # the demonstrator drives envs [0, demo_envs) on their state
+        if demonstrator is None:
+            if not hasattr(env, "preset"):
+                raise ValueError(f"demo={config.demo!r} needs the highway env (its baselines drive the "
+                                 f"paper preset); {getattr(env, 'name', type(env).__name__)} has none")
+            baseline = baselines.make_policy(env, env_params, _demo(config, env))
+            demonstrator = lambda env_state: baseline(env_slice(env_state, slice(0, demo_envs)))
+        # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
+        is_demo = lambda slots: (slots % num_envs) < demo_envs
+        learner_env = jnp.arange(num_envs) >= demo_envs
 
     # Twin critics' parameters are a pair (critic 1, critic 2), applied one
     # after the other; a single critic keeps plain DDPG's parameters (and its
@@ -411,10 +489,25 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         q = q_values(critic_params, critic_in(batch.obs), batch.action)
         return jnp.mean((q - jax.lax.stop_gradient(y)) ** 2) * num_critics, q.mean()
 
-    def actor_loss(actor_params, critic_params, batch):
-        """``-Q_1(s, mu(s))``: the first critic only (TD3)."""
+    def actor_loss(actor_params, critic_params, batch, demonstrated):
+        """``-Q_1(s, mu(s))``: the first critic only (TD3); returns ``(loss, cloned fraction)``.
+
+        With ``demo``, plus the Q-filtered behaviour cloning term
+        ``bc_weight * mean|Q| * mean(keep * |mu(o) - a|^2)``, ``keep`` = the
+        transition is ``demonstrated`` and ``Q(s, a) > Q(s, mu(o))`` (Nair et
+        al. 2018); ``mean|Q|`` (not differentiated) makes the weight
+        independent of Q's scale (TD3+BC).
+        """
+        cp = first_critic(critic_params)
         action = actor.apply(actor_params, actor_in(batch.obs))
-        return -critic.apply(first_critic(critic_params), critic_in(batch.obs), action).mean()
+        q = critic.apply(cp, critic_in(batch.obs), action)
+        if not demo:
+            return -q.mean(), jnp.float32(0.0)
+        q_demo = critic.apply(cp, critic_in(batch.obs), batch.action)
+        keep = jax.lax.stop_gradient(demonstrated & (q_demo > q)).astype(jnp.float32)
+        bc = jnp.mean(keep * jnp.sum((action - batch.action) ** 2, axis=-1))
+        scale = jax.lax.stop_gradient(jnp.abs(q).mean())
+        return -q.mean() + config.bc_weight * scale * bc, keep.mean()
 
     def learn(nets, buffer, key):
         """``gradient_steps`` critic steps, an actor + target update after every ``policy_frequency``."""
@@ -422,29 +515,34 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
             ap, cp, at, ct, ao, co = carry
             # (no split without smoothing: plain DDPG keeps its sampling stream)
             k_sample, k_smooth = jax.random.split(key) if config.target_noise > 0 else (key, key)
-            batch = replay.as_float32(replay.sample(buffer, k_sample, config.batch_size))
+            batch, slots = replay.sample_with_slots(buffer, k_sample, config.batch_size)
+            batch = replay.as_float32(batch)
             (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(cp, at, ct, batch, k_smooth)
             updates, co = critic_tx.update(grads, co, cp)
             cp = optax.apply_updates(cp, updates)
-            return (ap, cp, at, ct, ao, co), (batch, loss, q)
+            return (ap, cp, at, ct, ao, co), (batch, slots, loss, q)
 
         def block(carry, key):
-            carry, (batches, c_loss, q) = jax.lax.scan(
+            carry, (batches, slots, c_loss, q) = jax.lax.scan(
                 critic_step, carry, jax.random.split(key, config.policy_frequency))
             ap, cp, at, ct, ao, co = carry
             batch = jax.tree.map(lambda x: x[-1], batches)    # CleanRL: the last critic batch
-            a_loss, grads = jax.value_and_grad(actor_loss)(ap, cp, batch)
+            demonstrated = is_demo(slots[-1]) if demo else None
+            (a_loss, cloned), grads = jax.value_and_grad(actor_loss, has_aux=True)(ap, cp, batch, demonstrated)
             updates, ao = actor_tx.update(grads, ao, ap)
             ap = optax.apply_updates(ap, updates)
             at, ct = polyak(at, ap, config.tau), polyak(ct, cp, config.tau)
-            return (ap, cp, at, ct, ao, co), (c_loss.mean(), a_loss, q.mean())
+            return (ap, cp, at, ct, ao, co), (c_loss.mean(), a_loss, q.mean(), cloned)
 
-        nets, (c_loss, a_loss, q) = jax.lax.scan(block, nets, jax.random.split(key, inner_steps))
-        return nets, {"critic_loss": c_loss.mean(), "actor_loss": a_loss.mean(), "q_mean": q.mean()}
+        nets, (c_loss, a_loss, q, cloned) = jax.lax.scan(block, nets, jax.random.split(key, inner_steps))
+        out = {"critic_loss": c_loss.mean(), "actor_loss": a_loss.mean(), "q_mean": q.mean()}
+        if demo:
+            out["bc_fraction"] = cloned.mean()
+        return nets, out
 
     def skip(nets, buffer, key):
         nan = jnp.float32(jnp.nan)
-        return nets, {"critic_loss": nan, "actor_loss": nan, "q_mean": nan}
+        return nets, {k: nan for k in ("critic_loss", "actor_loss", "q_mean") + (("bc_fraction",) if demo else ())}
 
     # -- one update: one step of all envs, then the gradient steps ----------------
     def update(rs: RunnerState):
@@ -461,6 +559,8 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         explore = jnp.clip(mu + noise, -1.0, 1.0)
         uniform = jax.random.uniform(k_rand, mu.shape, minval=-1.0, maxval=1.0)
         action = jnp.where(warm, uniform, explore)
+        if demo:
+            action = action.at[:demo_envs].set(demonstrator(rs.env_state).astype(action.dtype))
         obs, env_state, reward, terminated, truncated, info = env.step_batch(
             k_env, rs.env_state, _to_env(action, env), env_params)
         done = info["episode_done"]
@@ -482,6 +582,8 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
         grad_steps = rs.grad_steps + jnp.where(learning, config.gradient_steps, 0).astype(jnp.int32)
         obs = observed(obs, env.state_features(env_state, env_params) if asymmetric else None)
         new = RunnerState(*nets, buffer, window, env_state, obs, noise, rng, env_steps, grad_steps)
+        if demo:        # training metrics are the actor's episodes
+            info = {**info, "episode_done": info["episode_done"] & learner_env}
         metrics = {**finish_episode_metrics(episode_metrics(info)), **losses,
                    "env_steps": env_steps, "grad_steps": grad_steps}
         return new, metrics
@@ -489,9 +591,9 @@ def make_learner(config: DDPGConfig, env, env_params) -> Learner:
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
 
 
-def make_train(config: DDPGConfig, env, env_params):
+def make_train(config: DDPGConfig, env, env_params, demonstrator=None):
     """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
-    return train_from(make_learner(config, env, env_params))
+    return train_from(make_learner(config, env, env_params, demonstrator))
 
 
 def make_policy(runner_state: RunnerState, config: DDPGConfig, env, deterministic: bool = True):
