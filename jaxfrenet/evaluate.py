@@ -303,8 +303,9 @@ def markdown_table(name, results: dict) -> str:
         else "case study"
     lines = [f"**{name}** ({kind})", "",
              "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
-    for key, title in ROWS:
-        cells = [f"{results[a][key]:.0f}" if key != "mean_return" else f"{results[a][key]:.1f}" for a in results]
+    for key, title in ROWS:     # the Average to 0.1: agents within a point of each other stay apart
+        cells = [f"{results[a][key]:.1f}" if key in ("average", "mean_return") else f"{results[a][key]:.0f}"
+                 for a in results]
         ours_best = None
         if key in ("speed", "safety", "comfort", "average") and results:
             ours_best = max(results, key=lambda a: results[a][key])

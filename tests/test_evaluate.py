@@ -44,11 +44,11 @@ def test_baselines_on_a_small_test_set_write_every_output(tmp_path):
 
 
 def test_markdown_table_has_the_papers_layout():
-    fake = {a: {"speed": 1, "safety": 2, "comfort": 3, "average": 2, "success_rate": 100, "collision_rate": 0,
-                "mean_return": 1.0} for a in ("x", "y")}
+    fake = {a: {"speed": 1, "safety": 2, "comfort": 3, "average": avg, "success_rate": 100, "collision_rate": 0,
+                "mean_return": 1.0} for a, avg in (("x", 90.44), ("y", 90.46))}
     t = markdown_table("test", fake)
     assert t.splitlines()[2].startswith("|  | x | y | paper Safe Baseline | paper Agile Baseline")
-    assert "| Average | " in t and "| 65 | 52 | 62 | 69 |" in t
+    assert "| Average | 90.4 | **90.5** | 65 | 52 | 62 | 69 |" in t
     assert PAPER_TABLE["case2"]["End-to-end RL"] == {"speed": 87, "safety": 36, "comfort": 82, "average": 68}
 
 
