@@ -1,6 +1,6 @@
 """``python -m jaxfrenet.train``: train an agent from the command line.
 
-    python -m jaxfrenet.train algo=ddpg                 # the default job: ~4 min on 2 CPU cores
+    python -m jaxfrenet.train algo=ddpg                 # the default job: ~7 min on 2 CPU cores
     python -m jaxfrenet.train algo=ppo env.preset=reference num_envs=1024 total_timesteps=2e6 \\
         seed=3 num_seeds=4 run_dir=runs/x algo.learning_rate=3e-4
     python -m jaxfrenet.train resume=runs/x             # continue from the last checkpoint

@@ -101,13 +101,17 @@ class DDPGConfig:
     run (SB2): OU noise sigma 0.5 (theta 0.15, dt 0.01), tau 0.001, batch 128,
     buffer 50 000, actor 1e-4 / critic 1e-3 (Lillicrap et al.'s values).
 
-    The defaults train the paper preset to >= 80 % success in about 4 minutes
-    on 2 CPU cores (``python -m jaxfrenet.train algo=ddpg``).
+    The defaults train the paper preset past 80 % training success in under a
+    minute and through its 3M steps in about 5 minutes on 2 CPU cores
+    (``python -m jaxfrenet.train algo=ddpg``: 7 minutes with validation and
+    the final evaluation).
     """
 
-    # ~2.5 min of training at ~9k env steps/s on 2 CPU cores.  Measured
-    # (1000 test scenarios, the last chunk's policy, on an AMD EPYC): seed 0
-    # reaches 99.1 % success, Speed / Safety / Comfort 77 / 96 / 93; seeds 1
+    # Measured on an Intel Xeon (2 cores), the defaults: 309 s of training at
+    # 9.7k env steps/s; best.jfc (chunk 30 of 30) 99.4 % test-set success,
+    # Speed / Safety / Comfort 85 / 94 / 94, Average 90.9.  Before the
+    # demonstrations, with 1.5M steps (the last chunk's policy, on an AMD
+    # EPYC): seed 0 reached 99.1 % success, Speed / Safety / Comfort 77 / 96 / 93; seeds 1
     # and 2 (one vmapped run) 98.4 and 97.6 %.  (On an Intel Xeon seed 0
     # gives 98.9 %, 70 / 97 / 92: other CPUs, other float paths, other agents.)
     # With the state critic (critic_input) and actor_lr 3e-4, on the Xeon:
