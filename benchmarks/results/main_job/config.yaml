@@ -4,7 +4,7 @@ seed: 0
 num_seeds: 1
 num_devices: 1
 distributed: false
-run_dir: /tmp/s13/main
+run_dir: /tmp/s14/main
 resume: ''
 chunk_updates: 391
 checkpoint_every_s: 60.0
@@ -70,7 +70,7 @@ env:
     ref_v0_min: 8.33
     ref_v0_max: 11.11
 algo:
-  total_timesteps: 1500000
+  total_timesteps: 3000000
   num_envs: 256
   gradient_steps: 4
   batch_size: 256
@@ -120,4 +120,7 @@ algo:
   - 128
   - 128
   - 128
+  demo: auto
+  demo_fraction: 0.25
+  bc_weight: 0.4
 algo_name: ddpg
