@@ -374,9 +374,15 @@ def _check_ranges(cfg: DictConfig):
          f"{cfg.algo_name} drives the {ALGORITHMS[cfg.algo_name][2]} action mode")
     # Let the learner's own validation speak (it names its fields).
     try:
-        algo_config(cfg)
+        acfg = algo_config(cfg)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"bad algo setting: {e}") from e
+    demo = getattr(acfg, "demo", "none")       # DDPG's demonstrator (the env decides what auto is)
+    need(demo != "custom", "algo.demo", "custom takes a demonstrator passed to make_learner from Python; "
+         "choose auto, none, safe or agile")
+    need(demo in ("auto", "none") or (cfg.env.preset == "paper" and mode == "continuous"), "algo.demo",
+         f"the baselines demonstrate the paper preset's continuous trajectories, not env.preset="
+         f"{cfg.env.preset}'s; choose auto or none")
 
 
 def _action_mode(cfg) -> str:

@@ -78,6 +78,16 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert expected in err, err
 
 
+def test_ddpg_demonstrators_the_command_line_refuses():
+    """A custom demonstrator comes only from Python; the baselines drive only the paper preset."""
+    from jaxfrenet import config as C
+    with pytest.raises(C.ConfigError, match="custom takes a demonstrator passed to make_learner"):
+        C.parse(["algo=ddpg", "algo.demo=custom"])
+    with pytest.raises(C.ConfigError, match="not env.preset=reference's; choose auto or none"):
+        C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=safe"])
+    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "auto"   # = none there
+
+
 def test_episode_moving_average_matches_the_episodes_in_order():
     # Per-update episode returns (some updates end none), laid out in order:
     # the window holds the last 100 episodes, and the update it covers only
