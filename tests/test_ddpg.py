@@ -280,24 +280,32 @@ def test_demonstrations_lead_the_actor_to_the_peak_its_gradient_misses(two_peaks
     slot_env = np.arange(buffer.capacity) % DEMO_CFG.num_envs
     actions = np.asarray(buffer.data.action[:, 0])
     np.testing.assert_allclose(actions[slot_env < 4], 0.7)   # the demonstrator's envs, in every slot
-    assert np.abs(actions[slot_env >= 4] - 0.7).min() > 0    # the actor's, with its noise
+    assert np.mean(np.abs(actions[slot_env >= 4] - 0.7) > 1e-3) > 0.9   # the actor's, with its noise
     bc = runs["better"][2]["bc_fraction"]
     assert np.isnan(bc[0]) and 0.0 < np.nanmean(bc) <= 0.25   # at most the demonstrated quarter
     np.testing.assert_array_equal(runs["worse"][2]["bc_fraction"][-50:], 0.0)
+    # Every env ends an episode every step; the training metrics count the actor's 12 only.
+    np.testing.assert_array_equal(runs["better"][2]["episodes"], 12)
 
 
 def test_demo_needs_its_demonstrator():
-    with pytest.raises(ValueError, match="demonstrator argument goes with demo='custom'"):
+    const = lambda shape: (lambda state: jnp.zeros(shape))
+    with pytest.raises(ValueError, match=r"demo='custom' needs make_learner\(..., demonstrator=act\)"):
         ddpg.make_learner(DEMO_CFG, probes.ConstantReward(), None)
-    with pytest.raises(ValueError, match="demo='safe' needs the highway env"):
+    with pytest.raises(ValueError, match="demo='auto' does not take a demonstrator argument"):
+        ddpg.make_learner(CFG, probes.ConstantReward(), None, const((4, 1)))
+    with pytest.raises(ValueError, match="ConstantReward is not a HighwayEnv"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo="safe"), probes.ConstantReward(), None)
+    with pytest.raises(ValueError, match=r"the demonstrator returned \(16, 1\) .* shape \(4, 1\)"):
+        ddpg.make_learner(DEMO_CFG, probes.ConstantReward(), None, const((16, 1)))
+    assert ddpg.demo_envs(DEMO_CFG, probes.ConstantReward()) == 4
     with pytest.raises(ValueError, match=r"demo_fraction=1.0 must be in \(0, 1\)"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo_fraction=1.0), probes.ConstantReward(), None,
                           lambda state: None)
     with pytest.raises(ValueError, match="demo='custom' needs num_envs >= 2"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, num_envs=1, total_timesteps=400),
                           probes.ConstantReward(), None, lambda state: None)
-    assert ddpg._demo_envs(CFG, probes.ConstantReward()) == 0          # auto: no baselines here
+    assert ddpg.demo_envs(CFG, probes.ConstantReward()) == 0           # auto: no baselines here
 
 
 def test_safe_baseline_drives_the_highway_demo_envs():
@@ -309,9 +317,9 @@ def test_safe_baseline_drives_the_highway_demo_envs():
     env = make_env("paper")
     params = env.default_params
     config = dataclasses.replace(CFG, num_envs=8, total_timesteps=8 * 4, learning_starts=10**6)
-    assert ddpg._demo_envs(config, env) == 2
-    assert ddpg._demo_envs(config, make_env("reference")) == 0       # no baselines there
-    learner = ddpg.make_learner(config, env, params)
+    assert ddpg.demo_envs(config, env) == 2
+    assert ddpg.demo_envs(config, make_env("reference")) == 0        # no baselines there
+    learner = ddpg.make_learner(config, env, None)                   # None: the env's default params
     rs = learner.init(jax.random.key(3))
     new, _ = jax.jit(learner.update)(rs)
     expert = baselines.make_policy(env, params, "safe")(env_slice(rs.env_state, slice(0, 2)))

@@ -50,10 +50,12 @@ its transitions go into the one replay beside the actor's (slot ``i`` holds
 env ``i % num_envs``, so a sampled slot tells whose it is).  The critic learns
 from both; the actor's loss adds behaviour cloning towards a demonstrated
 action only where the critic rates it above the actor's own (the Q-filter of
-Nair et al. 2018), so the actor follows the demonstrator across the valleys of
-Q that the deterministic policy gradient, local in the action, cannot cross
-(another lane) and ignores it where it has learned better.  The baseline
-only teaches: the trained agent drives on the observation alone.
+Nair et al. 2018), so the actor can follow the demonstrator across valleys of
+Q that the deterministic policy gradient, local in the action, cannot cross,
+and ignores it where it has learned better.  On the highway the gain comes
+from the critic learning from the demonstrated transitions (``bc_weight=0``
+scored the same); the cloning is what crosses a valley (the TwoPeaks probe).
+The baseline only teaches: the trained agent drives on the observation alone.
 
 **Exploration.**  Uniform random actions until ``learning_starts`` env steps
 (CleanRL / SB3), then the actor plus Gaussian noise (CleanRL, ``noise="gaussian"``)
@@ -80,7 +82,7 @@ from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_me
                                      polyak, train_from)
 from jaxfrenet.env.highway import env_slice
 
-__all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy",
+__all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy", "demo_envs",
            "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS",
            "DEMOS"]
 
@@ -117,11 +119,12 @@ class DDPGConfig:
     # With the state critic (critic_input) and actor_lr 3e-4, on the Xeon:
     # best.jfc 98.9 %, 76 / 96 / 94, in 133 s of training at 11.3k steps/s.
     # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
-    # and 2 only 63.4 and 64.6 %.)  Without demonstrations twice the budget
-    # drove slower (gamma 0.95: Speed 68, Average 84.5 against 79 and 87.1);
-    # with the safe baseline's (demo, the default) it drives faster: seed 0's
-    # Table II Average 90.4 at 1.5M steps (seeds 1-2 90.5 / 90.2), 90.9 at
-    # 3M (Speed 82 -> 85), the validation Average still rising at both ends.
+    # and 2 only 63.4 and 64.6 %.)  With gamma 0.95 and the observation
+    # critic twice the budget drove slower (Speed 68, Average 84.5 against 79
+    # and 87.1).  With the state critic it helps: seed 0's Table II Average
+    # 88.7 -> 89.3 without demonstrations, and with the safe baseline's (demo,
+    # the default) 90.4 at 1.5M steps (seeds 1-2 90.5 / 90.2) -> 90.9 at 3M
+    # (Speed 82 -> 85), the validation Average still rising at both ends.
     total_timesteps: int = 3_000_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
@@ -130,7 +133,7 @@ class DDPGConfig:
     # transitions replay each transition 4x (CleanRL: 1x), which learned
     # faster per second than 2 steps in our runs.
     num_envs: int = 256
-    gradient_steps: int = 4             # gradient steps per update (6: Average 81.8 against 88.7, 35 % slower)
+    gradient_steps: int = 4             # gradient steps per update (6, before the demos: Average 81.8 against 88.7)
     batch_size: int = 256
     # 1e6 (CleanRL) would be 3.6 GB of paper transitions even in float16 and
     # ~4 000 updates stale; 2**18 holds the last ~1 000 updates (~1/10 of a
@@ -156,7 +159,8 @@ class DDPGConfig:
     # 3-step returns (Rainbow's n; D4PG uses 5): the -10 of a collision
     # reaches the decisions 3 s before it 3x faster.  n = 5 with gamma 0.99
     # found the crawling optimum above within 2 minutes (the goal terminal);
-    # with the defaults n = 1 gives Average 83.6 and n = 5 86.9 (n = 3: 88.7).
+    # with the defaults of the time (no demonstrations, 1.5M steps) n = 1
+    # gave Average 83.6 and n = 5 86.9 (n = 3: 88.7).
     n_step: int = 3
     tau: float = 0.005                  # per actor/target update (CleanRL)
     # 3e-4 (CleanRL's), 3x the paper's / Lillicrap's 1e-4: with the state critic
@@ -251,9 +255,9 @@ class DDPGConfig:
     # "custom": make_learner's demonstrator argument (envs without baselines).
     # "auto": "safe" where the baselines drive the env (the paper preset's
     # continuous trajectories), else "none" (the reference preset, probes).
-    demo: str = "auto"                  # baseline whose driving fills part of the replay: auto, none, safe or agile
+    demo: str = "auto"                  # baseline whose driving fills part of the replay: auto, none, safe, agile, custom
     demo_fraction: float = 0.25         # share of the envs the demonstrator drives (0.5: the same Average)
-    bc_weight: float = 0.4              # Q-filtered behaviour cloning weight (TD3+BC's 1 / alpha = 1 / 2.5)
+    bc_weight: float = 0.4              # Q-filtered cloning weight on |mu - a|^2 summed over the action (TD3+BC: 1 / 2.5)
 
 
 class RunnerState(NamedTuple):
@@ -318,15 +322,13 @@ def _demo(config: DDPGConfig, env) -> str:
     return "safe" if getattr(env, "action_is_trajectory", False) else "none"
 
 
-def _demo_envs(config: DDPGConfig, env) -> int:
-    """How many envs the demonstrator drives: ``round(demo_fraction * num_envs)``, at least 1, the
-    actor at least one; 0 without demonstrations (and for ``"auto"`` with a single env)."""
+def demo_envs(config: DDPGConfig, env) -> int:
+    """How many envs the demonstrator drives (envs ``[0, demo_envs)``): ``round(demo_fraction *
+    num_envs)``, at least 1, the actor at least one; 0 without demonstrations (and for ``"auto"``
+    with a single env)."""
     n = config.num_envs
-    if _demo(config, env) == "none" or (config.demo == "auto" and n < 2):
+    if _demo(config, env) == "none" or n < 2:
         return 0
-    if n < 2:
-        raise ValueError(f"demo={config.demo!r} needs num_envs >= 2 (one for the demonstrator, one "
-                         f"for the actor); num_envs={n}")
     return int(min(max(round(config.demo_fraction * n), 1), n - 1))
 
 
@@ -352,6 +354,9 @@ def _validate(config: DDPGConfig):
                          f"positive layer sizes (the state layer, then the layers the action joins)")
     if config.demo not in DEMOS:
         raise ValueError(f"demo={config.demo!r}; choose one of {DEMOS}")
+    if config.demo in ("safe", "agile", "custom") and config.num_envs < 2:
+        raise ValueError(f"demo={config.demo!r} needs num_envs >= 2 (one for the demonstrator, one "
+                         f"for the actor); num_envs={config.num_envs}")
     if not 0.0 < config.demo_fraction < 1.0:
         raise ValueError(f"demo_fraction={config.demo_fraction} must be in (0, 1): the demonstrator "
                          f"drives that share of the envs, the actor the others")
@@ -397,9 +402,12 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     :mod:`jaxfrenet.agents.baselines`.
     """
     _validate(config)
-    if (demonstrator is not None) != (config.demo == "custom"):
-        raise ValueError(f"demo={config.demo!r} with demonstrator={demonstrator!r}: a demonstrator "
-                         f"argument goes with demo='custom', and only with it")
+    if config.demo == "custom" and demonstrator is None:
+        raise ValueError("demo='custom' needs make_learner(..., demonstrator=act), act(env_state) -> "
+                         "[demo_envs, *action_shape]")
+    if config.demo != "custom" and demonstrator is not None:
+        raise ValueError(f"demo={config.demo!r} does not take a demonstrator argument (the baselines "
+                         f"build their own); pass demo='custom' to use yours")
     # -- derived sizes, once ---------------------------------------------------
     num_envs = config.num_envs
     num_updates = config.total_timesteps // num_envs
@@ -431,18 +439,27 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
                       learning_updates * config.gradient_steps if anneal else None)
     ou = config.noise == "ou"
     num_critics = 2 if config.twin_critics else 1
-    demo_envs = _demo_envs(config, env)
-    demo = demo_envs > 0
+    num_demo = demo_envs(config, env)
+    demo = num_demo > 0
     if demo:            # the demonstrator drives envs [0, demo_envs) on their state
         if demonstrator is None:
             if not hasattr(env, "preset"):
-                raise ValueError(f"demo={config.demo!r} needs the highway env (its baselines drive the "
-                                 f"paper preset); {getattr(env, 'name', type(env).__name__)} has none")
+                raise ValueError(f"demo={config.demo!r} drives the highway's paper preset, and "
+                                 f"{getattr(env, 'name', type(env).__name__)} is not a HighwayEnv; use "
+                                 f"demo='custom' with a demonstrator, or demo='none'")
+            if env_params is None:          # the env's own defaults, as reset/step take them
+                env_params = env.default_params
             baseline = baselines.make_policy(env, env_params, _demo(config, env))
-            demonstrator = lambda env_state: baseline(env_slice(env_state, slice(0, demo_envs)))
+            demonstrator = lambda env_state: baseline(env_slice(env_state, slice(0, num_demo)))
+        state_shape = jax.eval_shape(lambda k: env.reset_batch(k, env_params, num_envs)[1], jax.random.key(0))
+        got = jax.eval_shape(demonstrator, state_shape)
+        if getattr(got, "shape", None) != (num_demo, *env.action_shape):
+            raise ValueError(f"the demonstrator returned {getattr(got, 'shape', type(got).__name__)} for "
+                             f"num_envs={num_envs}; it acts for envs [0, demo_envs): shape "
+                             f"({num_demo}, {', '.join(map(str, env.action_shape))}) (ddpg.demo_envs)")
         # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
-        is_demo = lambda slots: (slots % num_envs) < demo_envs
-        learner_env = jnp.arange(num_envs) >= demo_envs
+        is_demo = lambda slots: (slots % num_envs) < num_demo
+        learner_env = jnp.arange(num_envs) >= num_demo
 
     # Twin critics' parameters are a pair (critic 1, critic 2), applied one
     # after the other; a single critic keeps plain DDPG's parameters (and its
@@ -564,7 +581,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         uniform = jax.random.uniform(k_rand, mu.shape, minval=-1.0, maxval=1.0)
         action = jnp.where(warm, uniform, explore)
         if demo:
-            action = action.at[:demo_envs].set(demonstrator(rs.env_state).astype(action.dtype))
+            action = action.at[:num_demo].set(demonstrator(rs.env_state).astype(action.dtype))
         obs, env_state, reward, terminated, truncated, info = env.step_batch(
             k_env, rs.env_state, _to_env(action, env), env_params)
         done = info["episode_done"]

@@ -218,8 +218,9 @@ def sample(buffer: ReplayBuffer, key, batch_size: int):
 def sample_with_slots(buffer: ReplayBuffer, key, batch_size: int):
     """:func:`sample`, and the slots drawn (``[batch_size]`` int32).
 
-    With contiguous adds of ``n`` transitions (the learners' one row of
-    ``num_envs``), slot ``i`` holds a transition of env ``i % n``.
+    Where every add has the same size ``n`` (the learners' one row of
+    ``num_envs``) and ``capacity`` is a multiple of ``n`` (:func:`round_capacity`),
+    slot ``i`` holds a transition of env ``i % n``.
     """
     idx = jax.random.randint(key, (int(batch_size),), 0, jnp.maximum(buffer.size, 1), jnp.int32)
     return jax.tree.map(lambda d: d.at[idx].get(mode="promise_in_bounds"), buffer.data), idx
