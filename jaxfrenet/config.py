@@ -79,7 +79,7 @@ class TrainConfig:
     chunk_updates: int = 0                # updates per jitted chunk (0: about 100k environment steps a chunk)
     checkpoint_every_s: float = 60.0      # seconds of training between checkpoints (0: after every chunk); always one at the end and on Ctrl-C
     keep_checkpoints: int = 2             # most recent checkpoints kept (plus best.jfc, which holds no replay buffer)
-    eval_scenarios: int = 1000            # final evaluation on this many scenarios of the fixed test set (0: none)
+    eval_scenarios: int = 1000            # final evaluation on this many scenarios of the development set (0: none)
     # best.jfc (what evaluate loads) is the validated chunk whose deterministic
     # policy scores best (select_by) on the fixed validation set, which is
     # drawn like the test set from another key, so that no choice made in

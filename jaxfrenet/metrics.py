@@ -23,6 +23,15 @@ evaluated:
   0.19 rad/s);
 * ``w_c`` 0.5: jerk and yaw rate weigh the same;
 * ``ttc_min`` 1.0 s: a closing time below one second counts as fully unsafe.
+  ``ttc_min_from_episode=True`` reads the formula's "min TTC" instead as the
+  episode's own smallest TTC (so Safety measures how far the other closing
+  ticks stay above the worst one); ``benchmarks.metric_sensitivity`` lays the
+  readings side by side.
+
+A :class:`MetricParams` whose fields carry a leading axis ``[K]``
+(:func:`stack`) holds ``K`` readings of the metrics; the evaluation functions
+of :mod:`jaxfrenet.evaluate` then score all ``K`` from one rollout (``jax.vmap``
+of :func:`update` and :func:`scores` over the parameters).
 
 The functions are pure and batched (``[B]`` episodes): :func:`init`, then
 :func:`update` once per environment step with the step's ``info``, then
@@ -35,7 +44,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
-__all__ = ["MetricParams", "EpisodeAccumulator", "init", "update", "scores", "METRICS"]
+__all__ = ["MetricParams", "EpisodeAccumulator", "init", "update", "scores", "stack", "num_readings", "METRICS"]
 
 METRICS = ("speed", "safety", "comfort", "average")
 
@@ -48,6 +57,19 @@ class MetricParams:
     max_yaw_rate: float = 0.5
     w_comfort: float = 0.5
     ttc_min: float = 1.0
+    ttc_min_from_episode: bool = False
+
+
+def stack(readings) -> MetricParams:
+    """One :class:`MetricParams` with a leading axis ``[K]`` from ``K`` of them."""
+    readings = list(readings)
+    return MetricParams(**{f: jnp.asarray([getattr(r, f) for r in readings])
+                           for f in MetricParams.__dataclass_fields__})
+
+
+def num_readings(params: MetricParams) -> int | None:
+    """``K`` for stacked parameters (:func:`stack`), ``None`` for one reading."""
+    return None if jnp.ndim(params.ttc_min) == 0 else int(jnp.shape(params.ttc_min)[0])
 
 
 @struct.dataclass
@@ -60,6 +82,8 @@ class EpisodeAccumulator:
     sum_yaw_rate: jnp.ndarray
     safety_sum: jnp.ndarray
     closing_ticks: jnp.ndarray
+    inv_ttc_sum: jnp.ndarray     # sum of 1 / TTC over the closing ticks [1/s]
+    min_ttc: jnp.ndarray         # smallest TTC of the closing ticks [s] (inf before the first)
     done: jnp.ndarray            # bool: the first episode has ended
     collision: jnp.ndarray
     offroad: jnp.ndarray
@@ -73,7 +97,8 @@ def init(num_envs: int) -> EpisodeAccumulator:
     z = jnp.zeros((num_envs,), jnp.float32)
     f = jnp.zeros((num_envs,), bool)
     return EpisodeAccumulator(ticks=z, sum_speed=z, sum_jerk=z, sum_yaw_rate=z, safety_sum=z,
-                              closing_ticks=z, done=f, collision=f, offroad=f, success=f,
+                              closing_ticks=z, inv_ttc_sum=z, min_ttc=jnp.full((num_envs,), jnp.inf),
+                              done=f, collision=f, offroad=f, success=f,
                               episode_return=z, episode_length=z, distance=z)
 
 
@@ -84,7 +109,8 @@ def update(acc: EpisodeAccumulator, info, params: MetricParams = MetricParams())
     w = (ticks["alive"] & running[:, None]).astype(jnp.float32)              # [B, T]
     ttc = ticks["ttc"]
     closing = jnp.isfinite(ttc) & (w > 0)
-    term = jnp.where(closing, jnp.maximum(0.0, 1.0 - params.ttc_min / jnp.maximum(ttc, 1e-6)), 0.0)
+    safe_ttc = jnp.maximum(ttc, 1e-6)
+    term = jnp.where(closing, jnp.maximum(0.0, 1.0 - params.ttc_min / safe_ttc), 0.0)
     ended = running & info["episode_done"]
     keep = lambda new, old: jnp.where(ended, new, old)
     return EpisodeAccumulator(
@@ -94,6 +120,8 @@ def update(acc: EpisodeAccumulator, info, params: MetricParams = MetricParams())
         sum_yaw_rate=acc.sum_yaw_rate + (w * jnp.abs(ticks["yaw_rate"])).sum(-1),
         safety_sum=acc.safety_sum + term.sum(-1),
         closing_ticks=acc.closing_ticks + closing.sum(-1),
+        inv_ttc_sum=acc.inv_ttc_sum + jnp.where(closing, 1.0 / safe_ttc, 0.0).sum(-1),
+        min_ttc=jnp.minimum(acc.min_ttc, jnp.where(closing, safe_ttc, jnp.inf).min(-1)),
         done=acc.done | ended,
         collision=keep(info["collision"], acc.collision),
         offroad=keep(info["offroad"], acc.offroad),
@@ -111,8 +139,11 @@ def scores(acc: EpisodeAccumulator, params: MetricParams = MetricParams()) -> di
     speed = clip(100.0 * (1.0 - jnp.abs(mean_speed - params.target_speed) / params.max_error))
     comfort = clip(100.0 * (1.0 - params.w_comfort * (acc.sum_jerk / n) / params.max_jerk
                             - (1.0 - params.w_comfort) * (acc.sum_yaw_rate / n) / params.max_yaw_rate))
-    safety = jnp.where(acc.closing_ticks > 0, 100.0 * acc.safety_sum / jnp.maximum(acc.closing_ticks, 1.0),
-                       100.0)
+    per_tick = jnp.maximum(acc.closing_ticks, 1.0)
+    fixed = 100.0 * acc.safety_sum / per_tick
+    # with the episode's own minimum m: mean(1 - m / TTC_i) = 1 - m mean(1 / TTC_i), each term >= 0
+    own = 100.0 * (1.0 - jnp.where(jnp.isfinite(acc.min_ttc), acc.min_ttc, 0.0) * acc.inv_ttc_sum / per_tick)
+    safety = jnp.where(acc.closing_ticks > 0, jnp.where(params.ttc_min_from_episode, own, fixed), 100.0)
     safety = jnp.where(acc.collision, 0.0, clip(safety))
     return {
         "speed": speed, "safety": safety, "comfort": comfort,

@@ -174,14 +174,14 @@ def policy_state(state, batch_dims: int = 1):
     return apply(state)
 
 
-def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic: bool = True):
-    """A trained agent from a run directory.
+def load_run(run_dir, which: str = "best"):
+    """Every seed's policy state of a run directory, for evaluation.
 
-    Returns ``(policy, env, env_params, cfg)`` where ``policy(state, obs, key)
-    -> action`` is the learner's deterministic evaluation policy, or with
-    ``deterministic=False`` its exploring one (the policy that produced its
-    training episodes: Gaussian samples, DDPG's action noise, DQN's final
-    epsilon).  ``which`` is ``"best"`` (falling back to the last) or ``"last"``.
+    Returns ``(states, cfg, (env, env_params, module, algo_config))`` where
+    ``states`` is the checkpoint's runner state with a leading seed axis of
+    ``cfg.num_seeds`` (its replay buffers cut to zero slots) and ``cfg`` the
+    run's resolved (upgraded) configuration.  ``which`` is ``"best"``
+    (``best.jfc``, falling back to the last checkpoint) or ``"last"``.
     """
     from omegaconf import OmegaConf
 
@@ -200,7 +200,23 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
     if path.name == "best.jfc":
         template = policy_state(template)
     state, meta = load_checkpoint(path, template)
-    one = jax.tree.map(lambda x: x[seed_index], state)
+    return policy_state(state), cfg, (env, params, module, acfg)
+
+
+def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic: bool = True):
+    """A trained agent from a run directory.
+
+    Returns ``(policy, env, env_params, cfg)`` where ``policy(state, obs, key)
+    -> action`` is the learner's deterministic evaluation policy, or with
+    ``deterministic=False`` its exploring one (the policy that produced its
+    training episodes: Gaussian samples, DDPG's action noise, DQN's final
+    epsilon).  ``which`` is ``"best"`` (falling back to the last) or ``"last"``;
+    ``seed_index`` picks one of a ``num_seeds`` run's seeds.
+    """
+    states, cfg, (env, params, module, acfg) = load_run(run_dir, which)
+    if not 0 <= seed_index < int(cfg.num_seeds):
+        raise CheckpointError(f"run {run_dir} trained {cfg.num_seeds} seed(s): seed_index {seed_index} is out of range")
+    one = jax.tree.map(lambda x: x[seed_index], states)
     act = module.make_policy(one, acfg, env, deterministic=deterministic)
     return (lambda s, obs, key: act(obs, key)), env, params, cfg
 
@@ -222,4 +238,4 @@ def seed_keys(cfg):
     return jax.vmap(jax.random.key)(jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds))
 
 
-__all__ += ["build", "seed_keys"]
+__all__ += ["build", "seed_keys", "load_run"]

@@ -425,7 +425,7 @@ class _Evaluator:
 
     It validates the chunks in :attr:`chunks` on the fixed validation set
     (``validation_scenarios``; those scores pick best.jfc) and scores the final
-    policies on the test set (``eval_scenarios``).  The policy is built inside
+    policies on the development set (``eval_scenarios``).  The policy is built inside
     the compiled function from the runner state it is given
     (:func:`~jaxfrenet.evaluate.make_evaluator`), so every chunk reuses one
     compilation per scenario count.
@@ -452,9 +452,9 @@ class _Evaluator:
         self._sets = {}
 
     def _set(self, name: str, num: int):
-        from jaxfrenet.evaluate import test_set, validation_set
+        from jaxfrenet.evaluate import scenario_set
         if name not in self._sets:
-            self._sets[name] = (test_set if name == "test" else validation_set)(self.env, self.params, num)
+            self._sets[name] = scenario_set(self.env, self.params, name, num)
         return self._sets[name]
 
     def per_seed(self, agent, name: str, num: int) -> list[dict]:
@@ -501,16 +501,16 @@ def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, valida
                            "by": best_meta.get("by", evaluator.criterion), "score": best_meta["score"]}
     if cfg.eval_scenarios:
         n = int(cfg.eval_scenarios)
-        # The test-set scores of the policy the run hands on (best.jfc, what
+        # The development-set scores of the policy the run hands on (best.jfc, what
         # evaluate loads), and of the last one where that is another chunk.
         policies = [("evaluation", best_agent if best_agent is not None else R.policy_state(state),
                      best_meta["chunk"] if best_meta is not None else num_chunks)]
         if best_meta is not None and best_meta["chunk"] != num_chunks:
             policies.append(("evaluation_last", R.policy_state(state), num_chunks))
         for key, agent, at in policies:
-            per_seed = evaluator.per_seed(agent, "test", n)
+            per_seed = evaluator.per_seed(agent, "development", n)
             mean = {k: float(np.mean([s[k] for s in per_seed])) for k in per_seed[0]}
-            summary[key] = {"scenarios": n, "test_set": "jaxfrenet.env.scenarios.TEST_SET_SEED", "chunk": at,
+            summary[key] = {"scenarios": n, "scenario_set": "development", "chunk": at,
                             **mean, "per_seed": per_seed}
     R.atomic_write(run_dir / "summary.json", json.dumps(summary, indent=1))
     log.plot(run_dir / "learning_curve.png", f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s))")
@@ -527,7 +527,7 @@ def _one_line(s: dict) -> str:
     ev = s.get("evaluation")
     best = s.get("best")
     which = f" of chunk {best['chunk']}/{best['of_chunks']} (best.jfc)" if best else ""
-    tail = (f", test-set success{which} {ev['success_rate']:.1%} (Speed {ev['speed']:.0f} / Safety "
+    tail = (f", development-set success{which} {ev['success_rate']:.1%} (Speed {ev['speed']:.0f} / Safety "
             f"{ev['safety']:.0f} / Comfort {ev['comfort']:.0f}, Average {ev['average']:.1f})" if ev else "")
     return (f"{s['algo']} on {s['env_preset']}: {s['env_steps']:,} env steps in {s['wall_s']:.0f} s "
             f"({s['steps_per_s']:,.0f} steps/s){tail} -> {s['run_dir']}")

@@ -30,7 +30,7 @@ _LONGEST_FIRST = (
     "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 51
     "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",      # 45
     "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 28-39 each
-    "tests/test_evaluate.py::test_baselines_on_a_small_test_set",            # 35
+    "tests/test_evaluate.py::test_baselines_on_a_small_set_write_every",      # 35
     "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 34
     "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps_with_1024_envs",  # 24 + 21
     "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 23

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfrenet.evaluate import PAPER_TABLE, markdown_table
+from jaxfrenet.evaluate import PAPER_TABLE
 
 
 def evaluate(args, **kw):
@@ -17,11 +17,19 @@ def evaluate(args, **kw):
 
 
 @pytest.mark.parametrize("args, expected", [
-    (["agents=safe", "scenarios=tset"], "choose one of test, validation, case1, case2, case3, all (did you mean test?)"),
+    (["agents=safe", "scenarios=tset"], "choose one of test, development, validation, case1, case2, case3, all, "
+                                        "seed:<int> (did you mean test?)"),
+    (["agents=safe", "scenarios=seed:x"], "seed:<int> takes an integer"),
+    (["agents=safe", "scenarios=seed:-1"], "must be in [0, 2**32)"),
     (["agent=safe"], "unknown key 'agent'"),
     (["agents=sage"], "bad agent 'sage'"),
     (["agents=ppo:/no/such/run"], "not a run directory"),
+    (["agents=ppo:/no/such/run-*"], "no run directory matches"),
+    (["agents=safe,safe"], "a label twice: safe"),
     (["agents=safe", "num_scenarios=0"], "num_scenarios: must be >= 1"),
+    (["agents=safe", "env.params.densty_max=0.5"], "unknown environment parameter 'densty_max' (did you mean "
+                                                   "density_max?)"),
+    (["agents=safe", "env.params.density_max=nan"], "must be finite"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
     out = evaluate(args)
@@ -30,25 +38,74 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert "Traceback" not in err and len(err.splitlines()) == 1 and expected in err, err
 
 
-def test_baselines_on_a_small_test_set_write_every_output(tmp_path):
-    out = evaluate(["agents=safe,agile,random", "scenarios=test", "num_scenarios=32", f"out_dir={tmp_path}"])
+def test_baselines_on_a_small_set_write_every_output_with_intervals(tmp_path):
+    out = evaluate(["agents=safe,agile,random", "scenarios=seed:5", "num_scenarios=32", f"out_dir={tmp_path}"])
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "| Speed |" in out.stdout and "paper Safe Baseline" in out.stdout
-    for name in ("table-test.md", "table-test.csv", "bars-test.png", "results.json"):
+    assert "| Speed |" in out.stdout and "paper Safe Baseline" in out.stdout and "95 % interval" in out.stdout
+    for name in ("table-seed-5.md", "table-seed-5.csv", "table-seed-5.json", "scores-seed-5.npz", "bars-seed-5.png"):
         assert (tmp_path / name).exists(), name
-    res = json.loads((tmp_path / "results.json").read_text())["test"]
-    assert set(res) == {"safe", "agile", "random"}
-    for s in res.values():
-        assert 0 <= s["speed"] <= 100 and 0 <= s["safety"] <= 100 and s["episodes"] == 32
-    assert res["random"]["success_rate"] < res["safe"]["success_rate"]     # uniform actions drive badly
+    t = json.loads((tmp_path / "table-seed-5.json").read_text())
+    assert t["n_scenarios"] == 32 and t["scenario_seed"] == 5 and set(t["agents"]) == {"safe", "agile", "random"}
+    scores = np.load(tmp_path / "scores-seed-5.npz")
+    for label, a in t["agents"].items():
+        assert a["kind"] == ("random" if label == "random" else "baseline")
+        for k, row in a["metrics"].items():
+            assert row["n_seeds"] == 1 and row["n_scenarios"] == 32
+            assert row["ci95"][0] <= row["mean"] <= row["ci95"][1]
+            assert row["mean"] == pytest.approx(float(scores[f"{label}/{k}"].astype(np.float64).mean()), rel=1e-5)
+    m = {a: v["metrics"] for a, v in t["agents"].items()}
+    assert m["random"]["success"]["mean"] < m["safe"]["success"]["mean"]        # uniform actions drive badly
+    # random's Safety is far below both baselines': the paired interval excludes zero
+    pair = next(c for c in t["comparisons"]["safety"] if {c["a"], c["b"]} == {"safe", "random"})
+    assert pair["ci95"][0] > 0 if pair["a"] == "safe" else pair["ci95"][1] < 0
 
 
-def test_markdown_table_has_the_papers_layout():
-    fake = {a: {"speed": 1, "safety": 2, "comfort": 3, "average": avg, "success_rate": 100, "collision_rate": 0,
-                "mean_return": 1.0} for a, avg in (("x", 90.44), ("y", 90.46))}
-    t = markdown_table("test", fake)
+def test_a_seeded_scenario_set_is_the_same_for_the_same_seed_only():
+    from jaxfrenet.env.highway import HighwayEnv
+    from jaxfrenet.evaluate import scenario_set
+    env = HighwayEnv("paper")
+    params = env.default_params
+    s7a, s7b, s8 = (scenario_set(env, params, n, 16)[1] for n in ("seed:7", "seed:7", "seed:8"))
+    for a, b in zip(jax.tree.leaves(s7a), jax.tree.leaves(s7b)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.allclose(np.asarray(s7a.ego.s), np.asarray(s8.ego.s))
+    sets = {n: np.asarray(scenario_set(env, params, n, 16)[1].ego.s) for n in ("test", "development", "validation")}
+    assert not np.allclose(sets["test"], sets["development"]) and not np.allclose(sets["test"], sets["validation"])
+
+
+def test_environment_overrides_reach_every_agent():
+    """No traffic (density 0): nobody to close on, so Safety is 100 for every baseline episode."""
+    from jaxfrenet.evaluate import load_agents, score_matrices
+    agents = load_agents([("safe", None, None), ("agile", None, None)],
+                         {"density_min": 0.0, "density_max": 0.0, "max_steps": 20})
+    mats = score_matrices(agents, "seed:3", 8)
+    for label in ("safe", "agile"):
+        assert mats[label]["safety"].shape == (1, 8)
+        np.testing.assert_array_equal(mats[label]["safety"], 100.0)
+
+
+def _fake_table(means, n_seeds=1):
+    """A table from synthetic score matrices: agent -> per-scenario offset on every metric."""
+    from jaxfrenet.evaluate import ROWS, table
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0, 1, size=(n_seeds, 400))
+    mats = {a: {k: np.clip(m + noise, 0, 100) for k, _, _ in ROWS} for a, m in means.items()}
+    return table("test", mats, {a: "learned" if n_seeds > 1 else "baseline" for a in means}, resamples=500)
+
+
+def test_bold_marks_only_a_lead_whose_interval_excludes_zero():
+    from jaxfrenet.evaluate import markdown_table
+    clear = _fake_table({"x": 80.0, "y": 90.0})
+    assert clear["best"]["average"] == "y"
+    t = markdown_table(clear)
     assert t.splitlines()[2].startswith("|  | x | y | paper Safe Baseline | paper Agile Baseline")
-    assert "| Average | 90.4 | **90.5** | 65 | 52 | 62 | 69 |" in t
+    assert "| Average | 80.0 [" in t and "| **90.0 [" in t
+    # equal means and the same noise: every paired difference is 0, a tie
+    tie = _fake_table({"x": 90.0, "y": 90.0})
+    assert tie["best"]["average"] is None
+    text = markdown_table(tie)
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    assert not any("**" in line for line in rows) and "Average: x ties with y (+0.0" in text
     assert PAPER_TABLE["case2"]["End-to-end RL"] == {"speed": 87, "safety": 36, "comfort": 82, "average": 68}
 
 

@@ -64,3 +64,35 @@ def test_ticks_after_the_end_within_a_step_do_not_count():
 def test_scores_are_clipped_to_percentages():
     s = M.scores(M.update(M.init(1), _info(speed=40.0, jerk=50.0, done=True)))
     assert float(s["speed"][0]) == 0.0 and float(s["comfort"][0]) == 0.0
+
+
+def test_the_episodes_own_minimum_ttc_reading():
+    """"min TTC" read as the episode's smallest: (1/n) sum (1 - min / TTC_i) over the closing ticks,
+    over two steps (the minimum arrives in the second)."""
+    first = np.array([[np.inf, 4.0, 2.0]], np.float32)
+    second = np.array([[1.0, np.inf, 8.0]], np.float32)
+    p = M.MetricParams(ttc_min_from_episode=True)
+    acc = M.init(1)
+    for ttc, done in ((first, False), (second, True)):
+        info = _info(speed=12.0, T=3, done=done)
+        info["ticks"]["ttc"] = jnp.asarray(ttc)
+        acc = M.update(acc, info, p)
+    closing = np.array([4.0, 2.0, 1.0, 8.0])
+    expected = 100 * np.mean(1 - closing.min() / closing)
+    assert float(M.scores(acc, p)["safety"][0]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_stacked_readings_score_as_each_reading_alone():
+    import jax
+    readings = [M.MetricParams(ttc_min=t, max_jerk=j) for t in (1.0, 3.0) for j in (2.0, 10.0)]
+    readings.append(M.MetricParams(ttc_min_from_episode=True))
+    stacked = M.stack(readings)
+    assert M.num_readings(stacked) == 5 and M.num_readings(readings[0]) is None
+    info = _info(speed=11.0, jerk=1.5, yaw=0.05, T=4, done=True, B=3)
+    info["ticks"]["ttc"] = jnp.asarray(np.array([[3.0, 1.5, np.inf, 6.0]] * 3, np.float32))
+    acc = jax.vmap(lambda _: M.init(3))(jnp.arange(5))
+    out = jax.vmap(M.scores)(jax.vmap(M.update, in_axes=(0, None, 0))(acc, info, stacked), stacked)
+    for i, p in enumerate(readings):
+        alone = M.scores(M.update(M.init(3), info, p), p)
+        for k in M.METRICS:
+            np.testing.assert_allclose(np.asarray(out[k][i]), np.asarray(alone[k]), rtol=1e-6, err_msg=k)

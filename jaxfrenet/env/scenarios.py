@@ -36,6 +36,7 @@ speeds ``U(8.33, 11.11)``, one vehicle type.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -46,7 +47,8 @@ from jaxfrenet.sim.polynomials import quartic_coefficients, quintic_coefficients
 
 __all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "REFERENCE_COLUMNS",
            "TEST_SET_SEED", "TEST_SET_SIZE", "test_set_key", "VALIDATION_SET_SEED",
-           "validation_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
+           "validation_set_key", "DEVELOPMENT_SET_SEED", "development_set_key", "SCENARIO_SEEDS",
+           "scenario_seed", "scenario_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
 
 REFERENCE_COLUMNS = 11   # the code's cells idx 16..59: columns 4..14, 20..120 m ahead
 
@@ -243,27 +245,51 @@ def reference_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: i
 
 # --------------------------------------------------------------------------- evaluation scenarios
 
-# The test set's key: the paper's arXiv number.  Every agent meets the same
-# 1000 scenarios (for a given environment configuration).
-TEST_SET_SEED = 201113098
+# Three fixed sets of random scenarios, drawn alike from three keys, with three jobs:
+#   validation   training picks its best checkpoint on it (the paper's submission date);
+#   development  every choice of a default, hyper-parameter, budget or option is made on it
+#                (the paper's arXiv number; it was the test set before the sealed one existed);
+#   test         sealed: it only reports.  Its key was drawn once, at random, after the
+#                choices above were made, and no choice may be made by looking at it.
+# ``scenarios=seed:<int>`` draws a fresh set from any integer, so that anyone can check a
+# result on scenarios nobody has seen.
+VALIDATION_SET_SEED = 20201126
+DEVELOPMENT_SET_SEED = 201113098
+TEST_SET_SEED = 2117834492
 TEST_SET_SIZE = 1000
+SCENARIO_SEEDS = {"validation": VALIDATION_SET_SEED, "development": DEVELOPMENT_SET_SEED, "test": TEST_SET_SEED}
+
+
+def scenario_seed(name: str) -> int:
+    """The integer key of a named scenario set, or of ``seed:<int>`` (any integer in [0, 2**32))."""
+    if name in SCENARIO_SEEDS:
+        return SCENARIO_SEEDS[name]
+    if name.startswith("seed:"):
+        try:
+            seed = int(name[len("seed:"):])
+        except ValueError:
+            raise ValueError(f"bad scenario set {name!r}: seed:<int> takes an integer, e.g. seed:7") from None
+        if not 0 <= seed < 2 ** 32:
+            raise ValueError(f"bad scenario set {name!r}: the seed must be in [0, 2**32)")
+        return seed
+    raise ValueError(f"unknown scenario set {name!r}: choose one of {', '.join(SCENARIO_SEEDS)} or seed:<int>")
+
+
+def scenario_set_key(name: str):
+    """The PRNG key of a scenario set (:func:`scenario_seed`)."""
+    return jax.random.key(scenario_seed(name))
 
 
 def test_set_key():
-    import jax
-    return jax.random.key(TEST_SET_SEED)
+    return scenario_set_key("test")
 
 
-# The validation set's key: the paper's arXiv submission date (2020-11-26).
-# Drawn like the test set but from another key, it is what training selects
-# on (``validation_scenarios``, the run's best.jfc), so the test set stays
-# untouched by every choice made during training.
-VALIDATION_SET_SEED = 20201126
+def development_set_key():
+    return scenario_set_key("development")
 
 
 def validation_set_key():
-    import jax
-    return jax.random.key(VALIDATION_SET_SEED)
+    return scenario_set_key("validation")
 
 
 class CaseStudy:
@@ -290,9 +316,9 @@ CASE_STUDIES = {
                   (12.0, 3.5, 7.0, 0), (40.0, 3.5, 7.0, 2), (70.0, 3.5, 7.0, 0),   # left: slow
                   (30.0, -3.5, 12.0, 0), (60.0, -3.5, 12.0, 1), (-25.0, -3.5, 12.0, 0)]),  # right: faster
     "case2": CaseStudy(
-        "case2", "Maneuverability: ego tailgates two slow vehicles driving off their lane "
-        "centres, which leaves a gap between them; all neighbours are slow",
-        ego=(1.75, 8.0),
+        "case2", "Maneuverability: ego tailgates one of two slow vehicles that drive off their "
+        "lane centres, which leaves a gap between them; all neighbours are slow",
+        ego=(0.0, 8.0),                                                   # behind the one at d = -1.3
         vehicles=[(16.0, -1.3, 7.0, 0), (16.0, 4.8, 7.0, 0),              # off-centre pair ahead
                   (2.0, -3.5, 7.0, 0), (30.0, -3.5, 7.0, 0),              # right lane, slow
                   (-4.0, 7.0, 7.0, 0), (24.0, 7.0, 7.0, 0)]),             # far left, slow
