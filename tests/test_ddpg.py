@@ -221,7 +221,7 @@ def test_target_probe_acts_on_the_observation_through_the_conv_encoder():
     np.testing.assert_allclose(action, np.asarray(target), atol=0.1)
 
 
-HIDDEN_CFG = dataclasses.replace(CFG, state_critic_hidden=(32, 32, 32))
+HIDDEN_CFG = dataclasses.replace(CFG, critic_input="auto", state_critic_hidden=(32, 32, 32))
 
 
 @pytest.fixture(scope="module")
@@ -305,7 +305,8 @@ def test_demo_needs_its_demonstrator():
     with pytest.raises(ValueError, match="demo='custom' needs num_envs >= 2"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, num_envs=1, total_timesteps=400),
                           probes.ConstantReward(), None, lambda state: None)
-    assert ddpg.demo_envs(CFG, probes.ConstantReward()) == 0           # auto: no baselines here
+    assert ddpg.demo_envs(CFG, probes.ConstantReward()) == 0           # the default: no demonstrator
+    assert ddpg.demo_envs(dataclasses.replace(CFG, demo="auto"), probes.ConstantReward()) == 0  # no baselines
 
 
 def test_safe_baseline_drives_the_highway_demo_envs():
@@ -316,7 +317,7 @@ def test_safe_baseline_drives_the_highway_demo_envs():
     from jaxfrenet.env.highway import env_slice
     env = make_env("paper")
     params = env.default_params
-    config = dataclasses.replace(CFG, num_envs=8, total_timesteps=8 * 4, learning_starts=10**6)
+    config = dataclasses.replace(CFG, demo="auto", num_envs=8, total_timesteps=8 * 4, learning_starts=10**6)
     assert ddpg.demo_envs(config, env) == 2
     assert ddpg.demo_envs(config, make_env("reference")) == 0        # no baselines there
     learner = ddpg.make_learner(config, env, None)                   # None: the env's default params

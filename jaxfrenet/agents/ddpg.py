@@ -103,29 +103,15 @@ class DDPGConfig:
     run (SB2): OU noise sigma 0.5 (theta 0.15, dt 0.01), tau 0.001, batch 128,
     buffer 50 000, actor 1e-4 / critic 1e-3 (Lillicrap et al.'s values).
 
-    The defaults train the paper preset past 80 % training success in under a
-    minute and through its 3M steps in about 5 minutes on 2 CPU cores
-    (``python -m jaxfrenet.train algo=ddpg``: 7 minutes with validation and
-    the final evaluation).
+    The defaults are the paper's agent: it learns from its own driving alone,
+    its critic on the observation its actor sees.  ``critic_input="state"``
+    (an asymmetric critic) and ``demo="safe"`` (DDPGfD) are named options
+    that add information the paper's agent did not have.
     """
 
-    # Measured on an Intel Xeon (2 cores), the defaults: 309 s of training at
-    # 9.7k env steps/s; best.jfc (chunk 30 of 30) 99.4 % test-set success,
-    # Speed / Safety / Comfort 85 / 94 / 94, Average 90.9.  Before the
-    # demonstrations, with 1.5M steps (the last chunk's policy, on an AMD
-    # EPYC): seed 0 reached 99.1 % success, Speed / Safety / Comfort 77 / 96 / 93; seeds 1
-    # and 2 (one vmapped run) 98.4 and 97.6 %.  (On an Intel Xeon seed 0
-    # gives 98.9 %, 70 / 97 / 92: other CPUs, other float paths, other agents.)
-    # With the state critic (critic_input) and actor_lr 3e-4, on the Xeon:
-    # best.jfc 98.9 %, 76 / 96 / 94, in 133 s of training at 11.3k steps/s.
-    # (See critic_layer_norm: without it seed 0 reached 88.6 % but seeds 1
-    # and 2 only 63.4 and 64.6 %.)  With gamma 0.95 and the observation
-    # critic twice the budget drove slower (Speed 68, Average 84.5 against 79
-    # and 87.1).  With the state critic it helps: seed 0's Table II Average
-    # 88.7 -> 89.3 without demonstrations, and with the safe baseline's (demo,
-    # the default) 90.4 at 1.5M steps (seeds 1-2 90.5 / 90.2) -> 90.9 at 3M
-    # (Speed 82 -> 85), the validation Average still rising at both ends.
-    total_timesteps: int = 3_000_000    # env steps over all envs
+    # 1M steps: on the validation set the paper-setting agent's Average
+    # plateaus from about 0.4M steps on (docs/experiments/ddpg.md).
+    total_timesteps: int = 1_000_000    # env steps over all envs
     # -- many parallel envs.  One update = one step of every env (num_envs
     # transitions) + gradient_steps gradient steps.  On CPU the gradient
     # steps, not the env, bound wall-clock learning: 256 envs keep an env
@@ -240,7 +226,7 @@ class DDPGConfig:
     # noisy ticks.  "observation": the paper's critic (its own conv encoder).
     # "auto": "state" where the env has state_features (the highway), else
     # "observation" (the probe envs).
-    critic_input: str = "auto"          # critic learns from: state (the env's exact state), observation, or auto
+    critic_input: str = "observation"   # critic learns from: observation (the paper's), state (exact), or auto
     # The state critic's MLP: the first size is its state layer, the action
     # joins before the last.  128 units trained as well as 256 in 73 % of the
     # time (seed 0, actor_lr 1e-4: Average 88.5 against 88.2).
@@ -255,7 +241,7 @@ class DDPGConfig:
     # "custom": make_learner's demonstrator argument (envs without baselines).
     # "auto": "safe" where the baselines drive the env (the paper preset's
     # continuous trajectories), else "none" (the reference preset, probes).
-    demo: str = "auto"                  # baseline whose driving fills part of the replay: auto, none, safe, agile, custom
+    demo: str = "none"                  # baseline whose driving fills part of the replay: none, safe, agile, auto, custom
     demo_fraction: float = 0.25         # share of the envs the demonstrator drives (0.5: the same Average)
     bc_weight: float = 0.4              # Q-filtered cloning weight on |mu - a|^2 summed over the action (TD3+BC: 1 / 2.5)
 
