@@ -36,7 +36,7 @@ from jaxfrenet.env.highway import HighwayEnv
 from jaxfrenet.env.scenarios import TEST_SET_SIZE, case_study_state, scenario_seed, scenario_set_key
 
 __all__ = ["evaluate_policy", "make_evaluator", "scenario_set", "test_set", "development_set", "validation_set",
-           "summarise", "compare", "Agent", "load_agents", "score_matrices", "table", "markdown_table", "means"]
+           "summarise", "compare", "Agent", "parse_agents", "load_agents", "initial_states", "score_matrices", "table", "markdown_table", "means"]
 
 
 # The key of an evaluation's steps (perception noise; stochastic policies) unless one is given:
@@ -333,7 +333,7 @@ def _run_dirs(text: str) -> tuple[str, ...]:
     return tuple(dirs)
 
 
-def _learned(label, run_dirs, which, overrides) -> Agent:
+def _learned(label, run_dirs, which, overrides, metric_params=None) -> Agent:
     """Every seed of every run of one label, scored through one compiled function."""
     states, first = [], None
     for run_dir in run_dirs:
@@ -356,14 +356,20 @@ def _learned(label, run_dirs, which, overrides) -> Agent:
         act = module.make_policy(agent, acfg, env, deterministic=True)
         return lambda s, obs, key: act(obs, key)
 
-    scores = make_evaluator(env, params, make_act)
+    scores = make_evaluator(env, params, make_act, metric_params=metric_params)
     return Agent(label, "learned", env, params, lambda state, obs, key: [scores(a, state, obs, key) for a in states],
                  runs=tuple(str(d) for d in run_dirs),
                  policy=lambda s, obs, key, act=module.make_policy(states[0], acfg, env): act(obs, key))
 
 
-def load_agents(agents, env_overrides=None) -> list[Agent]:
-    """The :class:`Agent` of each ``(label, run_dirs | None, which)``; baselines drive the paper preset."""
+def load_agents(agents, env_overrides=None, metric_params: M.MetricParams | None = None) -> list[Agent]:
+    """The :class:`Agent` of each ``(label, run_dirs | None, which)``; baselines drive the paper preset.
+
+    ``env_overrides``: EnvParams fields set for every agent.  ``metric_params``:
+    the metrics' constants (default: :class:`~jaxfrenet.metrics.MetricParams`
+    at the env's target speed); stacked ones (``K`` readings) give every score
+    array a leading ``[K]`` axis.
+    """
     overrides = dict(env_overrides or {})
     out = []
     for label, run_dirs, which in agents:
@@ -377,10 +383,10 @@ def load_agents(agents, env_overrides=None) -> list[Agent]:
                 act = BL.make_policy(env, params, label)
                 policy = lambda s, o, k, act=act: act(s, k)
             score = lambda state, obs, key, env=env, params=params, policy=policy: [
-                evaluate_policy(env, params, policy, state=state, key=key)]
+                evaluate_policy(env, params, policy, state=state, key=key, metric_params=metric_params)]
             out.append(Agent(label, "random" if label in RANDOM else "baseline", env, params, score, policy=policy))
         else:
-            out.append(_learned(label, run_dirs, which, overrides))
+            out.append(_learned(label, run_dirs, which, overrides, metric_params))
     presets = {a.env.preset for a in out}
     if len(presets) > 1:
         raise C.ConfigError(f"agents drive different presets ({', '.join(sorted(presets))}): "
@@ -388,7 +394,13 @@ def load_agents(agents, env_overrides=None) -> list[Agent]:
     return out
 
 
-def _initial_states(name, agent: Agent, num: int):
+def parse_agents(spec: str) -> list:
+    """The command's ``agents=`` value as ``[(label, run_dirs | None, which)]`` for :func:`load_agents`."""
+    return _parse([f"agents={spec}"])[1]
+
+
+def initial_states(name: str, agent: Agent, num: int):
+    """``(obs, state)`` of a scenario set (or a case study) in ``agent``'s environment."""
     if name in CASES:
         return case_study_state(agent.env, name, 1, agent.params)
     return scenario_set(agent.env, agent.params, name, num)
@@ -398,7 +410,7 @@ def score_matrices(agents: list[Agent], name: str, num: int, seed: int = EVAL_SE
     """``{label: {row key: [seeds, scenarios] float64}}`` on one scenario set (success and collision in %)."""
     out = {}
     for agent in agents:
-        obs, state = _initial_states(name, agent, num)
+        obs, state = initial_states(name, agent, num)
         per_seed = agent.score(state, obs, jax.random.key(seed))
         out[agent.label] = {
             k: np.stack([np.asarray(s[k], np.float64) * (100.0 if k in ("success", "collision") else 1.0)
