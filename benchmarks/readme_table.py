@@ -4,9 +4,11 @@
     python -m benchmarks.readme_table --print    # prints the section instead
 
 The sections sit between ``<!-- benchmarks:start/end -->``,
-``<!-- learning-curve:start/end -->`` (the main job's run, ``results/main_job/``)
-and ``<!-- evaluation:start/end -->`` (``python -m jaxfrenet.evaluate``'s
-output, ``results/evaluation/``); every number in them comes from a results file.
+``<!-- learning-curve:start/end -->`` (the main job's run, ``results/main_job/``),
+``<!-- evaluation:start/end -->`` (Table II on the sealed test set from
+``results/evaluation/table-test.json``, and the claims table),
+``<!-- sensitivity:start/end -->`` and ``<!-- difficulty:start/end -->``; every
+number in them comes from a results file.
 """
 from __future__ import annotations
 
@@ -14,6 +16,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from jaxfrenet.evaluate import markdown_table
 
 RESULTS = Path(__file__).resolve().parent / "results"
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -86,7 +90,7 @@ def section() -> str:
     learn = _load("learning")
     if learn:
         out.append("| learner (preset) | env steps | wall-clock | env steps/s incl. learning | "
-                   "test-set success | time to 80 % success | the paper's run | measured on |")
+                   "development-set success | time to 80 % success | the paper's run | measured on |")
         out.append("|---|---:|---:|---:|---:|---:|---:|---|")
         for r in learn["rows"]:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
@@ -96,7 +100,7 @@ def section() -> str:
         out.append("")
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:
-            out.append("| reference preset | test-set return | last chunk's training return | best chunk's | "
+            out.append("| reference preset | development-set return | last chunk's training return | best chunk's | "
                        "training MA100: final | best | best of the last 13,653 episodes | paper: final MA100 | "
                        "paper: best MA100 | paper: hours |")
             out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -133,7 +137,8 @@ def learning_curve() -> str:
         which = (f"its best checkpoint (chunk {best['chunk']} of {best['of_chunks']}, validation Average "
                  f"{best['score'][0]:.1f})" if best and best["by"] == "validation average"
                  else "its deterministic policy")
-        lines.append(f"On the {ev['scenarios']} fixed test scenarios {which} reaches the "
+        where_ = {"development": "development", "test": "test"}.get(ev.get("scenario_set"), "test")
+        lines.append(f"On the {ev['scenarios']} {where_} scenarios {which} reaches the "
                      f"end of the 500 m in {ev['success_rate']:.1%} of them (collisions {ev['collision_rate']:.1%}; "
                      f"Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / Comfort {ev['comfort']:.0f}, "
                      f"Average {ev['average']:.1f}).")
@@ -152,16 +157,52 @@ def learning_curve() -> str:
 
 
 def evaluation() -> str:
-    """The Table II comparison written by ``python -m jaxfrenet.evaluate`` (``results/evaluation/``)."""
+    """Table II on the sealed test set (``results/evaluation/table-test.json``) and the claims table."""
     d = RESULTS / "evaluation"
-    if not (d / "table-test.md").exists():
+    if not (d / "table-test.json").exists():
         return ""
-    out = []
-    if (d / "agents.md").exists():
-        out.append((d / "agents.md").read_text().strip() + "\n")
-    out.append((d / "table-test.md").read_text().strip() + "\n")
+    t = json.loads((d / "table-test.json").read_text())
+    out = [f"`python -m jaxfrenet.evaluate agents={','.join(_agent_specs(t))} scenarios=test`, "
+           f"{t['n_scenarios']} scenarios of the sealed test set (key {t['scenario_seed']}); each learned column "
+           "pools every seed's `best.jfc` (picked on the validation set). The columns:\n"]
+    for label, a in t["agents"].items():
+        what = {"baseline": "an IDM + MOBIL + lattice-planner baseline (`jaxfrenet/agents/baselines.py`)",
+                "random": "uniform random actions"}.get(a["kind"])
+        if what is None:
+            n = a["metrics"]["speed"]["n_seeds"]
+            what = f"{n} seeds of `{t['commands'][label]} seed=<k>`"
+        out.append(f"- `{label}`: {what}")
+    out.append("")
+    out.append(markdown_table(t) + "\n")
     if (d / "bars-test.png").exists():
-        out.append("![Table II as bars](benchmarks/results/evaluation/bars-test.png)\n")
+        out.append("![Table II as bars with 95 % intervals](benchmarks/results/evaluation/bars-test.png)\n")
+    if (d / "claims.md").exists():
+        out.append("The paper's orderings, one by one (`python -m benchmarks.claims`):\n")
+        out.append((d / "claims.md").read_text().strip() + "\n")
+    return "\n".join(out)
+
+
+def _agent_specs(t: dict) -> list[str]:
+    return [label if a["kind"] != "learned" else f"{label}:<runs>" for label, a in t["agents"].items()]
+
+
+def sensitivity() -> str:
+    """``python -m benchmarks.metric_sensitivity``'s table (``results/metric_sensitivity.md``)."""
+    p = RESULTS / "metric_sensitivity.md"
+    if not p.exists():
+        return ""
+    return ("`python -m benchmarks.metric_sensitivity --agents <the Table II agents>`:\n\n"
+            + p.read_text().strip() + "\n")
+
+
+def difficulty() -> str:
+    """``python -m benchmarks.difficulty``'s plot and table (``results/difficulty.*``)."""
+    p = RESULTS / "difficulty.md"
+    if not p.exists():
+        return ""
+    out = ["`python -m benchmarks.difficulty --agents <the Table II agents>`:\n", p.read_text().strip() + "\n"]
+    if (RESULTS / "difficulty.png").exists():
+        out.append("![Average against traffic density](benchmarks/results/difficulty.png)\n")
     return "\n".join(out)
 
 
@@ -180,11 +221,13 @@ def main(argv=None):
     args = ap.parse_args(argv)
     body = section()
     if args.print_only:
-        print(body + "\n" + learning_curve() + "\n" + evaluation())
+        print(body + "\n" + learning_curve() + "\n" + evaluation() + "\n" + sensitivity() + "\n" + difficulty())
         return
     text = _fill(README.read_text(), "benchmarks", body)
     text = _fill(text, "learning-curve", learning_curve())
     text = _fill(text, "evaluation", evaluation())
+    text = _fill(text, "sensitivity", sensitivity())
+    text = _fill(text, "difficulty", difficulty())
     README.write_text(text)
     print(f"updated {README}")
 

@@ -35,7 +35,7 @@ from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
            "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
-           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR"]
+           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR", "command_line"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -286,6 +286,38 @@ def parse(args: list[str]) -> DictConfig:
             raise ConfigError(f"bad override {k}={v}: {str(e).splitlines()[0]}") from e
     _check_ranges(cfg)
     return cfg
+
+
+# Keys that say where and how a run is kept, not what it learns.
+_BOOKKEEPING = ("seed", "num_seeds", "run_dir", "resume", "progress", "tensorboard", "checkpoint_every_s",
+                "keep_checkpoints", "num_devices", "distributed", "chunk_updates")
+
+
+def command_line(cfg: DictConfig) -> str:
+    """The ``python -m jaxfrenet.train`` command that trains ``cfg`` from today's defaults.
+
+    Only what differs from :func:`parse`'s defaults for the run's algorithm
+    and preset appears: the learner's effective fields (``algo.<field>``, the
+    run-level ``num_envs`` / ``total_timesteps`` folded in), the environment's
+    keys and the other run keys, bookkeeping such as ``seed`` and ``run_dir``
+    left out.  So a table can say what each of its columns is.
+    """
+    algo, preset = cfg.algo_name, cfg.env.preset
+    default = parse([f"algo={algo}", f"env.preset={preset}"])
+    fmt = lambda v: (f"[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
+                     else str(v).lower() if isinstance(v, bool) else str(v))
+    args = [f"algo={algo}"] + ([f"env.preset={preset}"] if preset != "paper" else [])
+    ours, base = algo_config(cfg), algo_config(default)
+    args += [f"algo.{f.name}={fmt(getattr(ours, f.name))}" for f in dataclasses.fields(ours)
+             if getattr(ours, f.name) != getattr(base, f.name)]
+    skip = set(_BOOKKEEPING) | {"algo_name", "env.preset", "num_envs", "total_timesteps"}
+    for k in sorted(_all_keys(default)):
+        if k.startswith("algo.") or k in skip or k.split(".")[0] in skip:
+            continue
+        v, d = OmegaConf.select(cfg, k), OmegaConf.select(default, k)
+        if v != d:
+            args.append(f"{k}={fmt(v)}")
+    return "python -m jaxfrenet.train " + " ".join(args)
 
 
 # Learner fields added with a default that differs from what runs saved

@@ -230,6 +230,7 @@ class Agent:
     score: Callable
     runs: tuple = ()
     policy: Callable | None = None    # seed 0's policy(state, obs, key), for the case-study figure
+    command: str = ""                 # the training command of a learned agent, from today's defaults
 
 
 def _parse_value(key: str, text: str, default):
@@ -358,7 +359,7 @@ def _learned(label, run_dirs, which, overrides, metric_params=None) -> Agent:
 
     scores = make_evaluator(env, params, make_act, metric_params=metric_params)
     return Agent(label, "learned", env, params, lambda state, obs, key: [scores(a, state, obs, key) for a in states],
-                 runs=tuple(str(d) for d in run_dirs),
+                 runs=tuple(str(d) for d in run_dirs), command=C.command_line(cfg),
                  policy=lambda s, obs, key, act=module.make_policy(states[0], acfg, env): act(obs, key))
 
 
@@ -554,7 +555,8 @@ def run(values, agents, out=None) -> dict:
         raise C.ConfigError(f"cannot write out_dir {out_dir}: {e.strerror}") from None
     kinds = {a.label: a.kind for a in loaded}
     extra = {"episode_seed": values["seed"], "env_params": values.get("env_overrides", {}),
-             "runs": {a.label: list(a.runs) for a in loaded if a.runs}}
+             "runs": {a.label: list(a.runs) for a in loaded if a.runs},
+             "commands": {a.label: a.command for a in loaded if a.command}}
     tables = {}
     for name in values["scenario_sets"]:
         mats = score_matrices(loaded, name, values["num_scenarios"], values["seed"])

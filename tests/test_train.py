@@ -15,10 +15,11 @@ import jax
 import numpy as np
 import pytest
 
+from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet.train import episode_moving_average
 
-# Small but real: every algorithm's own update path, a few chunks, a quick test-set evaluation.
+# Small but real: every algorithm's own update path, a few chunks, a quick development-set evaluation.
 TINY = {
     "ppo": ["num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=768"],
     "a2c": ["num_envs=16", "total_timesteps=800"],
@@ -26,7 +27,7 @@ TINY = {
     "ddpg": ["num_envs=16", "total_timesteps=1600", "algo.learning_starts=160", "algo.buffer_size=1600"],
     "dqn": ["num_envs=16", "total_timesteps=1600", "algo.learning_starts=160", "algo.buffer_size=1600"],
 }
-# The validation set and the test set have the same size: one compiled evaluator serves both.
+# The validation and development sets have the same size: one compiled evaluator serves both.
 COMMON = ["chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "progress=false", "tensorboard=false"]
 TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
@@ -80,12 +81,12 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected):
 
 def test_ddpg_demonstrators_the_command_line_refuses():
     """A custom demonstrator comes only from Python; the baselines drive only the paper preset."""
-    from jaxfrenet import config as C
     with pytest.raises(C.ConfigError, match="custom takes a demonstrator passed to make_learner"):
         C.parse(["algo=ddpg", "algo.demo=custom"])
     with pytest.raises(C.ConfigError, match="not env.preset=reference's; choose auto or none"):
         C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=safe"])
-    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "auto"   # = none there
+    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "none"      # the default
+    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=auto"])).demo == "auto"
 
 
 def test_episode_moving_average_matches_the_episodes_in_order():
@@ -138,7 +139,7 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
         for k in ("success_rate", "mean_return", "speed", "safety", "comfort", "average"):
             assert np.isfinite(ev[k]), k
         # best.jfc is the first chunk with the highest validation Average, and the
-        # test-set evaluation is of it (and of the last chunk where that differs).
+        # development-set evaluation is of it (and of the last chunk where that differs).
         with open(run / "metrics.csv") as f:
             val = [float(r["val_average"]) for r in csv.DictReader(f)]
         assert np.isfinite(val[-1]) and np.isfinite(val).sum() == min(15, len(val))
@@ -208,7 +209,6 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     observation critic, and those saved before demo without demonstrations."""
     from omegaconf import OmegaConf
 
-    from jaxfrenet import config as C
     cfg = C.parse(["algo=ddpg"])
     assert cfg.algo.critic_layer_norm is True
     saved = OmegaConf.create(OmegaConf.to_container(cfg))
@@ -235,7 +235,6 @@ def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     """jaxfrenet/presets/<algo>-<env preset>.yaml (on the reference preset DDPG trains 4.5M
     steps, PPO rolls out 1024 envs x 8 steps); the other pairings keep the dataclass defaults,
     and the command line still wins."""
-    from jaxfrenet import config as C
     steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
     assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
     assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
@@ -410,3 +409,14 @@ def test_the_scheduler_workaround_keeps_the_users_xla_flags():
         "--xla_force_host_platform_device_count=2", "--xla_cpu_enable_concurrency_optimized_scheduler=false"]
     assert run("--xla_cpu_enable_concurrency_optimized_scheduler=true") == [
         "--xla_cpu_enable_concurrency_optimized_scheduler=true"]
+
+
+def test_command_line_names_only_what_differs_from_the_defaults():
+    """A saved run's config gives back the training command a table column names."""
+    cfg = C.parse(["algo=ddpg", "algo.critic_input=state", "algo.demo=safe", "total_timesteps=3e6", "seed=4",
+                   "run_dir=/tmp/x", "env.params.max_steps=50", "num_envs=128"])
+    assert C.command_line(cfg) == ("python -m jaxfrenet.train algo=ddpg algo.total_timesteps=3000000 "
+                                   "algo.num_envs=128 algo.critic_input=state algo.demo=safe "
+                                   "env.params.max_steps=50")
+    assert C.command_line(C.parse(["algo=dqn", "env.preset=reference", "seed=2"])) == \
+        "python -m jaxfrenet.train algo=dqn env.preset=reference"
