@@ -198,18 +198,17 @@ def plot(densities, labels, kinds, results, leads, n, path: Path):
 def sweep(specs, densities, n, log, t_start) -> tuple[dict, dict, dict, list]:
     """Scores every agent at every density; returns (results, kinds, runs, leads)."""
     results, kinds, runs, leads = {}, {}, {}, []
+    agents = E.load_agents(specs)
+    for agent in agents:
+        if agent.env.preset != "paper":
+            raise C.ConfigError(f"agent {agent.label!r} drives the {agent.env.preset} preset, whose scenarios "
+                                "place a fixed number of vehicles: density sweeps the paper preset only")
     for d in densities:
-        # Density is an EnvParams field, so only the agents' params change; loading anew per density
-        # recompiles their rollouts (seconds each), which the sweep's rollouts dwarf at full budget.
-        agents = E.load_agents(specs, {"density_min": d, "density_max": d})
-        for agent in agents:
-            if agent.env.preset != "paper":
-                raise C.ConfigError(f"agent {agent.label!r} drives the {agent.env.preset} preset, whose scenarios "
-                                    "place a fixed number of vehicles: density sweeps the paper preset only")
+        # Density is a traced EnvParams field: every density reuses each agent's compiled rollout.
         mats = {}
         for agent in agents:
             t0 = time.perf_counter()
-            m = E.score_matrices([agent], SCENARIO_SET, n)[agent.label]
+            m = E.score_matrices([agent], SCENARIO_SET, n, env_overrides={"density_min": d, "density_max": d})[agent.label]
             mats[agent.label] = m
             row = {"density": d}
             for i, (k, _) in enumerate(METRICS):

@@ -52,8 +52,13 @@ def scenario_set(env, params, name: str, num_scenarios: int = TEST_SET_SIZE):
     ``seed:<int>`` (a fresh set from any integer); see
     :mod:`jaxfrenet.env.scenarios`.
     """
-    key = scenario_set_key(name)
-    return jax.jit(lambda k: env.reset_batch(k, params, num_scenarios))(key)
+    return _reset(env, num_scenarios)(scenario_set_key(name), params)
+
+
+@functools.lru_cache(maxsize=None)
+def _reset(env, num: int):
+    """``jit(reset_batch)`` with the params traced: one compilation per env and size, any params."""
+    return jax.jit(lambda key, params: env.reset_batch(key, params, num))
 
 
 def test_set(env, params, num_scenarios: int = TEST_SET_SIZE):
@@ -99,7 +104,7 @@ def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: in
 
 def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None,
                    metric_params: M.MetricParams | None = None):
-    """``scores(agent, state, obs, key=None)``: :func:`evaluate_policy` for policies built from data.
+    """``scores(agent, state, obs, key=None, params=None)``: :func:`evaluate_policy` for policies built from data.
 
     ``make_act(agent) -> policy(state, obs, key)`` builds the policy inside the
     compiled function from ``agent`` (a runner state, or anything that holds
@@ -107,7 +112,9 @@ def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None
     scenario batch size, where :func:`evaluate_policy` compiles every new
     policy closure anew.  ``state`` / ``obs`` are a batched initial state and
     its observation (:func:`test_set`, :func:`validation_set`); ``key``
-    defaults to :func:`evaluate_policy`'s.  Returns its per-episode arrays.
+    defaults to :func:`evaluate_policy`'s.  ``params`` replaces the env
+    params for one call as a traced argument, so a sweep over them (traffic
+    density) shares one compilation.  Returns its per-episode arrays.
     """
     metric_params = M.MetricParams(target_speed=float(params.v_target)) if metric_params is None else metric_params
     steps = int(params.max_steps) if max_steps is None else int(max_steps)
@@ -117,9 +124,15 @@ def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None
         return _scores(state, obs, key, params, metric_params, env=env, policy=make_act(agent), steps=steps,
                        num=state.step.shape[-1])
 
-    def scores(agent, state, obs, key=None):
+    @jax.jit
+    def run_with(agent, state, obs, key, env_params):
+        return _scores(state, obs, key, env_params, metric_params, env=env, policy=make_act(agent), steps=steps,
+                       num=state.step.shape[-1])
+
+    def scores(agent, state, obs, key=None, params=None):
         key = jax.random.key(EVAL_SEED) if key is None else key
-        return {k: np.asarray(v) for k, v in run(agent, state, obs, key).items()}
+        out = run(agent, state, obs, key) if params is None else run_with(agent, state, obs, key, params)
+        return {k: np.asarray(v) for k, v in out.items()}
 
     return scores
 
@@ -219,8 +232,11 @@ USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
 class Agent:
     """An agent of a table: how to score it on a batch of scenarios, and what it is.
 
-    ``score(state, obs, key) -> [per-seed scores]``: one dict of per-episode
-    arrays ``[B]`` (:func:`evaluate_policy`) per trained seed, one for a baseline.
+    ``score(state, obs, key, params=None) -> [per-seed scores]``: one dict of
+    per-episode arrays ``[B]`` (:func:`evaluate_policy`) per trained seed, one
+    for a baseline.  ``params`` (default :attr:`params`) are the env params of
+    the rollout, traced: a sweep over them does not recompile.  A baseline
+    plans with the params it was built with (its speed limits and target).
     """
 
     label: str
@@ -358,7 +374,8 @@ def _learned(label, run_dirs, which, overrides, metric_params=None) -> Agent:
         return lambda s, obs, key: act(obs, key)
 
     scores = make_evaluator(env, params, make_act, metric_params=metric_params)
-    return Agent(label, "learned", env, params, lambda state, obs, key: [scores(a, state, obs, key) for a in states],
+    return Agent(label, "learned", env, params,
+                 lambda state, obs, key, p=None: [scores(a, state, obs, key, p) for a in states],
                  runs=tuple(str(d) for d in run_dirs), command=C.command_line(cfg),
                  policy=lambda s, obs, key, act=module.make_policy(states[0], acfg, env): act(obs, key))
 
@@ -383,8 +400,9 @@ def load_agents(agents, env_overrides=None, metric_params: M.MetricParams | None
             else:
                 act = BL.make_policy(env, params, label)
                 policy = lambda s, o, k, act=act: act(s, k)
-            score = lambda state, obs, key, env=env, params=params, policy=policy: [
-                evaluate_policy(env, params, policy, state=state, key=key, metric_params=metric_params)]
+            score = lambda state, obs, key, p=None, env=env, params=params, policy=policy: [
+                evaluate_policy(env, params if p is None else p, policy, state=state, key=key,
+                                metric_params=metric_params)]
             out.append(Agent(label, "random" if label in RANDOM else "baseline", env, params, score, policy=policy))
         else:
             out.append(_learned(label, run_dirs, which, overrides, metric_params))
@@ -400,19 +418,27 @@ def parse_agents(spec: str) -> list:
     return _parse([f"agents={spec}"])[1]
 
 
-def initial_states(name: str, agent: Agent, num: int):
-    """``(obs, state)`` of a scenario set (or a case study) in ``agent``'s environment."""
+def initial_states(name: str, agent: Agent, num: int, params=None):
+    """``(obs, state)`` of a scenario set (or a case study) in ``agent``'s environment (``params``:
+    other env params than the agent's)."""
+    params = agent.params if params is None else params
     if name in CASES:
-        return case_study_state(agent.env, name, 1, agent.params)
-    return scenario_set(agent.env, agent.params, name, num)
+        return case_study_state(agent.env, name, 1, params)
+    return scenario_set(agent.env, params, name, num)
 
 
-def score_matrices(agents: list[Agent], name: str, num: int, seed: int = EVAL_SEED) -> dict:
-    """``{label: {row key: [seeds, scenarios] float64}}`` on one scenario set (success and collision in %)."""
+def score_matrices(agents: list[Agent], name: str, num: int, seed: int = EVAL_SEED,
+                   env_overrides: dict | None = None) -> dict:
+    """``{label: {row key: [seeds, scenarios] float64}}`` on one scenario set (success and collision in %).
+
+    ``env_overrides`` changes EnvParams fields for this call only (traced: no
+    recompilation), e.g. ``{"density_min": 0.3, "density_max": 0.3}``.
+    """
     out = {}
     for agent in agents:
-        obs, state = initial_states(name, agent, num)
-        per_seed = agent.score(state, obs, jax.random.key(seed))
+        params = agent.params.replace(**env_overrides) if env_overrides else None
+        obs, state = initial_states(name, agent, num, params)
+        per_seed = agent.score(state, obs, jax.random.key(seed), params)
         out[agent.label] = {
             k: np.stack([np.asarray(s[k], np.float64) * (100.0 if k in ("success", "collision") else 1.0)
                          for s in per_seed]) for k, _, _ in ROWS}

@@ -123,8 +123,10 @@ def test_an_evaluator_built_from_data_scores_as_evaluate_policy_does():
     ours = scores({"action": action}, state, obs)
     ref = evaluate_policy(env, params, make_act({"action": action}), state=state)
     assert set(ours) == set(ref)
-    for k in ref:
-        np.testing.assert_array_equal(ours[k], ref[k], err_msg=k)
+    for k in ref:      # params baked in against traced: XLA may fuse the sums in another order (1 ulp)
+        np.testing.assert_allclose(ours[k], ref[k], rtol=1e-6, err_msg=k)
+        if ref[k].dtype == bool:
+            np.testing.assert_array_equal(ours[k], ref[k], err_msg=k)
     assert ours["speed"].shape == (4,) and np.isfinite(ours["average"]).all()
     # Another agent through the same compiled function: other actions, other scores.
     slow = scores({"action": jnp.array([-0.8, 0.0, -0.5], jnp.float32)}, state, obs)
