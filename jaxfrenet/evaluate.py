@@ -341,7 +341,7 @@ def _run_dirs(text: str) -> tuple[str, ...]:
     dirs = []
     for part in text.split("+"):
         if any(c in part for c in "*?["):
-            found = sorted(glob.glob(part))
+            found = sorted(d for d in glob.glob(part) if Path(d).is_dir())      # not the runs' log files
             if not found:
                 raise C.ConfigError(f"no run directory matches {part!r}")
             dirs.extend(found)
