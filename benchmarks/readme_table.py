@@ -191,8 +191,18 @@ def sensitivity() -> str:
     p = RESULTS / "metric_sensitivity.md"
     if not p.exists():
         return ""
+    d = json.loads((RESULTS / "metric_sensitivity.json").read_text())
+    rows = d["rows"]
+    ours = next(r for r in rows if (r["ttc_min"], r["max_jerk"]) == (d["defaults"]["ttc_min"], d["defaults"]["max_jerk"]))
+    wide = max(rows, key=lambda r: r["average_spread"])
+    name = lambda r: ("the episode's own minimum TTC" if r["ttc_min"] == "episode" else f"TTC_min {r['ttc_min']:g} s") \
+        + f" and max jerk {r['max_jerk']:g} m/s^3"
+    rankings = {tuple(r["ranking"]) for r in rows}
+    summary = (f"The Averages of these agents spread over {ours['average_spread']:.1f} points with our constants and "
+               f"over {wide['average_spread']:.1f} at most ({name(wide)}), against the paper's "
+               f"{d['paper_average_spread']}; the {len(rows)} readings give {len(rankings)} different rankings.")
     return ("`python -m benchmarks.metric_sensitivity --agents <the Table II agents>`:\n\n"
-            + p.read_text().strip() + "\n")
+            + p.read_text().strip() + "\n\n" + summary + "\n")
 
 
 def difficulty() -> str:

@@ -19,3 +19,23 @@ def test_best_moving_average_matches_a_loop_over_windows():
 
 def test_best_moving_average_of_constant_returns_is_the_constant():
     np.testing.assert_allclose(best_moving_average(np.full(300, 12.5), 300, shuffles=2), 12.5)
+
+
+def _scores(means, n_seeds=1, n=300, seed=0):
+    """Synthetic per-scenario scores: label -> metric -> [seeds, n], each label at its mean on every metric."""
+    noise = np.random.default_rng(seed).normal(0.0, 2.0, size=(n_seeds, n))
+    return {label: {k: m + noise for k in ("speed", "safety", "comfort", "average")} for label, m in means.items()}
+
+
+def test_a_claim_is_confirmed_contradicted_or_left_open_by_its_intervals():
+    from benchmarks.claims import CLAIMS, judge
+    t7 = next(c for c in CLAIMS if c[0] == "T7")              # End-to-end RL has the best Average
+    mapping = {"Safe Baseline": "s", "Agile Baseline": "a", "Discrete RL": "d", "End-to-end RL": "e"}
+    clear = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 90.0})
+    assert judge(t7, clear, mapping, resamples=300)["verdict"] == "confirmed"
+    worse = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 70.0})
+    verdict = judge(t7, worse, mapping, resamples=300)
+    assert verdict["verdict"] == "contradicted"
+    assert {tuple(c["ours"]) for c in verdict["comparisons"]} == {("e", "s"), ("e", "a"), ("e", "d")}
+    tie = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 80.0})     # same noise: e - s is exactly 0
+    assert judge(t7, tie, mapping, resamples=300)["verdict"] == "not resolved"
