@@ -214,10 +214,10 @@ USAGE = """usage: python -m jaxfrenet.evaluate agents=<list> [key=value ...]
                                         scored. One label may pool runs: label:runs/s0+runs/s1, or a glob
                                         (label:'runs/ddpg-s*'). A run's best checkpoint; label:run_dir:last
                                         for its last one
-  scenarios=test                        test (sealed: only for reporting), development (where choices are
-                                        made), validation (what training picks checkpoints on), seed:<int>
-                                        (1000 fresh scenarios from any integer), case1, case2, case3, all
-                                        (test and the cases), or a comma-separated list (case1,case2)
+  scenarios=development                 development (where choices are made), test (sealed: only for
+                                        reporting a finished table), validation (what training picks
+                                        checkpoints on), seed:<int> (fresh scenarios from any integer),
+                                        case1, case2, case3, all (test and the cases), or a list (case1,case2)
   num_scenarios=1000                    how many scenarios of a random set
   env.params.<name>=<value>             an environment parameter for every agent (env.params.density_max=0.6)
   out_dir=eval                          where the tables (Markdown, CSV, JSON), scores and bar charts go
@@ -250,21 +250,26 @@ class Agent:
 
 
 def _parse_value(key: str, text: str, default):
+    """``text`` as the type of ``default`` (bool, int or float), finite."""
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false"):
+            raise C.ConfigError(f"bad value {text!r} for {key}: true or false")
+        return text.lower() == "true"
     try:
-        if isinstance(default, bool):
-            if text.lower() not in ("true", "false"):
-                raise ValueError
-            return text.lower() == "true"
-        value = type(default)(float(text)) if isinstance(default, int) else float(text)
+        value = float(text)
     except ValueError:
-        raise C.ConfigError(f"bad value {text!r} for {key}: expected {type(default).__name__}") from None
+        raise C.ConfigError(f"bad value {text!r} for {key}: expected a number") from None
     if not math.isfinite(value):
         raise C.ConfigError(f"bad value {text!r} for {key}: must be finite")
+    if isinstance(default, int):
+        if value != int(value):
+            raise C.ConfigError(f"bad value {text!r} for {key}: expected an integer")
+        return int(value)
     return value
 
 
 def _parse(args):
-    allowed = {"agents": "", "scenarios": "test", "num_scenarios": "1000", "out_dir": "eval",
+    allowed = {"agents": "", "scenarios": "development", "num_scenarios": "1000", "out_dir": "eval",
                "seed": str(EVAL_SEED), "render": "false", "resamples": str(S.NUM_RESAMPLES)}
     env_fields = C._env_params_fields()
     values, env_overrides = dict(allowed), {}
@@ -613,7 +618,7 @@ def means(t: dict) -> dict:
     return {a: {k: r["mean"] for k, r in v["metrics"].items()} for a, v in t["agents"].items()}
 
 
-def compare(agents: str, scenarios: str = "test", num_scenarios: int = 1000, out_dir="eval",
+def compare(agents: str, scenarios: str = "development", num_scenarios: int = 1000, out_dir="eval",
             seed: int = EVAL_SEED, render: bool = False, out=print, env_params: dict | None = None,
             resamples: int = S.NUM_RESAMPLES) -> dict:
     """The command's work from Python: ``compare("safe,agile,ddpg:runs/a", "all")``.
