@@ -51,6 +51,7 @@ from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet import runs as R
 from jaxfrenet import stats as S
+from jaxfrenet import train
 
 BUDGETS = {
     "quick": {"densities": (0.2, 0.6, 1.0), "scenarios": 200},
@@ -115,7 +116,6 @@ def _write_json(json_path: Path | None, name: str, payload: dict) -> Path:
 
 def _train_quick(tmpdir: Path, log) -> tuple[tuple, dict]:
     """Trains the quick budget's DDPG; returns its agent spec and what the results record of it."""
-    from jaxfrenet import train
     run_dir = tmpdir / QUICK_LABEL
     log(f"training {QUICK_LABEL}: python -m jaxfrenet.train {' '.join(QUICK_TRAIN)} run_dir={run_dir}")
     t0 = time.perf_counter()
