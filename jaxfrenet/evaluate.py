@@ -192,7 +192,6 @@ for _i, _case in enumerate(("case1", "case2", "case3")):
           "End-to-end RL": ((94, 87, 71), (54, 36, 27), (76, 82, 80))}
     PAPER_TABLE[_case] = {a: {"speed": v[0][_i], "safety": v[1][_i], "comfort": v[2][_i],
                               "average": round(sum(x[_i] for x in v) / 3)} for a, v in _t.items()}
-# The paper's 1000 random scenarios are its own: our random sets of any key lay beside them.
 RANDOM_SETS = ("test", "development", "validation")
 
 # (key in the score matrices, row title, decimals); the first four are Table II's metrics,
@@ -481,8 +480,7 @@ def table(name: str, matrices: dict, kinds: dict | None = None, resamples: int =
     n = next(iter(matrices.values()))["speed"].shape[1] if matrices else 0
     return {"scenario_set": name, "n_scenarios": n, "confidence": S.CONFIDENCE, "resamples": resamples,
             **(extra or {}), "agents": agents, "comparisons": comparisons, "best": best,
-            "paper": PAPER_TABLE.get(name if name in CASES else "test", {}) if name in CASES + RANDOM_SETS
-            or name.startswith("seed:") else {}}
+            "paper": PAPER_TABLE[name if name in CASES else "test"]}      # any random set lies beside Table II
 
 
 def _file_tag(name: str) -> str:

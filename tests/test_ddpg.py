@@ -292,8 +292,9 @@ def test_demo_needs_its_demonstrator():
     const = lambda shape: (lambda state: jnp.zeros(shape))
     with pytest.raises(ValueError, match=r"demo='custom' needs make_learner\(..., demonstrator=act\)"):
         ddpg.make_learner(DEMO_CFG, probes.ConstantReward(), None)
-    with pytest.raises(ValueError, match="demo='auto' does not take a demonstrator argument"):
-        ddpg.make_learner(CFG, probes.ConstantReward(), None, const((4, 1)))
+    for demo in ("auto", "none"):
+        with pytest.raises(ValueError, match=f"demo='{demo}' does not take a demonstrator argument"):
+            ddpg.make_learner(dataclasses.replace(CFG, demo=demo), probes.ConstantReward(), None, const((4, 1)))
     with pytest.raises(ValueError, match="ConstantReward is not a HighwayEnv"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo="safe"), probes.ConstantReward(), None)
     with pytest.raises(ValueError, match=r"the demonstrator returned \(16, 1\) .* shape \(4, 1\)"):
