@@ -39,11 +39,12 @@ class HighwaySB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         done = terminated | truncated
         infos = [{} for _ in range(self.num_envs)]
+        final = info["final_info"]                # the ended episodes' totals, from the simulator
         for i in np.flatnonzero(done):
             infos[i] = {"terminal_observation": info["final_obs"][i],
                         "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
-                        "episode": {"r": float(info["episode"]["r"][i]), "l": int(info["episode"]["l"][i])},
-                        "is_success": bool(info["episode"]["success"][i])}
+                        "episode": {"r": float(final["episode_return"][i]), "l": int(final["episode_length"][i])},
+                        "is_success": bool(final["success"][i])}
         return obs, reward.astype(np.float32), done, infos
 
     def seed(self, seed: int | None = None):
