@@ -102,8 +102,9 @@ def markdown(results: dict, columns: list[str], set_name: str, n: int) -> str:
             weakest = min(r["comparisons"], key=lambda c: c["ci95"][0])
             lo, hi = weakest["ci95"]
             short = lambda name: name.replace(" Baseline", "").replace("End-to-end RL", "E2E").replace("Discrete RL", "DRL")
+            dec = 1 if abs(weakest["difference"]) >= 0.1 else 2       # a small lead still shows its sign
             cells.append(f"**{r['verdict']}** ({short(weakest['x'])} - {short(weakest['y'])}: "
-                         f"{weakest['difference']:+.1f} [{lo:+.1f}, {hi:+.1f}])")
+                         f"{weakest['difference']:+.{dec}f} [{lo:+.{dec}f}, {hi:+.{dec}f}])")
         lines.append(f"| {cid} | {per[0]['claim']} | {per[0]['metric']} | " + " | ".join(cells) + " |")
     count = {c: sum(results[c][cid]["verdict"] == "confirmed" for cid in results[c]) for c in columns}
     lines += ["", "Confirmed: " + ", ".join(f"{n} of {len(CLAIMS)} with `{c}`" for c, n in count.items()) + "."]

@@ -131,7 +131,8 @@ def learning_curve() -> str:
              + (f"; the whole command, with start-up, {s['validation_s']:.0f} s of validation, checkpoints and "
                 f"the final evaluation, took {s['wall_clock_s'] / 60:.1f} min and peaked at "
                 f"{s['peak_rss_mib'] / 1024:.1f} GiB of memory."
-                if "wall_clock_s" in s and "validation_s" in s else ".")]
+                if "wall_clock_s" in s and "validation_s" in s else ".")
+             + (f" ({s['note']}.)" if s.get("note") else "")]
     best = s.get("best")
     if ev:
         which = (f"its best checkpoint (chunk {best['chunk']} of {best['of_chunks']}, validation Average "

@@ -1,10 +1,10 @@
 num_envs: 0
-total_timesteps: 0
+total_timesteps: 1000000
 seed: 0
 num_seeds: 1
 num_devices: 1
 distributed: false
-run_dir: /tmp/s14/main
+run_dir: /tmp/s15/runs/ddpg-s0
 resume: ''
 chunk_updates: 391
 checkpoint_every_s: 60.0
@@ -14,7 +14,7 @@ validation_scenarios: 1000
 validations: 15
 select_by: auto
 tensorboard: true
-progress: false
+progress: true
 env:
   preset: paper
   action_mode: auto
@@ -115,12 +115,12 @@ algo:
   - 64
   critic_layer_norm: true
   bootstrap_at_goal: true
-  critic_input: auto
+  critic_input: observation
   state_critic_hidden:
   - 128
   - 128
   - 128
-  demo: auto
+  demo: none
   demo_fraction: 0.25
   bc_weight: 0.4
 algo_name: ddpg
