@@ -213,9 +213,9 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert cfg.algo.critic_layer_norm is True
     saved = OmegaConf.create(OmegaConf.to_container(cfg))
     assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
-    assert cfg.algo.critic_input == "auto"
+    assert (cfg.algo.critic_input, cfg.algo.demo) == ("observation", "none")   # the paper's agent again
     for key in C.LEGACY_DEFAULTS["ddpg"]:
-        assert cfg.algo[key] in (True, "auto")                          # today's default
+        assert cfg.algo[key] in (True, "observation", "none")           # today's default
         del saved.algo[key]
     old = C.from_saved(saved)
     assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
