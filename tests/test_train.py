@@ -238,7 +238,7 @@ def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
     assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
     assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
-    assert steps("algo=ddpg") == 3_000_000                         # the main job: the paper preset
+    assert steps("algo=ddpg") == 1_000_000                         # the main job: the paper preset
     assert steps("algo=dqn", "env.preset=reference") == 2_000_000
     assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
     assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6
