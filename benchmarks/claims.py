@@ -59,7 +59,8 @@ CLAIMS = (
 def _load(scores_dir: Path, name: str) -> dict:
     path = scores_dir / f"scores-{name}.npz"
     if not path.exists():
-        raise ConfigError(f"{path} is missing: run python -m jaxfrenet.evaluate scenarios={name} out_dir={scores_dir} first")
+        raise ConfigError(f"{path} is missing: run python -m jaxfrenet.evaluate scenarios={name} "
+                          f"out_dir={scores_dir} first")
     with np.load(path) as z:
         out = {}
         for key in z.files:
@@ -101,7 +102,8 @@ def markdown(results: dict, columns: list[str], set_name: str, n: int) -> str:
         for r in per:
             weakest = min(r["comparisons"], key=lambda c: c["ci95"][0])
             lo, hi = weakest["ci95"]
-            short = lambda name: name.replace(" Baseline", "").replace("End-to-end RL", "E2E").replace("Discrete RL", "DRL")
+            short = lambda name: (name.replace(" Baseline", "").replace("End-to-end RL", "E2E")
+                                  .replace("Discrete RL", "DRL"))
             dec = 1 if abs(weakest["difference"]) >= 0.1 else 2       # a small lead still shows its sign
             cells.append(f"**{r['verdict']}** ({short(weakest['x'])} - {short(weakest['y'])}: "
                          f"{weakest['difference']:+.{dec}f} [{lo:+.{dec}f}, {hi:+.{dec}f}])")

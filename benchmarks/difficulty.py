@@ -208,7 +208,8 @@ def sweep(specs, densities, n, log, t_start) -> tuple[dict, dict, dict, list]:
         mats = {}
         for agent in agents:
             t0 = time.perf_counter()
-            m = E.score_matrices([agent], SCENARIO_SET, n, env_overrides={"density_min": d, "density_max": d})[agent.label]
+            m = E.score_matrices([agent], SCENARIO_SET, n,
+                                 env_overrides={"density_min": d, "density_max": d})[agent.label]
             mats[agent.label] = m
             row = {"density": d}
             for i, (k, _) in enumerate(METRICS):

@@ -44,7 +44,7 @@ def main(argv=None):
     try:
         import highway_env  # noqa: F401
     except ImportError:
-        raise SystemExit("highway-env is not installed: pip install 'jaxfrenet[bench]'")
+        raise SystemExit("highway-env is not installed: pip install 'jaxfrenet[bench]'") from None
     rows = [measure(n, args.seconds) for n in ENVS]
     for r in rows:
         print(f"{r['env']:16s} {r['steps_per_s']:8.1f} steps/s ({r['vehicles']} vehicles, "

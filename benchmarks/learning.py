@@ -109,7 +109,7 @@ def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
     print(f"{algo:5s} {preset:9s}: {row['env_steps']:>12,} steps in {total:6.0f} s "
           f"({row['steps_per_s']:9,.0f} steps/s), test-set success {row['success_rate']:.1%}, "
           f"return {row['test_return']:.1f}, 80 % training success "
-          f"{'after %.0f s' % t80 if t80 is not None else 'not reached'}", flush=True)
+          f"{f'after {t80:.0f} s' if t80 is not None else 'not reached'}", flush=True)
     return row
 
 

@@ -36,7 +36,8 @@ def time_to(metrics_csv: Path, compile_s: float, threshold: float = 0.8) -> dict
     with open(metrics_csv) as f:
         for row in csv.DictReader(f):
             if row.get("success_rate") not in (None, "", "nan") and float(row["success_rate"]) >= threshold:
-                return {"env_steps": int(float(row["env_steps"])), "seconds": round(float(row["wall_s"]) + compile_s, 3),
+                return {"env_steps": int(float(row["env_steps"])),
+                        "seconds": round(float(row["wall_s"]) + compile_s, 3),
                         "chunk": int(row["chunk"])}
     return None
 

@@ -78,12 +78,14 @@ def numpy_candidate(v, a, d, dd, ddd, v_f, d_f, t_f, v_t, d_t, others, t):
             + P.w_accel * np.mean(sdd**2 + ddv**2) + P.w_jerk * np.mean(sddd**2 + dddv**2)
             + P.w_yaw_rate * np.mean(yaw**2))
     curv = np.abs(sd * ddv - dv * sdd) / np.maximum(sq, 1.0) ** 1.5
-    ok = (sd.min() >= P.v_min) and (sd.max() <= P.v_max) and (np.abs(sdd).max() <= P.a_max) and (curv.max() <= P.kappa_max)
+    ok = ((sd.min() >= P.v_min) and (sd.max() <= P.v_max) and (np.abs(sdd).max() <= P.a_max)
+          and (curv.max() <= P.kappa_max))
     ds, d_o, v_o, length, width, active = others
     s_j = ds[:, None] + v_o[:, None] * t[None]
     half = 0.5 * t[1]
-    hit = ((np.abs(s[None] - s_j) < 0.5 * (5.0 + length[:, None]) + P.safety_margin + np.abs(sd[None] - v_o[:, None]) * half)
-           & (np.abs(dp[None] - d_o[:, None]) < 0.5 * (2.0 + width[:, None]) + P.safety_margin + np.abs(dv[None]) * half))
+    margin = P.safety_margin
+    hit = ((np.abs(s[None] - s_j) < 0.5 * (5.0 + length[:, None]) + margin + np.abs(sd[None] - v_o[:, None]) * half)
+           & (np.abs(dp[None] - d_o[:, None]) < 0.5 * (2.0 + width[:, None]) + margin + np.abs(dv[None]) * half))
     return cost, ok and not (hit & active[:, None]).any()
 
 

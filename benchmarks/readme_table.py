@@ -95,8 +95,8 @@ def section() -> str:
         for r in learn["rows"]:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
             cpu = r.get("cpu") or learn.get("machine", {}).get("cpu", "")
-            out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | {_fmt(r['steps_per_s'])} | "
-                       f"{r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} | {_cpu(cpu)} |")
+            out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | "
+                       f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} | {_cpu(cpu)} |")
         out.append("")
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:
@@ -194,7 +194,8 @@ def sensitivity() -> str:
         return ""
     d = json.loads((RESULTS / "metric_sensitivity.json").read_text())
     rows = d["rows"]
-    ours = next(r for r in rows if (r["ttc_min"], r["max_jerk"]) == (d["defaults"]["ttc_min"], d["defaults"]["max_jerk"]))
+    default = (d["defaults"]["ttc_min"], d["defaults"]["max_jerk"])
+    ours = next(r for r in rows if (r["ttc_min"], r["max_jerk"]) == default)
     wide = max(rows, key=lambda r: r["average_spread"])
     name = lambda r: ("the episode's own minimum TTC" if r["ttc_min"] == "episode" else f"TTC_min {r['ttc_min']:g} s") \
         + f" and max jerk {r['max_jerk']:g} m/s^3"

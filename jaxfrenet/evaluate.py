@@ -20,7 +20,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +36,8 @@ from jaxfrenet.env.highway import HighwayEnv
 from jaxfrenet.env.scenarios import TEST_SET_SIZE, case_study_state, scenario_seed, scenario_set_key
 
 __all__ = ["evaluate_policy", "make_evaluator", "scenario_set", "test_set", "development_set", "validation_set",
-           "summarise", "compare", "Agent", "parse_agents", "load_agents", "initial_states", "score_matrices", "table", "markdown_table", "means"]
+           "summarise", "compare", "Agent", "parse_agents", "load_agents", "initial_states", "score_matrices",
+           "table", "markdown_table", "means"]
 
 
 # The key of an evaluation's steps (perception noise; stochastic policies) unless one is given:
@@ -55,7 +56,7 @@ def scenario_set(env, params, name: str, num_scenarios: int = TEST_SET_SIZE):
     return _reset(env, num_scenarios)(scenario_set_key(name), params)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _reset(env, num: int):
     """``jit(reset_batch)`` with the params traced: one compilation per env and size, any params."""
     return jax.jit(lambda key, params: env.reset_batch(key, params, num))
@@ -315,7 +316,8 @@ def _parse(args):
         agents.append((parts[0], _run_dirs(parts[1]), which))
     labels = [a[0] for a in agents]
     if len(set(labels)) != len(labels):
-        raise C.ConfigError(f"agents has a label twice: {', '.join(sorted({x for x in labels if labels.count(x) > 1}))}")
+        twice = sorted({x for x in labels if labels.count(x) > 1})
+        raise C.ConfigError(f"agents has a label twice: {', '.join(twice)}")
     return values, agents
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import shutil
 from pathlib import Path
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -195,7 +195,7 @@ def rollout_frames(env, params, state, policy: Callable, steps: int, key=None, i
     key = jax.random.key(0) if key is None else key
     obs = env.observe(state)
     states, infos = [state], []
-    for t in range(steps):
+    for _ in range(steps):
         key, k = jax.random.split(key)
         obs, nxt, r, te, tr, info = _advance(k, state, obs, params, env=env, policy=policy)
         infos.append(info)

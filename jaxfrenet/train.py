@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
@@ -516,7 +515,8 @@ def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, valida
     log.plot(run_dir / "learning_curve.png", f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s))")
     line = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "algo": cfg.algo_name, "env_preset": cfg.env.preset,
             "env_steps": steps, "wall_s": summary["wall_s"], "steps_per_s": summary["steps_per_s"],
-            "success_rate": summary.get("evaluation", {}).get("success_rate", summary["final_training"]["success_rate"]),
+            "success_rate": summary.get("evaluation", {}).get("success_rate",
+                                                               summary["final_training"]["success_rate"]),
             "run_dir": str(run_dir)}
     with open(run_dir.parent / "runs.jsonl", "a") as f:
         f.write(json.dumps(line) + "\n")

@@ -65,18 +65,18 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=rank)      # stable: the rest keep their collection order
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_env(preset="paper", action_mode="continuous", **kw):
     return HighwayEnv(preset, action_mode=action_mode, **dict(kw))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compiled_step(env):
     """jit(step_batch) with the params as an argument (compiled once per env and shape)."""
     return jax.jit(env.step_batch)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compiled_reset(env, num_envs):
     return jax.jit(lambda key, params: env.reset_batch(key, params, num_envs))
 

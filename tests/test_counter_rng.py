@@ -1,6 +1,5 @@
 """The counter-based hash generator: determinism, moments, independence."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -13,7 +13,7 @@ def _rollout(env, params, key, steps, num_envs=B):
     obs, state = compiled_reset(env, num_envs)(key, params)
     step = compiled_step(env)
     out = []
-    for t in range(steps):
+    for _ in range(steps):
         key, ka, ks = jax.random.split(key, 3)
         a = env.action_space.sample(ka, (num_envs,))
         obs, state, r, te, tr, info = step(ks, state, a, params)

@@ -84,7 +84,7 @@ def _brute_leaders(s, d, length, width, active, L):
 @pytest.mark.parametrize("L", [None, 400.0])
 def test_find_leaders_matches_brute_force_with_wrap(L):
     rng = np.random.default_rng(2)
-    for trial in range(20):
+    for _ in range(20):
         n = 12
         s = rng.uniform(0, 400.0, n).astype(np.float32)
         d = rng.choice([-3.5, 0, 3.5, 7.0], n).astype(np.float32) + rng.normal(0, 0.3, n).astype(np.float32)

@@ -1,6 +1,4 @@
 """Pictures are drawn from the state they are given (headless matplotlib)."""
-import jax
-import numpy as np
 import pytest
 
 pytest.importorskip("matplotlib")
@@ -22,7 +20,7 @@ def test_scene_draws_every_visible_vehicle_and_the_candidates():
     assert "10.0" in speeds and "12.0" in speeds              # labelled in m/s
     grid = BL.safe().grid
     lanes_on_road = 3                                         # case1's ego is in lane 0: both neighbours exist
-    drawn = [l for l in ax.lines if l.get_linewidth() in (0.6, 2.2)]
+    drawn = [line for line in ax.lines if line.get_linewidth() in (0.6, 2.2)]
     assert len(drawn) == grid.num_speeds * grid.num_times * lanes_on_road
     ax.figure.clf()
 

@@ -21,7 +21,7 @@ def test_idm_traffic_never_collides_over_1000_ticks_in_1024_scenarios():
             state, worst = carry
             obs, state, r, te, tr, info = env.step_batch(k, state, jnp.zeros(n, jnp.int32), p)
             t = state.traffic
-            overlap = jax.vmap(lambda s, d, l, w, a: pairwise_overlap(s, d, l, w, a, env.road.length),
+            overlap = jax.vmap(lambda s, d, ln, w, a: pairwise_overlap(s, d, ln, w, a, env.road.length),
                                in_axes=-1)(t.s, t.d, t.length, t.width, t.active)
             too_fast = jnp.where(t.active, t.v - t.v0, -jnp.inf).max()
             too_slow = jnp.where(t.active, -t.v, -jnp.inf).max()

@@ -36,9 +36,7 @@ tailgates, changes lanes for any gain, and prefers reaching its speed.
 """
 from __future__ import annotations
 
-import dataclasses
 
-import jax
 import jax.numpy as jnp
 from flax import struct
 

@@ -20,7 +20,7 @@ distribution; distrax is imported here and nowhere else.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import distrax
 import flax.linen as nn

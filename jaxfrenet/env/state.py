@@ -47,7 +47,7 @@ class VehiclePool:
     speed_factor: F
 
     @staticmethod
-    def paper() -> "VehiclePool":
+    def paper() -> VehiclePool:
         a = lambda *v: jnp.asarray(v, jnp.float32)
         return VehiclePool(prob=a(0.65, 0.20, 0.15), length=a(4.8, 5.5, 10.0),
                            width=a(2.0, 2.0, 2.0), a_max=a(1.0, 0.9, 0.6), b=a(1.7, 1.5, 1.2),
@@ -55,7 +55,7 @@ class VehiclePool:
                            speed_factor=a(1.0, 0.95, 0.85))
 
     @staticmethod
-    def reference() -> "VehiclePool":
+    def reference() -> VehiclePool:
         """The released code's single blueprint (a Mercedes coupe) with the code's IDM."""
         a = lambda *v: jnp.asarray(v, jnp.float32)
         return VehiclePool(prob=a(1.0), length=a(5.0), width=a(2.0), a_max=a(1.0), b=a(1.7),
@@ -186,7 +186,8 @@ class EnvState:
     ``[K, B]``) -- the per-vehicle work then vectorises across environments,
     which on CPU is several times faster than the batch-first layout ``vmap``
     produces -- **except** ``history``, which *is* the observation and is
-    stored batch-first, ``[B, rows, F]``, so that no step transposes it whole.  :meth:`HighwayEnv.reset` / ``step`` (one environment) use the same
+    stored batch-first, ``[B, rows, F]``, so that no step transposes it whole.
+    :meth:`HighwayEnv.reset` / ``step`` (one environment) use the same
     code with ``B = 1`` squeezed away; :func:`jaxfrenet.env.highway.env_slice`
     takes one environment out of a batch.
     """

@@ -20,7 +20,7 @@ of their ``s`` / ``d`` / ``x`` / ``y`` arguments.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax.numpy as jnp
 import numpy as np

@@ -46,7 +46,6 @@ give equal episodes.  Install with ``pip install "jaxfrenet[gym]"``.
 """
 from __future__ import annotations
 
-from typing import Any
 
 import gymnasium as gym
 import jax
