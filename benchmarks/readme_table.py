@@ -96,7 +96,8 @@ def section() -> str:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
             cpu = r.get("cpu") or learn.get("machine", {}).get("cpu", "")
             out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | "
-                       f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {t80} | {r.get('paper_hours', '')} | {_cpu(cpu)} |")
+                       f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {t80} | "
+                       f"{r.get('paper_hours', '')} | {_cpu(cpu)} |")
         out.append("")
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:

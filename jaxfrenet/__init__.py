@@ -11,7 +11,7 @@ import os as _os
 # of our programs: double DQN on the reference preset with num_seeds >= 2 and
 # 128 or 256 envs hangs in its first chunk, every time.  The default scheduler
 # runs them all, with bit-identical results; it costs 1-5 % of env throughput
-# at 4096 envs and is faster at 64-512 (README, "Scaling out").  XLA reads
+# at 4096 envs and is faster at 64-512 (docs/known-issues.md).  XLA reads
 # XLA_FLAGS when its CPU backend starts, so this must precede the first JAX
 # computation of the process; set the flag yourself (``=true``) to keep XLA's.
 _FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"

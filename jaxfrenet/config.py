@@ -25,9 +25,8 @@ import dataclasses
 import difflib
 import importlib
 import inspect
-import io
 import math
-import tokenize
+import textwrap
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -55,104 +54,95 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass
 class EnvConfig:
-    preset: str = "paper"                 # "paper" (the paper's spaces and reward) or "reference" (the released code's)
-    action_mode: str = "auto"             # "continuous" | "discrete" | "auto" (what the algorithm drives: dqn -> discrete)
-    lane_planner: str = "quintic"         # discrete commands become a lane "quintic" at IDM speed, or a "lattice" plan
-    max_vehicles: int = 0                 # traffic slots per environment (0: the preset's, 20 paper / 12 reference)
-    ticks_per_step: int = 0               # 0.1 s simulator ticks per RL step (0: the preset's, 10 paper / 47 reference)
-    traffic_lane_changes: bool = False    # let traffic change lanes by MOBIL
-    observation_noise: str = "auto"       # perception noise: "auto" (the preset's), "on" or "off"
-    # env.params.<name>: overrides of the scalar EnvParams fields; the schema
-    # adds them (typed by their defaults) in schema().
+    """The environment a run trains on: ``env.<key>``.
+
+    ``env.params.<name>`` overrides a scalar field of
+    :class:`~jaxfrenet.env.state.EnvParams`; :func:`schema` adds those keys,
+    typed by the preset's defaults.
+    """
+
+    preset: str = "paper"
+    """paper (the paper's spaces and reward) or reference (the released code's)."""
+    action_mode: str = "auto"
+    """continuous, discrete, or auto (what the algorithm drives: dqn -> discrete)."""
+    lane_planner: str = "quintic"
+    """Discrete commands become a lane quintic at IDM speed, or a lattice plan."""
+    max_vehicles: int = 0
+    """Traffic slots per environment (0: the preset's, 20 paper / 12 reference)."""
+    ticks_per_step: int = 0
+    """0.1 s simulator ticks per RL step (0: the preset's, 10 paper / 47 reference)."""
+    traffic_lane_changes: bool = False
+    """Let the traffic change lanes by MOBIL."""
+    observation_noise: str = "auto"
+    """Perception noise: auto (the preset's), on or off."""
 
 
 @dataclasses.dataclass
 class TrainConfig:
-    num_envs: int = 0                     # parallel environments per seed (0: the algorithm's default)
-    total_timesteps: int = 0              # environment steps per seed (0: the algorithm's default)
-    seed: int = 0                         # base seed; seed i of num_seeds uses seed + i
-    num_seeds: int = 1                    # seeds trained at once with vmap
-    num_devices: int = 1                  # devices the environments are split over (0: all); on CPU export XLA_FLAGS=--xla_force_host_platform_device_count=N first
-    distributed: bool = False             # multi-host: call jax.distributed.initialize() and use every host's devices
-    run_dir: str = ""                     # where the run is written (default: runs/<algo>-<preset>-<time>)
-    resume: str = ""                      # a run directory to continue from its last checkpoint
-    chunk_updates: int = 0                # updates per jitted chunk (0: about 100k environment steps a chunk)
-    checkpoint_every_s: float = 60.0      # seconds of training between checkpoints (0: after every chunk); always one at the end and on Ctrl-C
-    keep_checkpoints: int = 2             # most recent checkpoints kept (plus best.jfc, which holds no replay buffer)
-    eval_scenarios: int = 1000            # final evaluation on this many scenarios of the development set (0: none)
-    # best.jfc (what evaluate loads) is the validated chunk whose deterministic
-    # policy scores best (select_by) on the fixed validation set, which is
-    # drawn like the test set from another key, so that no choice made in
-    # training looks at the test set.
-    validation_scenarios: int = 1000      # scenarios of the validation set that pick best.jfc by select_by (0: pick by training success, then return)
-    validations: int = 15                 # validation points, evenly spaced over the chunks (the last chunk is always one)
-    # The reference preset is compared by return with the paper's logs; the
-    # paper preset by Table II, whose Average its return does not follow (the
-    # return pays crawling: see the README's Evaluation).
-    select_by: str = "auto"               # what picks best.jfc on the validation set: average, return, success, or auto (average in the paper preset, return in the reference one)
-    tensorboard: bool = True              # write TensorBoard events when tensorboardX is installed
-    progress: bool = True                 # show a progress bar
+    """The run's own keys (``num_envs=...``, no prefix).
 
+    ``best.jfc``, what evaluate loads, is the validated chunk whose
+    deterministic policy scores best by ``select_by`` on the validation set,
+    drawn like the test set from another key, so that no choice made in
+    training looks at the test set.  The reference preset is compared with the
+    paper's logs by return; the paper preset by Table II, whose Average its
+    return does not follow (the return pays crawling).
+    """
 
-# Meanings of the usual hyper-parameters, for fields whose source has no comment.
-GLOSSARY = {
-    "total_timesteps": "environment steps over all environments", "num_envs": "parallel environments",
-    "num_steps": "rollout steps per environment per update", "num_epochs": "passes over each rollout",
-    "num_minibatches": "minibatches per epoch", "learning_rate": "optimiser step size",
-    "anneal_lr": "decay the learning rate linearly to 0", "adam_eps": "Adam epsilon",
-    "gamma": "discount factor", "gae_lambda": "GAE lambda", "clip_eps": "PPO clip range",
-    "clip_value": "clip the value loss like the policy's", "ent_coef": "entropy bonus coefficient",
-    "vf_coef": "value loss coefficient", "max_grad_norm": "global gradient-norm clip",
-    "normalize_advantages": "normalise advantages per minibatch", "reward_scale": "multiplies rewards for learning",
-    "network": "encoder: conv (the paper's), mlp, or auto", "shared_encoder": "actor and critic share one encoder",
-    "conv_features": "filters of the vehicles' 1-D convolution", "ego_conv_features": "filters of the ego's 1-D convolution",
-    "conv_kernel": "convolution width along time (rows; 0 = auto)", "conv_stride": "convolution stride along time (rows; 0 = auto)",
-    "conv_hidden": "dense layers after the convolutions", "conv_activation": "activation of the conv encoder",
-    "mlp_hidden": "hidden layers of the MLP encoder", "mlp_activation": "activation of the MLP encoder",
-    "log_std_init": "initial log standard deviation of the Gaussian policy",
-    "gradient_steps": "gradient steps per update", "batch_size": "minibatch size sampled from the replay buffer",
-    "buffer_size": "replay buffer capacity (transitions)", "learning_starts": "environment steps before learning",
-    "actor_lr": "actor learning rate", "critic_lr": "critic learning rate", "tau": "soft target-update rate",
-    "policy_frequency": "critic updates per actor update", "exploration_noise": "std of the Gaussian action noise",
-    "noise": "exploration noise: gaussian or ou (Ornstein-Uhlenbeck)", "ou_sigma": "Ornstein-Uhlenbeck noise scale",
-    "ou_theta": "Ornstein-Uhlenbeck mean reversion", "ou_dt": "Ornstein-Uhlenbeck time step",
-    "target_update_interval": "updates between target-network copies",
-    "exploration_fraction": "fraction of training the epsilon decays over",
-    "max_kl": "TRPO trust region (mean KL bound)", "cg_iters": "conjugate-gradient iterations",
-    "cg_damping": "damping added to the Fisher-vector product", "vf_iters": "value-function passes per update",
-    "vf_lr": "value-function learning rate", "line_search_steps": "backtracking line-search steps",
-    "rmsprop_alpha": "RMSprop decay", "rmsprop_eps": "RMSprop epsilon",
-    "cg_residual_tol": "stop conjugate gradient below this residual",
-    "line_search_shrink": "step shrink factor per line-search step",
-    "loss": "TD loss: huber or mse", "huber_delta": "Huber loss threshold",
-    "start_e": "initial exploration rate (epsilon)", "end_e": "final exploration rate (epsilon)",
-    "q_hidden": "hidden layers of the Q head",
-}
+    num_envs: int = 0
+    """Parallel environments per seed (0: the algorithm's default)."""
+    total_timesteps: int = 0
+    """Environment steps per seed (0: the algorithm's default)."""
+    seed: int = 0
+    """Base seed; seed i of num_seeds uses seed + i."""
+    num_seeds: int = 1
+    """Seeds trained at once with vmap."""
+    num_devices: int = 1
+    """Devices the envs are split over (0: all; CPU: see docs/training.md)."""
+    distributed: bool = False
+    """Multi-host: call jax.distributed.initialize(), use every host's devices."""
+    run_dir: str = ""
+    """Where the run is written (default: runs/<algo>-<preset>-<time>)."""
+    resume: str = ""
+    """A run directory to continue from its last checkpoint."""
+    chunk_updates: int = 0
+    """Updates per jitted chunk (0: about 100k environment steps a chunk)."""
+    checkpoint_every_s: float = 60.0
+    """Seconds between checkpoints (0: every chunk); the end and Ctrl-C save one."""
+    keep_checkpoints: int = 2
+    """Recent checkpoints kept (plus best.jfc, which holds no replay buffer)."""
+    eval_scenarios: int = 1000
+    """Final evaluation on this many development-set scenarios (0: none)."""
+    validation_scenarios: int = 1000
+    """Validation-set scenarios that pick best.jfc (0: by training success)."""
+    validations: int = 15
+    """Validation points, evenly spaced over the chunks (always the last)."""
+    select_by: str = "auto"
+    """best.jfc by: average, return, success or auto (paper: average, ref.: return)."""
+    tensorboard: bool = True
+    """Write TensorBoard events when tensorboardX is installed."""
+    progress: bool = True
+    """Show a progress bar."""
 
 
 def _field_help(cls) -> dict[str, str]:
-    """One-line help per field, from the field's trailing or preceding comment in the source."""
+    """Each field's one-line help: the string literal right below its declaration.
+
+    That is the attribute docstring of PEP 257, which the API reference shows
+    too; a field without one maps to ``""``.
+    """
     try:
-        source = inspect.getsource(cls)
+        source = textwrap.dedent(inspect.getsource(cls))
     except (OSError, TypeError):
         return {}
-    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
-    comments = {t.start[0]: t.string.lstrip("#").strip() for t in tokens if t.type == tokenize.COMMENT}
-    lines = source.splitlines()
-    out = {}
     tree = ast.parse(source)
     body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-    for node in body:
+    out = {}
+    for node, after in zip(body, body[1:] + [None]):
         if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            row = node.lineno
-            text = comments.get(row)
-            if text is None:                           # the comment block just above
-                block, r = [], row - 1
-                while r in comments and lines[r - 1].strip().startswith("#"):
-                    block.insert(0, comments[r])
-                    r -= 1
-                text = " ".join(block) if block else ""
-            out[node.target.id] = text
+            doc = (after.value.value if isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                   and isinstance(after.value.value, str) else "")
+            out[node.target.id] = doc.strip()
     return out
 
 
@@ -324,10 +314,10 @@ def command_line(cfg: DictConfig) -> str:
 # before them were trained with: a saved config.yaml without the field means
 # this value, so that those runs still load, evaluate and resume as trained.
 LEGACY_DEFAULTS = {
-    "ddpg": {"critic_layer_norm": False,      # default True since 2026-12-14
-             "bootstrap_at_goal": False,      # default True since 2026-12-14
-             "critic_input": "observation",   # default "auto" (the state critic) since 2026-12-15
-             "demo": "none"},                 # default "auto" (the safe baseline's demonstrations) since 2026-12-15
+    "ddpg": {"critic_layer_norm": False,      # runs saved before the LayerNorm critic
+             "bootstrap_at_goal": False,      # ... before the goal was bootstrapped
+             "critic_input": "observation",   # ... before the critic_input option
+             "demo": "none"},                 # ... before the demo option
 }
 
 
@@ -344,7 +334,7 @@ def select_column(cfg) -> str:
 
 # The same for the run's own keys (TrainConfig): a run saved before
 # validation picked best.jfc by training success, and resumes doing so.
-LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # default 1000 since 2026-12-14
+LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # runs saved before the validation set
 
 
 def upgrade_saved(saved: DictConfig) -> DictConfig:
@@ -478,33 +468,38 @@ def env_params(cfg: DictConfig, env):
     return env.default_params.replace(**OmegaConf.to_container(cfg.env.params))
 
 
-def help_text() -> str:
-    """Every key with its default and a one-line meaning, for ``--help``."""
-    lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
-             "  algo=<name>            the learner: " + ", ".join(ALGORITHMS) + " (default ddpg)", ""]
+HELP_WIDTH = 120     # no line of --help is wider
+_KEY_WIDTH = 40
 
-    def section(title, cls, prefix, skip=()):
+
+def _help_line(key: str, meaning: str) -> str:
+    return f"  {key:<{_KEY_WIDTH}} {meaning}".rstrip()
+
+
+def help_text() -> str:
+    """Every key with its default and its one-line help (the field's docstring), for ``--help``."""
+    lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
+             _help_line("algo=<name>", "the learner: " + ", ".join(ALGORITHMS) + " (default ddpg)"), ""]
+
+    def section(title, cls, prefix):
         lines.append(title)
         helps = _field_help(cls)
         for f in dataclasses.fields(cls):
-            if f.name in skip:
-                continue
             default = (f.default if f.default is not dataclasses.MISSING else
                        (f.default_factory() if f.default_factory is not dataclasses.MISSING else None))
-            meaning = helps.get(f.name) or GLOSSARY.get(f.name, "")
-            lines.append(f"  {prefix + f.name + '=' + repr(default):<44} {meaning}".rstrip())
+            lines.append(_help_line(f"{prefix}{f.name}={default!r}", helps.get(f.name, "")))
         lines.append("")
 
     section("run:", TrainConfig, "")
     section("environment:", EnvConfig, "env.")
     from jaxfrenet.env.state import EnvParams
     helps = _field_help(EnvParams)
-    lines.append("environment parameters (env.params.<name>; the paper preset's defaults, the reference "
-                 "preset's differ -- see HighwayEnv.default_params):")
+    lines.append("environment parameters, env.params.<name> (the paper preset's defaults; the reference")
+    lines.append("preset's differ, see HighwayEnv.default_params):")
     for k, v in _env_params_fields().items():
-        lines.append(f"  {'env.params.' + k + '=' + repr(v):<44} {helps.get(k, '')}".rstrip())
+        lines.append(_help_line(f"env.params.{k}={v!r}", helps.get(k, "")))
     lines.append("")
-    for name, (module, cls_name, mode) in ALGORITHMS.items():
+    for name, (_, _, mode) in ALGORITHMS.items():
         try:
             cls = _import_config(name)
         except ImportError:

@@ -4,6 +4,7 @@ Every run shares the session's persistent XLA compilation cache (conftest.py),
 so the repeated runs of the resume tests compile once.
 """
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -57,6 +58,17 @@ def test_help_lists_every_key_with_its_default():
     listed = [ln for ln in text.splitlines() if ln.startswith("  ") and "=" in ln.split()[0]]
     assert len(listed) > 80
     assert all(len(ln.split(None, 1)) == 2 for ln in listed), [ln for ln in listed if len(ln.split(None, 1)) < 2]
+
+
+def test_every_config_field_explains_itself_in_one_line_of_help():
+    from jaxfrenet.env.state import EnvParams
+    for cls in [C.TrainConfig, C.EnvConfig, EnvParams] + [C._import_config(a) for a in C.ALGORITHMS]:
+        helps = C._field_help(cls)
+        for f in dataclasses.fields(cls):
+            assert helps.get(f.name), f"{cls.__name__}.{f.name} has no docstring"
+            assert "\n" not in helps[f.name], f"{cls.__name__}.{f.name}'s docstring is not one line"
+    wide = [ln for ln in C.help_text().splitlines() if len(ln) > C.HELP_WIDTH]
+    assert not wide, wide
 
 
 @pytest.mark.parametrize("args, expected", [

@@ -39,59 +39,62 @@ class A2CConfig:
     returns), gamma 0.99, RMSprop lr 7e-4 with alpha 0.99 and eps 1e-5 (PyTorch
     semantics: eps outside the square root), value coefficient 0.5, grad-norm
     clip 0.5, no advantage normalisation; entropy 0.01 (SB2 and the paper's run;
-    SB3 uses 0).
+    SB3 uses 0).  Why each default is what it is: ``docs/experiments/a2c.md``.
     """
 
-    total_timesteps: int = 10_000_000   # env steps over all envs
-    # -- many parallel envs (SB3 default: 1 env; the A3C paper: 16 workers).
-    # A2C takes one gradient step per rollout, so more envs mean larger, less
-    # noisy steps, not more of them; 512 envs x 5 steps = 2 560 samples per
-    # step keeps the batched simulator efficient and still gives several
-    # updates per second on 2 CPU cores.
+    total_timesteps: int = 10_000_000
+    """Environment steps per seed, all envs together."""
     num_envs: int = 512
+    """Parallel environments (SB3: 1; the A3C paper: 16 workers)."""
     num_steps: int = 5
-    # SB3's 7e-4.  2e-3 (meant to make up for there being few, large-batch
-    # steps) reached 44 % test-set success on an AMD EPYC but collapsed on an
-    # Intel Xeon (the same seed: 0 % from 0.7M steps on, 99.6 % collisions);
-    # 7e-4 there reached 85.6 % (best.jfc; the last chunk 78.9 %).
+    """Rollout steps per environment per update (SB3's)."""
     learning_rate: float = 7e-4
-    anneal_lr: bool = False             # SB3: constant
+    """RMSprop learning rate (SB3's)."""
+    anneal_lr: bool = False
+    """Decay the learning rate linearly to 0 (SB3: constant)."""
     rmsprop_alpha: float = 0.99
+    """RMSprop decay."""
     rmsprop_eps: float = 1e-5
-    # gamma 0.95, not the published 0.99: under 0.99 crawling "forever" is
-    # worth more than arriving in the paper reward (see DDPGConfig.gamma).
+    """RMSprop epsilon, outside the square root (PyTorch semantics)."""
     gamma: float = 0.95
+    """Discount factor (published 0.99, under which crawling beats arriving)."""
     gae_lambda: float = 1.0
+    """GAE lambda (1: plain n-step returns)."""
     ent_coef: float = 0.0
+    """Entropy bonus coefficient (SB3's 0; SB2 and the paper's run: 0.01)."""
     vf_coef: float = 0.5
+    """Value loss coefficient."""
     max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
     normalize_advantages: bool = False
-    # The highway pays ~10 per step (returns ~350): x0.1 keeps the value targets
-    # O(10), the scale vf_coef and the 0.5 grad-norm clip were tuned at.
+    """Normalise advantages per update (SB3: no)."""
     reward_scale: float = 0.1
-    # Bootstrap an episode that reaches its goal like a truncated one (see
-    # DDPGConfig.bootstrap_at_goal); off: the goal is terminal, as in the paper.
+    """Multiplies rewards for learning (returns ~350 become value targets ~35)."""
     bootstrap_at_goal: bool = False
-    # -- network: "auto" = the paper's conv encoder for [time, features]
-    # observations, an MLP for flat ones.  Separate actor and critic encoders,
-    # as the released A2C (tanh 64-64 MLPs) had.
+    """Bootstrap the goal-reaching step as if truncated (the paper: terminal)."""
+    # -- network
     network: str = "auto"
+    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
     shared_encoder: bool = False
-    # Conv along time with kernel = stride = 10 rows = one RL step of the paper
-    # preset: three non-overlapping windows over the 30-tick history (cheap on CPU).
+    """Actor and critic share one encoder (the released A2C had two tanh MLPs)."""
     conv_features: int = 16
+    """Filters of the other vehicles' 1-D convolution along time."""
     ego_conv_features: int = 4
-    # 0 = auto (networks.encoder_spec): kernel = stride = one RL step of rows
-    # where the history has a row per tick (the paper preset: 10), else the
-    # released code's kernel 2, stride 1 (the reference preset's 5 rows).
+    """Filters of the ego's 1-D convolution along time."""
     conv_kernel: int = 0
+    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
     conv_stride: int = 0
+    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
     conv_hidden: tuple[int, ...] = (64,)
+    """Dense layers after the convolutions."""
     conv_activation: str = "relu"
+    """Activation of the conv encoder."""
     mlp_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
     mlp_activation: str = "tanh"
+    """Activation of the MLP encoder."""
     log_std_init: float = 0.0
-
+    """Initial log standard deviation of the Gaussian policy."""
 
 class RunnerState(NamedTuple):
     """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""

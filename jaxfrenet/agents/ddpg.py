@@ -106,145 +106,104 @@ class DDPGConfig:
     The defaults are the paper's agent: it learns from its own driving alone,
     its critic on the observation its actor sees.  ``critic_input="state"``
     (an asymmetric critic) and ``demo="safe"`` (DDPGfD) are named options
-    that add information the paper's agent did not have.
+    that add information the paper's agent did not have.  Why each default is
+    what it is, with the runs that chose it: ``docs/experiments/ddpg.md``.
     """
 
-    # 1M steps: on the validation set the paper-setting agent's Average
-    # plateaus from about 0.4M steps on (docs/experiments/ddpg.md).
-    total_timesteps: int = 1_000_000    # env steps over all envs
-    # -- many parallel envs.  One update = one step of every env (num_envs
-    # transitions) + gradient_steps gradient steps.  On CPU the gradient
-    # steps, not the env, bound wall-clock learning: 256 envs keep an env
-    # step cheap (~3 ms), and 4 critic steps x 256 samples per 256 new
-    # transitions replay each transition 4x (CleanRL: 1x), which learned
-    # faster per second than 2 steps in our runs.
+    total_timesteps: int = 1_000_000
+    """Environment steps per seed, all envs together."""
+    # -- many parallel envs: one update = one step of every env + gradient_steps gradient steps.
     num_envs: int = 256
-    gradient_steps: int = 4             # gradient steps per update (6, before the demos: Average 81.8 against 88.7)
+    """Parallel environments; each update steps every one of them once."""
+    gradient_steps: int = 4
+    """Critic gradient steps per update (CleanRL: one per env step)."""
     batch_size: int = 256
-    # 1e6 (CleanRL) would be 3.6 GB of paper transitions even in float16 and
-    # ~4 000 updates stale; 2**18 holds the last ~1 000 updates (~1/10 of a
-    # run, the paper's 50k buffer was ~1/3 of its 170k steps) in 0.95 GB.
-    # Rounded up to a multiple of num_envs.
+    """Transitions per gradient step (the paper's run: 128)."""
     buffer_size: int = 262_144
-    learning_starts: int = 25_000       # env steps of uniform random actions before learning (CleanRL)
-    obs_dtype: str = replay.DEFAULT_OBS_DTYPE   # replay storage of observations (see replay.py)
-    max_replay_gib: float = 4.0         # refuse buffers above this (all seeds together)
-    num_seeds: int = 1                  # seeds trained at once under vmap: only budgets replay memory
-    # gamma 0.97, not 0.99.  The paper reward pays r_v > 0 for every step
-    # alive (even at standstill) and the 100-step limit is a truncation:
-    # where arriving ended the return (bootstrap_at_goal off), the
-    # bootstrapped value of crawling below 5 m/s "forever" under 0.99
-    # (r_v / (1 - gamma) ~ 520) beat arriving (~350), and a converged agent
-    # learned *not* to finish (measured: 94 % truncated, 0 % success), so
-    # 0.95 was the default.  With bootstrap_at_goal 0.99 finishes (97.9 %)
-    # but drives slowly (Speed 67, Average 86.6).  Table II Average, seeds
-    # 0 / 1 / 2 (seeds 1-2 in one vmapped run): 0.95 87.1 / 87.0 / 88.4
-    # (success 95.2 / 97.4 / 99.7 %), 0.97 88.7 / 86.7 / 87.7 (99.1 / 98.4
-    # / 97.6 %): the same within the seed spread, with fewer collisions.
+    """Replay transitions kept, rounded up to a multiple of num_envs (CleanRL: 1e6)."""
+    learning_starts: int = 25_000
+    """Env steps of uniform random actions before learning starts (CleanRL's)."""
+    obs_dtype: str = replay.DEFAULT_OBS_DTYPE
+    """Storage dtype of the replay's observations (see jaxfrenet.agents.replay)."""
+    max_replay_gib: float = 4.0
+    """GiB: refuse replay buffers larger than this, all seeds together."""
+    num_seeds: int = 1
+    """Seeds trained at once under vmap; here it only budgets the replay's memory."""
     gamma: float = 0.97
-    # 3-step returns (Rainbow's n; D4PG uses 5): the -10 of a collision
-    # reaches the decisions 3 s before it 3x faster.  n = 5 with gamma 0.99
-    # found the crawling optimum above within 2 minutes (the goal terminal);
-    # with the defaults of the time (no demonstrations, 1.5M steps) n = 1
-    # gave Average 83.6 and n = 5 86.9 (n = 3: 88.7).
+    """Discount factor (CleanRL 0.99, under which crawling beat arriving)."""
     n_step: int = 3
-    tau: float = 0.005                  # per actor/target update (CleanRL)
-    # 3e-4 (CleanRL's), 3x the paper's / Lillicrap's 1e-4: with the state critic
-    # (critic_input) seed 0 scored Average 89.0 against 88.2 with 1e-4 (256-unit
-    # critic; with the observation critic 3e-4 gave 87.5 against 86.8).
+    """Steps per n-step return (Rainbow's 3; 1 is DDPG's one-step target)."""
+    tau: float = 0.005
+    """Soft target-update rate per target update (the paper's run: 0.001)."""
     actor_lr: float = 3e-4
-    critic_lr: float = 1e-3             # CleanRL's 3e-4 for actor and critic learned ~2x slower here
-    # Linear decay to 0 over the run (CleanRL / PureJaxRL PPO's anneal_lr):
-    # DDPG's policy oscillates (deterministic success swung 78-95 % between
-    # evaluations 25 s apart); annealing lets the final policy settle.
+    """Actor Adam learning rate (the paper's run: 1e-4)."""
+    critic_lr: float = 1e-3
+    """Critic Adam learning rate (CleanRL: 3e-4)."""
     anneal_lr: bool = True
-    policy_frequency: int = 2           # critic steps per actor + target update; divides gradient_steps
-    max_grad_norm: float = 0.0          # 0 = no clipping (CleanRL / SB2 clip_norm=None)
-    # The highway pays ~10 per step: x0.1 keeps the critic's targets O(10)
-    # for a head initialised at +-3e-3 (Brax's reward_scaling).  Q metrics
-    # are in scaled units; reported returns are not.
+    """Decay both learning rates linearly to 0 over the run (CleanRL: constant)."""
+    policy_frequency: int = 2
+    """Critic steps per actor and target update; divides gradient_steps."""
+    max_grad_norm: float = 0.0
+    """Global gradient-norm clip; 0 = none (CleanRL, SB2)."""
     reward_scale: float = 0.1
+    """Multiplies rewards for learning; Q metrics are in these scaled units."""
     # -- exploration
-    noise: str = "gaussian"             # "gaussian" (CleanRL) or "ou" (the paper's run)
-    # Gaussian std in action units ([-1, 1] box).  (Without critic_layer_norm,
-    # 0.2 did not mend the seed spread: seeds 0-2 of one vmapped run reached
-    # 86.6 / 88.6 / 92.4 % test-set success, seed 0 trained alone 63.9 %.)
+    noise: str = "gaussian"
+    """Exploration noise: gaussian (CleanRL) or ou (the paper's run)."""
     exploration_noise: float = 0.1
-    ou_sigma: float = 0.5               # the paper's OU process (reset at each episode start)
+    """Std of the Gaussian action noise, in units of the [-1, 1] action box."""
+    ou_sigma: float = 0.5
+    """Ornstein-Uhlenbeck noise scale, reset each episode (the paper's run)."""
     ou_theta: float = 0.15
+    """Ornstein-Uhlenbeck mean reversion (the paper's run)."""
     ou_dt: float = 0.01
-    # -- TD3 (Fujimoto et al. 2018), each off by default.  With policy_frequency
-    # 2 (already the default, TD3's delayed actor) all three make TD3.
-    twin_critics: bool = False          # clipped double Q: the target takes the min of two critics
-    target_noise: float = 0.0           # target policy smoothing std in action units (TD3: 0.2); 0 = off
-    target_noise_clip: float = 0.5      # |smoothing noise| clip (TD3: 0.5)
-    # -- networks: "auto" = the paper's conv encoder for [time, features]
-    # observations, an MLP for flat ones.  Actor and critic have their own
-    # encoders (the paper's DDPG: each had its own extractor copy).
+    """Ornstein-Uhlenbeck time step (the paper's run)."""
+    # -- TD3 (Fujimoto et al. 2018), off by default; with policy_frequency 2 all three make TD3.
+    twin_critics: bool = False
+    """Clipped double Q: the target takes the smaller of two critics (TD3)."""
+    target_noise: float = 0.0
+    """Target-policy smoothing std in action units; 0 = off (TD3: 0.2)."""
+    target_noise_clip: float = 0.5
+    """Clip of the target smoothing noise, in action units (TD3's)."""
+    # -- networks: actor and critic have their own encoders (the paper's DDPG: each its own copy).
     network: str = "auto"
-    # Conv along time with kernel = stride = 10 rows = one RL step of the
-    # paper preset: three windows over the 30-tick history.  Measured on 2
-    # CPU cores: an update (256 envs, 4 critic + 2 actor steps) takes ~24 ms
-    # with it, ~100 ms with a kernel-3 stride-1 32-filter conv + 256 dense,
-    # which would leave only a quarter of the gradient steps in 10 minutes.
+    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
     conv_features: int = 16
+    """Filters of the other vehicles' 1-D convolution along time."""
     ego_conv_features: int = 4
-    # 0 = auto (networks.encoder_spec): kernel = stride = one RL step of rows
-    # where the history has a row per tick (the paper preset: 10), else the
-    # released code's kernel 2, stride 1 (the reference preset's 5 rows).
+    """Filters of the ego's 1-D convolution along time."""
     conv_kernel: int = 0
+    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
     conv_stride: int = 0
+    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
     conv_hidden: tuple[int, ...] = (64,)
-    conv_activation: str = "relu"       # the paper's extractor used ReLU
+    """Dense layers after the convolutions."""
+    conv_activation: str = "relu"
+    """Activation of the conv encoder (the paper's extractor: ReLU)."""
     mlp_hidden: tuple[int, ...] = (256,)
+    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
     mlp_activation: str = "relu"
-    actor_hidden: tuple[int, ...] = (64, 64)    # the paper's heads
+    """Activation of the MLP encoder."""
+    actor_hidden: tuple[int, ...] = (64, 64)
+    """The actor's hidden layers after its encoder (the paper's heads)."""
     critic_hidden: tuple[int, ...] = (64, 64)
-    # LayerNorm before each of the critic's hidden ReLUs (RLPD, BRO; not in
-    # the paper or CleanRL).  It made DDPG reliable here (test-set success,
-    # 1.5M steps, gamma 0.95, bootstrap_at_goal off): off, seed 0 88.6 % but
-    # seeds 1-2 63.4 / 64.6 % (their training success stuck at 0.63-0.65
-    # from 500k steps on); on, seed 0 97.1 %, seeds 1-2 95.2 / 98.6 %, and
-    # seeds 0-2 vmapped 98.3 / 96.4 / 94.0 %, past 80 % training success
-    # within 30 s of training.
+    """The observation critic's hidden layers after its encoder (the paper's heads)."""
     critic_layer_norm: bool = True
-    # Bootstrap the step that reaches the goal (500 m) as if truncated: the
-    # finish line ends the evaluation, not the driving (Pardo et al. 2018,
-    # "Time Limits in Reinforcement Learning", on limits that are not part of
-    # the task).  The paper reward pays r_v > 0 every step alive, so where
-    # arriving ends the return an agent earns more by arriving later; here
-    # only a collision (or leaving the road) ends it.  Measured with gamma
-    # 0.95 (1000 test scenarios, Table II Average): seed 0 85.6 -> 87.1
-    # (Speed 73 -> 79), seeds 1-2 (vmapped) 85.0 / 84.3 -> 87.0 / 88.4.
+    """LayerNorm before each critic hidden ReLU (RLPD, BRO; not in the paper)."""
     bootstrap_at_goal: bool = True
-    # -- asymmetric actor-critic (Pinto et al. 2018): "state" trains the
-    # critic on the env's exact state (``env.state_features``: no perception
-    # noise, no history, the other vehicles' relative speeds), the actor on
-    # the paper observation.  Only the actor drives, in training and
-    # evaluation, so the agent stays end-to-end on what it perceives; the
-    # critic, used only to train it, no longer has to infer speeds from 30
-    # noisy ticks.  "observation": the paper's critic (its own conv encoder).
-    # "auto": "state" where the env has state_features (the highway), else
-    # "observation" (the probe envs).
-    critic_input: str = "observation"   # critic learns from: observation (the paper's), state (exact), or auto
-    # The state critic's MLP: the first size is its state layer, the action
-    # joins before the last.  128 units trained as well as 256 in 73 % of the
-    # time (seed 0, actor_lr 1e-4: Average 88.5 against 88.2).
+    """Bootstrap the goal-reaching step as if truncated (the paper: terminal)."""
+    # -- asymmetric actor-critic (Pinto et al. 2018): only the actor drives, on the observation.
+    critic_input: str = "observation"
+    """Critic learns from: observation (the paper's), state (exact), or auto."""
     state_critic_hidden: tuple[int, ...] = (128, 128, 128)
-    # -- demonstrations (DDPGfD, Vecerik et al. 2017; the Q-filter of Nair et
-    # al. 2018): "safe" or "agile" drives the first demo_envs = round(
-    # demo_fraction * num_envs) envs with that baseline (jaxfrenet.agents.
-    # baselines, on the env's state) for the whole run, so a quarter of the
-    # replay shows how it changes lanes; the actor's loss
-    # adds bc_weight * mean|Q| * |mu(o) - a|^2 on those transitions where the
-    # critic rates the demonstrated action above the actor's.  "none": DDPG.
-    # "custom": make_learner's demonstrator argument (envs without baselines).
-    # "auto": "safe" where the baselines drive the env (the paper preset's
-    # continuous trajectories), else "none" (the reference preset, probes).
-    demo: str = "none"                  # baseline whose driving fills part of the replay: none, safe, agile, auto, custom
-    demo_fraction: float = 0.25         # share of the envs the demonstrator drives (0.5: the same Average)
-    bc_weight: float = 0.4              # Q-filtered cloning weight on |mu - a|^2 summed over the action (TD3+BC: 1 / 2.5)
-
+    """State critic's MLP layers; the action joins before the last."""
+    # -- demonstrations (DDPGfD, Vecerik et al. 2017; the Q-filter of Nair et al. 2018)
+    demo: str = "none"
+    """Demonstrating baseline: none, safe, agile, auto, or custom (DDPGfD)."""
+    demo_fraction: float = 0.25
+    """Share of the envs the demonstrator drives (envs [0, demo_envs))."""
+    bc_weight: float = 0.4
+    """Q-filtered cloning weight on |mu(o) - a|^2 (TD3+BC's 1 / 2.5)."""
 
 class RunnerState(NamedTuple):
     """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""

@@ -62,66 +62,77 @@ class DQNConfig:
     steps, hard target copy every 500 env steps (= every 50 gradient steps),
     epsilon 1 -> 0.05 over half the run, MSE loss.  SB2 (the paper's code
     base): Adam 5e-4, buffer 50 000, batch 32, double Q, target every 500
-    steps, Huber loss, epsilon 1 -> 0.02 over 10 % of the run.
+    steps, Huber loss, epsilon 1 -> 0.02 over 10 % of the run.  Why each
+    default is what it is: ``docs/experiments/dqn.md``.
     """
 
-    total_timesteps: int = 2_000_000    # env steps over all envs (~5 min on 2 CPU cores)
-    # -- many parallel envs.  One update = one epsilon-greedy step of every env
-    # (num_envs transitions) + gradient_steps gradient steps of batch_size:
-    # 256 envs and 2 x 256 samples replay each transition twice (CleanRL's
-    # 128 samples per 10 env steps: 13x) -- on the highway transitions are
-    # cheap and gradient steps are what a CPU second buys.
+    total_timesteps: int = 2_000_000
+    """Environment steps per seed, all envs together."""
+    # -- many parallel envs: one update = one epsilon-greedy step of every env + gradient_steps steps.
     num_envs: int = 256
+    """Parallel environments; each update steps every one of them once."""
     gradient_steps: int = 2
+    """Gradient steps per update (CleanRL: one per 10 env steps)."""
     batch_size: int = 256
-    # 10 000 (CleanRL) would hold only 40 updates of 256 envs; 2**18 holds
-    # ~1 000 updates in 0.95 GB (float16 observations).  Rounded up to a
-    # multiple of num_envs.
+    """Transitions per gradient step (CleanRL: 128)."""
     buffer_size: int = 262_144
-    learning_starts: int = 10_000       # env steps before the first gradient step (CleanRL)
-    obs_dtype: str = replay.DEFAULT_OBS_DTYPE   # replay storage of observations (see replay.py)
-    max_replay_gib: float = 4.0         # refuse buffers above this (all seeds together)
-    num_seeds: int = 1                  # seeds trained at once under vmap: only budgets replay memory
+    """Replay transitions kept, rounded up to a multiple of num_envs (CleanRL: 1e4)."""
+    learning_starts: int = 10_000
+    """Env steps before the first gradient step (CleanRL's)."""
+    obs_dtype: str = replay.DEFAULT_OBS_DTYPE
+    """Storage dtype of the replay's observations (see jaxfrenet.agents.replay)."""
+    max_replay_gib: float = 4.0
+    """GiB: refuse replay buffers larger than this, all seeds together."""
+    num_seeds: int = 1
+    """Seeds trained at once under vmap; here it only budgets the replay's memory."""
     learning_rate: float = 2.5e-4
-    # 0.99 (unlike DDPG's 0.97): the discrete mode's speed comes from the IDM,
-    # so the agent cannot crawl to avoid arriving (see DDPGConfig.gamma).
+    """Adam learning rate (CleanRL's)."""
     gamma: float = 0.99
-    n_step: int = 3                     # n-step returns (Rainbow's 3; 1 = DQN's one-step target)
-    # Target update every target_update_interval *gradient* steps (CleanRL:
-    # every 500 env steps at one gradient step per 10 = every 50), polyak with
-    # tau (1 = the hard copy of CleanRL / SB).
+    """Discount factor (the IDM sets the speed, so the agent cannot crawl)."""
+    n_step: int = 3
+    """Steps per n-step return (Rainbow's 3; 1 is DQN's one-step target)."""
     target_update_interval: int = 50
+    """Gradient steps between target updates (CleanRL: every 500 env steps)."""
     tau: float = 1.0
-    double_q: bool = True               # the paper's "double DQN"
+    """Polyak rate of a target update; 1 = the hard copy of CleanRL and SB."""
+    double_q: bool = True
+    """Double Q-learning targets (the paper's "double DQN")."""
     loss: str = "huber"
+    """TD loss: huber (SB's) or mse (CleanRL's)."""
     huber_delta: float = 1.0
-    max_grad_norm: float = 10.0         # SB3's DQN default; 0 = no clipping
-    # The highway pays ~10 per step: x0.1 keeps Q O(10), the scale the Huber
-    # delta and the gradient clip assume.  Q metrics are in scaled units;
-    # reported returns are not.
+    """Huber loss threshold, in scaled Q units."""
+    max_grad_norm: float = 10.0
+    """Global gradient-norm clip (SB3's DQN default); 0 = none."""
     reward_scale: float = 0.1
+    """Multiplies rewards for learning; Q metrics are in these scaled units."""
     # -- epsilon-greedy, linear over env steps
     start_e: float = 1.0
+    """Initial exploration rate (epsilon)."""
     end_e: float = 0.05
+    """Final exploration rate (CleanRL's; SB2: 0.02)."""
     exploration_fraction: float = 0.5
-    # -- network: the same encoder as the continuous agent (the paper; the
-    # same fields and defaults as DDPGConfig), then Q over the actions.
-    # "auto" = the conv encoder for [time, features] observations, an MLP
-    # for flat ones.
+    """Fraction of the run epsilon decays over (CleanRL's; SB2: 0.1)."""
+    # -- network: the continuous agent's encoder (the paper; DDPGConfig's fields), then Q over actions
     network: str = "auto"
+    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
     conv_features: int = 16
+    """Filters of the other vehicles' 1-D convolution along time."""
     ego_conv_features: int = 4
-    # 0 = auto (networks.encoder_spec): kernel = stride = one RL step of rows
-    # where the history has a row per tick (the paper preset: 10), else the
-    # released code's kernel 2, stride 1 (the reference preset's 5 rows).
+    """Filters of the ego's 1-D convolution along time."""
     conv_kernel: int = 0
+    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
     conv_stride: int = 0
+    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
     conv_hidden: tuple[int, ...] = (64,)
+    """Dense layers after the convolutions."""
     conv_activation: str = "relu"
+    """Activation of the conv encoder."""
     mlp_hidden: tuple[int, ...] = (256,)
+    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
     mlp_activation: str = "relu"
+    """Activation of the MLP encoder."""
     q_hidden: tuple[int, ...] = (64,)
-
+    """Hidden layers of the Q head after the encoder."""
 
 class RunnerState(NamedTuple):
     """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""

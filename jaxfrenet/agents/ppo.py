@@ -38,69 +38,69 @@ class PPOConfig:
 
     Published defaults (CleanRL ``ppo.py`` / PureJaxRL): clip 0.2, GAE lambda 0.95,
     gamma 0.99, 4 epochs x 4 minibatches, entropy 0.01, value coefficient 0.5,
-    grad-norm clip 0.5, Adam 2.5e-4 (eps 1e-5) annealed linearly to 0.
+    grad-norm clip 0.5, Adam 2.5e-4 (eps 1e-5) annealed linearly to 0.  Why each
+    default is what it is: ``docs/experiments/ppo.md``.
     """
 
-    total_timesteps: int = 10_000_000   # env steps over all envs
-    # -- many parallel envs (CleanRL: 8 envs x 128 steps).  4096 envs keep the
-    # batched simulator efficient; 16 steps then give a 65 536-sample batch, so
-    # each update still sees ~2 000 finished episodes, and GAE's 0.95 x 0.99
-    # horizon (~17 steps) is covered by the rollout plus the bootstrap.
+    total_timesteps: int = 10_000_000
+    """Environment steps per seed, all envs together."""
     num_envs: int = 4096
+    """Parallel environments (CleanRL: 8)."""
     num_steps: int = 16
+    """Rollout steps per environment per update (CleanRL: 128)."""
     num_epochs: int = 4
-    num_minibatches: int = 4            # 16 384 samples each
-    # 2.5e-4 was tuned for 1 024-sample minibatches; ours are 16x larger, i.e.
-    # far less noisy, and take 16x fewer steps per env step, so a larger step
-    # is safe and needed (Brax's PPO uses 3e-4 .. 1e-3 for the same reason).
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per epoch (16 384 samples each at the defaults)."""
     learning_rate: float = 1e-3
+    """Adam learning rate (CleanRL: 2.5e-4, for 16x smaller minibatches)."""
     anneal_lr: bool = True
+    """Decay the learning rate linearly to 0 over the run."""
     adam_eps: float = 1e-5
-    # gamma 0.95, not the published 0.99: the paper reward pays every step
-    # alive and the step limit truncates (bootstrapped), so under 0.99
-    # crawling "forever" is worth more than arriving (see DDPGConfig.gamma).
-    # Measured on the default run: 69.6 % test-set success with 0.99 (Speed
-    # 48), 92.5 % with 0.95 (Speed 66).
+    """Adam epsilon."""
     gamma: float = 0.95
+    """Discount factor (published 0.99, under which crawling beats arriving)."""
     gae_lambda: float = 0.95
+    """GAE lambda."""
     clip_eps: float = 0.2
-    clip_value: bool = True             # CleanRL's clip_vloss: value clipped with clip_eps too
+    """PPO clip range."""
+    clip_value: bool = True
+    """Clip the value loss with clip_eps too (CleanRL's clip_vloss)."""
     ent_coef: float = 0.01
+    """Entropy bonus coefficient."""
     vf_coef: float = 0.5
+    """Value loss coefficient."""
     max_grad_norm: float = 0.5
-    normalize_advantages: bool = True   # per minibatch, as CleanRL
-    # The highway pays ~10 per step (returns ~350): x0.1 keeps the value targets
-    # O(10), the scale vf_coef 0.5 and the 0.5 grad-norm clip were tuned at,
-    # so the value loss does not swamp the shared encoder (Brax's reward_scaling).
+    """Global gradient-norm clip."""
+    normalize_advantages: bool = True
+    """Normalise advantages per minibatch (as CleanRL)."""
     reward_scale: float = 0.1
-    # Bootstrap an episode that reaches its goal like a truncated one (see
-    # DDPGConfig.bootstrap_at_goal); off: the goal is terminal, as in the paper.
-    # On did not help PPO (seed 0, 10M steps, 1000 test scenarios): 91.8 %
-    # success, Table II Average 77.0, against 92.5 % and 78.2 off.
+    """Multiplies rewards for learning (returns ~350 become value targets ~35)."""
     bootstrap_at_goal: bool = False
-    # -- network: "auto" = the paper's conv encoder for [time, features]
-    # observations, an MLP for flat ones.
+    """Bootstrap the goal-reaching step as if truncated (the paper: terminal)."""
+    # -- network
     network: str = "auto"
-    # The released PPO2 shared one extractor between policy and value; sharing
-    # also halves the encoder's cost, which dominates an update on CPU.
+    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
     shared_encoder: bool = True
-    # Conv along time with kernel = stride = 10 rows = one RL step of the paper
-    # preset (10 ticks): three non-overlapping windows over the 30-tick
-    # history.  Measured on 2 CPU cores: a kernel-3 stride-1 32-filter conv +
-    # 256 dense costs ~8x more per sample and would cap PPO far below 20k steps/s.
+    """Policy and value share one encoder (the released PPO2's)."""
     conv_features: int = 16
+    """Filters of the other vehicles' 1-D convolution along time."""
     ego_conv_features: int = 4
-    # 0 = auto (networks.encoder_spec): kernel = stride = one RL step of rows
-    # where the history has a row per tick (the paper preset: 10), else the
-    # released code's kernel 2, stride 1 (the reference preset's 5 rows).
+    """Filters of the ego's 1-D convolution along time."""
     conv_kernel: int = 0
+    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
     conv_stride: int = 0
+    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
     conv_hidden: tuple[int, ...] = (64,)
-    conv_activation: str = "relu"       # the paper's extractor used ReLU
+    """Dense layers after the convolutions."""
+    conv_activation: str = "relu"
+    """Activation of the conv encoder (the paper's extractor: ReLU)."""
     mlp_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
     mlp_activation: str = "tanh"
+    """Activation of the MLP encoder."""
     log_std_init: float = 0.0
-
+    """Initial log standard deviation of the Gaussian policy."""
 
 class RunnerState(NamedTuple):
     """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""

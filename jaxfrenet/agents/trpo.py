@@ -53,62 +53,71 @@ class TRPOConfig:
     Published defaults (SB2 ``TRPO``): 1 024 steps per batch, max KL 0.01, 10 CG
     iterations, CG damping 0.01, gamma 0.99, GAE lambda 0.98, entropy 0, value
     function: Adam 3e-4, 3 iterations over minibatches of 128; Fisher-vector
-    products on every 5th sample; 10 halvings in the line search.
+    products on every 5th sample; 10 halvings in the line search.  Why each
+    default is what it is: ``docs/experiments/trpo.md``.
     """
 
-    total_timesteps: int = 10_000_000   # env steps over all envs
-    # -- many parallel envs (SB2: 1 env x 1 024 steps).  Each update can move
-    # the policy only max_kl, so wall-clock progress comes from many cheap
-    # updates: 1 024 envs x 8 steps = 8 192 samples, 8x SB2's batch (better
-    # gradient and Fisher estimates), still several updates per second.
+    total_timesteps: int = 10_000_000
+    """Environment steps per seed, all envs together."""
     num_envs: int = 1024
+    """Parallel environments (SB2: 1)."""
     num_steps: int = 8
-    # gamma 0.95, not the published 0.99: under 0.99 crawling "forever" is
-    # worth more than arriving in the paper reward (see DDPGConfig.gamma).
+    """Rollout steps per environment per update (SB2: 1 024 steps of one env)."""
     gamma: float = 0.95
+    """Discount factor (published 0.99, under which crawling beats arriving)."""
     gae_lambda: float = 0.98
+    """GAE lambda."""
     max_kl: float = 0.01
+    """Trust region: the bound on the mean KL of one policy step."""
     cg_iters: int = 10
+    """Conjugate-gradient iterations."""
     cg_damping: float = 0.01
+    """Damping added to the Fisher-vector product."""
     cg_residual_tol: float = 1e-10
+    """Stop conjugate gradient below this residual."""
     line_search_steps: int = 10
+    """Backtracking line-search steps."""
     line_search_shrink: float = 0.5
-    fvp_subsample: int = 5              # Fisher-vector products on every 5th sample
+    """Step shrink factor per line-search step."""
+    fvp_subsample: int = 5
+    """Fisher-vector products on every n-th sample."""
     ent_coef: float = 0.0
-    normalize_advantages: bool = True   # baselines standardises the advantages
+    """Entropy bonus coefficient."""
+    normalize_advantages: bool = True
+    """Standardise the advantages per update (as baselines does)."""
     vf_lr: float = 3e-4
-    vf_iters: int = 3                   # passes over the batch per update
-    # SB2: 1 024 / 128 = 8 minibatches per epoch; we keep the count (so the
-    # value function gets the same number of Adam steps per update), each
-    # minibatch 8x larger.
+    """Value-function Adam learning rate."""
+    vf_iters: int = 3
+    """Value-function passes over the batch per update."""
     vf_minibatches: int = 8
-    # The highway pays ~10 per step (returns ~350): x0.1 keeps the value targets
-    # O(10), where Adam's 3e-4 steps can follow them.
+    """Value-function minibatches per pass (SB2's count, each 8x larger)."""
     reward_scale: float = 0.1
-    # Bootstrap an episode that reaches its goal like a truncated one (see
-    # DDPGConfig.bootstrap_at_goal); off: the goal is terminal, as in the paper.
+    """Multiplies rewards for learning (returns ~350 become value targets ~35)."""
     bootstrap_at_goal: bool = False
-    # -- network: "auto" = the paper's conv encoder for [time, features]
-    # observations, an MLP for flat ones.  The policy and the value function
-    # have their own encoders (the released TRPO: separate tanh 64-64 MLPs);
-    # TRPO steps the policy alone, so they cannot be shared.
+    """Bootstrap the goal-reaching step as if truncated (the paper: terminal)."""
+    # -- network
     network: str = "auto"
+    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
     shared_encoder: bool = False
-    # Conv along time with kernel = stride = 10 rows = one RL step of the paper
-    # preset: three non-overlapping windows over the 30-tick history (cheap on CPU).
+    """Must be False: TRPO steps the policy alone, apart from the value."""
     conv_features: int = 16
+    """Filters of the other vehicles' 1-D convolution along time."""
     ego_conv_features: int = 4
-    # 0 = auto (networks.encoder_spec): kernel = stride = one RL step of rows
-    # where the history has a row per tick (the paper preset: 10), else the
-    # released code's kernel 2, stride 1 (the reference preset's 5 rows).
+    """Filters of the ego's 1-D convolution along time."""
     conv_kernel: int = 0
+    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
     conv_stride: int = 0
+    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
     conv_hidden: tuple[int, ...] = (64,)
+    """Dense layers after the convolutions."""
     conv_activation: str = "relu"
+    """Activation of the conv encoder."""
     mlp_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
     mlp_activation: str = "tanh"
+    """Activation of the MLP encoder."""
     log_std_init: float = 0.0
-
+    """Initial log standard deviation of the Gaussian policy."""
 
 class RunnerState(NamedTuple):
     """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""

@@ -67,66 +67,115 @@ class EnvParams:
     """Traced environment parameters.  Defaults are the ``paper`` preset.
 
     See ``HighwayEnv.default_params`` for the ``reference`` preset values and
-    ``docs`` in the README for the reasoning behind every choice marked *ours*.
+    ``docs/design.md`` for the reasoning behind every choice marked *ours*.
     """
 
-    dt: F = 0.1                      # s, one simulator tick
+    dt: F = 0.1
+    """s, one simulator tick."""
     # --- task -------------------------------------------------------------
-    v_target: F = 13.89              # m/s, ego target speed (paper code: 50 km/h)
-    v_max: F = 25.0                  # m/s, speed normaliser in the reward and observation
-    episode_distance: F = 500.0      # m travelled that ends an episode as a success
-    max_steps: int = 100               # RL steps before truncation (ours)
+    v_target: F = 13.89
+    """m/s, ego target speed (paper code: 50 km/h)."""
+    v_max: F = 25.0
+    """m/s, speed normaliser in the reward and observation."""
+    episode_distance: F = 500.0
+    """m travelled that ends an episode as a success."""
+    max_steps: int = 100
+    """RL steps before truncation (ours)."""
     # --- reward (paper eq. 8-10) -------------------------------------------
-    w_speed: F = 10.0                # w_v+
-    w_speed_width: F = 5.0           # w_v, bell width exp(-e^2 / (w_v v_max))
-    w_lc_plus: F = 0.07              # w_lc+
-    w_lc_minus: F = 0.2              # w_lc-
-    lc_gain_threshold: F = 0.08      # relative speed gain for a rewarded lane change
-    collision_reward: F = -10.0      # reward of a step that ends in a collision (replaces the shaped reward)
-    offroad_reward: F = -10.0        # reward of leaving the road (paper) or of an illegal lane request (reference)
+    w_speed: F = 10.0
+    """w_v+: the speed reward's peak, paid per step at the target speed."""
+    w_speed_width: F = 5.0
+    """w_v: the speed bell's width, exp(-e^2 / (w_v v_max))."""
+    w_lc_plus: F = 0.07
+    """w_lc+: the bonus share of r_v for a lane change that gains speed."""
+    w_lc_minus: F = 0.2
+    """w_lc-: the penalty share of r_v for a lane change that gains none."""
+    lc_gain_threshold: F = 0.08
+    """Relative speed gain above which a lane change is rewarded."""
+    collision_reward: F = -10.0
+    """Reward of a step that ends in a collision (replaces the shaped reward)."""
+    offroad_reward: F = -10.0
+    """Reward of leaving the road (paper) or of an illegal lane request (reference)."""
     # --- ego ----------------------------------------------------------------
-    ego_a_max: F = 4.0               # m/s^2, the ego's longitudinal acceleration limit (ours)
-    ego_b_max: F = 8.0               # m/s^2, the ego's braking limit (ours)
-    ego_v_init_min: F = 6.0          # m/s, lower end of the initial speed range at reset (ours)
-    ego_v_init_max: F = 14.0         # m/s, upper end of the initial speed range
-    ego_idm: IDMParams = struct.field(default_factory=IDMParams)  # cruise control (IDM modes)
+    ego_a_max: F = 4.0
+    """m/s^2, the ego's longitudinal acceleration limit (ours)."""
+    ego_b_max: F = 8.0
+    """m/s^2, the ego's braking limit (ours)."""
+    ego_v_init_min: F = 6.0
+    """m/s, lower end of the initial speed range at reset (ours)."""
+    ego_v_init_max: F = 14.0
+    """m/s, upper end of the initial speed range."""
+    ego_idm: IDMParams = struct.field(default_factory=IDMParams)
+    """The ego's cruise control (the IDM of the lane-level modes)."""
     # --- action mapping: [-1, 1] -> physical, affine ---------------------------
-    v_f_min: F = 0.0                 # m/s, v_f at action -1 (the action maps [-1, 1] affinely)
-    v_f_max: F = 25.0                # m/s, v_f at action +1
-    d_f_min: F = -5.25               # m, d_f at action -1: the right road edge
-    d_f_max: F = 8.75                # m, d_f at action +1: the left road edge
-    t_f_min: F = 3.0                 # s, t_f at action -1 (the code's lattice used 3 and 6 s)
-    t_f_max: F = 6.0                 # s, t_f at action +1
-    lane_change_duration: F = 4.0    # s, lateral quintic of a lane-level command (ours)
-    lane_threshold: F = 0.33         # |a| above which a 1-D lateral action asks for a lane change
+    v_f_min: F = 0.0
+    """m/s, v_f at action -1 (the action maps [-1, 1] affinely)."""
+    v_f_max: F = 25.0
+    """m/s, v_f at action +1."""
+    d_f_min: F = -5.25
+    """m, d_f at action -1: the right road edge."""
+    d_f_max: F = 8.75
+    """m, d_f at action +1: the left road edge."""
+    t_f_min: F = 3.0
+    """s, t_f at action -1 (the code's lattice used 3 and 6 s)."""
+    t_f_max: F = 6.0
+    """s, t_f at action +1."""
+    lane_change_duration: F = 4.0
+    """s, lateral quintic of a lane-level command (ours)."""
+    lane_threshold: F = 0.33
+    """|a| above which a 1-D lateral action asks for a lane change."""
     # --- lane_planner="lattice": the discrete commands' local planner ------------
     lattice: LatticeParams = struct.field(default_factory=LatticeParams)
-    lattice_lookahead: F = 1.0       # s, IDM speed target = v + a_IDM * lookahead
+    """The lattice planner of lane_planner="lattice" (the discrete commands' local planner)."""
+    lattice_lookahead: F = 1.0
+    """s, IDM speed target = v + a_IDM * lookahead."""
     # --- observation ------------------------------------------------------------
-    sensing_range: F = 100.0         # m, normaliser of the region offsets
-    obs_noise: F = 0.01              # std of Gaussian noise on vehicle features
-    ref_s_scale: F = 3000.0          # reference preset: offsets / MAX_S
-    ref_speed_scale: F = 25.0        # reference preset: ego speed / MAX_SPEED
+    sensing_range: F = 100.0
+    """m, normaliser of the region offsets."""
+    obs_noise: F = 0.01
+    """std of Gaussian noise on vehicle features."""
+    ref_s_scale: F = 3000.0
+    """reference preset: offsets / MAX_S."""
+    ref_speed_scale: F = 25.0
+    """reference preset: ego speed / MAX_SPEED."""
     # --- traffic generation (paper preset, ours) -----------------------------
-    density_min: F = 0.5             # each traffic slot is filled with prob rho ~ U(min, max)
-    density_max: F = 1.0             # upper end of the traffic density range
-    lane_speed_min: F = 7.0          # m/s, lower end of a lane's base speed ~ U(min, max)
-    lane_speed_max: F = 13.0         # m/s, upper end of a lane's base speed
-    speed_jitter: F = 0.8            # m/s, per-vehicle spread around the lane speed
-    spawn_behind: F = 60.0           # m, traffic spawns up to this far behind the ego
-    spawn_ahead: F = 240.0           # m, traffic spawns up to this far ahead of the ego
-    spawn_jitter: F = 0.5            # fraction of a vehicle's share of the window it may move
-    spawn_clear_behind: F = 25.0     # m, no traffic this close behind the ego in its lane
-    spawn_clear_ahead: F = 35.0      # m, ... and ahead
+    density_min: F = 0.5
+    """each traffic slot is filled with prob rho ~ U(min, max)."""
+    density_max: F = 1.0
+    """upper end of the traffic density range."""
+    lane_speed_min: F = 7.0
+    """m/s, lower end of a lane's base speed ~ U(min, max)."""
+    lane_speed_max: F = 13.0
+    """m/s, upper end of a lane's base speed."""
+    speed_jitter: F = 0.8
+    """m/s, per-vehicle spread around the lane speed."""
+    spawn_behind: F = 60.0
+    """m, traffic spawns up to this far behind the ego."""
+    spawn_ahead: F = 240.0
+    """m, traffic spawns up to this far ahead of the ego."""
+    spawn_jitter: F = 0.5
+    """fraction of a vehicle's share of the window it may move."""
+    spawn_clear_behind: F = 25.0
+    """m, no traffic this close behind the ego in its lane."""
+    spawn_clear_ahead: F = 35.0
+    """m, no traffic this close ahead of the ego in its lane."""
     pool: VehiclePool = struct.field(default_factory=VehiclePool.paper)
-    traffic_idm_delta: F = 4.0       # IDM acceleration exponent delta of the traffic
-    traffic_max_decel: F = 9.0       # m/s^2, the traffic's braking limit
+    """Vehicle types the traffic is drawn from (VehiclePool.paper / .reference)."""
+    traffic_idm_delta: F = 4.0
+    """IDM acceleration exponent delta of the traffic."""
+    traffic_max_decel: F = 9.0
+    """m/s^2, the traffic's braking limit."""
     traffic_mobil: MOBILParams = struct.field(default_factory=MOBILParams)
-    traffic_lane_change_duration: F = 3.0  # s, duration of a traffic lane change (MOBIL mode)
-    lateral_margin: F = 0.3          # m, a vehicle within this of lateral overlap still leads
+    """MOBIL parameters of the traffic's lane changes (traffic_lane_changes)."""
+    traffic_lane_change_duration: F = 3.0
+    """s, duration of a traffic lane change (MOBIL mode)."""
+    lateral_margin: F = 0.3
+    """m, a vehicle within this of lateral overlap still leads."""
     # --- reference preset traffic (the released code) ---------------------------
-    ref_v0_min: F = 8.33             # m/s, reference preset: traffic desired speed lower end (the code's 30-40 km/h)
-    ref_v0_max: F = 11.11            # m/s, reference preset: traffic desired speed upper end
+    ref_v0_min: F = 8.33
+    """m/s, reference preset: lowest traffic desired speed (the code's 30 km/h)."""
+    ref_v0_max: F = 11.11
+    """m/s, reference preset: highest traffic desired speed (the code's 40 km/h)."""
 
 
 @struct.dataclass

@@ -62,8 +62,8 @@ class LatticeGrid:
     horizon_points: int = 20
     # Environments planned at a time (0: all at once).  Larger batches are
     # planned in sequential chunks of this size so that the [C, K, chunk]
-    # intermediates stay in the core's cache: at 4096 environments on a 2-core
-    # EPYC, chunks of 128 plan ~5x faster than one pass over all of them.
+    # intermediates stay in the core's cache: at 4096 environments, chunks of
+    # 128 plan ~5x faster than one pass over all of them (docs/performance.md).
     chunk: int = 128
 
     @property
