@@ -1,8 +1,8 @@
 """``python -m benchmarks quick|full``: the whole benchmark suite, one command.
 
 Each part writes JSON with the machine's description to ``benchmarks/results/``
-and a plot; ``python -m benchmarks.readme_table`` then rewrites the README's
-performance table from those files (no hand-typed figures).
+and a plot; ``python -m benchmarks.readme_table`` then rewrites the README's and the docs'
+performance tables from those files (no hand-typed figures).
 
     quick   ~10 min on 2 cores: the headline figures at reduced budgets
     full    the complete sweeps and the 10-minute training runs (hours)

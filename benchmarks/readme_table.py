@@ -1,27 +1,29 @@
-"""Rewrites the README's performance section from ``benchmarks/results/*.json``.
+"""Writes the generated blocks of the README and the docs pages from ``benchmarks/results/``.
 
-    python -m benchmarks.readme_table            # updates README.md in place
-    python -m benchmarks.readme_table --print    # prints the section instead
+    python -m benchmarks.readme_table            # rewrites every block in place
+    python -m benchmarks.readme_table --print    # prints the README's blocks instead
+    python -m benchmarks.readme_table --check    # exits 1 naming each block that is out of date
 
-The sections sit between ``<!-- benchmarks:start/end -->``,
-``<!-- learning-curve:start/end -->`` (the main job's run, ``results/main_job/``),
-``<!-- evaluation:start/end -->`` (Table II on the sealed test set from
-``results/evaluation/table-test.json``, and the claims table),
-``<!-- sensitivity:start/end -->`` and ``<!-- difficulty:start/end -->``; every
-number in them comes from a results file.
+A block sits between ``<!-- name:start -->`` and ``<!-- name:end -->`` in one of the files of
+:data:`TARGETS` and holds only what this script writes there; every number in it comes from a
+results file.  The README shows Table II on the sealed test set and the simulator's throughput;
+the docs pages hold the rest (the claims, the metric readings, the difficulty sweep, the main
+job's run, every benchmark table, the ``--help`` reference).  Figures are linked relative to the
+page that shows them.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 from jaxfrenet.evaluate import markdown_table
 
-RESULTS = Path(__file__).resolve().parent / "results"
-README = Path(__file__).resolve().parents[1] / "README.md"
-START, END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
 
 
 def _load(name):
@@ -39,7 +41,34 @@ def _fmt(x, spec=",.0f"):
     return format(x, spec) if isinstance(x, (int, float)) else str(x)
 
 
+def _figure(alt: str, path: Path, page: Path) -> str:
+    """``![alt](path)`` with ``path`` relative to the page that shows it."""
+    return f"![{alt}]({os.path.relpath(path, page.parent)})"
+
+
+def throughput() -> str:
+    """The README's throughput table: the batched simulator per preset and batch, beside highway-env."""
+    env = _load("env_throughput")
+    if not env:
+        return ""
+    m = env["machine"]
+    out = [f"`python -m benchmarks.env_throughput` on {_cpu(m['cpu'])}, {m['cores']} cores, "
+           f"jax {m['jax']} ({m['backend']}); random actions, compile time excluded, median of repeated runs.\n",
+           "| preset | envs | env steps/s | simulated s per wall s |", "|---|---:|---:|---:|"]
+    for r in env["rows"]:
+        out.append(f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | {_fmt(r['sim_s_per_wall_s'])} |")
+    hw = _load("highway_env")
+    if hw:
+        best = max((r for r in env["rows"] if r["preset"] == "paper"), key=lambda r: r["steps_per_s"])
+        fast = max(hw["rows"], key=lambda r: r["steps_per_s"])
+        out.append(f"\nhighway-env's `{fast['env']}` steps {_fmt(fast['steps_per_s'], ',.1f')} times a second in one "
+                   f"process on {_cpu(hw['machine']['cpu'])}: the paper preset at {best['num_envs']} envs is "
+                   f"{_fmt(best['steps_per_s'] / fast['steps_per_s'])}x faster.")
+    return "\n".join(out) + "\n"
+
+
 def section() -> str:
+    """Every benchmark table (the Performance page)."""
     out = []
     env = _load("env_throughput")
     hw = _load("highway_env")
@@ -116,7 +145,7 @@ def section() -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
-def learning_curve() -> str:
+def learning_curve(page: Path = README) -> str:
     """The main job's run: its learning curve and final evaluation (``results/main_job/``)."""
     d = RESULTS / "main_job"
     if not (d / "summary.json").exists():
@@ -154,12 +183,13 @@ def learning_curve() -> str:
         lines.append(f"Training success (exploring) first passed 80 % after {t['env_steps']:,} environment steps, "
                      f"{t['seconds']:.0f} s into the run (compile included).")
     if (d / "learning_curve.png").exists():
-        lines.append("\n![learning curve of the main job](benchmarks/results/main_job/learning_curve.png)")
+        lines.append("\n" + _figure("learning curve of the main job", d / "learning_curve.png", page))
     return "\n".join(lines) + "\n"
 
 
-def evaluation() -> str:
-    """Table II on the sealed test set (``results/evaluation/table-test.json``) and the claims table."""
+def evaluation(page: Path = README, full: bool = True) -> str:
+    """Table II on the sealed test set (``results/evaluation/table-test.json``); ``full`` adds the bar
+    chart and the claims table."""
     d = RESULTS / "evaluation"
     if not (d / "table-test.json").exists():
         return ""
@@ -176,8 +206,10 @@ def evaluation() -> str:
         out.append(f"- `{label}`: {what}")
     out.append("")
     out.append(markdown_table(t) + "\n")
+    if not full:
+        return "\n".join(out)
     if (d / "bars-test.png").exists():
-        out.append("![Table II as bars with 95 % intervals](benchmarks/results/evaluation/bars-test.png)\n")
+        out.append(_figure("Table II as bars with 95 % intervals", d / "bars-test.png", page) + "\n")
     if (d / "claims.md").exists():
         out.append("The paper's orderings, one by one (`python -m benchmarks.claims`):\n")
         out.append((d / "claims.md").read_text().strip() + "\n")
@@ -208,41 +240,73 @@ def sensitivity() -> str:
             + p.read_text().strip() + "\n\n" + summary + "\n")
 
 
-def difficulty() -> str:
+def difficulty(page: Path = README) -> str:
     """``python -m benchmarks.difficulty``'s plot and table (``results/difficulty.*``)."""
     p = RESULTS / "difficulty.md"
     if not p.exists():
         return ""
     out = ["`python -m benchmarks.difficulty --agents <the Table II agents>`:\n", p.read_text().strip() + "\n"]
     if (RESULTS / "difficulty.png").exists():
-        out.append("![Average against traffic density](benchmarks/results/difficulty.png)\n")
+        out.append(_figure("Average against traffic density", RESULTS / "difficulty.png", page) + "\n")
     return "\n".join(out)
 
 
-def _fill(text: str, name: str, body: str) -> str:
+def help_reference() -> str:
+    """``python -m jaxfrenet.train --help``: every key, its default and its one line."""
+    from jaxfrenet.config import help_text
+    return "```text\n" + help_text() + "\n```\n"
+
+
+DOCS = ROOT / "docs"
+# file -> {block name: what fills it}
+TARGETS = {
+    README: {"evaluation": lambda: evaluation(README, full=False), "benchmarks": throughput},
+    DOCS / "evaluation.md": {"evaluation": lambda: evaluation(DOCS / "evaluation.md"),
+                             "sensitivity": sensitivity,
+                             "difficulty": lambda: difficulty(DOCS / "evaluation.md")},
+    DOCS / "performance.md": {"benchmarks": section,
+                              "learning-curve": lambda: learning_curve(DOCS / "performance.md")},
+    DOCS / "training.md": {"help": help_reference},
+}
+
+
+def _fill(text: str, name: str, body: str, path: Path = README) -> str:
     start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
     if start not in text or end not in text:
-        sys.exit(f"{README} has no {start} ... {end} markers")
+        sys.exit(f"{path} has no {start} ... {end} markers")
     head, rest = text.split(start, 1)
     _, tail = rest.split(end, 1)
     return f"{head}{start}\n{body}{end}{tail}"
 
 
+def render(path: Path) -> str:
+    """``path``'s text with every one of its blocks regenerated."""
+    text = path.read_text()
+    for name, make in TARGETS[path].items():
+        text = _fill(text, name, make(), path)
+    return text
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--print", action="store_true", dest="print_only")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--print", action="store_true", dest="print_only", help="print the README's blocks")
+    mode.add_argument("--check", action="store_true", help="exit 1 if a block is not what this script writes")
     args = ap.parse_args(argv)
-    body = section()
     if args.print_only:
-        print(body + "\n" + learning_curve() + "\n" + evaluation() + "\n" + sensitivity() + "\n" + difficulty())
+        print("\n".join(make() for make in TARGETS[README].values()))
         return
-    text = _fill(README.read_text(), "benchmarks", body)
-    text = _fill(text, "learning-curve", learning_curve())
-    text = _fill(text, "evaluation", evaluation())
-    text = _fill(text, "sensitivity", sensitivity())
-    text = _fill(text, "difficulty", difficulty())
-    README.write_text(text)
-    print(f"updated {README}")
+    stale = []
+    for path in TARGETS:
+        text = render(path)
+        if text != path.read_text():
+            stale.append(path)
+            if not args.check:
+                path.write_text(text)
+                print(f"updated {path.relative_to(ROOT)}")
+    if args.check and stale:
+        sys.exit("out of date (run python -m benchmarks.readme_table): "
+                 + ", ".join(str(p.relative_to(ROOT)) for p in stale))
 
 
 if __name__ == "__main__":

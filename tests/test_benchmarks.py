@@ -39,3 +39,11 @@ def test_a_claim_is_confirmed_contradicted_or_left_open_by_its_intervals():
     assert {tuple(c["ours"]) for c in verdict["comparisons"]} == {("e", "s"), ("e", "a"), ("e", "d")}
     tie = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 80.0})     # same noise: e - s is exactly 0
     assert judge(t7, tie, mapping, resamples=300)["verdict"] == "not resolved"
+
+
+def test_generated_blocks_of_the_readme_and_the_docs_are_current():
+    """Each block between <!-- name:start/end --> holds what benchmarks.readme_table writes there."""
+    from benchmarks import readme_table
+    stale = [str(p.relative_to(readme_table.ROOT)) for p in readme_table.TARGETS
+             if readme_table.render(p) != p.read_text()]
+    assert not stale, f"run python -m benchmarks.readme_table: {stale} out of date"
