@@ -1,5 +1,13 @@
-"""Pictures are drawn from the state they are given (headless matplotlib)."""
-import jax
+"""Pictures are drawn from the state they are given (headless matplotlib).
+
+Every figure is rendered on a tiny scenario, checked not to be blank, and its
+drawn artists (boxes, lines, bands, bars) are compared with the states,
+plans and tables they come from.
+"""
+import functools
+import io
+import math
+
 import numpy as np
 import pytest
 
@@ -9,6 +17,10 @@ from conftest import make_env
 from jaxfrenet import render
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state
+from jaxfrenet.evaluate import PAPER_TABLE, evaluate_policy
+from jaxfrenet.render import figures
+from jaxfrenet.render import frenet as F
+from jaxfrenet.sim import road as road_lib
 
 
 def test_scene_draws_every_visible_vehicle_and_the_candidates():
@@ -40,12 +52,159 @@ def test_animation_writes_one_frame_per_step(tmp_path):
     assert Image.open(path).n_frames == 5
 
 
-def test_case_study_comparison_draws_every_agent_on_every_case(tmp_path):
+# ----------------------------------------------------------------------------- helpers
+
+@functools.lru_cache(maxsize=None)
+def _setup():
+    """The paper preset with 3-step episodes, and the two baselines as policies (one compilation each)."""
     env = make_env("paper")
-    p = env.default_params
-    safe, agile = BL.make_policy(env, p, "safe"), BL.make_policy(env, p, "agile")
-    fig = render.compare_agents(("case1", "case3"), {"safe": (lambda s, o, k: safe(s), env, p),
-                                                    "agile": (lambda s, o, k: agile(s), env, p)},
-                                steps=2, path=tmp_path / "cases.png")
-    assert len(fig.axes) == 4 and (tmp_path / "cases.png").exists()
-    assert [a.get_title() for a in fig.axes] == ["case1: safe", "case1: agile", "case3: safe", "case3: agile"]
+    params = env.default_params.replace(max_steps=3)
+    agents = {}
+    for name in ("safe", "agile"):
+        act = BL.make_policy(env, params, name)
+        agents[name] = ((lambda s, o, k, act=act: act(s)), env, params)
+    return env, params, agents
+
+
+def _not_blank(fig):
+    """The rendered figure has ink: many pixels that are neither white nor one flat colour."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=40)
+    from PIL import Image
+    img = np.asarray(Image.open(buf).convert("L"), np.float64)
+    assert img.std() > 20 and (img < 200).mean() > 0.05, (img.std(), (img < 200).mean())
+
+
+def _by_gid(artists, gid):
+    found = [a for a in artists if a.get_gid() == gid]
+    assert len(found) == 1, (gid, len(found))
+    return found[0]
+
+
+def _centre(rect):
+    x, y = rect.get_xy()
+    return x + 0.5 * rect.get_width(), y + 0.5 * rect.get_height()
+
+
+def _rel_s(env, s0, s):
+    return float(road_lib.delta_s(env.road, np.float32(s0), np.float32(s)))
+
+
+# ----------------------------------------------------------------------------- Fig. 6
+
+def test_case_study_figure_draws_every_episode_where_its_states_are(tmp_path):
+    env, params, agents = _setup()
+    cases = ("case1", "case3")
+    episodes = figures.case_episodes(cases, agents)
+    steps = 2
+    fig = figures.draw_cases(episodes, agents, steps=steps)
+    assert len(fig.axes) == len(cases) * len(agents)
+    _not_blank(fig)
+    for r, case in enumerate(cases):
+        for c, label in enumerate(agents):
+            ax, ep = fig.axes[r * len(agents) + c], episodes[case, label]
+            start, end = ep.states[0], ep.states[min(steps, len(ep.states) - 1)]
+            # the ego: the box at its start state, the faded box at the state after `steps` decisions
+            assert np.allclose(_centre(_by_gid(ax.patches, "ego")), (float(start.ego.d[0]), 0.0), atol=1e-4)
+            s_end = _rel_s(env, ep.s0, end.ego.s[0])
+            assert np.allclose(_centre(_by_gid(ax.patches, "ego-end")), (float(end.ego.d[0]), s_end), atol=1e-3)
+            # its path is the simulator's tick trace, solid, ending at that state
+            path = _by_gid(ax.lines, "ego-path")
+            assert path.get_linestyle() == "-"
+            xy = path.get_xydata()
+            assert np.allclose(xy[-1], (float(end.ego.d[0]), s_end), atol=1e-3)
+            assert np.allclose(xy[0], (float(start.ego.d[0]), 0.0))
+            # every other vehicle in the window, at its start state and (outlined) at its end state
+            tr0, tr1 = start.traffic, end.traffic
+            for j in np.flatnonzero(np.asarray(tr0.active[:, 0])):
+                for gid, tr in ((f"vehicle-{j}", tr0), (f"vehicle-end-{j}", tr1)):
+                    s, half = _rel_s(env, ep.s0, tr.s[j, 0]), 0.5 * float(tr.length[j, 0])
+                    boxes = [a for a in ax.patches if a.get_gid() == gid]
+                    lo, hi = ax.get_ylim()
+                    if s - half > hi or s + half < lo:
+                        assert not boxes
+                        continue
+                    box = boxes[0]
+                    assert np.allclose(_centre(box), (float(tr.d[j, 0]), s), atol=1e-3)
+                    assert math.isclose(box.get_height(), float(tr.length[j, 0]), rel_tol=1e-6)
+            speeds = {t.get_text() for t in ax.texts}
+            assert f"{float(tr0.v[0, 0]):.1f}" in speeds
+            # below the panel: the episode's scores and the paper's Table I
+            text = next(t.get_text() for t in ax.texts if t.get_text().startswith("ours"))
+            ours, paper = text.splitlines()[:2]
+            assert [int(v) for v in ours[len("ours"):].split("/")] == [
+                int(f"{ep.scores[k]:.0f}") for k in ("speed", "safety", "comfort")]
+            column = PAPER_TABLE[case][figures.PAPER_COLUMNS[label]]
+            assert [int(v) for v in paper[len("paper"):].split("/")] == [column[k] for k in
+                                                                         ("speed", "safety", "comfort")]
+    # the scores are the evaluation's, for the same scenario and key
+    policy, env_, p = agents["safe"]
+    state = case_study_state(env_, "case1", 1, p)[1]
+    evaluated = evaluate_policy(env_, p, policy, state=state)
+    for k in ("speed", "safety", "comfort"):
+        assert math.isclose(episodes["case1", "safe"].scores[k], float(evaluated[k][0]), abs_tol=1e-3)
+    # the old entry point still draws (and saves) the grid
+    out = tmp_path / "cases.png"
+    fig = render.compare_agents(("case1",), agents, steps=1, path=out)
+    assert out.exists() and len(fig.axes) == len(agents)
+
+
+# ----------------------------------------------------------------------------- Figs. 2 and 3
+
+def test_lattice_and_corridor_figures_draw_the_planners_candidates():
+    env, params, _ = _setup()
+    state = case_study_state(env, "case2", 1, params)[1]
+    safe = BL.safe()
+    st = F.lattice_step(env, state, safe, params)
+    # the bold candidate is the one the baseline acts on, and the cheapest feasible one
+    action = np.asarray(BL.make_policy(env, params, safe)(state))[0]
+    lerp = lambda a, lo, hi: lo + 0.5 * (a + 1) * (hi - lo)
+    assert st.chosen >= 0 and st.feasible[st.chosen]
+    assert np.isclose(st.v_f[st.chosen], lerp(action[0], params.v_f_min, params.v_f_max), atol=1e-4)
+    assert np.isclose(st.d_f[st.chosen], lerp(action[1], params.d_f_min, params.d_f_max), atol=1e-4)
+    assert np.isclose(st.t_f[st.chosen], lerp(action[2], params.t_f_min, params.t_f_max), atol=1e-4)
+    assert st.cost[st.chosen] == st.cost[st.feasible].min()
+    # a candidate crossed at a contact is one the planner found infeasible; some are
+    assert (st.hit >= 0).any() and not st.feasible[st.hit >= 0].any()
+    # every candidate starts at the ego and settles at its end offset
+    assert np.allclose(st.s[:, 0], 0.0, atol=1e-4) and np.allclose(st.d[:, 0], float(state.ego.d[0]), atol=1e-4)
+    assert np.allclose(st.d[:, -1], st.d_f, atol=1e-3)
+
+    fig = figures.lattice_figure(env, state, {"Safe baseline": safe}, params)
+    _not_blank(fig)
+    ax = fig.axes[0]
+    lines = {l.get_gid(): l for l in ax.lines if l.get_gid()}
+    drawn = [g for g in lines if g.startswith(("candidate-", "chosen-"))]
+    assert len(drawn) == int(st.on_road.sum())
+    for gid in drawn:
+        c = int(gid.split("-")[1])
+        assert np.allclose(lines[gid].get_xydata(), np.stack([st.s[c], st.d[c]], axis=1))
+        if not st.feasible[c]:
+            assert lines[gid].get_linestyle() != "-"
+    chosen = lines[f"chosen-{st.chosen}"]
+    assert chosen.get_linewidth() > max(lines[g].get_linewidth() for g in drawn if g.startswith("candidate-"))
+    for c in np.flatnonzero(st.hit >= 0):
+        assert np.allclose(lines[f"hit-{c}"].get_xydata()[0], (st.s_check[c, st.hit[c]], st.d_check[c, st.hit[c]]))
+    tr = state.traffic
+    for j in np.flatnonzero(np.asarray(tr.active[:, 0])):
+        box = _by_gid(ax.patches, f"vehicle-{j}")
+        assert np.allclose(_centre(box), (_rel_s(env, state.ego.s[0], tr.s[j, 0]), float(tr.d[j, 0])), atol=1e-3)
+
+    fig = figures.corridor_figure(env, state, {"Safe baseline": safe}, params)
+    _not_blank(fig)
+    ax_s, ax_d = fig.axes[:2]
+    s_lines = {l.get_gid(): l for l in ax_s.lines if l.get_gid()}
+    assert np.allclose(s_lines[f"chosen-{st.chosen}"].get_xydata(), np.stack([st.t, st.s[st.chosen]], axis=1))
+    d_lines = {l.get_gid(): l for l in ax_d.lines if l.get_gid()}
+    assert np.allclose(d_lines[f"chosen-{st.chosen}"].get_xydata(), np.stack([st.t, st.d[st.chosen]], axis=1))
+    bands = [b for b in ax_s.collections if (b.get_gid() or "").startswith("occupancy-s-")]
+    assert bands
+    for band in bands:
+        j = int(band.get_gid().rsplit("-", 1)[1])
+        xy = band.get_paths()[0].vertices
+        at0 = xy[np.isclose(xy[:, 0], 0.0)][:, 1]
+        half = 0.5 * (env.ego_length + float(tr.length[j, 0])) + st.margin
+        ds = _rel_s(env, state.ego.s[0], tr.s[j, 0])
+        assert np.isclose(at0.min(), ds - half, atol=1e-3) and np.isclose(at0.max(), ds + half, atol=1e-3)
+        at_end = xy[np.isclose(xy[:, 0], st.t[-1])][:, 1]           # constant speed along its lane
+        assert np.isclose(at_end.max(), ds + float(tr.v[j, 0]) * st.t[-1] + half, atol=1e-3)

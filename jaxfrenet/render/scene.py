@@ -1,4 +1,4 @@
-"""Pictures: bird's-eye scenes, episode animations, and case-study comparisons (matplotlib).
+"""Bird's-eye scenes in Cartesian coordinates, and episode animations of them (matplotlib).
 
 Everything here runs outside ``jit`` on one environment of a batched state
 (pick it with ``index``).  The view is centred on the ego and rotated so that
@@ -10,8 +10,10 @@ look like bends.
   candidates: feasible in grey, infeasible in red, the chosen one in green;
 * :func:`rollout_frames` + :func:`animate` -- an episode as a GIF (or MP4
   when ffmpeg is installed);
-* :func:`compare_agents` -- a grid of scenes, one row per case study and one
-  column per agent, with each agent's driven path (the paper's Fig. 6).
+* :func:`draw_rollout` -- a scene with the path a policy drives from it.
+
+The paper's figures are drawn in the Frenet frame instead (:mod:`.frenet`,
+:mod:`.figures`).
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.planner import candidate_grid, evaluate_candidates
 from jaxfrenet.sim.polynomials import polyval
 
-__all__ = ["draw_scene", "rollout_frames", "animate", "draw_rollout", "compare_agents"]
+__all__ = ["draw_scene", "rollout_frames", "animate", "draw_rollout"]
 
 EGO_COLOUR = "#d62728"
 CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")      # car, van, truck
@@ -244,30 +246,3 @@ def draw_rollout(env, params, state, policy: Callable, steps: int, ax, title: st
     s_path = s0 + np.asarray(road_lib.delta_s(env.road, s0, s_path))    # unwrap against the start
     return draw_scene(env, state, 0, ax=ax, window=window, show_plan=False, path=(s_path, d_path),
                       ghost=(s_path[-1], d_path[-1]), title=title)
-
-
-def compare_agents(cases: Sequence[str], agents: dict, steps: int = 8, path=None, key=None,
-                   window=(-30.0, 140.0)):
-    """The paper's qualitative figure: rows are case studies, columns agents.
-
-    Args:
-      cases: case-study names (:data:`~jaxfrenet.env.scenarios.CASE_STUDIES`).
-      agents: ``{name: (policy, env, env_params)}``; each agent is drawn in its
-        own environment (the baselines and DQN drive different action modes),
-        with ``policy(state, obs, key) -> action``.
-      steps: RL steps each agent drives.
-    Returns:
-      The matplotlib figure (saved to ``path`` if given).
-    """
-    from jaxfrenet.env.scenarios import case_study_state
-    plt = _plt()
-    fig, axes = plt.subplots(len(cases), len(agents), figsize=(4.2 * len(agents), 1.25 * len(cases)),
-                             squeeze=False)
-    for c, (aname, (policy, env, params)) in enumerate(agents.items()):
-        for r, case in enumerate(cases):
-            state = case_study_state(env, case, 1, params)[1]
-            draw_rollout(env, params, state, policy, steps, axes[r, c], f"{case}: {aname}", key, window)
-    fig.tight_layout(h_pad=0.4, w_pad=0.4)
-    if path is not None:
-        fig.savefig(path, dpi=130)
-    return fig
