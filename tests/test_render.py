@@ -6,6 +6,7 @@ plans and tables they come from.
 """
 import functools
 import io
+import json
 import math
 
 import numpy as np
@@ -17,8 +18,8 @@ from conftest import make_env
 from jaxfrenet import render
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state
-from jaxfrenet.evaluate import PAPER_TABLE, evaluate_policy
-from jaxfrenet.render import figures
+from jaxfrenet.evaluate import PAPER_TABLE, evaluate_policy, table
+from jaxfrenet.render import charts, figures
 from jaxfrenet.render import frenet as F
 from jaxfrenet.sim import road as road_lib
 
@@ -208,3 +209,66 @@ def test_lattice_and_corridor_figures_draw_the_planners_candidates():
         assert np.isclose(at0.min(), ds - half, atol=1e-3) and np.isclose(at0.max(), ds + half, atol=1e-3)
         at_end = xy[np.isclose(xy[:, 0], st.t[-1])][:, 1]           # constant speed along its lane
         assert np.isclose(at_end.max(), ds + float(tr.v[j, 0]) * st.t[-1] + half, atol=1e-3)
+
+
+# ----------------------------------------------------------------------------- charts
+
+def test_table_chart_bars_are_the_table_and_the_paper_sits_on_its_agents_bar():
+    rng = np.random.default_rng(0)
+    mats = {label: {k: np.clip(rng.normal(loc, 5.0, (seeds, 20)), 0, 100) for k in
+                    ("speed", "safety", "comfort", "average", "success", "collision", "episode_return")}
+            for label, loc, seeds in (("safe", 70.0, 1), ("ddpg", 80.0, 3))}
+    t = table("test", mats, {"safe": "baseline", "ddpg": "learned"}, resamples=200)
+    fig = charts.table_chart(t)
+    _not_blank(fig)
+    ax = fig.axes[0]
+    for label in ("safe", "ddpg"):
+        bars = [p for p in ax.patches if p.get_gid() == f"bars-{label}"] or \
+            [p for c in ax.containers if c.get_gid() == f"bars-{label}" for p in c]
+        assert len(bars) == 4
+        for bar, k in zip(bars, ("speed", "safety", "comfort", "average")):
+            row = t["agents"][label]["metrics"][k]
+            assert np.isclose(bar.get_height(), row["mean"])
+        marker = _by_gid(ax.lines, f"paper-{label}")
+        paper = PAPER_TABLE["test"][figures.PAPER_COLUMNS[label]]
+        x_bars = [b.get_x() + 0.5 * b.get_width() for b in bars]
+        assert np.allclose(marker.get_xydata(), np.stack([x_bars, [paper[k] for k in
+                                                                   ("speed", "safety", "comfort", "average")]], 1))
+    # the error bars span each 95 % interval
+    segments = np.concatenate([c.get_segments() for c in ax.collections if hasattr(c, "get_segments")])
+    lows_highs = sorted((round(s[0][1], 6), round(s[1][1], 6)) for s in segments)
+    want = sorted((round(r["ci95"][0], 6), round(r["ci95"][1], 6)) for a in t["agents"].values()
+                  for k, r in a["metrics"].items() if k in ("speed", "safety", "comfort", "average"))
+    assert np.allclose(lows_highs, want)
+    # the legend is outside the data
+    fig.canvas.draw()
+    assert fig.legends[0].get_window_extent().x0 > ax.get_window_extent().x1
+
+
+def _fake_run(path, seed, val, success):
+    path.mkdir()
+    (path / "config.yaml").write_text(f"seed: {seed}\n")
+    rows = ["chunk,update,env_steps,success_rate,val_average"]
+    rows += [f"{i + 1},{i + 1},{(i + 1) * 1000},{s},{v}" for i, (v, s) in enumerate(zip(val, success))]
+    (path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_learning_chart_draws_the_mean_over_seeds_and_its_interval(tmp_path):
+    vals = [[80.0, float("nan"), 84.0], [82.0, float("nan"), 88.0], [78.0, float("nan"), 86.0]]
+    runs = [_fake_run(tmp_path / f"r{k}", k, v, [0.5, 0.7, 0.9]) for k, v in enumerate(vals)]
+    curves = charts.learning_curves({"ddpg": runs})
+    assert curves["ddpg"]["seeds"] == [0, 1, 2] and curves["ddpg"]["env_steps"] == [1000, 2000, 3000]
+    json.dumps(curves)                                          # the committed file's content
+    fig = charts.learning_chart(curves)
+    _not_blank(fig)
+    mean = _by_gid(fig.axes[0].lines, "mean-ddpg-val_average")
+    rows = np.array(vals)[:, [0, 2]]                            # the chunk without a validation is left out
+    assert np.allclose(mean.get_xydata(), np.stack([[0.001, 0.003], rows.mean(0)], 1))
+    band = _by_gid(fig.axes[0].collections, "band-ddpg-val_average").get_paths()[0].vertices
+    half = charts.t_quantile(2) * rows.std(0, ddof=1) / math.sqrt(3)
+    assert np.isclose(band[:, 1].max(), (rows.mean(0) + half).max())
+    assert np.isclose(band[:, 1].min(), (rows.mean(0) - half).min())
+    success = _by_gid(fig.axes[1].lines, "mean-ddpg-success_rate")
+    assert np.allclose(success.get_ydata(), [50.0, 70.0, 90.0])
+    assert math.isclose(charts.t_quantile(4), 2.776) and abs(charts.t_quantile(30) - 2.042) < 0.005

@@ -9,7 +9,9 @@
   planning step (:func:`~.frenet.lattice_step`);
 * :mod:`.figures` -- the case studies beside Table I (:func:`compare_agents`,
   the paper's Fig. 6), the lattice (:func:`lattice_figure`, Fig. 2) and the
-  driving corridors (:func:`corridor_figure`, Fig. 3).
+  driving corridors (:func:`corridor_figure`, Fig. 3);
+* :mod:`.charts` -- Table II as grouped bars with 95 % intervals and the
+  paper's values, learning curves with a band over seeds.
 """
 from jaxfrenet.render.scene import _plt  # noqa: F401  (pyplot, for the Gymnasium wrapper's frames)
 from jaxfrenet.render.scene import animate, draw_rollout, draw_scene, rollout_frames
