@@ -8,6 +8,8 @@ import functools
 import io
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -19,7 +21,7 @@ from jaxfrenet import render
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state
 from jaxfrenet.evaluate import PAPER_TABLE, evaluate_policy, table
-from jaxfrenet.render import charts, figures
+from jaxfrenet.render import charts, drive, figures
 from jaxfrenet.render import frenet as F
 from jaxfrenet.sim import road as road_lib
 
@@ -272,3 +274,51 @@ def test_learning_chart_draws_the_mean_over_seeds_and_its_interval(tmp_path):
     success = _by_gid(fig.axes[1].lines, "mean-ddpg-success_rate")
     assert np.allclose(success.get_ydata(), [50.0, 70.0, 90.0])
     assert math.isclose(charts.t_quantile(4), 2.776) and abs(charts.t_quantile(30) - 2.042) < 0.005
+
+
+# ----------------------------------------------------------------------------- the GIF
+
+def test_gif_frames_put_everyone_where_the_states_are(tmp_path):
+    from PIL import Image
+    env, params, agents = _setup()
+    policy = agents["safe"][0]
+    ep = F.episode(env, params, policy, case_study_state(env, "case3", 1, params)[1], max_steps=2)
+    plt = render._plt()
+    fig, ax = plt.subplots(figsize=(7, 1.2))
+    drive.draw_frame(ax, env, ep, 1.0)                          # a decision: the state itself
+    state = ep.states[1]
+    s_e = _rel_s(env, ep.s0, state.ego.s[0])
+    assert np.allclose(_centre(_by_gid(ax.patches, "ego")), (s_e, float(state.ego.d[0])), atol=1e-3)
+    lo, hi = ax.get_xlim()
+    tr = state.traffic
+    for j in np.flatnonzero(np.asarray(tr.active[:, 0])):
+        s = _rel_s(env, ep.s0, tr.s[j, 0])
+        if lo < s < hi:
+            assert np.allclose(_centre(_by_gid(ax.patches, f"vehicle-{j}")), (s, float(tr.d[j, 0])), atol=1e-3)
+    ax.clear()
+    drive.draw_frame(ax, env, ep, 0.5)                          # between two: the ego on its tick trace
+    k = int(np.argmin(np.abs(ep.t - 0.5)))
+    assert np.allclose(_centre(_by_gid(ax.patches, "ego")), (ep.s[k], ep.d[k]), atol=1e-3)
+    _not_blank(fig)
+    plt.close(fig)
+    path = drive.drive_gif({"safe": (env, ep), "again": (env, ep)}, tmp_path / "d.gif", seconds=1.0, fps=4)
+    img = Image.open(path)
+    assert img.n_frames == 5 and path.stat().st_size < 2e6
+    img.seek(2)
+    frame = np.asarray(img.convert("L"), np.float64)
+    assert frame.std() > 20
+
+
+def test_gif_command_refuses_bad_input_in_one_line(tmp_path, capsys):
+    from jaxfrenet.render.__main__ import main
+    for args, expected in ((["gif"], "needs a run directory"), (["gof", "x"], "unknown command 'gof'"),
+                           (["gif", str(tmp_path)], "is not a run directory"),
+                           (["gif", str(tmp_path), "baseline=fast"], "bad value 'fast' for baseline"),
+                           (["gif", str(tmp_path), "scenario=case9"], "bad value 'case9' for scenario"),
+                           (["gif", str(tmp_path), "secnds=3"], "unknown key 'secnds'")):
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and expected in err, err
+    out = subprocess.run([sys.executable, "-m", "jaxfrenet.render", "gif", str(tmp_path / "none")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not a run directory" in out.stderr

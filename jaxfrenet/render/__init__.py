@@ -11,7 +11,9 @@
   the paper's Fig. 6), the lattice (:func:`lattice_figure`, Fig. 2) and the
   driving corridors (:func:`corridor_figure`, Fig. 3);
 * :mod:`.charts` -- Table II as grouped bars with 95 % intervals and the
-  paper's values, learning curves with a band over seeds.
+  paper's values, learning curves with a band over seeds;
+* :mod:`.drive` -- two agents driving the same scenario, as a GIF
+  (``python -m jaxfrenet.render gif <run_dir>``).
 """
 from jaxfrenet.render.scene import _plt  # noqa: F401  (pyplot, for the Gymnasium wrapper's frames)
 from jaxfrenet.render.scene import animate, draw_rollout, draw_scene, rollout_frames
