@@ -322,3 +322,12 @@ def test_gif_command_refuses_bad_input_in_one_line(tmp_path, capsys):
     out = subprocess.run([sys.executable, "-m", "jaxfrenet.render", "gif", str(tmp_path / "none")],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not a run directory" in out.stderr
+
+
+def test_figures_command_names_the_missing_run_in_one_line(capsys):
+    from benchmarks import figures as bench
+    assert bench.main(["ddpg=/no/such/run", "only=gif"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "gif needs a trained run" in err and "ddpg=" in err
+    assert bench.main(["only=fig9"]) == 2
+    assert "bad value 'fig9'" in capsys.readouterr().err

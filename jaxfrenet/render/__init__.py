@@ -14,6 +14,8 @@
   paper's values, learning curves with a band over seeds;
 * :mod:`.drive` -- two agents driving the same scenario, as a GIF
   (``python -m jaxfrenet.render gif <run_dir>``).
+
+``python -m benchmarks.figures`` makes every figure of ``docs/gallery.md``.
 """
 from jaxfrenet.render.scene import _plt  # noqa: F401  (pyplot, for the Gymnasium wrapper's frames)
 from jaxfrenet.render.scene import animate, draw_rollout, draw_scene, rollout_frames
