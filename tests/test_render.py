@@ -57,7 +57,7 @@ def test_animation_writes_one_frame_per_step(tmp_path):
 
 # ----------------------------------------------------------------------------- helpers
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _setup():
     """The paper preset with 3-step episodes, and the two baselines as policies (one compilation each)."""
     env = make_env("paper")
@@ -176,7 +176,7 @@ def test_lattice_and_corridor_figures_draw_the_planners_candidates():
     fig = figures.lattice_figure(env, state, {"Safe baseline": safe}, params)
     _not_blank(fig)
     ax = fig.axes[0]
-    lines = {l.get_gid(): l for l in ax.lines if l.get_gid()}
+    lines = {line.get_gid(): line for line in ax.lines if line.get_gid()}
     drawn = [g for g in lines if g.startswith(("candidate-", "chosen-"))]
     assert len(drawn) == int(st.on_road.sum())
     for gid in drawn:
@@ -196,9 +196,9 @@ def test_lattice_and_corridor_figures_draw_the_planners_candidates():
     fig = figures.corridor_figure(env, state, {"Safe baseline": safe}, params)
     _not_blank(fig)
     ax_s, ax_d = fig.axes[:2]
-    s_lines = {l.get_gid(): l for l in ax_s.lines if l.get_gid()}
+    s_lines = {line.get_gid(): line for line in ax_s.lines if line.get_gid()}
     assert np.allclose(s_lines[f"chosen-{st.chosen}"].get_xydata(), np.stack([st.t, st.s[st.chosen]], axis=1))
-    d_lines = {l.get_gid(): l for l in ax_d.lines if l.get_gid()}
+    d_lines = {line.get_gid(): line for line in ax_d.lines if line.get_gid()}
     assert np.allclose(d_lines[f"chosen-{st.chosen}"].get_xydata(), np.stack([st.t, st.d[st.chosen]], axis=1))
     bands = [b for b in ax_s.collections if (b.get_gid() or "").startswith("occupancy-s-")]
     assert bands

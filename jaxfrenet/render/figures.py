@@ -337,7 +337,7 @@ def corridor_figure(env, state, baselines: dict | None = None, env_params=None, 
                 mid = st.t[level][len(st.t[level]) // 2]
                 ax_d.text(mid, d, letter, fontsize=F.FONT, ha="center", va="center", color="black", zorder=5,
                           path_effects=[patheffects.withStroke(linewidth=2.0, foreground="white")])
-        for (s_start, v, colour), letters in named.items():
+        for (s_start, v, _colour), letters in named.items():
             s_o = s_start + v * st.t                  # the label sits on the band's first stretch in view
             inside = np.flatnonzero((s_o > s_bottom + 3) & (s_o < s_top - 3))
             if inside.size:
