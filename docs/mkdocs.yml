@@ -63,6 +63,7 @@ nav:
   - Training: training.md
   - Evaluation: evaluation.md
   - Performance: performance.md
+  - Gallery: gallery.md
   - Design choices: design.md
   - Known issues: known-issues.md
   - Experiments:
