@@ -2,14 +2,18 @@
 
     python -m benchmarks.env_throughput                # both presets, 1 .. 16384 envs
     python -m benchmarks.env_throughput --envs 4096 --presets paper
+    python -m benchmarks.env_throughput --apis batch vmap --envs 4096   # the gymnax path beside
 
-Random actions are drawn inside the compiled loop, and the loop consumes each
+``--apis``: ``batch`` steps with ``env.step_batch`` (one key per step); ``vmap``
+steps with ``jax.vmap(env.step)`` and one key per environment, as PureJaxRL,
+Stoix and rejax write it.  Random actions are drawn inside the compiled loop, and the loop consumes each
 observation (as a learner does; XLA would drop unused ones); compile time is measured
 apart from run time.  Reports the median of ``--repeats`` runs (and the best).
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 
 import jax
 
@@ -19,12 +23,21 @@ from jaxfrenet import HighwayEnv
 DEFAULT_ENVS = (1, 64, 512, 4096, 16384)
 
 
-def rollout_fn(env, params, num_envs: int, steps: int):
+APIS = ("batch", "vmap")
+
+
+def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
+    vmapped = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
     def run(state, key):
         def body(state, k):
             ka, ks = jax.random.split(k)
             action = env.action_space.sample(ka, (num_envs,))
-            obs, state, reward, terminated, truncated, info = env.step_batch(ks, state, action, params)
+            if api == "vmap":
+                obs, state, reward, terminated, truncated, info = vmapped(
+                    jax.random.split(ks, num_envs), state, action, params)
+            else:
+                obs, state, reward, terminated, truncated, info = env.step_batch(ks, state, action, params)
             # Consume the observation as a learner would: otherwise XLA drops its
             # computation from the loop (measured: 157k instead of 97k steps/s).
             return state, (reward.mean(), obs.mean())
@@ -33,22 +46,27 @@ def rollout_fn(env, params, num_envs: int, steps: int):
 
 
 def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
-            repeats: int = 3) -> dict:
+            repeats: int = 3, api: str = "batch") -> dict:
     env = HighwayEnv(preset, action_mode=action_mode)
     params = env.default_params
-    _, state = jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))
+    if api == "vmap":        # the state as jax.vmap(env.reset) returns it: batch-leading
+        reset = jax.vmap(env.reset, in_axes=(0, None))
+        _, state = jax.jit(lambda k: reset(jax.random.split(k, num_envs), params))(jax.random.key(0))
+    else:
+        _, state = jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))
+    rollout_fn_ = lambda n_steps: rollout_fn(env, params, num_envs, n_steps, api)
     # Size the loop from a short probe so each timed run takes about target_s.
     probe_steps = 4
-    probe, _ = compile_timed(rollout_fn(env, params, num_envs, probe_steps), state, jax.random.key(1))
+    probe, _ = compile_timed(rollout_fn_(probe_steps), state, jax.random.key(1))
     jax.block_until_ready(probe(state, jax.random.key(1)))
     t_probe, _, _ = time_call(probe, state, jax.random.key(2), repeats=2)
     steps = int(max(8, min(4000, target_s / max(t_probe / probe_steps, 1e-6))))
-    fn, compile_s = compile_timed(rollout_fn(env, params, num_envs, steps), state, jax.random.key(3))
+    fn, compile_s = compile_timed(rollout_fn_(steps), state, jax.random.key(3))
     state, _ = jax.block_until_ready(fn(state, jax.random.key(4)))          # warm-up
     med, best, _ = time_call(fn, state, jax.random.key(5), repeats=repeats)
     sps = steps * num_envs / med
     return {
-        "preset": preset, "action_mode": action_mode, "num_envs": num_envs, "steps": steps,
+        "preset": preset, "api": api, "action_mode": action_mode, "num_envs": num_envs, "steps": steps,
         "ticks_per_step": env.ticks_per_step, "max_vehicles": env.max_vehicles,
         "compile_s": compile_s, "run_s_median": med, "run_s_best": best,
         "steps_per_s": sps, "steps_per_s_best": steps * num_envs / best,
@@ -63,19 +81,19 @@ def main(argv=None):
     ap.add_argument("--action-mode", default="continuous", choices=["continuous", "discrete"])
     ap.add_argument("--target-seconds", type=float, default=1.0, help="length of one timed run")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--apis", nargs="+", default=["batch"], choices=APIS)
     ap.add_argument("--out", default="env_throughput")
     args = ap.parse_args(argv)
     rows = []
-    for preset in args.presets:
-        for n in args.envs:
-            row = measure(preset, n, args.action_mode, args.target_seconds, args.repeats)
-            rows.append(row)
-            print(f"{preset:9s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
-                  f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
+    for preset, n, api in itertools.product(args.presets, args.envs, args.apis):
+        row = measure(preset, n, args.action_mode, args.target_seconds, args.repeats, api)
+        rows.append(row)
+        print(f"{preset:9s} {api:5s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
+              f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
     path = write(args.out, {"rows": rows})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")
-    print(table(rows, [("preset", "preset", ""), ("num_envs", "envs", "d"),
+    print(table(rows, [("preset", "preset", ""), ("api", "api", ""), ("num_envs", "envs", "d"),
                        ("steps_per_s", "env steps/s", ",.0f"),
                        ("sim_s_per_wall_s", "simulated s / wall s", ",.0f"),
                        ("compile_s", "compile s", ".1f")]))

@@ -15,6 +15,13 @@ them with a batch of one.  Observations, actions, rewards and ``info`` are
 batch-first (``[B, ...]``); the state keeps the environment axis *last* (see
 :class:`~jaxfrenet.env.state.EnvState`).
 
+``jax.vmap(env.step)`` and ``jax.vmap(env.reset)`` -- what gymnax-style training
+loops write -- run the batched implementation too: under ``vmap`` the
+single-environment calls hand the whole batch to ``step_batch`` /
+``reset_batch`` with one key per environment, so environment ``i`` gets
+exactly what ``env.step(keys[i], ...)`` alone gives it.  ``step_batch`` and
+``reset_batch`` take such a batch of keys ``[B]`` directly as well.
+
 One RL step plans a trajectory from the ego's actual state (so consecutive
 plans join with continuous position, speed and acceleration) and drives the
 first ``ticks_per_step`` ticks of it (``dt = 0.1`` s) while the traffic
@@ -129,6 +136,29 @@ def _as_batch_of_one(state: EnvState) -> EnvState:
     return jax.tree.map(lambda x: x[..., None], state).replace(history=state.history[None])
 
 
+def _env_last(state: EnvState) -> EnvState:
+    """A state stacked batch-first (as ``jax.vmap`` sees it) in the env-axis-last layout."""
+    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state).replace(history=state.history)
+
+
+def _batch_leading(state: EnvState) -> EnvState:
+    """The inverse of :func:`_env_last`."""
+    return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), state).replace(history=state.history)
+
+
+def _broadcast_unbatched(tree, batched, size: int):
+    """``tree`` with each leaf that ``batched`` marks False repeated ``size`` times on a new axis 0."""
+    return jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (size,) + jnp.shape(x)), tree, batched)
+
+
+def _split(key):
+    """``jax.random.split(key)`` for one key, or per key for a batch of keys."""
+    if crng.is_key_batch(key):
+        k = jax.vmap(jax.random.split)(key)
+        return k[:, 0], k[:, 1]
+    return jax.random.split(key)
+
+
 class _Carry(NamedTuple):
     ego: EgoState
     traffic: TrafficState
@@ -219,6 +249,11 @@ class HighwayEnv:
         self.mesh, self.mesh_axis = mesh, mesh_axis
         self._jit_new_state = jax.jit(lambda ego, traffic, seed, params: self._new_state(
             (ego, traffic, seed), params))
+        # The single-environment calls, whose vmap rule is the batched implementation.
+        self._single_reset = jax.custom_batching.custom_vmap(self._reset_one)
+        self._single_reset.def_vmap(self._reset_vmapped)
+        self._single_step = jax.custom_batching.custom_vmap(self._step_one)
+        self._single_step.def_vmap(self._step_vmapped)
         # Which rows of the last-30-ticks window the observation shows, which
         # ticks of a step must produce a row, and how many rows the state keeps.
         H, T = obs_lib.HISTORY, self.ticks_per_step
@@ -276,8 +311,13 @@ class HighwayEnv:
 
     # ------------------------------------------------------------------ batched API
     def reset_batch(self, key, params: EnvParams | None = None, num_envs: int = 1):
-        """Starts ``num_envs`` episodes.  Returns ``(obs [B, ...], state)``."""
+        """Starts ``num_envs`` episodes.  Returns ``(obs [B, ...], state)``.
+
+        ``key`` is one key for the batch, or one key per environment (``[num_envs]``).
+        """
         params = self.default_params if params is None else params
+        if crng.is_key_batch(key) and key.shape[0] != num_envs:
+            raise ValueError(f"reset_batch got {key.shape[0]} keys for num_envs={num_envs}")
         if self.mesh is not None and num_envs % self.mesh.shape[self.mesh_axis]:
             raise ValueError(f"num_envs={num_envs} must be a multiple of the {self.mesh.shape[self.mesh_axis]} "
                              f"devices of mesh axis {self.mesh_axis!r}")
@@ -288,7 +328,9 @@ class HighwayEnv:
         """One RL step of every environment, with auto-reset.
 
         Args:
-          key: a ``jax.random`` key for this step (one for the whole batch).
+          key: a ``jax.random`` key for this step: one for the whole batch, or
+            ``[B]``, one per environment (environment ``i`` then steps as
+            ``step(key[i], ...)`` would step it alone).
           state: batched :class:`EnvState`.
           action: ``[B, *action_shape]``.
         Returns:
@@ -297,7 +339,7 @@ class HighwayEnv:
         """
         params = self.default_params if params is None else params
         state = self.shard_state(state)
-        k_step, k_reset = jax.random.split(key)
+        k_step, k_reset = _split(key)
         fresh = self._fresh_episodes(k_reset, params, state.step.shape[-1])
         obs, next_state, reward, terminated, truncated, info, gate = self._step(
             k_step, state, action, params)
@@ -425,17 +467,48 @@ class HighwayEnv:
 
     # ------------------------------------------------------------------ single env
     def reset(self, key, params: EnvParams | None = None):
-        """Starts one episode.  Returns ``(obs, state)``."""
+        """Starts one episode.  Returns ``(obs, state)``.  Under ``jax.vmap`` it runs ``reset_batch``."""
+        params = self.default_params if params is None else params
+        return self._single_reset(key, params)
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """One RL step of one environment.  Under ``jax.vmap`` it runs ``step_batch`` on the batch."""
+        params = self.default_params if params is None else params
+        return self._single_step(key, state, jnp.asarray(action), params)
+
+    def _reset_one(self, key, params):
         obs, state = self.reset_batch(key, params, 1)
         return obs[0], env_slice(state, 0)
 
-    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
-        """One RL step of one environment (``step_batch`` with a batch of one)."""
-        out = self.step_batch(key, _as_batch_of_one(state), jnp.asarray(action)[None], params)
+    def _step_one(self, key, state, action, params):
+        out = self.step_batch(key, _as_batch_of_one(state), action[None], params)
         obs, next_state, reward, terminated, truncated, info = out
         first = lambda x: x[0]
         return (obs[0], env_slice(next_state, 0), reward[0], terminated[0], truncated[0],
                 jax.tree.map(first, info))
+
+    def _reset_vmapped(self, axis_size, in_batched, key, params):
+        """``vmap`` rule of :meth:`reset`: one ``reset_batch`` with a key per environment."""
+        in_batched = tuple(in_batched)
+        if any(jax.tree.leaves(in_batched[1])):            # a batch of params: no shared program
+            out = jax.vmap(self._reset_one)(*_broadcast_unbatched((key, params), in_batched, axis_size))
+        else:
+            obs, state = self.reset_batch(_broadcast_unbatched(key, in_batched[0], axis_size), params, axis_size)
+            out = obs, _batch_leading(state)
+        return out, jax.tree.map(lambda _: True, out)
+
+    def _step_vmapped(self, axis_size, in_batched, key, state, action, params):
+        """``vmap`` rule of :meth:`step`: one ``step_batch`` with a key per environment."""
+        in_batched = tuple(in_batched)
+        if any(jax.tree.leaves(in_batched[3])):            # a batch of params: no shared program
+            args = _broadcast_unbatched((key, state, action, params), in_batched, axis_size)
+            out = jax.vmap(self._step_one)(*args)
+        else:
+            key, state, action = _broadcast_unbatched((key, state, action), in_batched[:3], axis_size)
+            obs, next_state, reward, terminated, truncated, info = self.step_batch(
+                key, _env_last(state), action, params)
+            out = obs, _batch_leading(next_state), reward, terminated, truncated, info
+        return out, jax.tree.map(lambda _: True, out)
 
     # ------------------------------------------------------------------ the step
     def _step(self, key, state: EnvState, action, params: EnvParams):

@@ -9,7 +9,13 @@ integer pipeline XLA fuses into the consumer: ~40x cheaper.
 
 It is deterministic given the seed, stateless, and independent across
 ``stream`` values and elements.  The seed comes from a ``jax.random`` key
-(:func:`seed_from_key`) so determinism-by-key carries over.  Use it for
+(:func:`seed_from_key`) so determinism-by-key carries over.
+
+A seed is either one pair of words ``[2]`` for a whole draw, or one pair per
+environment ``[B, 2]``.  With per-environment seeds the draw's last axis is
+the environment axis (size ``B``) and environment ``b`` gets exactly the
+numbers that a draw of the same shape with a last axis of 1 and seed ``b``
+gives: a batch of single-environment draws, computed in one pass.  Use it for
 simulation noise, not for cryptography or learning-algorithm randomness
 (learners keep ``jax.random``).
 """
@@ -27,9 +33,23 @@ _GOLDEN = np.uint32(0x9E3779B9)
 _STREAM = np.uint32(0x632BE5AB)
 
 
+def is_key_batch(key) -> bool:
+    """Whether ``key`` is a batch ``[B]`` of keys rather than one key (typed or raw uint32)."""
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    return key.ndim == (1 if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else 2)
+
+
 def seed_from_key(key) -> jnp.ndarray:
-    """Two uint32 seed words drawn from a ``jax.random`` key."""
+    """Two uint32 seed words drawn from a ``jax.random`` key: ``[2]``, or ``[B, 2]`` for a batch of keys."""
+    if is_key_batch(key):
+        return jax.vmap(seed_from_key)(key)
     return jax.random.bits(key, (2,), jnp.uint32)
+
+
+def _check_per_env(seed, shape):
+    if not shape or shape[-1] != seed.shape[0]:
+        raise ValueError(f"per-environment seeds {seed.shape} need a draw whose last axis is the "
+                         f"environment axis of size {seed.shape[0]}, got shape {shape}")
 
 
 def _fmix32(x):
@@ -44,12 +64,19 @@ def bits(seed, shape: tuple[int, ...], stream: int = 0, offset=0) -> jnp.ndarray
     """uint32 random bits of ``shape``.
 
     ``stream`` (a static int) and ``offset`` (an int, may be traced, e.g. a
-    loop counter) select independent sequences from the same seed.
+    loop counter) select independent sequences from the same seed.  ``seed``
+    is ``[2]`` or ``[B, 2]`` (then ``shape[-1] == B``; see the module docstring).
     """
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    per_env = seed.ndim == 2
+    if per_env:
+        _check_per_env(seed, shape)
+    inner = shape[:-1] + (1,) if per_env else shape            # one environment's draw
+    n = int(np.prod(inner, dtype=np.int64)) if inner else 1
     if n >= 2 ** 32:
         raise ValueError(f"counter_rng draws at most 2^32 numbers per call, asked for {n}")
-    idx = jax.lax.iota(jnp.uint32, n).reshape(shape)
+    idx = jax.lax.iota(jnp.uint32, n).reshape(inner)
+    if per_env:
+        seed = seed.T                                            # [2, B]: broadcasts against [..., 1]
     base = seed[0] + np.uint32((stream * int(_STREAM)) % 2 ** 32)
     base = base + jnp.asarray(offset, jnp.uint32) * np.uint32(0xB5297A4D)
     x = _fmix32(idx * _GOLDEN + base)
@@ -82,12 +109,18 @@ def normal(seed, shape: tuple[int, ...], stream: int = 0, offset=0) -> jnp.ndarr
     """float32 standard normal by the Box-Muller transform, both outputs used.
 
     The angle is drawn as a uniform ``y`` in [-1, 1) (half a turn) plus a sign
-    bit for the cosine, so cos and sin are short polynomials.
+    bit for the cosine, so cos and sin are short polynomials.  ``seed`` is
+    ``[2]`` or ``[B, 2]`` (then ``shape[-1] == B``).
     """
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    per_env = seed.ndim == 2
+    if per_env:
+        _check_per_env(seed, shape)
+    inner = shape[:-1] if per_env else shape                     # one environment's draw, flattened
+    n = int(np.prod(inner, dtype=np.int64)) if inner else 1
     m = (n + 1) // 2
-    b1 = bits(seed, (m,), 2 * stream, offset)
-    b2 = bits(seed, (m,), 2 * stream + 1, offset)
+    envs = (seed.shape[0],) if per_env else ()
+    b1 = bits(seed, (m,) + envs, 2 * stream, offset)
+    b2 = bits(seed, (m,) + envs, 2 * stream + 1, offset)
     u1 = 1.0 - (b1 >> 8).astype(jnp.float32) * np.float32(2.0 ** -24)    # (0, 1]
     y = (b2 >> 8).astype(jnp.float32) * np.float32(2.0 ** -23) - 1.0      # [-1, 1)
     sign = 1.0 - 2.0 * (b2 & np.uint32(1)).astype(jnp.float32)
