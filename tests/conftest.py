@@ -8,6 +8,7 @@ that a program two of them compile (the notebooks train the same smoke runs
 as the end-to-end train tests) is compiled once.
 """
 import functools
+import importlib
 import os
 import shutil
 import tempfile
@@ -18,6 +19,25 @@ import pytest
 from jaxfrenet import HighwayEnv
 
 B = 64          # batch used by the contract tests
+
+# CI installs every optional extra and sets this: there a missing extra fails its tests instead of
+# skipping them, so the adapters the README advertises are always checked.
+REQUIRE_EXTRAS = os.environ.get("JAXFRENET_TEST_EXTRAS") == "1"
+
+
+def optional_extra(module: str, extra: str, *, skip: bool = False):
+    """``module`` imported, or ``None`` (``skip=True``: the test skips) when the ``extra`` is not installed.
+
+    With ``JAXFRENET_TEST_EXTRAS=1`` a missing extra raises instead.
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        if REQUIRE_EXTRAS:
+            raise
+        if skip:
+            pytest.skip(f"needs the {extra!r} extra: pip install 'jaxfrenet[{extra}]'")
+        return None
 
 # The longest tests, measured (seconds, ``pytest -n 2`` on a quiet machine,
 # with the shared compilation cache below): run first, so that with
@@ -32,6 +52,9 @@ _LONGEST_FIRST = (
     "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 28-39 each
     "tests/test_evaluate.py::test_baselines_on_a_small_set_write_every",      # 35
     "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 34
+    "tests/test_env.py::test_vmapped_single_env_calls_run_the_batched_program",  # 2 x 60
+    "tests/test_env.py::test_vmap_with_a_shared_key",                        # 100
+    "tests/test_gymnax.py::test_purejaxrl_style_ppo",                        # 42
     "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps_with_1024_envs",  # 24 + 21
     "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 23
     "tests/test_render.py::test_case_study_comparison_draws_every_agent",    # 16

@@ -1,5 +1,7 @@
 """The HighwayEnv contract: spaces, jit/vmap, determinism, termination, bad actions, retracing."""
+import chex
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -66,16 +68,79 @@ def test_single_env_api_jits_vmaps_and_matches_the_batch():
     assert one.traffic.s.shape == (env.max_vehicles,) and one.history.shape == (30, 30)
 
 
+def _leaves_close(a, b, rtol=1e-5, atol=1e-5):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=rtol, atol=atol)
+
+
+def _scan_carry_shapes(jaxpr):
+    """Shapes of every ``scan`` carry in a jaxpr, nested jaxprs included."""
+    shapes = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            n_consts, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
+            shapes += [v.aval.shape for v in eqn.invars[n_consts:n_consts + n_carry]]
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            shapes += _scan_carry_shapes(sub)
+    return shapes
+
+
+@pytest.mark.parametrize("preset, mode", [("paper", "continuous"), ("reference", "discrete")])
+def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
+    """jax.vmap(env.step) equals step_batch with one key per env, and each env stepped alone."""
+    env = make_env(preset, mode)
+    p, n = env.default_params, 5
+    keys = jax.random.split(jax.random.key(11), n)
+    obs_v, state_v = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    obs_b, state_b = jax.jit(lambda k: env.reset_batch(k, p, n))(keys)
+    np.testing.assert_array_equal(np.asarray(obs_v), np.asarray(obs_b))
+    np.testing.assert_array_equal(np.asarray(state_v.traffic.s), np.asarray(state_b.traffic.s).T)
+    last = lambda tree: jax.tree.map(lambda x: x[-1], tree)
+    _leaves_close(jax.jit(env.reset)(keys[-1], p), (obs_v[-1], last(state_v)))
+
+    acts = env.action_space.sample(jax.random.key(12), (n,))
+    ks = jax.random.split(jax.random.key(13), n)
+    vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    out_v = jax.jit(vstep)(ks, state_v, acts, p)
+    out_b = jax.jit(env.step_batch)(ks, state_b, acts, p)
+    _leaves_close((out_v[0], out_v[2:]), (out_b[0], out_b[2:]))
+    _leaves_close(out_v[1].traffic, jax.tree.map(lambda x: x.T, out_b[1].traffic))
+    _leaves_close(jax.jit(env.step)(ks[-1], last(state_v), acts[-1], p), last(out_v))
+    # The tick scan carries the batched layout (vehicles x envs), not n copies of one env.
+    shapes = _scan_carry_shapes(jax.make_jaxpr(vstep)(ks, state_v, acts, p).jaxpr)
+    assert (env.max_vehicles, n) in shapes and (env.max_vehicles, 1) not in shapes
+
+
+def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
+    env = make_env("paper")
+    p, n = env.default_params, 3
+    keys = jax.random.split(jax.random.key(21), n)
+    _, state = jax.vmap(env.reset, in_axes=(0, None))(keys, p)
+    acts = env.action_space.sample(jax.random.key(22), (n,))
+    one = lambda i, k, q: jax.jit(env.step)(k, jax.tree.map(lambda x: x[i], state), acts[i], q)
+    # One key for every env: each steps as it would alone with that key.
+    shared = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0, None)))(keys[0], state, acts, p)
+    _leaves_close(one(1, keys[0], p), jax.tree.map(lambda x: x[1], shared))
+    # A batch of params (here the perception noise) falls back to per-env programs.
+    noise = jnp.array([0.0, 0.1, 0.3], jnp.float32)
+    params_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), p).replace(obs_noise=noise)
+    per_params = jax.jit(jax.vmap(env.step))(keys, state, acts, params_b)
+    _leaves_close(one(2, keys[2], p.replace(obs_noise=noise[2])), jax.tree.map(lambda x: x[2], per_params))
+    # vmap over seeds of vmap over envs: the inner batch runs batched, the outer one maps it.
+    nested = jax.jit(jax.vmap(jax.vmap(env.step, in_axes=(0, 0, 0, None)), in_axes=(0, None, None, None)))(
+        jnp.stack([keys, keys[::-1]]), state, acts, p)
+    flat = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))(keys[::-1], state, acts, p)
+    _leaves_close(jax.tree.map(lambda x: x[1], nested), flat)
+
+
 def test_no_retracing_after_the_first_step(env):
+    """The state a step returns has the reset's shapes and dtypes: the step compiles once."""
     p = env.default_params
-    step = compiled_step(env)
-    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
+    step = jax.jit(chex.assert_max_traces(env.step_batch, n=1))
+    obs, state = compiled_reset(env, 4)(jax.random.key(0), p)
     for t in range(4):
-        a = env.action_space.sample(jax.random.key(t), (B,))
+        a = env.action_space.sample(jax.random.key(t), (4,))
         obs, state, *_ = step(jax.random.key(100 + t), state, a, p)
-        if t == 0:
-            after_first = step._cache_size()
-    assert step._cache_size() == after_first
 
 
 def _scene(env, vehicles, ego=(100.0, 0.0, 10.0), params=None):
