@@ -83,4 +83,4 @@ nav:
       - Learners: api/agents.md
       - Configuration and training: api/training.md
       - Evaluation and statistics: api/evaluation.md
-      - Rendering and adapters: api/render.md
+      - Rendering, adapters and export: api/render.md

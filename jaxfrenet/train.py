@@ -33,6 +33,11 @@ import jax
 import numpy as np
 from omegaconf import OmegaConf
 
+try:                                     # optional: pip install "jaxfrenet[tensorboard]"
+    from tensorboardX import SummaryWriter
+except ImportError:
+    SummaryWriter = None
+
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 
@@ -204,11 +209,16 @@ class _Log:
         self._rewrite()
         self.tb = None
         if tensorboard:
-            try:
-                from tensorboardX import SummaryWriter
-                self.tb = SummaryWriter(str(run_dir))
-            except ImportError:
-                self.tb = None
+            if SummaryWriter is None:
+                print("tensorboard=true, but tensorboardX is not installed: no events are written "
+                      "(pip install 'jaxfrenet[tensorboard]', or tensorboard=false)", file=sys.stderr)
+            else:
+                # A resume opens a new events file that purges every step the earlier files logged
+                # (events still in flight when a run was killed may be lost) and logs metrics.csv's
+                # kept rows again: after any resume the events hold each row once, as metrics.csv.
+                self.tb = SummaryWriter(str(run_dir), purge_step=0 if resume_chunk is not None else None)
+                for row in self.rows:
+                    self._log_scalars(row)
 
     def _rewrite(self):
         if self.fields is None:
@@ -230,10 +240,19 @@ class _Log:
         self.rows.append({k: flat.get(k, "") for k in self.fields})
         self._rewrite()
         if self.tb is not None:
-            for k, v in flat.items():
-                if isinstance(v, (int, float)) and math.isfinite(v) and k not in ("chunk",):
-                    self.tb.add_scalar(k, v, int(flat["env_steps"]))
+            self._log_scalars(flat)
             self.tb.flush()
+
+    def _log_scalars(self, row: dict):
+        """One metrics row as TensorBoard scalars at its env step (values may be csv strings)."""
+        step = int(float(row["env_steps"]))
+        for k, v in row.items():
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                continue
+            if k != "chunk" and math.isfinite(v):
+                self.tb.add_scalar(k, v, step)
 
     def close(self):
         if self.tb is not None:

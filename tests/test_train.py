@@ -9,6 +9,7 @@ import json
 import os
 import signal
 import subprocess
+import struct
 import sys
 import time
 
@@ -18,6 +19,8 @@ import pytest
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from conftest import optional_extra
+from test_export import check_export
 from jaxfrenet.train import episode_moving_average
 
 # Small but real: every algorithm's own update path, a few chunks, a quick development-set evaluation.
@@ -160,6 +163,7 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
                                    "score": [max(v for v in val if np.isfinite(v))]}
         assert ev["chunk"] == chunk
         assert ("evaluation_last" in summary) == (chunk != len(val))
+        check_export(run, tmp_path)          # the deterministic policy, as a jax.export artifact
     else:
         assert "evaluation" not in summary
         assert summary["best"]["by"] == "training success, then return"
@@ -289,8 +293,8 @@ def uninterrupted(tmp_path_factory):
     return run
 
 
-def _start(run):
-    return subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, f"run_dir={run}"],
+def _start(run, *extra):
+    return subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, *extra, f"run_dir={run}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
 
 
@@ -323,9 +327,35 @@ def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp
     _assert_same_run(uninterrupted, run)
 
 
+def _tensorboard_scalars(run):
+    """{tag: {step: value}} as TensorBoard reads the run's events files, in the order they were written.
+
+    A file that opens with a SessionLog START at step ``s`` purges the steps ``>= s`` read before it.
+    """
+    from tensorboardX.proto import event_pb2
+    scalars: dict = {}
+    for path in sorted(run.glob("events.out.tfevents.*"), key=lambda p: (p.stat().st_mtime_ns, p.name)):
+        data, pos = path.read_bytes(), 0
+        while pos + 12 <= len(data):
+            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            pos += 12 + n + 4                                # length, its CRC, the record, its CRC
+            if event.HasField("session_log") and event.session_log.status == event_pb2.SessionLog.START:
+                for steps in scalars.values():
+                    for step in [s for s in steps if s >= event.step]:
+                        del steps[step]
+            for value in event.summary.value:
+                steps = scalars.setdefault(value.tag, {})
+                assert event.step not in steps, f"{value.tag} logged twice at step {event.step}"
+                steps[event.step] = value.simple_value
+    return scalars
+
+
 def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path):
+    """Also with TensorBoard on: the resumed run's events hold each step once, as metrics.csv."""
+    tensorboard = optional_extra("tensorboardX", "tensorboard") is not None
     run = tmp_path / "killed"
-    p = _start(run)
+    p = _start(run, "tensorboard=true")
     first = run / "checkpoints" / "ckpt-000001.jfc"
     deadline = time.time() + 600
     while not first.exists() and p.poll() is None and time.time() < deadline:
@@ -336,6 +366,16 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
     resumed = train([f"resume={run}", "progress=false"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     _assert_same_run(uninterrupted, run)
+    if tensorboard:
+        assert len(list(run.glob("events.out.tfevents.*"))) == 2        # one per process
+        lines = (run / "metrics.csv").read_text().splitlines()
+        head, rows = lines[0].split(","), [ln.split(",") for ln in lines[1:]]
+        steps = [int(float(r[head.index("env_steps")])) for r in rows]
+        returns = [float(r[head.index("episode_return")] or "nan") for r in rows]
+        want = {s: v for s, v in zip(steps, returns) if np.isfinite(v)}
+        logged = _tensorboard_scalars(run)["episode_return"]
+        assert sorted(logged) == sorted(want) and len(want) >= 6
+        np.testing.assert_allclose([logged[s] for s in sorted(want)], [want[s] for s in sorted(want)], rtol=1e-6)
 
 
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):

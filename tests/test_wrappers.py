@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 
+from conftest import optional_extra
+
 gym = pytest.importorskip("gymnasium", reason="the Gymnasium adapters need the 'gym' extra: "
                                               "pip install 'jaxfrenet[gym]'")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
@@ -250,8 +252,7 @@ def test_invalid_discrete_actions_are_refused():
 
 
 def test_stable_baselines3_ppo_trains_on_the_vector_adapter():
-    pytest.importorskip("stable_baselines3", reason="needs the 'sb3' extra (Stable-Baselines3 and PyTorch): "
-                                                    "pip install 'jaxfrenet[sb3]'")
+    optional_extra("stable_baselines3", "sb3", skip=True)
     from stable_baselines3 import PPO
     from stable_baselines3.common.evaluation import evaluate_policy
 
