@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import statistics
 
 import jax
 
@@ -45,33 +46,48 @@ def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
     return jax.jit(run)
 
 
-def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
-            repeats: int = 3, api: str = "batch") -> dict:
-    env = HighwayEnv(preset, action_mode=action_mode)
-    params = env.default_params
+def _initial_state(env, params, num_envs: int, api: str):
     if api == "vmap":        # the state as jax.vmap(env.reset) returns it: batch-leading
         reset = jax.vmap(env.reset, in_axes=(0, None))
-        _, state = jax.jit(lambda k: reset(jax.random.split(k, num_envs), params))(jax.random.key(0))
-    else:
-        _, state = jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))
-    rollout_fn_ = lambda n_steps: rollout_fn(env, params, num_envs, n_steps, api)
-    # Size the loop from a short probe so each timed run takes about target_s.
+        return jax.jit(lambda k: reset(jax.random.split(k, num_envs), params))(jax.random.key(0))[1]
+    return jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))[1]
+
+
+def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
+            repeats: int = 3, apis: tuple[str, ...] = ("batch",)) -> list[dict]:
+    """One row per API.  The APIs' timed runs alternate (A B A B ...), so that a slow spell of
+    the machine falls on all of them alike and their ratio stays fair."""
+    env = HighwayEnv(preset, action_mode=action_mode)
+    params = env.default_params
+    states = {api: _initial_state(env, params, num_envs, api) for api in apis}
+    # Size the loop from a short probe of the first API so each timed run takes about target_s.
     probe_steps = 4
-    probe, _ = compile_timed(rollout_fn_(probe_steps), state, jax.random.key(1))
-    jax.block_until_ready(probe(state, jax.random.key(1)))
-    t_probe, _, _ = time_call(probe, state, jax.random.key(2), repeats=2)
+    probe, _ = compile_timed(rollout_fn(env, params, num_envs, probe_steps, apis[0]), states[apis[0]],
+                             jax.random.key(1))
+    jax.block_until_ready(probe(states[apis[0]], jax.random.key(1)))
+    t_probe, _, _ = time_call(probe, states[apis[0]], jax.random.key(2), repeats=2)
     steps = int(max(8, min(4000, target_s / max(t_probe / probe_steps, 1e-6))))
-    fn, compile_s = compile_timed(rollout_fn_(steps), state, jax.random.key(3))
-    state, _ = jax.block_until_ready(fn(state, jax.random.key(4)))          # warm-up
-    med, best, _ = time_call(fn, state, jax.random.key(5), repeats=repeats)
-    sps = steps * num_envs / med
-    return {
-        "preset": preset, "api": api, "action_mode": action_mode, "num_envs": num_envs, "steps": steps,
-        "ticks_per_step": env.ticks_per_step, "max_vehicles": env.max_vehicles,
-        "compile_s": compile_s, "run_s_median": med, "run_s_best": best,
-        "steps_per_s": sps, "steps_per_s_best": steps * num_envs / best,
-        "sim_s_per_wall_s": sps * env.ticks_per_step * float(params.dt),
-    }
+    fns, compile_s, times = {}, {}, {api: [] for api in apis}
+    for api in apis:
+        fns[api], compile_s[api] = compile_timed(rollout_fn(env, params, num_envs, steps, api), states[api],
+                                                 jax.random.key(3))
+        states[api], _ = jax.block_until_ready(fns[api](states[api], jax.random.key(4)))    # warm-up
+    for r in range(repeats):
+        for api in apis:
+            t, _, _ = time_call(fns[api], states[api], jax.random.key(5 + r), repeats=1)
+            times[api].append(t)
+    rows = []
+    for api in apis:
+        med, best = statistics.median(times[api]), min(times[api])
+        sps = steps * num_envs / med
+        rows.append({
+            "preset": preset, "api": api, "action_mode": action_mode, "num_envs": num_envs, "steps": steps,
+            "ticks_per_step": env.ticks_per_step, "max_vehicles": env.max_vehicles,
+            "compile_s": compile_s[api], "run_s_median": med, "run_s_best": best,
+            "steps_per_s": sps, "steps_per_s_best": steps * num_envs / best,
+            "sim_s_per_wall_s": sps * env.ticks_per_step * float(params.dt),
+        })
+    return rows
 
 
 def main(argv=None):
@@ -85,11 +101,11 @@ def main(argv=None):
     ap.add_argument("--out", default="env_throughput")
     args = ap.parse_args(argv)
     rows = []
-    for preset, n, api in itertools.product(args.presets, args.envs, args.apis):
-        row = measure(preset, n, args.action_mode, args.target_seconds, args.repeats, api)
-        rows.append(row)
-        print(f"{preset:9s} {api:5s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
-              f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
+    for preset, n in itertools.product(args.presets, args.envs):
+        for row in measure(preset, n, args.action_mode, args.target_seconds, args.repeats, tuple(args.apis)):
+            rows.append(row)
+            print(f"{preset:9s} {row['api']:5s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
+                  f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
     path = write(args.out, {"rows": rows})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")

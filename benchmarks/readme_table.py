@@ -46,20 +46,38 @@ def _figure(alt: str, path: Path, page: Path) -> str:
     return f"![{alt}]({os.path.relpath(path, page.parent)})"
 
 
+def _throughput_table(env) -> list[str]:
+    """One row per (preset, envs): ``step_batch``'s steps/s, and ``jax.vmap(env.step)``'s where measured."""
+    rows = env["rows"]
+    vmapped = {(r["preset"], r["num_envs"]): r for r in rows if r.get("api") == "vmap"}
+    batch = [r for r in rows if r.get("api", "batch") == "batch"]
+    if not vmapped:
+        out = ["| preset | envs | env steps/s | simulated s per wall s |", "|---|---:|---:|---:|"]
+        return out + [f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | "
+                      f"{_fmt(r['sim_s_per_wall_s'])} |" for r in batch]
+    out = ["| preset | envs | `step_batch` env steps/s | `jax.vmap(env.step)` env steps/s | vmap / batch | "
+           "simulated s per wall s |", "|---|---:|---:|---:|---:|---:|"]
+    for r in batch:
+        v = vmapped.get((r["preset"], r["num_envs"]))
+        v_sps, ratio = (v["steps_per_s"], f"{v['steps_per_s'] / r['steps_per_s']:.2f}") if v else ("", "")
+        out.append(f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | {_fmt(v_sps)} | {ratio} | "
+                   f"{_fmt(r['sim_s_per_wall_s'])} |")
+    return out
+
+
 def throughput() -> str:
     """The README's throughput table: the batched simulator per preset and batch, beside highway-env."""
     env = _load("env_throughput")
     if not env:
         return ""
     m = env["machine"]
-    out = [f"`python -m benchmarks.env_throughput` on {_cpu(m['cpu'])}, {m['cores']} cores, "
-           f"jax {m['jax']} ({m['backend']}); random actions, compile time excluded, median of repeated runs.\n",
-           "| preset | envs | env steps/s | simulated s per wall s |", "|---|---:|---:|---:|"]
-    for r in env["rows"]:
-        out.append(f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | {_fmt(r['sim_s_per_wall_s'])} |")
+    out = [f"`python -m benchmarks.env_throughput --apis batch vmap` on {_cpu(m['cpu'])}, {m['cores']} cores, "
+           f"jax {m['jax']} ({m['backend']}); random actions, compile time excluded, median of repeated runs "
+           "(the two paths' runs alternate).\n", *_throughput_table(env)]
     hw = _load("highway_env")
     if hw:
-        best = max((r for r in env["rows"] if r["preset"] == "paper"), key=lambda r: r["steps_per_s"])
+        best = max((r for r in env["rows"] if r["preset"] == "paper" and r.get("api", "batch") == "batch"),
+                   key=lambda r: r["steps_per_s"])
         fast = max(hw["rows"], key=lambda r: r["steps_per_s"])
         out.append(f"\nhighway-env's `{fast['env']}` steps {_fmt(fast['steps_per_s'], ',.1f')} times a second in one "
                    f"process on {_cpu(hw['machine']['cpu'])}: the paper preset at {best['num_envs']} envs is "
@@ -76,14 +94,11 @@ def section() -> str:
         m = env["machine"]
         out.append(f"Measured on {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); "
                    "random actions, compile time excluded, median of repeated runs.\n")
-        out.append("| preset | envs | env steps/s | simulated s per wall s |")
-        out.append("|---|---:|---:|---:|")
-        for r in env["rows"]:
-            out.append(f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | "
-                       f"{_fmt(r['sim_s_per_wall_s'])} |")
+        out += _throughput_table(env)
         out.append("")
     if env and hw:
-        best = max((r for r in env["rows"] if r["preset"] == "paper"), key=lambda r: r["steps_per_s"])
+        best = max((r for r in env["rows"] if r["preset"] == "paper" and r.get("api", "batch") == "batch"),
+                   key=lambda r: r["steps_per_s"])
         out.append("| system (1 simulated s per step) | env steps/s | jaxfrenet paper preset is |")
         out.append("|---|---:|---:|")
         out.append(f"| jaxfrenet, paper preset, {best['num_envs']} envs | {_fmt(best['steps_per_s'])} | |")
