@@ -32,9 +32,12 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
+from jaxfrenet.env.state import check_params
+
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
            "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
-           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR", "command_line"]
+           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "PRESET_DIR",
+           "command_line"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -372,7 +375,8 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.num_envs >= 0, "num_envs", "must be >= 1 (0 means the algorithm's default)")
     need(cfg.total_timesteps >= 0, "total_timesteps", "must be > 0 (0 means the algorithm's default)")
     need(cfg.num_seeds >= 1, "num_seeds", "must be >= 1")
-    need(cfg.seed >= 0, "seed", "must be >= 0")
+    need(0 <= cfg.seed and cfg.seed + cfg.num_seeds <= 2 ** 32, "seed",
+         "seeds seed .. seed + num_seeds - 1 must lie in [0, 2**32) (a jax.random key takes a uint32)")
     need(cfg.num_devices >= 0, "num_devices", "must be >= 1 (0 means every device)")
     need(cfg.chunk_updates >= 0, "chunk_updates", "must be >= 1 (0 means automatic)")
     need(cfg.checkpoint_every_s >= 0, "checkpoint_every_s", "must be >= 0 (0 means after every chunk)")
@@ -405,6 +409,7 @@ def _check_ranges(cfg: DictConfig):
     need(demo in ("auto", "none") or (cfg.env.preset == "paper" and mode == "continuous"), "algo.demo",
          f"the baselines demonstrate the paper preset's continuous trajectories, not env.preset="
          f"{cfg.env.preset}'s; choose auto or none")
+    env_params(cfg, make_env(cfg))             # every env.params value in its physical range
 
 
 def _action_mode(cfg) -> str:
@@ -464,8 +469,17 @@ def make_env(cfg: DictConfig, mesh=None):
 
 
 def env_params(cfg: DictConfig, env):
-    """The env's params: its preset's defaults with every ``env.params`` value applied."""
-    return env.default_params.replace(**OmegaConf.to_container(cfg.env.params))
+    """The env's params: its preset's defaults with every ``env.params`` value applied and range-checked."""
+    return checked_params(env.default_params.replace(**OmegaConf.to_container(cfg.env.params)))
+
+
+def checked_params(params):
+    """``params``, or a :class:`ConfigError` naming the ``env.params`` field outside its physical range."""
+    try:
+        check_params(params)
+    except ValueError as e:
+        raise ConfigError(f"bad env.params.{e}") from None
+    return params
 
 
 HELP_WIDTH = 120     # no line of --help is wider

@@ -373,7 +373,7 @@ def _learned(label, run_dirs, which, overrides, metric_params=None) -> Agent:
                                     f"{run_dir} differ beyond their seeds")
         states += [jax.tree.map(lambda x, i=i: x[i], st) for i in range(int(cfg.num_seeds))]
     cfg, (env, params, module, acfg) = first
-    params = params.replace(**overrides)
+    params = C.checked_params(params.replace(**overrides))
 
     def make_act(agent):
         act = module.make_policy(agent, acfg, env, deterministic=True)
@@ -399,7 +399,7 @@ def load_agents(agents, env_overrides=None, metric_params: M.MetricParams | None
     for label, run_dirs, which in agents:
         if run_dirs is None:
             env = HighwayEnv("paper", action_mode=RANDOM.get(label, "continuous"))
-            params = env.default_params.replace(**overrides)
+            params = C.checked_params(env.default_params.replace(**overrides))
             if label in RANDOM:
                 space = env.action_space
                 policy = lambda s, o, k, space=space: space.sample(k, (o.shape[0],))

@@ -8,22 +8,26 @@ A run directory holds::
                          validation score, select_by; training success with validation_scenarios=0)
     episodes.npz         per update and seed: training episodes ended and their return sum
     learning_curve.png   return and success rate against environment steps
-    summary.json         totals and the final evaluation of best.jfc on the fixed test set
+    summary.json         totals and the final evaluation of best.jfc on the development set
     events.*             TensorBoard scalars (when tensorboardX is installed)
 
 **Checkpoint format** (``.jfc``): a magic line, a JSON header (format
-version, metadata, the SHA-256 of the payload, the shape and dtype of every
-array), then the payload: the runner state's leaves as msgpack (flax
+version, metadata, the versions and platform that wrote it, the SHA-256 of
+the payload, the shape and dtype of every array), then the payload: the runner state's leaves as msgpack (flax
 serialization).  PRNG keys are stored as their raw key data and re-wrapped.
 Files are written to a temporary name, flushed, fsynced and renamed, so a
 checkpoint is either complete or absent; a truncated or altered file fails
-its checksum and raises :class:`CheckpointError` naming the file.
+its checksum and raises :class:`CheckpointError` naming the file, as does a
+file of a newer format version than this jaxfrenet reads.
 """
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
 import os
+import platform
+import tempfile
 from pathlib import Path
 
 import jax
@@ -31,11 +35,39 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+import jaxfrenet
+
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
            "best_checkpoint", "atomic_write", "load_agent", "policy_state"]
 
 MAGIC = b"JAXFRENET-CHECKPOINT\n"
 VERSION = 1
+
+
+def software() -> dict:
+    """The versions and platform a run depends on to be bit-identical (recorded in checkpoints)."""
+    return {"jaxfrenet": jaxfrenet.__version__, "jax": jax.__version__, "jaxlib": importlib.metadata.version("jaxlib"),
+            "numpy": np.__version__, "python": platform.python_version(), "backend": jax.default_backend(),
+            "machine": platform.machine(), "cpu": platform.processor() or _cpu_model()}
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+    except OSError:
+        return ""
+
+
+def software_comment() -> str:
+    """``software()`` as a YAML comment line, for the top of config.yaml."""
+    return "# written by " + ", ".join(f"{k} {v}" for k, v in software().items()) + "\n"
+
+
+def software_differences(recorded: dict | None) -> list[str]:
+    """``key: recorded -> now`` for each recorded version or platform field that differs from this process."""
+    now = software()
+    return [f"{k}: {recorded[k]} -> {now[k]}" for k in now if recorded and k in recorded and recorded[k] != now[k]]
 
 
 class CheckpointError(RuntimeError):
@@ -46,12 +78,17 @@ def atomic_write(path, data: bytes | str):
     """Writes ``data`` to ``path`` via a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data.encode() if isinstance(data, str) else data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    # A unique temporary name: two writers of one file each rename a complete file of their own.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def _is_key(x) -> bool:
@@ -77,7 +114,7 @@ def save_checkpoint(path, state, meta: dict) -> Path:
             arrays.append(np.asarray(x))
     payload = serialization.msgpack_serialize({str(i): a for i, a in enumerate(arrays)})
     header = {
-        "version": VERSION, "meta": meta, "sha256": hashlib.sha256(payload).hexdigest(),
+        "version": VERSION, "meta": meta, "written_by": software(), "sha256": hashlib.sha256(payload).hexdigest(),
         "leaves": [{"shape": list(a.shape), "dtype": str(a.dtype), "key_impl": k} for a, k in zip(arrays, keys)],
     }
     head = json.dumps(header).encode()
@@ -99,6 +136,12 @@ def _read(path):
         header = json.loads(blob[start:start + n])
     except (ValueError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint {path} is corrupt: unreadable header") from e
+    version = header.get("version") if isinstance(header, dict) else None
+    if not isinstance(version, int):
+        raise CheckpointError(f"checkpoint {path} is corrupt: its header has no format version")
+    if version > VERSION:
+        raise CheckpointError(f"checkpoint {path} has format version {version}; this jaxfrenet "
+                              f"({jaxfrenet.__version__}) reads versions up to {VERSION}: upgrade jaxfrenet to load it")
     payload = blob[start + n:]
     if hashlib.sha256(payload).hexdigest() != header.get("sha256"):
         raise CheckpointError(f"checkpoint {path} is corrupt: its checksum does not match "
@@ -131,7 +174,7 @@ def load_checkpoint(path, template):
             raise CheckpointError(f"checkpoint {path}: array {i} is {spec['dtype']}{tuple(spec['shape'])}, "
                                   f"the configuration expects {ref.dtype}{tuple(ref_shape)}")
         out.append(x)
-    return jax.tree.unflatten(treedef, out), header["meta"]
+    return jax.tree.unflatten(treedef, out), {**header["meta"], "written_by": header.get("written_by")}
 
 
 def list_checkpoints(run_dir) -> list[Path]:

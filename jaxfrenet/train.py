@@ -15,16 +15,21 @@ layout is described in :mod:`jaxfrenet.runs`.
 Resuming restores the whole runner state (parameters, optimiser and replay
 buffer, environments, PRNG keys) and replays the same chunk schedule, so an
 interrupted run, resumed, ends with the same parameters and metrics as an
-uninterrupted one.  Ctrl-C writes a checkpoint after the chunk in flight and
-exits (status 130).  Bad input exits with status 2 and one line on stderr.
+uninterrupted one.  Ctrl-C (or SIGTERM, as a cluster scheduler sends it) writes a
+checkpoint after the chunk in flight and exits with status 130 (143 for SIGTERM).
+Bad input exits with status 2 and one line on stderr.
 """
 from __future__ import annotations
 
 import csv
+import fcntl
+import importlib.util
 import io
 import json
 import math
+import os
 import signal
+import socket
 import sys
 import time
 from pathlib import Path
@@ -33,13 +38,12 @@ import jax
 import numpy as np
 from omegaconf import OmegaConf
 
-try:                                     # optional: pip install "jaxfrenet[tensorboard]"
-    from tensorboardX import SummaryWriter
-except ImportError:
-    SummaryWriter = None
-
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+
+# TensorBoard is optional (pip install "jaxfrenet[tensorboard]"), and tensorboardX imports torch
+# where it is installed, which takes seconds: it is imported only by a run that writes events.
+HAS_TENSORBOARD = importlib.util.find_spec("tensorboardX") is not None
 
 __all__ = ["main", "train", "episode_moving_average"]
 
@@ -52,25 +56,87 @@ MA_WINDOW = 100
 
 
 class _Interrupt:
-    """Turns SIGINT into a flag checked between chunks (a second one aborts at once)."""
+    """Turns SIGINT and SIGTERM (what a cluster scheduler sends) into a flag checked between chunks.
+
+    A second signal aborts at once.  :attr:`signum` is the first signal received.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.requested = False
-        self._previous = None
+        self.signum: int | None = None
+        self._previous: dict = {}
 
     def __enter__(self):
-        self._previous = signal.signal(signal.SIGINT, self._handler)
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handler)
         return self
 
     def _handler(self, signum, frame):
         if self.requested:
-            signal.signal(signal.SIGINT, self._previous)
+            self._restore()
             raise KeyboardInterrupt
-        self.requested = True
+        self.requested, self.signum = True, signum
+
+    def _restore(self):
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._previous)
+        self._restore()
         return False
+
+
+class _RunDirLock:
+    """An exclusive ``fcntl`` lock on ``run_dir/.lock`` for the run's life (process 0 of a multi-host run).
+
+    A second run or resume into a locked run dir fails at once, naming the process that holds it.
+    Once held, temporaries that a killed writer left behind are removed.
+    """
+
+    def __init__(self, run_dir: Path):
+        self.run_dir, self._file = Path(run_dir), None
+
+    def __enter__(self):
+        if jax.process_index() != 0:
+            return self
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            f = open(self.run_dir / ".lock", "a+")
+        except OSError as e:
+            raise C.ConfigError(f"cannot use run_dir {str(self.run_dir)!r}: {e.strerror or e}") from None
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            f.close()
+            raise C.ConfigError(f"run_dir {str(self.run_dir)!r} is in use by a live run ({holder}); wait for it "
+                                "to end, or choose another run_dir") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        self._file = f
+        for stale in [*self.run_dir.glob("*.tmp"), *self.run_dir.glob("checkpoints/*.tmp")]:
+            stale.unlink(missing_ok=True)
+        return self
+
+    def __exit__(self, *exc):
+        if self._file is not None:
+            self._file.close()                 # closing releases the lock
+        return False
+
+
+def _default_run_dir(cfg) -> str:
+    """``runs/<algo>-<preset>-<time>``, with a ``-2``, ``-3``, ... suffix where that name exists."""
+    base = f"runs/{cfg.algo_name}-{cfg.env.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    name, k = base, 1
+    while Path(name).exists():
+        k += 1
+        name = f"{base}-{k}"
+    return name
 
 
 def resolve(args: list[str]):
@@ -80,7 +146,7 @@ def resolve(args: list[str]):
     if not resume:
         cfg = C.parse(args)
         if not cfg.run_dir:
-            cfg.run_dir = f"runs/{cfg.algo_name}-{cfg.env.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+            cfg.run_dir = _default_run_dir(cfg)
         return cfg, False
     bad = [k for k in overrides if k not in RESUMABLE_OVERRIDES]
     if bad:
@@ -209,13 +275,14 @@ class _Log:
         self._rewrite()
         self.tb = None
         if tensorboard:
-            if SummaryWriter is None:
+            if not HAS_TENSORBOARD:
                 print("tensorboard=true, but tensorboardX is not installed: no events are written "
                       "(pip install 'jaxfrenet[tensorboard]', or tensorboard=false)", file=sys.stderr)
             else:
                 # A resume opens a new events file that purges every step the earlier files logged
                 # (events still in flight when a run was killed may be lost) and logs metrics.csv's
                 # kept rows again: after any resume the events hold each row once, as metrics.csv.
+                from tensorboardX import SummaryWriter
                 self.tb = SummaryWriter(str(run_dir), purge_step=0 if resume_chunk is not None else None)
                 for row in self.rows:
                     self._log_scalars(row)
@@ -301,7 +368,7 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
     SIGINT at any point (compiling included) lets the chunk in flight finish,
     writes a checkpoint and returns ``{"interrupted": True}``.
     """
-    with _Interrupt() as stop:
+    with _Interrupt() as stop, _RunDirLock(Path(cfg.run_dir)):
         return _train(cfg, resuming, out, stop)
 
 
@@ -330,12 +397,16 @@ def _train(cfg, resuming, out, stop) -> dict:
         state, meta = R.load_checkpoint(path, template)
         start_chunk, wall_before, best = meta["chunk"], meta["wall_s"], meta.get("best")
         print(f"resuming {run_dir} from {path.name} (chunk {start_chunk}/{num_chunks})", file=out)
+        changed = R.software_differences(meta.get("written_by"))
+        if changed:
+            print(f"warning: {path.name} was written by other software or hardware ({'; '.join(changed)}): "
+                  "the resumed run will not be bit-identical to an uninterrupted one", file=sys.stderr)
     else:
         if (run_dir / "config.yaml").exists() and R.latest_checkpoint(run_dir) is not None:
             raise C.ConfigError(f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
                                 "or choose another run_dir")
         run_dir.mkdir(parents=True, exist_ok=True)
-        R.atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(cfg))
+        R.atomic_write(run_dir / "config.yaml", R.software_comment() + OmegaConf.to_yaml(cfg))
         state = init(keys)
 
     def run_chunk(state, n):
@@ -424,7 +495,7 @@ def _train(cfg, resuming, out, stop) -> dict:
     if interrupted:
         print(f"interrupted: checkpoint written to {ckpt_dir}; continue with "
               f"python -m jaxfrenet.train resume={run_dir}", file=out)
-        return {"interrupted": True}
+        return {"interrupted": True, "signal": stop.signum}
 
     if best_agent is None and best is not None:    # resumed after best.jfc was written: read it back
         template = R.policy_state(jax.eval_shape(jax.vmap(learner.init), keys))
@@ -572,7 +643,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("aborted (second Ctrl-C): no checkpoint written for the chunk in flight", file=sys.stderr)
         return 130
-    return 130 if summary.get("interrupted") else 0
+    if summary.get("interrupted"):          # 128 + the signal, as a shell reports it: 130 SIGINT, 143 SIGTERM
+        return 128 + int(summary.get("signal") or signal.SIGINT)
+    return 0
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import pytest
 
 from conftest import B, compiled_reset, compiled_step, make_env
 from jaxfrenet.env.highway import env_slice
+from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature
 
 
@@ -324,3 +325,16 @@ def test_tick_traces_match_closed_forms_on_the_loop():
                                atol=0.05)
     np.testing.assert_allclose(ticks["ttc"], np.broadcast_to(expected_gap / (v - 8.0), ticks["ttc"].shape),
                                rtol=2e-2)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"max_steps": -5}, "max_steps: must be >= 1"), ({"dt": 0.0}, "dt: must be > 0"),
+    ({"dt": float("nan")}, "dt: must be finite"), ({"v_target": float("inf")}, "v_target: must be finite"),
+    ({"dt": 2.0}, "dt: a tick is at most 1 s"), ({"obs_noise": -0.1}, "obs_noise: must be >= 0"),
+    ({"density_min": 0.9, "density_max": 0.5}, "density_min: must not exceed density_max"),
+])
+def test_params_outside_their_physical_range_are_named(change, message):
+    for preset in ("paper", "reference"):
+        check_params(make_env(preset).default_params)             # the presets' defaults are in range
+    with pytest.raises(ValueError, match=message):
+        check_params(make_env("paper").default_params.replace(**change))

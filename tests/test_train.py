@@ -21,6 +21,7 @@ from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from conftest import optional_extra
 from test_export import check_export
+from jaxfrenet import train as T
 from jaxfrenet.train import episode_moving_average
 
 # Small but real: every algorithm's own update path, a few chunks, a quick development-set evaluation.
@@ -85,6 +86,8 @@ def test_every_config_field_explains_itself_in_one_line_of_help():
     (["algo=ppo", "algo.num_minibatches=7"], "num_minibatches"),
     (["resume=/nonexistent/run"], "does not exist"),
     (["select_by=averge"], "choose one of auto, average, return, success (did you mean average?)"),
+    (["env.params.max_steps=-5"], "bad env.params.max_steps: must be >= 1, got -5"),
+    (["seed=4294967301"], "must lie in [0, 2**32)"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
     out = train(args)
@@ -312,13 +315,14 @@ def _assert_same_run(a, b):
     assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
 
 
-def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(uninterrupted, tmp_path):
+@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
+def test_resume_after_ctrl_c_or_sigterm_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, signum, status):
     run = tmp_path / "interrupted"
     p = _start(run)
-    assert p.stdout.readline().startswith("compiling")      # SIGINT during compilation:
-    p.send_signal(signal.SIGINT)                              # the first chunk runs, then a checkpoint
+    assert p.stdout.readline().startswith("compiling")      # the signal during compilation:
+    p.send_signal(signum)                                     # the first chunk runs, then a checkpoint
     out, err = p.communicate(timeout=600)
-    assert p.returncode == 130, err[-2000:]
+    assert p.returncode == status, err[-2000:]
     assert "interrupted: checkpoint written" in out and "Traceback" not in err
     done = len((run / "metrics.csv").read_text().splitlines()) - 1
     assert 1 <= done < 6 and not (run / "summary.json").exists()
@@ -376,6 +380,31 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
         logged = _tensorboard_scalars(run)["episode_return"]
         assert sorted(logged) == sorted(want) and len(want) >= 6
         np.testing.assert_allclose([logged[s] for s in sorted(want)], [want[s] for s in sorted(want)], rtol=1e-6)
+
+
+def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
+    """The run dir is locked for the first run's life, its compilation included."""
+    run = tmp_path / "live"
+    first = _start(run)
+    try:
+        assert first.stdout.readline().startswith("compiling")       # the first run holds the lock
+        for args in ([*RESUME_ARGS, f"run_dir={run}"], [f"resume={run}"]):
+            second = train(args)
+            assert second.returncode == 2 and "is in use by a live run (pid" in second.stderr, second.stderr
+            assert len(second.stderr.strip().splitlines()) == 1
+        t = time.perf_counter()                  # the refusal itself, without the interpreter's start
+        with pytest.raises(C.ConfigError, match="is in use by a live run"), T._RunDirLock(run):
+            pass
+        assert time.perf_counter() - t < 1.0
+    finally:
+        first.kill()
+        first.communicate()
+    # The lock went with the killed process; the next run into the dir removes what it left half-written.
+    stale = run / "metrics.csv.x1y2.tmp"
+    stale.write_text("left by a killed writer")
+    resumed = train([f"resume={run}"])
+    assert resumed.returncode == 2 and "no checkpoint" in resumed.stderr, resumed.stderr
+    assert not stale.exists()
 
 
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):

@@ -6,14 +6,16 @@ without recompiling; sizes and modes live in the static config of
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxfrenet.sim.idm import IDMParams
 from jaxfrenet.sim.mobil import MOBILParams
 from jaxfrenet.sim.planner import LatticeParams
 
-__all__ = ["VehiclePool", "EnvParams", "EgoState", "TrafficState", "EnvState"]
+__all__ = ["VehiclePool", "EnvParams", "EgoState", "TrafficState", "EnvState", "check_params"]
 
 F = jnp.ndarray
 
@@ -176,6 +178,49 @@ class EnvParams:
     """m/s, reference preset: lowest traffic desired speed (the code's 30 km/h)."""
     ref_v0_max: F = 11.11
     """m/s, reference preset: highest traffic desired speed (the code's 40 km/h)."""
+
+
+# Physical bounds of the scalar parameters: (field, lower, lower inclusive, upper).  Every field
+# must also be finite; ordered pairs (below) must not cross.
+_POSITIVE = ("dt", "v_target", "v_max", "episode_distance", "ego_a_max", "ego_b_max", "t_f_min", "t_f_max",
+             "lane_change_duration", "sensing_range", "traffic_lane_change_duration", "ref_s_scale",
+             "ref_speed_scale", "traffic_max_decel")
+_NON_NEGATIVE = ("obs_noise", "ego_v_init_min", "ego_v_init_max", "v_f_min", "density_min", "density_max",
+                 "lane_speed_min", "lane_speed_max", "speed_jitter", "spawn_behind", "spawn_ahead", "spawn_jitter",
+                 "spawn_clear_behind", "spawn_clear_ahead", "lateral_margin", "lattice_lookahead",
+                 "ref_v0_min", "ref_v0_max", "w_speed_width")
+_ORDERED = (("v_f_min", "v_f_max"), ("d_f_min", "d_f_max"), ("t_f_min", "t_f_max"),
+            ("ego_v_init_min", "ego_v_init_max"), ("density_min", "density_max"),
+            ("lane_speed_min", "lane_speed_max"), ("ref_v0_min", "ref_v0_max"))
+
+
+def check_params(params: EnvParams) -> None:
+    """Raises ``ValueError`` naming the first field of ``params`` outside its physical range.
+
+    Checks concrete values only (call it outside ``jit``): every leaf finite, durations, speeds and
+    distances of the right sign, ``max_steps >= 1``, ``dt <= 1`` s, densities in [0, 1], ordered
+    bounds not crossed.
+    """
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        if not np.all(np.isfinite(np.asarray(leaf, np.float64))):
+            raise ValueError(f"{jax.tree_util.keystr(path, simple=True, separator='.')}: must be finite, "
+                             f"got {np.asarray(leaf).tolist()}")
+    value = lambda name: float(np.asarray(getattr(params, name)))
+    for name in _POSITIVE:
+        if value(name) <= 0:
+            raise ValueError(f"{name}: must be > 0, got {value(name)}")
+    for name in _NON_NEGATIVE:
+        if value(name) < 0:
+            raise ValueError(f"{name}: must be >= 0, got {value(name)}")
+    if int(np.asarray(params.max_steps)) < 1:
+        raise ValueError(f"max_steps: must be >= 1, got {int(np.asarray(params.max_steps))}")
+    if value("dt") > 1.0:
+        raise ValueError(f"dt: a tick is at most 1 s, got {value('dt')}")
+    if value("density_max") > 1.0:
+        raise ValueError(f"density_max: a probability, at most 1, got {value('density_max')}")
+    for lo, hi in _ORDERED:
+        if value(lo) > value(hi):
+            raise ValueError(f"{lo}: must not exceed {hi} ({value(lo)} > {value(hi)})")
 
 
 @struct.dataclass
