@@ -17,7 +17,8 @@ buffer, environments, PRNG keys) and replays the same chunk schedule, so an
 interrupted run, resumed, ends with the same parameters and metrics as an
 uninterrupted one.  Ctrl-C (or SIGTERM, as a cluster scheduler sends it) writes a
 checkpoint after the chunk in flight and exits with status 130 (143 for SIGTERM).
-Bad input exits with status 2 and one line on stderr.
+Bad input exits with status 2 and one line on stderr; non-finite parameters stop the run
+(status 3, one line) without saving them.
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
@@ -86,6 +88,20 @@ class _Interrupt:
     def __exit__(self, *exc):
         self._restore()
         return False
+
+
+class Diverged(RuntimeError):
+    """Training produced non-finite parameters: the run stopped without saving that state."""
+
+
+def _finite_per_seed(state) -> jax.Array:
+    """bool [num_seeds]: every floating-point leaf of each seed's policy state is finite."""
+    ok = None
+    for x in jax.tree.leaves(R.policy_state(state)):
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            seed_ok = jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1)
+            ok = seed_ok if ok is None else ok & seed_ok
+    return ok
 
 
 class _RunDirLock:
@@ -414,6 +430,7 @@ def _train(cfg, resuming, out, stop) -> dict:
 
     t0 = time.perf_counter()
     compiled = {}
+    finite_fn = jax.jit(_finite_per_seed)
 
     def chunk_fn(n):
         if n not in compiled:
@@ -458,6 +475,16 @@ def _train(cfg, resuming, out, stop) -> dict:
                "steps_per_s": round(n * learner.steps_per_update / dt, 1)}
         row.update(_chunk_metrics(metrics))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
+        finite = np.asarray(finite_fn(state))
+        if not finite.all():
+            log.add(row)
+            log.close()
+            last = R.latest_checkpoint(run_dir)
+            raise Diverged(
+                f"non-finite parameters after chunk {c + 1} (seed index {np.flatnonzero(~finite).tolist()}): "
+                f"the run stopped without saving them; its last good checkpoint is "
+                f"{last.name if last else 'none'} and best.jfc is unchanged. Lower the learning rate or "
+                f"clip gradients, and start a new run")
         episode_log.add(c + 1, metrics)
         if evaluator.validating:
             t = time.perf_counter()
@@ -643,6 +670,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("aborted (second Ctrl-C): no checkpoint written for the chunk in flight", file=sys.stderr)
         return 130
+    except Diverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     if summary.get("interrupted"):          # 128 + the signal, as a shell reports it: 130 SIGINT, 143 SIGTERM
         return 128 + int(summary.get("signal") or signal.SIGINT)
     return 0

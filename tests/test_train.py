@@ -407,6 +407,18 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     assert not stale.exists()
 
 
+def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
+    """A learning rate of 1e30 diverges in the first chunk: exit 3, one line, no checkpoint of it."""
+    run = tmp_path / "diverged"
+    out = train([*RESUME_ARGS, "validation_scenarios=0", "algo.learning_rate=1e30", f"run_dir={run}"])
+    assert out.returncode == 3, out.stderr[-2000:]
+    err = out.stderr.strip()
+    assert len(err.splitlines()) == 1 and "non-finite parameters after chunk 1 (seed index [0])" in err, err
+    assert "last good checkpoint is none" in err
+    assert R.latest_checkpoint(run) is None and R.best_checkpoint(run) is None
+    assert len((run / "metrics.csv").read_text().splitlines()) == 2        # the chunk that diverged is logged
+
+
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):
     import shutil
     run = tmp_path / "corrupt"
