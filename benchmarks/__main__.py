@@ -17,8 +17,11 @@ import time
 PARTS = {
     # part: (module, quick argv, full argv)
     "env_throughput": ("benchmarks.env_throughput", ["--envs", "1", "512", "4096", "--repeats", "2",
-                                                     "--target-seconds", "0.6"],
-                       ["--envs", "1", "64", "512", "4096", "16384"]),
+                                                     "--target-seconds", "0.6", "--apis", "batch", "vmap"],
+                       ["--envs", "1", "64", "512", "4096", "16384", "--repeats", "5", "--apis", "batch", "vmap",
+                        "gymnax"]),
+    "gym_vector": ("benchmarks.gym_vector", ["--envs", "64", "4096", "--repeats", "1"],
+                   ["--envs", "64", "512", "4096"]),
     "highway_env": ("benchmarks.highway_env_speed", ["--seconds", "8"], ["--seconds", "30"]),
     "planner": ("benchmarks.planner_throughput", ["--envs", "4096"], ["--envs", "256", "1024", "4096", "16384"]),
     "devices": ("benchmarks.devices", ["--envs", "4096"], ["--envs", "4096", "16384", "--presets", "paper",

@@ -6,7 +6,8 @@
 
 ``--apis``: ``batch`` steps with ``env.step_batch`` (one key per step); ``vmap``
 steps with ``jax.vmap(env.step)`` and one key per environment, as PureJaxRL,
-Stoix and rejax write it.  Random actions are drawn inside the compiled loop, and the loop consumes each
+Stoix and rejax write it; ``gymnax`` the same through the gymnax adapter
+(:mod:`jaxfrenet.wrappers.gymnax`).  Random actions are drawn inside the compiled loop, and the loop consumes each
 observation (as a learner does; XLA would drop unused ones); compile time is measured
 apart from run time.  Reports the median of ``--repeats`` runs (and the best).
 """
@@ -19,16 +20,18 @@ import statistics
 import jax
 
 from benchmarks._common import compile_timed, machine, table, time_call, write
+import jaxfrenet.wrappers.gymnax as jfx
 from jaxfrenet import HighwayEnv
 
 DEFAULT_ENVS = (1, 64, 512, 4096, 16384)
 
 
-APIS = ("batch", "vmap")
+APIS = ("batch", "vmap", "gymnax")
 
 
 def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
     vmapped = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    gymnax_step = jax.vmap(jfx.GymnaxHighway(env).step, in_axes=(0, 0, 0, None))
 
     def run(state, key):
         def body(state, k):
@@ -37,6 +40,8 @@ def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
             if api == "vmap":
                 obs, state, reward, terminated, truncated, info = vmapped(
                     jax.random.split(ks, num_envs), state, action, params)
+            elif api == "gymnax":
+                obs, state, reward, done, info = gymnax_step(jax.random.split(ks, num_envs), state, action, params)
             else:
                 obs, state, reward, terminated, truncated, info = env.step_batch(ks, state, action, params)
             # Consume the observation as a learner would: otherwise XLA drops its
@@ -47,7 +52,7 @@ def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
 
 
 def _initial_state(env, params, num_envs: int, api: str):
-    if api == "vmap":        # the state as jax.vmap(env.reset) returns it: batch-leading
+    if api in ("vmap", "gymnax"):        # the state as jax.vmap(env.reset) returns it: batch-leading
         reset = jax.vmap(env.reset, in_axes=(0, None))
         return jax.jit(lambda k: reset(jax.random.split(k, num_envs), params))(jax.random.key(0))[1]
     return jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))[1]
