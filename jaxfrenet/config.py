@@ -35,7 +35,7 @@ from omegaconf.errors import OmegaConfBaseException, ValidationError
 from jaxfrenet.env.state import check_params
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
-           "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
+           "upgrade_saved", "load_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
            "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "PRESET_DIR",
            "command_line"]
 
@@ -349,6 +349,24 @@ def upgrade_saved(saved: DictConfig) -> DictConfig:
     if missing:
         top["algo"] = missing
     return OmegaConf.merge(saved, top) if top else saved
+
+
+def load_saved(run_dir, overrides: list[str] = ()) -> DictConfig:
+    """A run directory's ``config.yaml``, upgraded and validated as :func:`from_saved` does, plus overrides.
+
+    Raises :class:`ConfigError` naming the file when it is missing, not YAML, empty or not a run's config.
+    """
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{str(run_dir)!r} is not a run directory: {path} does not exist")
+    try:
+        saved = OmegaConf.load(path)
+    except Exception as e:                   # the YAML parser's errors have no common base class
+        raise ConfigError(f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if not isinstance(saved, DictConfig) or "algo_name" not in saved or "env" not in saved:
+        raise ConfigError(f"{path} is not a jaxfrenet run's config (it has no algo_name and env): "
+                          "an empty or foreign file")
+    return from_saved(saved, overrides)
 
 
 def from_saved(saved: DictConfig, overrides: list[str] = ()) -> DictConfig:

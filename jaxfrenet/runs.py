@@ -226,15 +226,10 @@ def load_run(run_dir, which: str = "best"):
     run's resolved (upgraded) configuration.  ``which`` is ``"best"``
     (``best.jfc``, falling back to the last checkpoint) or ``"last"``.
     """
-    from omegaconf import OmegaConf
-
     from jaxfrenet import config as C
 
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.yaml"
-    if not cfg_path.exists():
-        raise CheckpointError(f"{run_dir} is not a run directory: {cfg_path} is missing")
-    cfg = C.upgrade_saved(OmegaConf.load(cfg_path))
+    cfg = C.load_saved(run_dir)               # validated against the schema, as a resume is
     path = (best_checkpoint(run_dir) if which == "best" else None) or latest_checkpoint(run_dir)
     if path is None:
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")

@@ -168,14 +168,10 @@ def resolve(args: list[str]):
     if bad:
         raise C.ConfigError(f"resume continues a run with its own config; {bad[0]!r} cannot change "
                             f"(allowed with resume: {', '.join(k for k in RESUMABLE_OVERRIDES if k != 'resume')})")
-    path = Path(resume) / "config.yaml"
-    if not path.exists():
-        raise C.ConfigError(f"cannot resume {resume!r}: {path} does not exist (not a run directory)")
     try:
-        saved = OmegaConf.load(path)
-    except Exception as e:
-        raise C.ConfigError(f"cannot resume {resume!r}: {path} is not valid YAML ({e})") from e
-    cfg = C.from_saved(saved, [f"{k}={v}" for k, v in overrides.items() if k != "resume"])
+        cfg = C.load_saved(resume, [f"{k}={v}" for k, v in overrides.items() if k != "resume"])
+    except C.ConfigError as e:
+        raise C.ConfigError(f"cannot resume: {e}") from None
     cfg.run_dir = str(resume)
     return cfg, True
 

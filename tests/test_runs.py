@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxfrenet import config as C
 from jaxfrenet import runs as R
 
 STATE = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.key(3), "n": jnp.int32(7)}
@@ -61,3 +62,15 @@ def test_two_writers_of_one_file_never_fail_and_leave_a_complete_file(tmp_path):
     assert not errors, errors[:3]
     assert json.loads(path.read_text())["i"] == 99
     assert not list(tmp_path.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("text, message", [
+    (None, "is not a run directory"), ("", "an empty or foreign file"), ("42\n", "not valid YAML: Invalid loaded object type: int"),
+    ("algo_name: ppo\nenv: {preset: paper}\nnot_a_key: 1\n", "does not fit this version's schema"),
+    ("algo_name: [unclosed\n", "is not valid YAML"),
+])
+def test_a_bad_saved_config_is_named_when_an_agent_is_loaded(tmp_path, text, message):
+    if text is not None:
+        (tmp_path / "config.yaml").write_text(text)
+    with pytest.raises(C.ConfigError, match=message):
+        R.load_agent(tmp_path)
