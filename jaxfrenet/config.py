@@ -126,6 +126,8 @@ class TrainConfig:
     """Write TensorBoard events when tensorboardX is installed."""
     progress: bool = True
     """Show a progress bar."""
+    hang_after_s: float = 300.0
+    """s; a chunk idle this long and 20x its median ends the run as hung (exit 124; 0 = never)."""
 
 
 def _field_help(cls) -> dict[str, str]:
@@ -283,7 +285,7 @@ def parse(args: list[str]) -> DictConfig:
 
 # Keys that say where and how a run is kept, not what it learns.
 _BOOKKEEPING = ("seed", "num_seeds", "run_dir", "resume", "progress", "tensorboard", "checkpoint_every_s",
-                "keep_checkpoints", "num_devices", "distributed", "chunk_updates")
+                "keep_checkpoints", "num_devices", "distributed", "chunk_updates", "hang_after_s")
 
 
 def command_line(cfg: DictConfig) -> str:
@@ -399,6 +401,7 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.chunk_updates >= 0, "chunk_updates", "must be >= 1 (0 means automatic)")
     need(cfg.checkpoint_every_s >= 0, "checkpoint_every_s", "must be >= 0 (0 means after every chunk)")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "must be >= 1")
+    need(cfg.hang_after_s >= 0, "hang_after_s", "must be >= 0 (0 means never)")
     need(cfg.eval_scenarios >= 0, "eval_scenarios", "must be >= 0")
     need(cfg.validation_scenarios >= 0, "validation_scenarios", "must be >= 0 (0 picks best.jfc by training success)")
     need(cfg.validations >= 1, "validations", "must be >= 1")

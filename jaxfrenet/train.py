@@ -18,12 +18,14 @@ interrupted run, resumed, ends with the same parameters and metrics as an
 uninterrupted one.  Ctrl-C (or SIGTERM, as a cluster scheduler sends it) writes a
 checkpoint after the chunk in flight and exits with status 130 (143 for SIGTERM).
 Bad input exits with status 2 and one line on stderr; non-finite parameters stop the run
-(status 3, one line) without saving them.
+(status 3, one line) without saving them; a chunk that hangs with the process idle ends it
+(status 124, one line naming the resume command; ``hang_after_s``).
 """
 from __future__ import annotations
 
 import csv
 import fcntl
+import functools
 import importlib.util
 import io
 import json
@@ -31,7 +33,9 @@ import math
 import os
 import signal
 import socket
+import statistics
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -50,7 +54,8 @@ HAS_TENSORBOARD = importlib.util.find_spec("tensorboardX") is not None
 __all__ = ["main", "train", "episode_moving_average"]
 
 # Keys that may change when resuming (they do not change what is computed).
-RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume")
+RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume", "hang_after_s")
+HANG_STATUS = 124              # the exit status of a run the watchdog ended
 STEPS_PER_CHUNK = 100_000
 # The paper's logs judge a run by the moving average of its training episodes'
 # returns over 100 episodes (their monitor.csv "MA100").
@@ -88,6 +93,56 @@ class _Interrupt:
     def __exit__(self, *exc):
         self._restore()
         return False
+
+
+class _Watchdog:
+    """Calls ``on_hang(elapsed, median)`` when a chunk stalls, from a daemon thread.
+
+    A chunk stalls when it has run longer than ``after_s`` and ``factor`` times the median
+    of the finished chunks while the process has used less than ``idle_cpu`` of one core
+    over the last ``poll_s``: what the XLA-CPU deadlock looks like (every thread parked).
+    A slow but busy chunk is never called hung.  Without a finished chunk there is no median
+    and nothing is watched.
+    """
+
+    def __init__(self, on_hang, after_s: float, factor: float = 20.0, poll_s: float = 5.0,
+                 idle_cpu: float = 0.02):
+        self.on_hang, self.after_s, self.factor, self.poll_s, self.idle_cpu = on_hang, after_s, factor, poll_s, idle_cpu
+        self.durations: list[float] = []
+        self._started: float | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True, name="jaxfrenet-watchdog")
+
+    def __enter__(self):
+        if self.after_s > 0:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        return False
+
+    def start_chunk(self):
+        self._started = time.monotonic()
+
+    def end_chunk(self):
+        if self._started is not None:
+            self.durations.append(time.monotonic() - self._started)
+        self._started = None
+
+    def _watch(self):
+        cpu, wall = time.process_time(), time.monotonic()
+        while not self._stop.wait(self.poll_s):
+            cpu_now, wall_now = time.process_time(), time.monotonic()
+            busy = (cpu_now - cpu) / max(wall_now - wall, 1e-9)     # cores' worth of CPU since the last poll
+            cpu, wall = cpu_now, wall_now
+            started = self._started
+            if started is None or not self.durations:
+                continue
+            elapsed, median = wall_now - started, statistics.median(self.durations)
+            if elapsed > max(self.after_s, self.factor * median) and busy < self.idle_cpu:
+                self.on_hang(elapsed, median)
+                return
 
 
 class Diverged(RuntimeError):
@@ -380,11 +435,22 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
     SIGINT at any point (compiling included) lets the chunk in flight finish,
     writes a checkpoint and returns ``{"interrupted": True}``.
     """
-    with _Interrupt() as stop, _RunDirLock(Path(cfg.run_dir)):
-        return _train(cfg, resuming, out, stop)
+    hung = functools.partial(_end_hung_run, Path(cfg.run_dir))
+    with _Interrupt() as stop, _RunDirLock(Path(cfg.run_dir)), _Watchdog(hung, float(cfg.hang_after_s)) as watchdog:
+        return _train(cfg, resuming, out, stop, watchdog)
 
 
-def _train(cfg, resuming, out, stop) -> dict:
+def _end_hung_run(run_dir: Path, elapsed: float, median: float):
+    """The watchdog's verdict: one line naming the hang and the resume command, then exit 124."""
+    last = R.latest_checkpoint(run_dir)
+    print(f"error: hang: a chunk has run {elapsed:.0f} s (median {median:.1f} s) with the process idle, "
+          f"as in the XLA-CPU deadlock (docs/known-issues.md); the last checkpoint "
+          f"{last.name if last else '(none)'} is intact: python -m jaxfrenet.train resume={run_dir}",
+          file=sys.stderr, flush=True)
+    os._exit(HANG_STATUS)                      # the main thread is parked inside XLA: end the process
+
+
+def _train(cfg, resuming, out, stop, watchdog) -> dict:
     run_dir = Path(cfg.run_dir)
     mesh = C.make_mesh(cfg)
     env, params, module, acfg, learner = R.build(cfg, mesh)
@@ -463,8 +529,10 @@ def _train(cfg, resuming, out, stop) -> dict:
     for c in range(start_chunk, num_chunks):
         n = min(chunk, num_updates - c * chunk)
         t = time.perf_counter()
+        watchdog.start_chunk()
         state, metrics = chunk_fn(n)(state)
         metrics = jax.device_get(metrics)
+        watchdog.end_chunk()
         dt = time.perf_counter() - t
         wall += dt
         row = {"chunk": c + 1, "update": c * chunk + n, "wall_s": round(wall, 3), "chunk_s": round(dt, 3),

@@ -65,7 +65,8 @@ def test_two_writers_of_one_file_never_fail_and_leave_a_complete_file(tmp_path):
 
 
 @pytest.mark.parametrize("text, message", [
-    (None, "is not a run directory"), ("", "an empty or foreign file"), ("42\n", "not valid YAML: Invalid loaded object type: int"),
+    (None, "is not a run directory"), ("", "an empty or foreign file"),
+    ("42\n", "not valid YAML: Invalid loaded object type: int"),
     ("algo_name: ppo\nenv: {preset: paper}\nnot_a_key: 1\n", "does not fit this version's schema"),
     ("algo_name: [unclosed\n", "is not valid YAML"),
 ])

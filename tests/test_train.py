@@ -14,6 +14,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -513,3 +514,40 @@ def test_command_line_names_only_what_differs_from_the_defaults():
                                    "env.params.max_steps=50")
     assert C.command_line(C.parse(["algo=dqn", "env.preset=reference", "seed=2"])) == \
         "python -m jaxfrenet.train algo=dqn env.preset=reference"
+
+
+def _chunks(watchdog, bodies):
+    for body in bodies:
+        watchdog.start_chunk()
+        body()
+        watchdog.end_chunk()
+
+
+def test_watchdog_names_a_stalled_chunk_and_not_a_busy_one():
+    """A chunk parked in a sleeping host callback (idle, as in the deadlock) is hung; a busy one is not."""
+    from jax.experimental import io_callback
+
+    stalled = jax.jit(lambda x: io_callback(lambda v: (time.sleep(3.0), v)[1], jax.ShapeDtypeStruct((), x.dtype), x))
+    quick = lambda: jax.block_until_ready(jnp.ones(3).sum())
+
+    def busy():
+        t = time.perf_counter()
+        while time.perf_counter() - t < 1.5:
+            pass
+
+    calls = []
+    with T._Watchdog(lambda elapsed, median: calls.append(elapsed), after_s=0.5, factor=5.0, poll_s=0.1) as wd:
+        _chunks(wd, [quick, quick, busy])
+        assert not calls                       # 1.5 s is > 0.5 s and > 5x the median, but the CPU was busy
+        t = time.perf_counter()
+        _chunks(wd, [lambda: jax.block_until_ready(stalled(jnp.float32(1.0)))])
+    assert len(calls) == 1 and 0.5 < calls[0] < time.perf_counter() - t
+
+
+def test_a_hung_run_ends_with_one_line_and_the_resume_command(tmp_path):
+    code = f"from jaxfrenet import train; train._end_hung_run(__import__('pathlib').Path({str(tmp_path)!r}), 900, 2.0)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == T.HANG_STATUS == 124
+    err = out.stderr.strip()
+    assert len(err.splitlines()) == 1 and "hang: a chunk has run 900 s (median 2.0 s)" in err
+    assert f"resume={tmp_path}" in err
