@@ -127,7 +127,7 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
     hang_after_s: float = 300.0
-    """s; a chunk idle this long and 20x its median ends the run as hung (exit 124; 0 = never)."""
+    """s; a chunk idle this long and 20x the median is a hang: exit 124 (0: off)."""
 
 
 def _field_help(cls) -> dict[str, str]:
