@@ -150,18 +150,21 @@ def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=
     """Raises ``ValueError`` naming the first field out of range.
 
     ``positive_ints``: integers >= 1; ``positive``: numbers > 0; ``unit``: in
-    [0, 1]; ``nonnegative``: numbers >= 0.
+    [0, 1]; ``nonnegative``: numbers >= 0.  A traced field (a hyper-parameter
+    swept inside one program, :mod:`jaxfrenet.sweep`) is skipped: its values
+    were checked one by one before tracing.
     """
+    concrete = lambda names: [n for n in names if not isinstance(getattr(config, n), jax.core.Tracer)]
     for name in positive_ints:
         v = getattr(config, name)
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name}={v!r} must be a positive integer")
-    for name in positive:
+    for name in concrete(positive):
         if not getattr(config, name) > 0:
             raise ValueError(f"{name}={getattr(config, name)!r} must be > 0")
-    for name in unit:
+    for name in concrete(unit):
         if not 0.0 <= getattr(config, name) <= 1.0:
             raise ValueError(f"{name}={getattr(config, name)!r} must be in [0, 1]")
-    for name in nonnegative:
+    for name in concrete(nonnegative):
         if not getattr(config, name) >= 0:
             raise ValueError(f"{name}={getattr(config, name)!r} must be >= 0")
