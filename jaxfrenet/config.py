@@ -25,16 +25,19 @@ import dataclasses
 import difflib
 import importlib
 import inspect
+import itertools
 import math
 import textwrap
 from pathlib import Path
+from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
            "upgrade_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
-           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR", "command_line"]
+           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "PRESET_DIR", "command_line",
+           "sweep_grid", "sweep_fields", "SWEEP_PREFIX"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -123,6 +126,8 @@ class TrainConfig:
     """Write TensorBoard events when tensorboardX is installed."""
     progress: bool = True
     """Show a progress bar."""
+    sweep: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """A grid trained in one program: sweep.algo.<float field>=[v1,v2,...]."""
 
 
 def _field_help(cls) -> dict[str, str]:
@@ -190,6 +195,7 @@ def schema(algo: str, env_preset: str = "paper") -> DictConfig:
     root.algo = algo_node
     root.algo_name = algo
     OmegaConf.set_struct(root, True)
+    OmegaConf.set_struct(root.sweep, False)      # {"algo": {field: [values]}}: keys of the learner's choosing
     return root
 
 
@@ -240,10 +246,12 @@ def parse(args: list[str]) -> DictConfig:
     """
     pairs = _split_overrides(args)
     algo = "ddpg"
-    rest = []
+    rest, sweeps = [], []
     for k, v in pairs:
         if k in ("algo", "algo.name"):
             algo = v
+        elif k == "sweep" or k.startswith("sweep."):
+            sweeps.append((k, v))
         else:
             rest.append((k, v))
     preset = dict(rest).get("env.preset", "paper")
@@ -275,7 +283,96 @@ def parse(args: list[str]) -> DictConfig:
         except OmegaConfBaseException as e:
             raise ConfigError(f"bad override {k}={v}: {str(e).splitlines()[0]}") from e
     _check_ranges(cfg)
+    if sweeps:
+        cfg.sweep = _parse_sweep(cfg, sweeps)
+        _check_sweep(cfg)
     return cfg
+
+
+SWEEP_PREFIX = "sweep.algo."
+
+
+def _sweep_values(key: str, text: str) -> list[float]:
+    """``[1e-4, 3e-4]`` -> ``[0.0001, 0.0003]``: a sweep's values, a non-empty list of finite numbers."""
+    s = text.strip()
+    example = f"{key}=[1e-4,3e-4]"
+    if not (s.startswith("[") and s.endswith("]")):
+        raise ConfigError(f"bad value {text!r} for {key}: a sweep takes a list of values, e.g. {example}")
+    items = [x.strip() for x in s[1:-1].split(",")] if s[1:-1].strip() else []
+    if not items:
+        raise ConfigError(f"empty list for {key}: give the values to train, e.g. {example}")
+    try:
+        values = [float(x) for x in items]
+    except ValueError as e:
+        raise ConfigError(f"bad value {text!r} for {key}: expected numbers, e.g. {example}") from e
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"bad value {text!r} for {key}: every value must be finite")
+    return values
+
+
+def _parse_sweep(cfg: DictConfig, pairs) -> dict:
+    """``{"algo": {field: [values]}}`` from ``sweep.algo.<field>=[...]`` overrides, fields in their order.
+
+    Only float fields are swept: the learners use their int, bool and str
+    fields as sizes or to choose code paths, which one program cannot vary.
+    A float field the learner uses in Python all the same (e.g. to build a
+    network) is refused later, when the sweep is traced.
+    """
+    base = algo_config(cfg)
+    fields = [f.name for f in dataclasses.fields(base)]
+    floats = [f for f in fields if type(getattr(base, f)) is float]
+    grid = {}
+    for k, v in pairs:
+        name = k[len(SWEEP_PREFIX):] if k.startswith(SWEEP_PREFIX) else None
+        if name is None or not name or "." in name:
+            tail = k.split(".")[-1]
+            hint = f" (did you mean {SWEEP_PREFIX}{tail}?)" if tail in fields else ""
+            raise ConfigError(f"bad sweep key {k!r}: a sweep is {SWEEP_PREFIX}<field>=[v1,v2,...], "
+                              f"e.g. {SWEEP_PREFIX}learning_rate=[1e-4,3e-4]{hint}")
+        if name not in fields:
+            raise ConfigError(f"unknown key {k!r}: {cfg.algo_name} has no field {name!r}"
+                              + _suggest(k, [SWEEP_PREFIX + f for f in fields]))
+        if name in grid:
+            raise ConfigError(f"{k} is given twice: give all its values in one list")
+        if name not in floats:
+            kind = type(getattr(base, name)).__name__
+            raise ConfigError(f"{k} changes the program's shape or structure ({'an' if kind[0] in 'aeiou' else 'a'} "
+                              f"{kind} field); sweep it with separate runs (sweepable: {cfg.algo_name}'s float fields, "
+                              f"e.g. {', '.join(floats[:4])})")
+        grid[name] = _sweep_values(k, v)
+    return {"algo": grid}
+
+
+def sweep_fields(cfg) -> dict[str, list[float]]:
+    """The swept learner fields and their values (``{}`` for a run without a sweep)."""
+    sweep = cfg.get("sweep") or {}
+    algo = sweep.get("algo") or {}
+    return {str(k): [float(x) for x in v] for k, v in algo.items()}
+
+
+def sweep_grid(cfg) -> list[dict[str, float]]:
+    """Every configuration of the sweep's grid as ``{field: value}``, the last field varying fastest.
+
+    ``[]`` for a run without a sweep.  Configuration ``c`` of the list is
+    the ``cfg<c>`` of ``metrics.csv`` and of the summary's sweep table.
+    """
+    fields = sweep_fields(cfg)
+    if not fields:
+        return []
+    return [dict(zip(fields, values)) for values in itertools.product(*fields.values())]
+
+
+def _check_sweep(cfg: DictConfig):
+    """Validates every configuration of the grid by the learner's own rules, before anything is traced."""
+    for values in sweep_grid(cfg):
+        one = cfg.copy()
+        for k, v in values.items():
+            one.algo[k] = v
+        try:
+            algo_config(one)
+        except (ValueError, TypeError) as e:
+            where = ", ".join(f"{k}={v:g}" for k, v in values.items())
+            raise ConfigError(f"bad value in the sweep (configuration {where}): {e}") from e
 
 
 # Keys that say where and how a run is kept, not what it learns.
@@ -307,6 +404,7 @@ def command_line(cfg: DictConfig) -> str:
         v, d = OmegaConf.select(cfg, k), OmegaConf.select(default, k)
         if v != d:
             args.append(f"{k}={fmt(v)}")
+    args += [f"{SWEEP_PREFIX}{k}={fmt(v)}" for k, v in sweep_fields(cfg).items()]
     return "python -m jaxfrenet.train " + " ".join(args)
 
 

@@ -361,6 +361,9 @@ def _learned(label, run_dirs, which, overrides, metric_params=None) -> Agent:
     states, first = [], None
     for run_dir in run_dirs:
         st, cfg, built = R.load_run(run_dir, which)
+        if C.sweep_grid(cfg):
+            raise C.ConfigError(f"{run_dir} is a sweep of {len(C.sweep_grid(cfg))} configurations, which one agent "
+                                "cannot pool; its summary.json ranks them (R.load_agent loads one member)")
         env, params, module, acfg = built
         if first is None:
             first = (cfg, built)

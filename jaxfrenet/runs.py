@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from jaxfrenet import config as C
+
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
            "best_checkpoint", "atomic_write", "load_agent", "policy_state"]
 
@@ -179,13 +181,12 @@ def load_run(run_dir, which: str = "best"):
 
     Returns ``(states, cfg, (env, env_params, module, algo_config))`` where
     ``states`` is the checkpoint's runner state with a leading seed axis of
-    ``cfg.num_seeds`` (its replay buffers cut to zero slots) and ``cfg`` the
+    ``cfg.num_seeds`` (of every member of a sweep, configuration-major; its
+    replay buffers cut to zero slots) and ``cfg`` the
     run's resolved (upgraded) configuration.  ``which`` is ``"best"``
     (``best.jfc``, falling back to the last checkpoint) or ``"last"``.
     """
     from omegaconf import OmegaConf
-
-    from jaxfrenet import config as C
 
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.yaml"
@@ -196,7 +197,8 @@ def load_run(run_dir, which: str = "best"):
     if path is None:
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")
     env, params, module, acfg, learner = build(cfg)
-    template = jax.eval_shape(jax.vmap(learner.init), seed_keys(cfg))
+    # A sweep's members differ from seeds only in traced hyper-parameters: the shapes are the seeds'.
+    template = jax.eval_shape(jax.vmap(learner.init), member_keys(cfg))
     if path.name == "best.jfc":
         template = policy_state(template)
     state, meta = load_checkpoint(path, template)
@@ -211,11 +213,13 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
     ``deterministic=False`` its exploring one (the policy that produced its
     training episodes: Gaussian samples, DDPG's action noise, DQN's final
     epsilon).  ``which`` is ``"best"`` (falling back to the last) or ``"last"``;
-    ``seed_index`` picks one of a ``num_seeds`` run's seeds.
+    ``seed_index`` picks one of a ``num_seeds`` run's seeds (of a sweep: member
+    ``config * num_seeds + seed``).
     """
     states, cfg, (env, params, module, acfg) = load_run(run_dir, which)
-    if not 0 <= seed_index < int(cfg.num_seeds):
-        raise CheckpointError(f"run {run_dir} trained {cfg.num_seeds} seed(s): seed_index {seed_index} is out of range")
+    if not 0 <= seed_index < num_members(cfg):
+        raise CheckpointError(f"run {run_dir} trained {num_members(cfg)} member(s) (seeds, times a sweep's "
+                              f"configurations): seed_index {seed_index} is out of range")
     one = jax.tree.map(lambda x: x[seed_index], states)
     act = module.make_policy(one, acfg, env, deterministic=deterministic)
     return (lambda s, obs, key: act(obs, key)), env, params, cfg
@@ -225,7 +229,6 @@ def build(cfg, mesh=None):
     """``(env, env_params, learner module, algo config, learner)`` of a resolved config."""
     import importlib
 
-    from jaxfrenet import config as C
     env = C.make_env(cfg, mesh)
     params = C.env_params(cfg, env)
     module = importlib.import_module(C.ALGORITHMS[cfg.algo_name][0])
@@ -238,4 +241,16 @@ def seed_keys(cfg):
     return jax.vmap(jax.random.key)(jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds))
 
 
-__all__ += ["build", "seed_keys", "load_run"]
+def num_members(cfg) -> int:
+    """The runs a run directory trains at once: its seeds, times its sweep's configurations."""
+    return max(1, len(C.sweep_grid(cfg))) * int(cfg.num_seeds)
+
+
+def member_keys(cfg):
+    """One PRNG key per member (:mod:`jaxfrenet.sweep`): the seeds' keys, repeated for each configuration."""
+    keys = seed_keys(cfg)
+    repeats = num_members(cfg) // int(cfg.num_seeds)
+    return keys if repeats == 1 else keys[jnp.tile(jnp.arange(int(cfg.num_seeds)), repeats)]
+
+
+__all__ += ["build", "seed_keys", "load_run", "num_members", "member_keys"]

@@ -9,8 +9,10 @@
 Training runs as jitted chunks of updates (``chunk_updates`` each; the
 learner's ``update`` scanned) inside a short Python loop that logs a row of
 ``metrics.csv`` per chunk, updates the progress bar and writes checkpoints.
-``num_seeds > 1`` trains the seeds at once with ``vmap``.  The run directory
-layout is described in :mod:`jaxfrenet.runs`.
+``num_seeds > 1`` trains the seeds at once with ``vmap``; a sweep
+(``sweep.algo.<field>=[...]``, :mod:`jaxfrenet.sweep`) trains every
+configuration of its grid times every seed at once, in one program.  The run
+directory layout is described in :mod:`jaxfrenet.runs`.
 
 Resuming restores the whole runner state (parameters, optimiser and replay
 buffer, environments, PRNG keys) and replays the same chunk schedule, so an
@@ -20,6 +22,7 @@ exits (status 130).  Bad input exits with status 2 and one line on stderr.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -27,6 +30,7 @@ import math
 import signal
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -40,6 +44,7 @@ except ImportError:
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet import sweep as SW
 
 __all__ = ["main", "train", "episode_moving_average"]
 
@@ -198,9 +203,10 @@ class _EpisodeLog:
 class _Log:
     """metrics.csv (rewound to the checkpoint on resume), TensorBoard, the learning curve."""
 
-    def __init__(self, run_dir: Path, num_seeds: int, resume_chunk: int | None, tensorboard: bool):
+    def __init__(self, run_dir: Path, num_seeds: int, resume_chunk: int | None, tensorboard: bool, sweep=None):
         self.path = run_dir / "metrics.csv"
         self.num_seeds = num_seeds
+        self.sweep = sweep                 # a sweep's per-member lists become per-configuration columns
         self.rows: list[dict] = []
         if resume_chunk is not None and self.path.exists():
             with open(self.path) as f:
@@ -230,9 +236,12 @@ class _Log:
         flat = {}
         for k, v in row.items():
             if isinstance(v, list):
-                if self.num_seeds > 1:
+                key = k.replace('_per_seed', '')
+                if self.sweep is not None:
+                    flat.update(self._sweep_columns(key, v))
+                elif self.num_seeds > 1:
                     for i, x in enumerate(v):
-                        flat[f"{k.replace('_per_seed', '')}_seed{i}"] = x
+                        flat[f"{key}_seed{i}"] = x
             else:
                 flat[k] = v
         if self.fields is None:
@@ -242,6 +251,16 @@ class _Log:
         if self.tb is not None:
             self._log_scalars(flat)
             self.tb.flush()
+
+    def _sweep_columns(self, key: str, members: list) -> dict:
+        """``key_cfg<c>`` (mean over the configuration's seeds), then ``key_cfg<c>_seed<s>`` for several seeds."""
+        out, n = {}, self.sweep.num_seeds
+        for c in range(self.sweep.num_configs):
+            values = members[c * n:(c + 1) * n]
+            out[SW.config_column(key, c)] = SW.nanmean(values)
+            if n > 1:
+                out.update(zip(SW.member_columns(key, c, n), values))
+        return out
 
     def _log_scalars(self, row: dict):
         """One metrics row as TensorBoard scalars at its env step (values may be csv strings)."""
@@ -270,6 +289,12 @@ class _Log:
         axes = fig.subplots(1, 2)
         for ax, key, label in ((axes[0], "episode_return", "mean episode return"),
                                (axes[1], "success_rate", "success rate")):
+            if self.sweep is not None:
+                self._plot_sweep(ax, steps, key)
+                ax.set_xlabel("environment steps")
+                ax.set_ylabel(label)
+                ax.grid(alpha=0.3)
+                continue
             seeds = [k for k in self.fields if k.startswith(key + "_seed")]
             for k in seeds:
                 ax.plot(steps, [float(r[k] or "nan") for r in self.rows], lw=0.8, alpha=0.5)
@@ -279,10 +304,26 @@ class _Log:
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
         axes[1].set_ylim(-0.02, 1.02)
+        if self.sweep is not None:
+            axes[0].legend(fontsize=7)
         fig.suptitle(title, fontsize=10)
         fig.tight_layout()
         fig.savefig(path, dpi=120)
         return path
+
+    def _plot_sweep(self, ax, steps, key):
+        """One curve per configuration (mean over its seeds) in a band from its lowest to its highest seed."""
+        value = lambda r, k: float(r.get(k) or "nan")
+        n = self.sweep.num_seeds
+        for c in range(self.sweep.num_configs):
+            mean = [value(r, SW.config_column(key, c)) for r in self.rows]
+            line, = ax.plot(steps, mean, lw=1.6, label=self.sweep.describe(c))
+            if n > 1:
+                seeds = np.asarray([[value(r, k) for k in SW.member_columns(key, c, n)] for r in self.rows])
+                with warnings.catch_warnings():           # a chunk where no seed ended an episode
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    ax.fill_between(steps, np.nanmin(seeds, 1), np.nanmax(seeds, 1), color=line.get_color(),
+                                    alpha=0.2, lw=0)
 
 
 def run(overrides=(), out=sys.stdout) -> dict:
@@ -317,8 +358,16 @@ def _train(cfg, resuming, out, stop) -> dict:
     chunk = min(chunk, num_updates)
     cfg.chunk_updates = chunk                      # recorded, so that a resumed run replays the same chunks
     num_chunks = math.ceil(num_updates / chunk)
-    keys = R.seed_keys(cfg)
-    init = jax.jit(jax.vmap(learner.init))
+    if C.sweep_grid(cfg):
+        # Every configuration x seed in one program; shapes as for that many seeds.
+        sweep = SW.Sweep(cfg, module, acfg, env, params)
+        keys, init_all, update_all, guard = sweep.keys, sweep.init, sweep.update, sweep.refusing_structure
+    else:
+        sweep = None
+        keys, init_all, update_all = R.seed_keys(cfg), jax.vmap(learner.init), jax.vmap(learner.update)
+        guard = contextlib.nullcontext
+    members = R.num_members(cfg)
+    init = jax.jit(init_all)
     ckpt_dir = run_dir / "checkpoints"
 
     start_chunk, wall_before, best = 0, 0.0, None
@@ -326,7 +375,8 @@ def _train(cfg, resuming, out, stop) -> dict:
         path = R.latest_checkpoint(run_dir)
         if path is None:
             raise R.CheckpointError(f"cannot resume {run_dir}: no checkpoint in {ckpt_dir}")
-        template = jax.eval_shape(jax.vmap(learner.init), keys)
+        with guard():
+            template = jax.eval_shape(init_all, keys)
         state, meta = R.load_checkpoint(path, template)
         start_chunk, wall_before, best = meta["chunk"], meta["wall_s"], meta.get("best")
         print(f"resuming {run_dir} from {path.name} (chunk {start_chunk}/{num_chunks})", file=out)
@@ -334,12 +384,13 @@ def _train(cfg, resuming, out, stop) -> dict:
         if (run_dir / "config.yaml").exists() and R.latest_checkpoint(run_dir) is not None:
             raise C.ConfigError(f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
                                 "or choose another run_dir")
+        with guard():
+            state = init(keys)
         run_dir.mkdir(parents=True, exist_ok=True)
         R.atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(cfg))
-        state = init(keys)
 
     def run_chunk(state, n):
-        return jax.lax.scan(lambda s, _: jax.vmap(learner.update)(s), state, None, length=n)
+        return jax.lax.scan(lambda s, _: update_all(s), state, None, length=n)
 
     t0 = time.perf_counter()
     compiled = {}
@@ -351,10 +402,11 @@ def _train(cfg, resuming, out, stop) -> dict:
 
     print(f"compiling {cfg.algo_name} ({num_updates} updates of {learner.steps_per_update} env steps, "
           f"{num_chunks} chunks) ...", file=out, flush=True)
-    chunk_fn(chunk)
+    with guard():
+        chunk_fn(chunk)
     compile_s = time.perf_counter() - t0
-    log = _Log(run_dir, cfg.num_seeds, start_chunk if resuming else None, cfg.tensorboard)
-    episode_log = _EpisodeLog(run_dir, start_chunk if resuming else None, cfg.num_seeds)
+    log = _Log(run_dir, members, start_chunk if resuming else None, cfg.tensorboard, sweep)
+    episode_log = _EpisodeLog(run_dir, start_chunk if resuming else None, members)
     steps_total = num_updates * learner.steps_per_update
     bar = None
     if cfg.progress:
@@ -363,7 +415,7 @@ def _train(cfg, resuming, out, stop) -> dict:
                    unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr,
                    desc=f"{cfg.algo_name}/{cfg.env.preset}")
 
-    evaluator = _Evaluator(cfg, env, params, module, acfg, num_chunks)
+    evaluator = _Evaluator(cfg, env, params, module, acfg, num_chunks, members)
     best_agent = None                              # the policy state of best.jfc, once this process wrote it
 
     def checkpoint(c, wall):
@@ -427,13 +479,17 @@ def _train(cfg, resuming, out, stop) -> dict:
         return {"interrupted": True}
 
     if best_agent is None and best is not None:    # resumed after best.jfc was written: read it back
-        template = R.policy_state(jax.eval_shape(jax.vmap(learner.init), keys))
+        template = R.policy_state(jax.eval_shape(init_all, keys))
         best_agent, _ = R.load_checkpoint(ckpt_dir / "best.jfc", template)
     # The training episodes' order survives an update only where it is one step of every env.
     one_step = learner.steps_per_update == getattr(acfg, "num_envs", None)
     ma = episode_log.moving_average(learner.steps_per_update) if one_step else None
     summary = _finish(cfg, env, acfg, evaluator, state, (best, best_agent), log, wall, compile_s, validation_s,
-                      run_dir, num_chunks, ma)
+                      run_dir, num_chunks, ma, sweep)
+    if sweep is not None:
+        print(f"sweep: {sweep.num_configs} configurations x {sweep.num_seeds} seed(s), ranked by "
+              f"{summary['sweep']['ranked_by']} (mean [95% interval over seeds]):", file=out)
+        print(SW.markdown(summary["sweep"]["table"], sweep.fields), file=out)
     print(_one_line(summary), file=out)
     return summary
 
@@ -451,9 +507,10 @@ class _Evaluator:
 
     FIELDS = ("speed", "safety", "comfort", "average", "success_rate", "mean_return")
 
-    def __init__(self, cfg, env, params, module, acfg, num_chunks: int):
+    def __init__(self, cfg, env, params, module, acfg, num_chunks: int, num_members: int):
         from jaxfrenet.evaluate import make_evaluator
-        self.env, self.params, self.num_seeds = env, params, int(cfg.num_seeds)
+        # A sweep's members are scored as seeds: the policy does not depend on the swept values.
+        self.env, self.params, self.num_seeds = env, params, num_members
         self.validating = int(cfg.validation_scenarios) > 0
         self.column = C.select_column(cfg)                 # e.g. val_average: what best.jfc maximises
         names = {"val_average": "average", "val_mean_return": "return", "val_success_rate": "success"}
@@ -499,7 +556,7 @@ class _Evaluator:
 
 
 def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validation_s, run_dir, num_chunks,
-            training_ma=None):
+            training_ma=None, sweep=None):
     last = log.rows[-1] if log.rows else {}
     steps = int(float(last.get("env_steps", 0)))
     summary = {
@@ -530,8 +587,18 @@ def _finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, valida
             mean = {k: float(np.mean([s[k] for s in per_seed])) for k in per_seed[0]}
             summary[key] = {"scenarios": n, "scenario_set": "development", "chunk": at,
                             **mean, "per_seed": per_seed}
+    if sweep is not None:
+        table = sweep.table(log.rows, evaluator.column if evaluator.validating else None, summary.get("evaluation"))
+        summary["sweep"] = {
+            "fields": C.sweep_fields(cfg), "configurations": sweep.num_configs, "members": sweep.num_members,
+            "members_order": "configuration-major: member c * num_seeds + s is configuration c, seed s",
+            "best_jfc": f"one chunk for every member: the best by {evaluator.criterion}, averaged over all "
+                        f"{sweep.num_members} members",
+            "ranked_by": sweep.ranked_by(table), "table": table}
     R.atomic_write(run_dir / "summary.json", json.dumps(summary, indent=1))
-    log.plot(run_dir / "learning_curve.png", f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s))")
+    title = f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s)"
+    title += f" x {sweep.num_configs} configurations, band: lowest to highest seed)" if sweep else ")"
+    log.plot(run_dir / "learning_curve.png", title)
     line = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "algo": cfg.algo_name, "env_preset": cfg.env.preset,
             "env_steps": steps, "wall_s": summary["wall_s"], "steps_per_s": summary["steps_per_s"],
             "success_rate": summary.get("evaluation", {}).get("success_rate",
