@@ -127,6 +127,23 @@ class Sweep:
         return (f"{keys} {verb} the program's shape or structure ({self.algo}'s learner needs it as a Python "
                 "number: a size, a branch or a network setting); sweep it with separate runs")
 
+    def metric_columns(self, metrics: dict, skip=()) -> dict:
+        """``<metric>_cfg<c>``: each configuration's mean over a chunk's updates and its seeds.
+
+        ``metrics``: a chunk's learner metrics, leaves ``[updates, members, ...]``;
+        the keys in ``skip`` (the episode statistics, which metrics.csv weights by
+        episodes) are left out.
+        """
+        out = {}
+        for k, v in metrics.items():
+            v = np.asarray(v, np.float64)
+            if k in skip or v.ndim < 2 or v.shape[1] != self.num_members:
+                continue
+            v = v.reshape(v.shape[0], self.num_configs, self.num_seeds, -1)
+            for c in range(self.num_configs):
+                out[config_column(k, c)] = nanmean(v[:, c])
+        return out
+
     def describe(self, c: int) -> str:
         """``learning_rate=0.0003 ent_coef=0.01``: configuration ``c``'s values."""
         return " ".join(f"{k}={v:g}" for k, v in self.grid[c].items())

@@ -103,6 +103,10 @@ def resolve(args: list[str]):
     return cfg, True
 
 
+# The episode statistics of a chunk's metrics, weighted by the episodes that ended.
+EPISODE_COLUMNS = ("episode_return", "episode_length", "success_rate")
+
+
 def _chunk_metrics(metrics: dict) -> dict:
     """Means over a chunk's updates and seeds (episode statistics weighted by episodes)."""
     out = {}
@@ -110,7 +114,7 @@ def _chunk_metrics(metrics: dict) -> dict:
     per_seed_ep = episodes.sum(axis=0)
     for k, v in metrics.items():
         v = np.asarray(v, np.float64)
-        if k in ("episode_return", "episode_length", "success_rate") and "episodes" in metrics:
+        if k in EPISODE_COLUMNS and "episodes" in metrics:
             w = np.where(np.isfinite(v), episodes, 0.0)
             num = np.nansum(np.where(np.isfinite(v), v, 0.0) * w, axis=0)
             den = w.sum(axis=0)
@@ -313,7 +317,10 @@ class _Log:
 
     def _plot_sweep(self, ax, steps, key):
         """One curve per configuration (mean over its seeds) in a band from its lowest to its highest seed."""
-        value = lambda r, k: float(r.get(k) or "nan")
+        def value(row, k):                                # rows hold floats, or strings read back from the csv
+            v = row.get(k)
+            return float("nan") if v is None or v == "" else float(v)
+
         n = self.sweep.num_seeds
         for c in range(self.sweep.num_configs):
             mean = [value(r, SW.config_column(key, c)) for r in self.rows]
@@ -438,6 +445,8 @@ def _train(cfg, resuming, out, stop) -> dict:
         row = {"chunk": c + 1, "update": c * chunk + n, "wall_s": round(wall, 3), "chunk_s": round(dt, 3),
                "steps_per_s": round(n * learner.steps_per_update / dt, 1)}
         row.update(_chunk_metrics(metrics))
+        if sweep is not None:                      # losses, learning rate ... per configuration too
+            row.update(sweep.metric_columns(metrics, skip=("episodes", "env_steps", *EPISODE_COLUMNS)))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
         episode_log.add(c + 1, metrics)
         if evaluator.validating:

@@ -58,10 +58,14 @@ def test_a_sweep_writes_one_run_with_a_ranked_table_per_configuration(swept):
     # The markdown table, one row per configuration.
     assert "| rank | config | learning_rate | return | success |" in stdout
     assert sum(line.startswith("| ") and "cfg" in line for line in stdout.splitlines()) == 2
-    header = next(csv.reader(io.StringIO((run_dir / "metrics.csv").read_text())))
+    rows = list(csv.DictReader(io.StringIO((run_dir / "metrics.csv").read_text())))
     for col in ("episode_return", "episode_return_cfg0", "episode_return_cfg1", "episode_return_cfg1_seed1",
-                "success_rate_cfg0_seed0"):
-        assert col in header, header
+                "success_rate_cfg0_seed0", "value_loss_cfg1"):
+        assert col in rows[0], list(rows[0])
+    # Each configuration's optimiser ran at its own (annealed) learning rate.
+    for r in rows:
+        ratio = float(r["learning_rate_cfg1"]) / float(r["learning_rate_cfg0"])
+        assert ratio == pytest.approx(1e-3 / 3e-4, rel=1e-5), r
     saved = C.from_saved(OmegaConf.load(run_dir / "config.yaml"))
     assert C.sweep_fields(saved) == {"learning_rate": [3e-4, 1e-3]}
 
