@@ -129,3 +129,22 @@ def test_several_sweep_keys_make_a_grid_the_last_varying_fastest():
     assert len(grid) == 6 and grid[1] == {"learning_rate": 1e-4, "ent_coef": 0.01}
     assert R.num_members(cfg) == 6 and len(R.member_keys(cfg)) == 6
     assert "sweep.algo.ent_coef=[0.0,0.01,0.1]" in C.command_line(cfg)
+
+
+def test_a_validated_sweep_ranks_by_validation_and_scores_every_member(tmp_path):
+    run_dir = tmp_path / "run"
+    args = [a for a in TINY if not a.startswith(("eval_scenarios", "validation_scenarios"))]
+    # Validation and development sets of one size: one compiled evaluator serves both.
+    out = train([*args, "eval_scenarios=8", "validation_scenarios=8", "validations=2",
+                 "sweep.algo.ent_coef=[0,0.01]", "num_seeds=2", f"run_dir={run_dir}"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert len(summary["evaluation"]["per_seed"]) == 4              # every member scored
+    sweep = summary["sweep"]
+    assert sweep["ranked_by"] == "validation val_average (last validated chunk)"
+    table = sweep["table"]
+    assert [e["rank"] for e in table] == [1, 2]
+    assert table[0]["validation"]["mean"] >= table[1]["validation"]["mean"]
+    for e in table:
+        assert e["validation"]["chunk"] == 2 and len(e["evaluation_average"]["per_seed"]) == 2
+    assert "| val_average | evaluation average |" in out.stdout
