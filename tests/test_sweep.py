@@ -15,6 +15,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from jaxfrenet import config as C
+from jaxfrenet import evaluate as E
 from jaxfrenet import runs as R
 from jaxfrenet import train as T
 from test_train import train
@@ -81,6 +82,16 @@ def test_each_member_is_the_run_its_hyper_parameters_and_seed_train_alone(swept,
     # ... and the members differ: other seed, other learning rate.
     first = jax.tree.leaves(sweep)[0]
     assert not np.allclose(first[member], first[member - 1]) and not np.allclose(first[member], first[1])
+
+
+def test_one_member_loads_as_an_agent_but_evaluate_does_not_pool_the_configurations(swept):
+    run_dir, _ = swept
+    policy, env, params, cfg = R.load_agent(run_dir, which="last", seed_index=3)     # configuration 1, seed 1
+    assert callable(policy)
+    with pytest.raises(R.CheckpointError, match="trained 4 member"):
+        R.load_agent(run_dir, which="last", seed_index=4)
+    with pytest.raises(C.ConfigError, match="is a sweep of 2 configurations"):
+        E._learned("swept", [str(run_dir)], "last", {})
 
 
 def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
