@@ -28,6 +28,7 @@ PARTS = {
                                                            "reference"]),
     "compile_memory": ("benchmarks.compile_memory", ["--envs", "4096", "16384"], ["--envs", "4096", "16384"]),
     "learning": ("benchmarks.learning", ["--budget", "quick"], ["--budget", "full"]),
+    "sweep": ("benchmarks.sweep", ["--steps", "20000"], []),
     "plots": ("benchmarks.plots", [], []),
     # quick: the figures that need no trained run; full: all of them (trained runs at figures' defaults)
     "figures": ("benchmarks.figures", ["only=lattice,corridors,table2,curves"], []),

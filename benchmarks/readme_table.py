@@ -274,6 +274,32 @@ def help_reference() -> str:
 
 DOCS = ROOT / "docs"
 # file -> {block name: what fills it}
+def sweep() -> str:
+    """The sweep benchmark: one program against the same runs one after another."""
+    r = _load("sweep")
+    if not r:
+        return ""
+    one, seq, cmd, m = r["one_program"], r["one_after_another"], r["command"], r["machine"]
+    lrs = ", ".join(cmd["learning_rates"])
+    out = [f"`python -m benchmarks.sweep` on {_cpu(m['cpu'])}, {m['cores']} cores: {cmd['algo']} on the "
+           f"{cmd['preset']} preset, learning rates {lrs} x {cmd['seeds']} seeds, {cmd['envs']} envs and "
+           f"{_fmt(cmd['steps_per_run'])} steps a run.\n",
+           "| | one program | one after another |", "|---|---:|---:|"]
+    for key, label, spec in (("elapsed_s", "elapsed, s", ",.0f"), ("compile_s", "of which compiling, s", ",.0f"),
+                             ("steps_per_s", "env steps/s, compilation included", ",.0f"),
+                             ("training_steps_per_s", "env steps/s, training alone", ",.0f")):
+        out.append(f"| {label} | {_fmt(one[key], spec)} | {_fmt(seq[key], spec)} |")
+    out.append(f"\nThe sweep is {one['steps_per_s'] / seq['steps_per_s']:.1f}x faster end to end; training alone "
+               f"runs at {one['training_steps_per_s'] / seq['training_steps_per_s']:.2f}x, so the gain is the one "
+               "compilation instead of nine." + (f" {r['note']}" if r.get("note") else ""))
+    timed = r.get("one_after_another_timed")
+    if timed and timed.get("totals_scaled_by", 1) != 1:
+        out.append(f"One after another: {timed['runs']} runs were timed ({timed['seeds_per_learning_rate']} seed "
+                   f"per learning rate; a learning rate's seeds run the same program) and the totals scaled by "
+                   f"{timed['totals_scaled_by']:g}.")
+    return "\n".join(out) + "\n"
+
+
 TARGETS = {
     README: {"evaluation": lambda: evaluation(README, full=False), "benchmarks": throughput},
     DOCS / "evaluation.md": {"evaluation": lambda: evaluation(DOCS / "evaluation.md"),
@@ -281,7 +307,7 @@ TARGETS = {
                              "difficulty": lambda: difficulty(DOCS / "evaluation.md")},
     DOCS / "performance.md": {"benchmarks": section,
                               "learning-curve": lambda: learning_curve(DOCS / "performance.md")},
-    DOCS / "training.md": {"help": help_reference},
+    DOCS / "training.md": {"help": help_reference, "sweep": sweep},
 }
 
 

@@ -99,7 +99,9 @@ def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
     again = tmp_path / "again"
     cfg, _ = T.resolve([*TINY, *SWEEP, f"run_dir={again}"])
     # Asked to stop from the start: one chunk, a checkpoint, then resumed to the end.
-    assert T._train(cfg, False, io.StringIO(), types.SimpleNamespace(requested=True)) == {"interrupted": True}
+    unwatched = T._Watchdog(on_hang=None, after_s=0)
+    summary = T._train(cfg, False, io.StringIO(), types.SimpleNamespace(requested=True, signum=None), unwatched)
+    assert summary["interrupted"]
     assert len(R.list_checkpoints(again)) == 1
     T.run([f"resume={again}"], out=io.StringIO())
     for a, b in zip(jax.tree.leaves(_params(run_dir)), jax.tree.leaves(_params(again))):

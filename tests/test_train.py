@@ -386,7 +386,9 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
 def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     """The run dir is locked for the first run's life, its compilation included."""
     run = tmp_path / "live"
-    first = _start(run)
+    long_run = [a for a in RESUME_ARGS if not a.startswith("total_timesteps=")] + ["total_timesteps=100000000"]
+    first = subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *long_run, f"run_dir={run}"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
         assert first.stdout.readline().startswith("compiling")       # the first run holds the lock
         for args in ([*RESUME_ARGS, f"run_dir={run}"], [f"resume={run}"]):
@@ -400,12 +402,13 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     finally:
         first.kill()
         first.communicate()
-    # The lock went with the killed process; the next run into the dir removes what it left half-written.
-    stale = run / "metrics.csv.x1y2.tmp"
-    stale.write_text("left by a killed writer")
-    resumed = train([f"resume={run}"])
-    assert resumed.returncode == 2 and "no checkpoint" in resumed.stderr, resumed.stderr
-    assert not stale.exists()
+    # The lock went with the killed process; the next holder removes what it left half-written.
+    stale = [run / "metrics.csv.x1y2.tmp", run / "checkpoints" / "ckpt-000009.jfc.x3y4.tmp"]
+    for path in stale:
+        path.parent.mkdir(exist_ok=True)
+        path.write_text("left by a killed writer")
+    with T._RunDirLock(run):
+        assert not any(path.exists() for path in stale)
 
 
 def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
