@@ -150,6 +150,17 @@ class _Core:
             return obs, next_state, reward, terminated, truncated, info
         self.step = jax.jit(step)
 
+        def step_same(key, state, action):
+            """SAME_STEP mode's step: the key split and the final observations masked on the
+            device, and everything the host needs in one tree, fetched with one transfer."""
+            key, k = jax.random.split(key)
+            obs, next_state, reward, terminated, truncated, info = step(k, state, action)
+            done = terminated | truncated
+            final_obs = info.pop("final_obs")
+            final_obs = jnp.where(done.reshape(done.shape + (1,) * (final_obs.ndim - 1)), final_obs, 0.0)
+            return key, next_state, (obs, reward, terminated, truncated, final_obs, info)
+        self.step_same = jax.jit(step_same)
+
 
 class HighwayVectorEnv(VectorEnv):
     """``num_envs`` highway environments as one Gymnasium vector environment.
@@ -213,21 +224,20 @@ class HighwayVectorEnv(VectorEnv):
             actions = _discrete_actions(actions, self.single_action_space.n, self.num_envs, vector=True)
         else:
             actions = np.asarray(actions, np.float32).reshape((self.num_envs,) + self.env.action_shape)
-        self._key, k = jax.random.split(self._key)
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
-            return self._step_same(k, jnp.asarray(actions))
+            return self._step_same(jnp.asarray(actions))
+        self._key, k = jax.random.split(self._key)
         return self._step_next(k, jnp.asarray(actions))
 
-    def _step_same(self, key, actions):
-        obs, self._state, reward, terminated, truncated, info = self._core.step(key, self._state, actions)
-        terminated, truncated = np.asarray(terminated), np.asarray(truncated)
+    def _step_same(self, actions):
+        self._key, self._state, out = self._core.step_same(self._key, self._state, actions)
+        obs, reward, terminated, truncated, final_obs, info = jax.device_get(out)
         done = terminated | truncated
         values = _host_info(info)
-        final_obs = np.asarray(info["final_obs"])
         infos = _masked(values, ~done)
-        infos.update(final_obs=np.where(self._obs_mask(done), final_obs, np.zeros_like(final_obs)),
-                     _final_obs=done.copy(), final_info=_masked(values, done), _final_info=done.copy())
-        return np.asarray(obs), np.asarray(reward, np.float64), terminated, truncated, infos
+        infos.update(final_obs=final_obs, _final_obs=done.copy(), final_info=_masked(values, done),
+                     _final_info=done.copy())
+        return obs, np.asarray(reward, np.float64), terminated, truncated, infos
 
     def _step_next(self, key, actions):
         hold = self._resetting
