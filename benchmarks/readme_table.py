@@ -106,6 +106,27 @@ def section() -> str:
             out.append(f"| highway-env `{r['env']}`, 1 process | {_fmt(r['steps_per_s'], ',.1f')} | "
                        f"{_fmt(best['steps_per_s'] / r['steps_per_s'])}x faster |")
         out.append("")
+    gx = _load("env_throughput_gymnax")
+    if gx:
+        rows = {r["api"]: r for r in gx["rows"]}
+        base = rows.get("batch")
+        out.append("| paper preset, 4096 envs, one run, alternating | env steps/s | of `step_batch` |")
+        out.append("|---|---:|---:|")
+        for api, label in (("batch", "`env.step_batch`"), ("vmap", "`jax.vmap(env.step)`"),
+                           ("gymnax", "`jax.vmap` of the gymnax adapter's `step`")):
+            if api in rows and base:
+                out.append(f"| {label} | {_fmt(rows[api]['steps_per_s'])} | "
+                           f"{rows[api]['steps_per_s'] / base['steps_per_s']:.2f} |")
+        out.append("")
+    gv = _load("gym_vector")
+    if gv:
+        out.append("| Python loop, paper preset | envs | core env steps/s | `gym.make_vec` + "
+                   "`RecordEpisodeStatistics` | ratio |")
+        out.append("|---|---:|---:|---:|---:|")
+        for r in gv["rows"]:
+            out.append(f"| `python -m benchmarks.gym_vector` | {r['num_envs']} | {_fmt(r['core_steps_per_s'])} | "
+                       f"{_fmt(r['vector_steps_per_s'])} | {r['ratio']:.2f} |")
+        out.append("")
     plan = _load("planner_throughput")
     if plan:
         out.append("| lattice planner | envs | candidates/s | NumPy per-candidate loop | ratio |")
