@@ -137,6 +137,7 @@ def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
 def test_no_retracing_after_the_first_step(env):
     """The state a step returns has the reset's shapes and dtypes: the step compiles once."""
     p = env.default_params
+    chex.clear_trace_counter()               # chex counts traces per function, across the env configs
     step = jax.jit(chex.assert_max_traces(env.step_batch, n=1))
     obs, state = compiled_reset(env, 4)(jax.random.key(0), p)
     for t in range(4):

@@ -132,6 +132,15 @@ def _masked(values: dict, mask: np.ndarray) -> dict:
     return out
 
 
+def _with_masks(values: dict, mask: np.ndarray) -> dict:
+    """Already-masked ``values`` with each key's ``_key`` mask beside it (as :func:`_masked` lays them)."""
+    out = {}
+    for key, value in values.items():
+        out[key] = _with_masks(value, mask) if isinstance(value, dict) else value
+        out[f"_{key}"] = mask.copy()
+    return out
+
+
 class _Core:
     """The jitted batched functions shared by both adapters."""
 
@@ -151,15 +160,33 @@ class _Core:
         self.step = jax.jit(step)
 
         def step_same(key, state, action):
-            """SAME_STEP mode's step: the key split and the final observations masked on the
-            device, and everything the host needs in one tree, fetched with one transfer."""
+            """SAME_STEP mode's step, with the host's work done on the device: the key split, the
+            final observations and both info layouts masked, and every [B] output packed into one
+            float32 array ``[3 + 2 L, B]`` (reward, terminated, truncated, then the L info leaves
+            where live and where done), so that a step fetches three arrays.  float32 holds every
+            value exactly: the info's floats are float32, its integers step counts, the rest bools."""
             key, k = jax.random.split(key)
             obs, next_state, reward, terminated, truncated, info = step(k, state, action)
             done = terminated | truncated
             final_obs = info.pop("final_obs")
             final_obs = jnp.where(done.reshape(done.shape + (1,) * (final_obs.ndim - 1)), final_obs, 0.0)
-            return key, next_state, (obs, reward, terminated, truncated, final_obs, info)
+            leaves, self.info_treedef = jax.tree.flatten(info)
+            self.info_dtypes = [np.dtype(x.dtype) for x in leaves]
+            f32 = lambda x: x.astype(jnp.float32)
+            rows = ([f32(reward), f32(terminated), f32(truncated)] + [f32(jnp.where(done, 0, x)) for x in leaves]
+                    + [f32(jnp.where(done, x, 0)) for x in leaves])
+            return key, next_state, (obs, final_obs, jnp.stack(rows))
         self.step_same = jax.jit(step_same)
+
+    def unpack_same(self, packed: np.ndarray):
+        """``(reward, terminated, truncated, live_info, done_info)`` from ``step_same``'s packed rows,
+        in the types ``SyncVectorEnv`` gives: float64, int64 and bool."""
+        n = len(self.info_dtypes)
+        widen = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
+        info = lambda rows: jax.tree.unflatten(self.info_treedef, [
+            r.astype(widen[d.kind]) for r, d in zip(rows, self.info_dtypes, strict=True)])
+        return (packed[0].astype(np.float64), packed[1].astype(bool), packed[2].astype(bool),
+                info(packed[3:3 + n]), info(packed[3 + n:3 + 2 * n]))
 
 
 class HighwayVectorEnv(VectorEnv):
@@ -231,13 +258,13 @@ class HighwayVectorEnv(VectorEnv):
 
     def _step_same(self, actions):
         self._key, self._state, out = self._core.step_same(self._key, self._state, actions)
-        obs, reward, terminated, truncated, final_obs, info = jax.device_get(out)
+        obs, final_obs, packed = jax.device_get(out)
+        reward, terminated, truncated, live, ended = self._core.unpack_same(packed)
         done = terminated | truncated
-        values = _host_info(info)
-        infos = _masked(values, ~done)
-        infos.update(final_obs=final_obs, _final_obs=done.copy(), final_info=_masked(values, done),
+        infos = _with_masks(live, ~done)
+        infos.update(final_obs=final_obs, _final_obs=done.copy(), final_info=_with_masks(ended, done),
                      _final_info=done.copy())
-        return obs, np.asarray(reward, np.float64), terminated, truncated, infos
+        return obs, reward, terminated, truncated, infos
 
     def _step_next(self, key, actions):
         hold = self._resetting
