@@ -38,8 +38,8 @@ from jaxfrenet.env.state import check_params
 
 __all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
            "upgrade_saved", "load_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
-           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "PRESET_DIR",
-           "command_line", "sweep_grid", "sweep_fields", "SWEEP_PREFIX"]
+           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "key_values",
+           "PRESET_DIR", "command_line", "sweep_grid", "sweep_fields", "SWEEP_PREFIX"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -161,6 +161,24 @@ def _import_config(algo: str):
                           + _suggest(algo, ALGORITHMS))
     module, cls, _ = ALGORITHMS[algo]
     return getattr(importlib.import_module(module), cls)
+
+
+def key_values(args, defaults: dict, example: str) -> dict:
+    """``key=value`` arguments over ``defaults`` (a small command's keys), as strings.
+
+    Raises :class:`ConfigError` for an argument without ``=`` (naming ``example``) or an unknown
+    key (with a did-you-mean).
+    """
+    values = dict(defaults)
+    for a in args:
+        key, sep, value = a.partition("=")
+        if not sep:
+            raise ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. {example}")
+        if key not in defaults:
+            raise ConfigError(f"unknown key {key!r}: allowed keys are {', '.join(defaults)}"
+                              + _suggest(key, defaults))
+        values[key] = value
+    return values
 
 
 def _suggest(word, options) -> str:

@@ -66,7 +66,7 @@ def export_policy(run_dir, out_dir=None, *, which: str = "best", seed_index: int
         action["n"] = int(env.num_actions)
     else:
         action.update(low=float(space.low), high=float(space.high))
-    checkpoint = (R.best_checkpoint(run_dir) if which == "best" else None) or R.latest_checkpoint(run_dir)
+    checkpoint = R.chosen_checkpoint(run_dir, which)
     spec = {
         "format": "jax.export", "call": "policy(obs[b, *observation.shape]) -> action[b, *action.shape]",
         "observation": {"shape": list(env.observation_shape), "dtype": "float32", "low": -1.0, "high": 1.0},
@@ -89,12 +89,7 @@ def load_exported(path):
 def _parse(args):
     if not args or "=" in args[0]:
         raise C.ConfigError("give the run directory first: python -m jaxfrenet.export RUN_DIR [key=value ...]")
-    values = dict(KEYS)
-    for a in args[1:]:
-        k, sep, v = a.partition("=")
-        if not sep or k not in KEYS:
-            raise C.ConfigError(f"unknown argument {a!r}: keys are {', '.join(KEYS)}" + C._suggest(k, KEYS))
-        values[k] = v
+    values = C.key_values(args[1:], KEYS, "which=last")
     try:
         seed_index = int(values["seed_index"])
     except ValueError:

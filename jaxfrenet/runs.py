@@ -39,7 +39,7 @@ import jaxfrenet
 from jaxfrenet import config as C
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
-           "best_checkpoint", "atomic_write", "load_agent", "policy_state"]
+           "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state"]
 
 MAGIC = b"JAXFRENET-CHECKPOINT\n"
 VERSION = 1
@@ -230,7 +230,7 @@ def load_run(run_dir, which: str = "best"):
     """
     run_dir = Path(run_dir)
     cfg = C.load_saved(run_dir)               # validated against the schema, as a resume is
-    path = (best_checkpoint(run_dir) if which == "best" else None) or latest_checkpoint(run_dir)
+    path = chosen_checkpoint(run_dir, which)
     if path is None:
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")
     env, params, module, acfg, learner = build(cfg)
@@ -240,6 +240,11 @@ def load_run(run_dir, which: str = "best"):
         template = policy_state(template)
     state, meta = load_checkpoint(path, template)
     return policy_state(state), cfg, (env, params, module, acfg)
+
+
+def chosen_checkpoint(run_dir, which: str = "best") -> Path | None:
+    """``best.jfc`` (``which="best"``, falling back to the last checkpoint) or the last one."""
+    return (best_checkpoint(run_dir) if which == "best" else None) or latest_checkpoint(run_dir)
 
 
 def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic: bool = True):

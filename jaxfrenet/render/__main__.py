@@ -48,15 +48,7 @@ def parse(args) -> dict:
                             else "a command is required: gif")
     if len(args) < 2 or "=" in args[1]:
         raise C.ConfigError("gif needs a run directory: python -m jaxfrenet.render gif <run_dir> [key=value ...]")
-    values = dict(DEFAULTS, run_dir=args[1])
-    for a in args[2:]:
-        key, sep, value = a.partition("=")
-        if not sep:
-            raise C.ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. baseline=agile")
-        if key not in DEFAULTS:
-            raise C.ConfigError(f"unknown key {key!r}: allowed keys are {', '.join(DEFAULTS)}"
-                                + C._suggest(key, DEFAULTS))
-        values[key] = value
+    values = dict(C.key_values(args[2:], DEFAULTS, "baseline=agile"), run_dir=args[1])
     if values["baseline"] not in BL.STYLES:
         raise C.ConfigError(f"bad value {values['baseline']!r} for baseline: safe or agile")
     if values["which"] not in ("best", "last"):

@@ -121,15 +121,8 @@ def _host_info(info) -> dict:
 def _masked(values: dict, mask: np.ndarray) -> dict:
     """``values`` (arrays over the sub-envs, nested dicts allowed) laid out as
     ``VectorEnv._add_info`` lays them: zero outside ``mask``, each key beside ``_key``."""
-    out = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out[key] = _masked(value, mask)
-        else:
-            m = mask.reshape(mask.shape + (1,) * (value.ndim - 1))
-            out[key] = np.where(m, value, np.zeros_like(value))
-        out[f"_{key}"] = mask.copy()
-    return out
+    zero_outside = lambda v: np.where(mask.reshape(mask.shape + (1,) * (v.ndim - 1)), v, np.zeros_like(v))
+    return _with_masks(jax.tree.map(zero_outside, values), mask)
 
 
 def _with_masks(values: dict, mask: np.ndarray) -> dict:
