@@ -337,6 +337,12 @@ class _EpisodeLog:
                 "best": best, "best_at_env_steps": at}
 
 
+def _cell(row: dict, key: str) -> float:
+    """A metrics row's value as a float: rows hold floats, or strings read back from metrics.csv; "" is NaN."""
+    v = row.get(key)
+    return float("nan") if v is None or v == "" else float(v)
+
+
 class _Log:
     """metrics.csv (rewound to the checkpoint on resume), TensorBoard, the learning curve."""
 
@@ -429,15 +435,12 @@ class _Log:
                                (axes[1], "success_rate", "success rate")):
             if self.sweep is not None:
                 self._plot_sweep(ax, steps, key)
-                ax.set_xlabel("environment steps")
-                ax.set_ylabel(label)
-                ax.grid(alpha=0.3)
-                continue
-            seeds = [k for k in self.fields if k.startswith(key + "_seed")]
-            for k in seeds:
-                ax.plot(steps, [float(r[k] or "nan") for r in self.rows], lw=0.8, alpha=0.5)
-            ax.plot(steps, [float(r[key] or "nan") for r in self.rows], lw=2.0, color="k",
-                    label="mean over seeds" if seeds else None)
+            else:
+                seeds = [k for k in self.fields if k.startswith(key + "_seed")]
+                for k in seeds:
+                    ax.plot(steps, [_cell(r, k) for r in self.rows], lw=0.8, alpha=0.5)
+                ax.plot(steps, [_cell(r, key) for r in self.rows], lw=2.0, color="k",
+                        label="mean over seeds" if seeds else None)
             ax.set_xlabel("environment steps")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
@@ -451,16 +454,12 @@ class _Log:
 
     def _plot_sweep(self, ax, steps, key):
         """One curve per configuration (mean over its seeds) in a band from its lowest to its highest seed."""
-        def value(row, k):                                # rows hold floats, or strings read back from the csv
-            v = row.get(k)
-            return float("nan") if v is None or v == "" else float(v)
-
         n = self.sweep.num_seeds
         for c in range(self.sweep.num_configs):
-            mean = [value(r, SW.config_column(key, c)) for r in self.rows]
+            mean = [_cell(r, SW.config_column(key, c)) for r in self.rows]
             line, = ax.plot(steps, mean, lw=1.6, label=self.sweep.describe(c))
             if n > 1:
-                seeds = np.asarray([[value(r, k) for k in SW.member_columns(key, c, n)] for r in self.rows])
+                seeds = np.asarray([[_cell(r, k) for k in SW.member_columns(key, c, n)] for r in self.rows])
                 with warnings.catch_warnings():           # a chunk where no seed ended an episode
                     warnings.simplefilter("ignore", RuntimeWarning)
                     ax.fill_between(steps, np.nanmin(seeds, 1), np.nanmax(seeds, 1), color=line.get_color(),
