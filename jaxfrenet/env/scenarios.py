@@ -45,7 +45,7 @@ from jaxfrenet.sim import counter_rng as crng
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.polynomials import quartic_coefficients, quintic_coefficients
 
-__all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "REFERENCE_COLUMNS",
+__all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "padded_traffic", "REFERENCE_COLUMNS",
            "TEST_SET_SEED", "TEST_SET_SIZE", "test_set_key", "VALIDATION_SET_SEED",
            "validation_set_key", "DEVELOPMENT_SET_SEED", "development_set_key", "SCENARIO_SEEDS",
            "scenario_seed", "scenario_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
@@ -141,6 +141,40 @@ def make_traffic(road, lanes, ego_s, s, d, v, v0, length, width, a_max, b, time_
     has_leader = has_leader.at[-1].set(False)
     return TrafficState(**arrays, a=jnp.zeros(shape, jnp.float32), has_leader=has_leader,
                         lc_d0=arrays["d"], lc_d1=arrays["d"], lc_t=jnp.full(shape, 1e3, jnp.float32))
+
+
+def padded_traffic(road, lanes, pool, max_vehicles: int, lane_blocks: int | None, ego_s, s, d, v, *,
+                   v0=None, kind=None, active=None) -> TrafficState:
+    """Hand-built traffic padded to ``max_vehicles`` slots in an environment's layout.
+
+    ``s, d, v``: [n, B] (or [n] for one environment); ``v0`` defaults to ``v``,
+    ``kind`` (a :class:`~jaxfrenet.env.state.VehiclePool` type) to 0, ``active``
+    to all.  See :meth:`~jaxfrenet.env.highway.HighwayEnv.traffic_from`.
+    """
+    s = jnp.asarray(s, jnp.float32)
+    if s.ndim == 1:
+        s, d, v = s[:, None], jnp.asarray(d, jnp.float32)[:, None], jnp.asarray(v, jnp.float32)[:, None]
+        v0 = None if v0 is None else jnp.asarray(v0, jnp.float32)[:, None]
+        kind = None if kind is None else jnp.asarray(kind)[:, None]
+        active = None if active is None else jnp.asarray(active)[:, None]
+    n, num_envs = s.shape
+    if n > max_vehicles:
+        raise ValueError(f"{n} vehicles given; this env has max_vehicles={max_vehicles}")
+    pad = max_vehicles - n
+    grow = lambda x, fill: jnp.concatenate([jnp.broadcast_to(x, (n, num_envs)),
+                                            jnp.full((pad, num_envs), fill, jnp.asarray(x).dtype)])
+    kind = jnp.zeros((n, num_envs), jnp.int32) if kind is None else jnp.broadcast_to(kind, (n, num_envs))
+    active = jnp.ones((n, num_envs), bool) if active is None else active
+    v0 = v if v0 is None else v0
+    k = grow(kind, 0)
+    pick = lambda table: jnp.asarray(table)[k]
+    return make_traffic(
+        road, lanes, jnp.atleast_1d(jnp.asarray(ego_s, jnp.float32)), grow(s, 0.0),
+        grow(jnp.asarray(d, jnp.float32), 0.0), grow(jnp.asarray(v, jnp.float32), 0.0),
+        grow(jnp.asarray(v0, jnp.float32), 1.0), pick(pool.length), pick(pool.width),
+        pick(pool.a_max), pick(pool.b), pick(pool.time_headway), pick(pool.min_gap), k,
+        grow(jnp.asarray(active, bool), False), lane_blocks=lane_blocks,
+        num_slots=max_vehicles)
 
 
 def _pick(table, kind):

@@ -1,0 +1,180 @@
+"""The traffic's side of a tick: leaders, IDM parameters, lane changes (MOBIL), cut-ins; its sensor report.
+
+All arrays keep the environment axis last: traffic fields are ``[N, B]``,
+ego fields ``[B]``.  Each function takes the environment's static
+:class:`~jaxfrenet.env.presets.Options` first.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxfrenet.env._xla_cpu import over_vehicles
+from jaxfrenet.env.presets import Options
+from jaxfrenet.env.state import EnvState, TrafficState
+from jaxfrenet.sim import counter_rng as crng
+from jaxfrenet.sim import road as road_lib
+from jaxfrenet.sim.idm import IDMParams, leader_gaps
+from jaxfrenet.sim.mobil import evaluate_lane_change
+
+__all__ = ["traffic_idm", "ego_leader", "traffic_leaders", "all_pairs_leaders", "lane_decisions", "cut_ins",
+           "advance_lane_changes", "perceive"]
+
+_CUT_IN_STREAM = 102
+
+
+def traffic_idm(traffic: TrafficState, params) -> IDMParams:
+    """Each traffic vehicle's IDM parameters [N, B] (its own draw, the shared exponent and braking limit)."""
+    return IDMParams(a_max=traffic.a_max, b=traffic.b, time_headway=traffic.time_headway,
+                     min_gap=traffic.min_gap, delta=params.traffic_idm_delta,
+                     max_decel=params.traffic_max_decel)
+
+
+def ego_leader(opts: Options, traffic, ds, dd, params):
+    """Gap [m] and speed of the ego's leader [B] (reduces the vehicle axis)."""
+    hl, hw = opts.half_sums(traffic)
+    gaps = leader_gaps(ds, dd, hl, hw, traffic.active, params.lateral_margin)
+    gap = over_vehicles(jnp.minimum, gaps)
+    v = over_vehicles(jnp.maximum, jnp.where(gaps == gap, traffic.v, -jnp.inf))
+    return gap, jnp.where(jnp.isinf(gap), 0.0, v)
+
+
+def traffic_leaders(opts: Options, ego, traffic: TrafficState, ds, dd, params):
+    """Gap [m] and speed of each traffic vehicle's leader, the ego included; [N, B].
+
+    Traffic that keeps its lane keeps its order, so its leader among traffic
+    is the next slot; with lane changes the all-pairs search runs instead.
+    """
+    hl, hw = opts.half_sums(traffic)
+    if opts.lane_changing:
+        gap_tt, v_tt = all_pairs_leaders(opts, traffic, params)
+    else:
+        nxt = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)
+        gap_tt = road_lib.delta_s(opts.road, traffic.s, nxt(traffic.s)) \
+            - 0.5 * (traffic.length + nxt(traffic.length))
+        gap_tt = jnp.where(traffic.has_leader, gap_tt, jnp.inf)
+        v_tt = nxt(traffic.v)
+    # The ego leads vehicle j when it is ahead of j (ds < 0) and overlaps it laterally.
+    ego_leads = (ds < 0.0) & (jnp.abs(dd) < hw + params.lateral_margin)
+    gap_te = jnp.where(ego_leads, -ds - hl, jnp.inf)
+    return jnp.minimum(gap_tt, gap_te), jnp.where(gap_te < gap_tt, ego.v, v_tt)
+
+
+def all_pairs_leaders(opts: Options, traffic: TrafficState, params):
+    """Each traffic vehicle's nearest leader among all the others: gap [m] and speed, [N, B].
+
+    :func:`~jaxfrenet.sim.idm.find_leaders` in the environment-last layout:
+    one candidate at a time over every follower and environment, so the
+    search is N elementwise passes vectorised over environments (a
+    ``vmap`` of the [N, N] search moves the environment axis first, and
+    its reductions over a minor axis are several times slower on CPU).
+    Ties keep the lower-indexed candidate, as ``argmin`` does.
+    """
+    n = traffic.s.shape[0]
+    best_gap = jnp.full(traffic.s.shape, jnp.inf, jnp.float32)
+    best_v = jnp.zeros_like(traffic.v)
+    follower = jnp.arange(n)[:, None]
+    for j in range(n):
+        ds = road_lib.delta_s(opts.road, traffic.s, traffic.s[j])           # candidate j - follower
+        valid = traffic.active & traffic.active[j] & (follower != j)
+        gap = leader_gaps(ds, traffic.d[j] - traffic.d, 0.5 * (traffic.length + traffic.length[j]),
+                          0.5 * (traffic.width + traffic.width[j]), valid, params.lateral_margin)
+        closer = gap < best_gap
+        best_gap = jnp.where(closer, gap, best_gap)
+        best_v = jnp.where(closer, traffic.v[j], best_v)
+    return best_gap, best_v
+
+
+def lane_decisions(opts: Options, ego, traffic: TrafficState, params):
+    """MOBIL for every traffic vehicle not already changing lanes (once per RL step)."""
+    return jax.vmap(functools.partial(_mobil_one_env, opts, params=params),
+                    in_axes=-1, out_axes=-1)(ego, traffic)
+
+
+def _mobil_one_env(opts: Options, ego, traffic: TrafficState, *, params):
+    n = traffic.s.shape[0]
+    append = lambda xs, x: jnp.concatenate([xs, jnp.reshape(jnp.asarray(x, jnp.float32), (1,))])
+    # Everyone sees everyone, the ego included (appended as vehicle n).
+    s, d, v = append(traffic.s, ego.s), append(traffic.d, ego.d), append(traffic.v, ego.v)
+    length = append(traffic.length, opts.ego_length)
+    width = append(traffic.width, opts.ego_width)
+    v0 = append(traffic.v0, params.v_target)
+    idm_all = IDMParams(
+        a_max=append(traffic.a_max, params.ego_idm.a_max), b=append(traffic.b, params.ego_idm.b),
+        time_headway=append(traffic.time_headway, params.ego_idm.time_headway),
+        min_gap=append(traffic.min_gap, params.ego_idm.min_gap),
+        delta=params.traffic_idm_delta, max_decel=params.traffic_max_decel)
+    active = jnp.concatenate([traffic.active, jnp.ones((1,), bool)])
+    ds = road_lib.delta_s(opts.road, s[:n, None], s[None, :])          # [n, n+1]
+    valid = active[None, :] & ~jnp.eye(n, n + 1, dtype=bool)
+    idm_self = traffic_idm(traffic, params)
+    idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
+    lane = opts.lanes.index(traffic.d)
+    rep = lambda x: jnp.broadcast_to(x[None, :], (n, n + 1))
+    best_gain = jnp.full((n,), -jnp.inf)
+    target = traffic.d
+    for direction in (1, -1):
+        t_lane = lane + direction
+        exists = (t_lane >= opts.lanes.min_index) & (t_lane <= opts.lanes.max_index)
+        t_d = opts.lane_centre(t_lane)
+        change, gain, _ = evaluate_lane_change(
+            ds, rep(d), traffic.d, t_d, traffic.v, rep(v), traffic.length, rep(length),
+            traffic.width, rep(width), valid, traffic.v0, rep(v0), idm_self,
+            jax.tree.map(lambda p: rep(p) if jnp.ndim(p) else p, idm_all), params.traffic_mobil,
+            params.lateral_margin)
+        take = change & exists & idle & (gain > best_gain)
+        best_gain = jnp.where(take, gain, best_gain)
+        target = jnp.where(take, t_d, target)
+    starts = target != traffic.d
+    return traffic.replace(lc_d0=jnp.where(starts, traffic.d, traffic.lc_d0),
+                           lc_d1=jnp.where(starts, target, traffic.lc_d1),
+                           lc_t=jnp.where(starts, 0.0, traffic.lc_t))
+
+
+def cut_ins(opts: Options, ego, traffic: TrafficState, params, seed):
+    """Starts cut-ins (once per RL step): with probability ``1 - exp(-cut_in_rate * step time)`` the
+    nearest car in a lane next to the ego's whose bumper gap ahead of the ego lies in
+    ``[cut_in_gap_min, cut_in_gap_max]``, and which is not changing lanes, steers into the ego's lane.
+    It changes lanes as MOBIL's do, over ``traffic_lane_change_duration``, without MOBIL's safety check.
+    """
+    n_env = ego.s.shape[-1]
+    ds, _ = opts.offsets(ego, traffic)
+    hl, _ = opts.half_sums(traffic)
+    gap = ds - hl                                                        # [N, B], > 0 ahead of the ego
+    lane_e = opts.lanes.index(ego.d)
+    beside = jnp.abs(opts.lanes.index(traffic.d) - lane_e) == 1
+    idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
+    able = idle & beside & (gap >= params.cut_in_gap_min) & (gap <= params.cut_in_gap_max)
+    nearest = over_vehicles(jnp.minimum, jnp.where(able, gap, jnp.inf))
+    chosen = able & (gap == nearest)
+    chosen = chosen & (jnp.cumsum(chosen.astype(jnp.int32), axis=0) == 1)   # one car on a tie
+    p = 1.0 - jnp.exp(-params.cut_in_rate * params.dt * opts.ticks_per_step)
+    fire = crng.uniform(seed, (n_env,), _CUT_IN_STREAM) < p
+    start = chosen & fire
+    return traffic.replace(lc_d0=jnp.where(start, traffic.d, traffic.lc_d0),
+                           lc_d1=jnp.where(start, opts.lane_centre(lane_e), traffic.lc_d1),
+                           lc_t=jnp.where(start, 0.0, traffic.lc_t))
+
+
+def advance_lane_changes(traffic: TrafficState, dt, duration):
+    """One tick of every running lane change: ``d`` follows a quintic blend from ``lc_d0`` to ``lc_d1``."""
+    t = traffic.lc_t + dt
+    tau = jnp.clip(t / duration, 0.0, 1.0)
+    blend = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))   # quintic with zero end rates
+    d = traffic.lc_d0 + (traffic.lc_d1 - traffic.lc_d0) * blend
+    running = traffic.lc_t < duration
+    return traffic.replace(d=jnp.where(running, d, traffic.d), lc_t=t)
+
+
+def perceive(opts: Options, state: EnvState, key, params) -> TrafficState:
+    """What a sensor reports of the traffic: :meth:`~jaxfrenet.env.highway.HighwayEnv.perceive`."""
+    tr = state.traffic
+    s, d, v = (state.sensed[0], state.sensed[1], state.sensed[2]) if opts.sensor_latency else (tr.s, tr.d, tr.v)
+    noise = jax.random.normal(key, (3,) + s.shape, jnp.float32)
+    seen = tr.active & (jnp.abs(road_lib.delta_s(opts.road, state.ego.s, s)) <= params.sensing_range)
+    return tr.replace(
+        s=road_lib.wrap_s(opts.road, s + params.obs_noise * params.sensing_range * noise[0]),
+        d=d + params.obs_noise * 2.0 * opts.lanes.width * noise[1],
+        v=jnp.maximum(v + params.obs_noise * params.v_max * noise[2], 0.0), active=seen)
