@@ -134,7 +134,7 @@ def test_perceive_adds_the_observation_noise_and_range():
     _, state = compiled_reset(env, 256)(jax.random.key(0), params.replace(density_min=1.0))
     seen = jax.jit(env.perceive)(state, jax.random.key(1), params)
     tr = state.traffic
-    ds = np.asarray(jax.numpy.abs(env._offsets(state.ego, tr)[0]))
+    ds = np.asarray(jax.numpy.abs(env.options.offsets(state.ego, tr)[0]))
     act = np.asarray(tr.active)
     np.testing.assert_array_equal(np.asarray(seen.active), act & (ds <= float(params.sensing_range)))
     both = act & np.asarray(seen.active) & (np.asarray(tr.v) > 2.0)
