@@ -104,7 +104,7 @@ from jaxfrenet.env import traffic as traffic_lib
 from jaxfrenet.env import observation as obs_lib
 from jaxfrenet.env.actions import Space
 from jaxfrenet.env.batching import SingleEnvCalls, env_slice, split_key
-from jaxfrenet.env.batching import as_batch_of_one as _as_batch_of_one  # noqa: F401  (imported from here)
+from jaxfrenet.env.batching import as_batch_of_one as _as_batch_of_one  # noqa: F401  (render/, wrappers/ import it from here)
 from jaxfrenet.env.batching import select_env as _select_env
 from jaxfrenet.env.presets import PRESETS, Options, Preset, get_preset
 from jaxfrenet.env.scenarios import make_ego, padded_traffic
