@@ -86,6 +86,7 @@ def _scan_carry_shapes(jaxpr):
     return shapes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset, mode", [("paper", "continuous"), ("reference", "discrete")])
 def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
     """jax.vmap(env.step) equals step_batch with one key per env, and each env stepped alone."""
@@ -112,6 +113,7 @@ def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
     assert (env.max_vehicles, n) in shapes and (env.max_vehicles, 1) not in shapes
 
 
+@pytest.mark.slow
 def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
     env = make_env("paper")
     p, n = env.default_params, 3
@@ -270,6 +272,7 @@ def test_nan_actions_hold_and_are_flagged(preset):
     np.testing.assert_array_equal(lanes0[held], lanes1[held])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset, options", [("paper", {}), ("reference", {}), ("paper", {"tracking": "controller"})],
                          ids=["paper", "reference", "paper-tracked"])
 def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset, options):

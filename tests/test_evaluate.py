@@ -38,6 +38,7 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert "Traceback" not in err and len(err.splitlines()) == 1 and expected in err, err
 
 
+@pytest.mark.slow
 def test_baselines_on_a_small_set_write_every_output_with_intervals(tmp_path):
     out = evaluate(["agents=safe,agile,random", "scenarios=seed:5", "num_scenarios=32", f"out_dir={tmp_path}"])
     assert out.returncode == 0, out.stderr[-2000:]
@@ -73,6 +74,7 @@ def test_a_seeded_scenario_set_is_the_same_for_the_same_seed_only():
     assert not np.allclose(sets["test"], sets["development"]) and not np.allclose(sets["test"], sets["validation"])
 
 
+@pytest.mark.slow
 def test_environment_overrides_reach_every_agent():
     """No traffic (density 0): nobody to close on, so Safety is 100 for every baseline episode."""
     from jaxfrenet.evaluate import load_agents, score_matrices

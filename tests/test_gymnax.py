@@ -58,6 +58,7 @@ def test_subclasses_gymnax_environment_when_installed():
     assert isinstance(env.action_space(params), spaces.Box)
 
 
+@pytest.mark.slow
 def test_purejaxrl_style_ppo_learns_past_random_on_the_paper_preset():
     """PPO, 64 envs x 32 steps x 40 updates (82k env steps), against uniform random actions."""
     env, params = jfx.make(preset="paper", action_mode="continuous")

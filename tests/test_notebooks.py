@@ -31,6 +31,7 @@ def test_the_three_notebooks_are_there_with_their_committed_pictures():
         assert not [o for o in _outputs(book) if o.get("output_type") == "error"], path.name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_each_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFRENET_NOTEBOOK_BUDGET", "smoke")

@@ -41,6 +41,7 @@ def _params(run_dir):
     return states.params
 
 
+@pytest.mark.slow
 def test_a_sweep_writes_one_run_with_a_ranked_table_per_configuration(swept):
     run_dir, stdout = swept
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -71,6 +72,7 @@ def test_a_sweep_writes_one_run_with_a_ranked_table_per_configuration(swept):
     assert C.sweep_fields(saved) == {"learning_rate": [3e-4, 1e-3]}
 
 
+@pytest.mark.slow
 def test_each_member_is_the_run_its_hyper_parameters_and_seed_train_alone(swept, tmp_path):
     run_dir, _ = swept
     single = tmp_path / "single"
@@ -84,6 +86,7 @@ def test_each_member_is_the_run_its_hyper_parameters_and_seed_train_alone(swept,
     assert not np.allclose(first[member], first[member - 1]) and not np.allclose(first[member], first[1])
 
 
+@pytest.mark.slow
 def test_one_member_loads_as_an_agent_but_evaluate_does_not_pool_the_configurations(swept):
     run_dir, _ = swept
     policy, env, params, cfg = R.load_agent(run_dir, which="last", seed_index=3)     # configuration 1, seed 1
@@ -94,6 +97,7 @@ def test_one_member_loads_as_an_agent_but_evaluate_does_not_pool_the_configurati
         E._learned("swept", [str(run_dir)], "last", {})
 
 
+@pytest.mark.slow
 def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
     run_dir, _ = swept
     again = tmp_path / "again"
@@ -144,6 +148,7 @@ def test_several_sweep_keys_make_a_grid_the_last_varying_fastest():
     assert "sweep.algo.ent_coef=[0.0,0.01,0.1]" in C.command_line(cfg)
 
 
+@pytest.mark.slow
 def test_a_validated_sweep_ranks_by_validation_and_scores_every_member(tmp_path):
     run_dir = tmp_path / "run"
     args = [a for a in TINY if not a.startswith(("eval_scenarios", "validation_scenarios"))]

@@ -1,11 +1,13 @@
 """Traffic sanity: IDM traffic alone never collides and stays within [0, v0]."""
 import jax
 import jax.numpy as jnp
+import pytest
 
 from conftest import make_env
 from jaxfrenet.sim.collision import pairwise_overlap
 
 
+@pytest.mark.slow
 def test_idm_traffic_never_collides_over_1000_ticks_in_1024_scenarios():
     # One tick per step so that every tick is checked; the ego drives IDM in its
     # lane (discrete "keep"), i.e. it is one more IDM vehicle.

@@ -140,6 +140,7 @@ def test_episode_moving_average_equals_a_plain_moving_average_one_episode_per_up
     assert np.isnan(got[:99]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", list(TINY))
 def test_every_algorithm_runs_end_to_end(algo, tmp_path):
     run = tmp_path / algo
@@ -316,6 +317,7 @@ def _assert_same_run(a, b):
     assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
 def test_resume_after_ctrl_c_or_sigterm_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, signum, status):
     run = tmp_path / "interrupted"
@@ -356,6 +358,7 @@ def _tensorboard_scalars(run):
     return scalars
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path):
     """Also with TensorBoard on: the resumed run's events hold each step once, as metrics.csv."""
     tensorboard = optional_extra("tensorboardX", "tensorboard") is not None
@@ -383,6 +386,7 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
         np.testing.assert_allclose([logged[s] for s in sorted(want)], [want[s] for s in sorted(want)], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     """The run dir is locked for the first run's life, its compilation included."""
     run = tmp_path / "live"
@@ -411,6 +415,7 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
         assert not any(path.exists() for path in stale)
 
 
+@pytest.mark.slow
 def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     """A learning rate of 1e30 diverges in the first chunk: exit 3, one line, no checkpoint of it."""
     run = tmp_path / "diverged"
@@ -423,6 +428,7 @@ def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     assert len((run / "metrics.csv").read_text().splitlines()) == 2        # the chunk that diverged is logged
 
 
+@pytest.mark.slow
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):
     import shutil
     run = tmp_path / "corrupt"
@@ -441,11 +447,13 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
         R.load_checkpoint(last, None)
 
 
+@pytest.mark.slow
 def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted):
     out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"])
     assert out.returncode == 2 and "already holds a run" in out.stderr
 
 
+@pytest.mark.slow
 def test_two_cpu_devices_train_like_one(tmp_path):
     """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
@@ -475,6 +483,7 @@ def test_asking_for_more_devices_than_exist_is_a_clear_error(tmp_path):
     assert "xla_force_host_platform_device_count" in out.stderr
 
 
+@pytest.mark.slow
 def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
     """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
     every time (all threads parked, 0 % CPU); ``jaxfrenet/__init__.py`` switches it off."""

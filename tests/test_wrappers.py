@@ -251,6 +251,7 @@ def test_invalid_discrete_actions_are_refused():
     assert ok.dtype == np.int32 and ok.tolist() == [2, 0, 1]
 
 
+@pytest.mark.slow
 def test_stable_baselines3_ppo_trains_on_the_vector_adapter():
     optional_extra("stable_baselines3", "sb3", skip=True)
     from stable_baselines3 import PPO
