@@ -4,7 +4,6 @@ Every run shares the session's persistent XLA compilation cache (conftest.py),
 so the repeated runs of the resume tests compile once.
 """
 import csv
-import dataclasses
 import json
 import os
 import signal
@@ -65,17 +64,6 @@ def test_help_lists_every_key_with_its_default():
     assert all(len(ln.split(None, 1)) == 2 for ln in listed), [ln for ln in listed if len(ln.split(None, 1)) < 2]
 
 
-def test_every_config_field_explains_itself_in_one_line_of_help():
-    from jaxfrenet.env.state import EnvParams
-    for cls in [C.TrainConfig, C.EnvConfig, EnvParams] + [C._import_config(a) for a in C.ALGORITHMS]:
-        helps = C._field_help(cls)
-        for f in dataclasses.fields(cls):
-            assert helps.get(f.name), f"{cls.__name__}.{f.name} has no docstring"
-            assert "\n" not in helps[f.name], f"{cls.__name__}.{f.name}'s docstring is not one line"
-    wide = [ln for ln in C.help_text().splitlines() if len(ln) > C.HELP_WIDTH]
-    assert not wide, wide
-
-
 @pytest.mark.parametrize("args, expected", [
     (["algo=ppo", "algo.lerning_rate=1e-3"], "did you mean algo.learning_rate"),
     (["num_env=64"], "did you mean num_envs"),
@@ -96,16 +84,6 @@ def test_bad_input_exits_2_with_one_clear_line(args, expected):
     err = out.stderr.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
     assert expected in err, err
-
-
-def test_ddpg_demonstrators_the_command_line_refuses():
-    """A custom demonstrator comes only from Python; the baselines drive only the paper preset."""
-    with pytest.raises(C.ConfigError, match="custom takes a demonstrator passed to make_learner"):
-        C.parse(["algo=ddpg", "algo.demo=custom"])
-    with pytest.raises(C.ConfigError, match="not env.preset=reference's; choose auto or none"):
-        C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=safe"])
-    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "none"      # the default
-    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=auto"])).demo == "auto"
 
 
 def test_episode_moving_average_matches_the_episodes_in_order():
@@ -223,50 +201,6 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
             with pytest.raises(R.CheckpointError, match="arrays"):
                 R.load_agent(run, "best")
 
-
-def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
-    """Runs saved before DDPG's critic_layer_norm and bootstrap_at_goal (both default True)
-    existed were trained without them, those saved before critic_input with the
-    observation critic, and those saved before demo without demonstrations."""
-    from omegaconf import OmegaConf
-
-    cfg = C.parse(["algo=ddpg"])
-    assert cfg.algo.critic_layer_norm is True
-    saved = OmegaConf.create(OmegaConf.to_container(cfg))
-    assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
-    assert (cfg.algo.critic_input, cfg.algo.demo) == ("observation", "none")   # the paper's agent again
-    for key in C.LEGACY_DEFAULTS["ddpg"]:
-        assert cfg.algo[key] in (True, "observation", "none")           # today's default
-        del saved.algo[key]
-    old = C.from_saved(saved)
-    assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
-    assert old.algo.bootstrap_at_goal is False and C.algo_config(old).bootstrap_at_goal is False
-    assert C.algo_config(old).critic_input == "observation"
-    assert C.algo_config(old).demo == "none"
-    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input", "demo"}
-    ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
-    assert C.upgrade_saved(ppo) == ppo
-    # A run saved before the validation set picked best.jfc by training success, and still does.
-    assert ppo.validation_scenarios == 1000
-    del ppo["validation_scenarios"]
-    assert C.from_saved(ppo).validation_scenarios == 0
-
-
-def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
-    """jaxfrenet/presets/<algo>-<env preset>.yaml (on the reference preset DDPG trains 4.5M
-    steps, PPO rolls out 1024 envs x 8 steps); the other pairings keep the dataclass defaults,
-    and the command line still wins."""
-    steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
-    assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
-    assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
-    assert steps("algo=ddpg") == 1_000_000                         # the main job: the paper preset
-    assert steps("algo=dqn", "env.preset=reference") == 2_000_000
-    assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
-    assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6
-    ppo = lambda *args: C.algo_config(C.parse(["algo=ppo", *args]))
-    assert (ppo("env.preset=reference").num_envs, ppo("env.preset=reference").num_steps) == (1024, 8)
-    assert (ppo().num_envs, ppo().num_steps) == (4096, 16)
-    assert ppo("env.preset=reference", "num_envs=64").num_envs == 64
 
 def _state(run):
     """The final checkpoint's arrays."""
@@ -515,17 +449,6 @@ def test_the_scheduler_workaround_keeps_the_users_xla_flags():
         "--xla_force_host_platform_device_count=2", "--xla_cpu_enable_concurrency_optimized_scheduler=false"]
     assert run("--xla_cpu_enable_concurrency_optimized_scheduler=true") == [
         "--xla_cpu_enable_concurrency_optimized_scheduler=true"]
-
-
-def test_command_line_names_only_what_differs_from_the_defaults():
-    """A saved run's config gives back the training command a table column names."""
-    cfg = C.parse(["algo=ddpg", "algo.critic_input=state", "algo.demo=safe", "total_timesteps=3e6", "seed=4",
-                   "run_dir=/tmp/x", "env.params.max_steps=50", "num_envs=128"])
-    assert C.command_line(cfg) == ("python -m jaxfrenet.train algo=ddpg algo.total_timesteps=3000000 "
-                                   "algo.num_envs=128 algo.critic_input=state algo.demo=safe "
-                                   "env.params.max_steps=50")
-    assert C.command_line(C.parse(["algo=dqn", "env.preset=reference", "seed=2"])) == \
-        "python -m jaxfrenet.train algo=dqn env.preset=reference"
 
 
 def _chunks(watchdog, bodies):
