@@ -111,3 +111,37 @@ ENV_CONFIGS = [("paper", "continuous"), ("paper", "discrete"), ("reference", "co
 @pytest.fixture(scope="session", params=ENV_CONFIGS, ids=lambda c: f"{c[0]}-{c[1]}")
 def env(request):
     return make_env(*request.param)
+
+
+def assert_one_line_error(out, expected, status=2):
+    """A command-line refusal (a ``subprocess.run`` result): exit ``status``, one stderr line
+    containing ``expected``, no traceback."""
+    assert out.returncode == status, out.stderr[-3000:]
+    err = out.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert expected in err, err
+
+
+def folded_rollout(env, params, num_envs, steps, act, fold, init):
+    """A whole rollout as one compiled function ``run(key) -> acc``.
+
+    It resets ``num_envs`` environments, then runs ``steps`` auto-resetting ``step_batch`` calls
+    in one ``lax.scan``, the actions from ``act(key)``; each step's outputs
+    ``(obs, state, reward, terminated, truncated, info)`` are folded into the accumulator
+    (starting at ``init``) by ``fold(acc, outputs) -> acc``.  One program, compiled once:
+    no per-step dispatch, and no per-step outputs kept.
+    """
+    @jax.jit
+    def run(key):
+        _, state = env.reset_batch(key, params, num_envs)
+
+        def body(carry, k):
+            state, acc = carry
+            ka, ks = jax.random.split(k)
+            out = env.step_batch(ks, state, act(ka), params)
+            return (out[1], fold(acc, out)), None
+
+        (_, acc), _ = jax.lax.scan(body, (state, init), jax.random.split(key, steps))
+        return acc
+
+    return run

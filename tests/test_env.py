@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import B, compiled_reset, compiled_step, make_env
+from conftest import B, compiled_reset, compiled_step, folded_rollout, make_env
 from jaxfrenet.env.highway import env_slice
 from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature
@@ -229,12 +229,17 @@ def test_auto_reset_returns_final_obs_and_a_fresh_episode():
     assert float(info["final_obs"][0, -1, 0]) == pytest.approx(float(info["distance"][0]) / 500.0, abs=1e-5)
 
 
-@pytest.mark.parametrize("preset", ["paper", "reference"])
-def test_out_of_range_actions_are_clipped(preset):
+def _reset_and_random_actions(preset):
+    """The preset's continuous env, its default params, a reset of B envs (key 0) and random actions (key 1)."""
     env = make_env(preset)
     p = env.default_params
-    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
-    a = env.action_space.sample(jax.random.key(1), (B,))
+    _, state = compiled_reset(env, B)(jax.random.key(0), p)
+    return env, p, state, env.action_space.sample(jax.random.key(1), (B,))
+
+
+@pytest.mark.parametrize("preset", ["paper", "reference"])
+def test_out_of_range_actions_are_clipped(preset):
+    env, p, state, a = _reset_and_random_actions(preset)
     big = a * 7.0
     o1, s1, r1, *_ = compiled_step(env)(jax.random.key(2), state, jnp.clip(big, -1, 1), p)
     o2, s2, r2, *_ = compiled_step(env)(jax.random.key(2), state, big, p)
@@ -254,10 +259,7 @@ def test_discrete_actions_are_clipped_to_the_three_commands():
 
 @pytest.mark.parametrize("preset", ["paper", "reference"])
 def test_nan_actions_hold_and_are_flagged(preset):
-    env = make_env(preset)
-    p = env.default_params
-    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
-    a = env.action_space.sample(jax.random.key(1), (B,))
+    env, p, state, a = _reset_and_random_actions(preset)
     a = a.at[::2].set(jnp.nan)
     obs, s, r, te, tr, info = compiled_step(env)(jax.random.key(2), state, a, p)
     flags = np.asarray(info["invalid_action"])
@@ -278,27 +280,19 @@ def test_nan_actions_hold_and_are_flagged(preset):
 def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset, options):
     """And no NaN anywhere: not in any output, not in the state (the tracked ego's body included)."""
     env = make_env(preset, **options)
-    p = env.default_params
     n = 1024
 
-    @jax.jit
-    def run(key):
-        obs, state = env.reset_batch(key, p, n)
+    def fold(acc, out):
+        bad, dones = acc
+        obs, state, r, te, tr, info = out
+        finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
+        finite &= jnp.all(jnp.isfinite(state.ego.s)) & jnp.all(jnp.isfinite(state.traffic.v))
+        finite &= ~jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree.leaves((obs, r, info, state))
+                                      if jnp.issubdtype(x.dtype, jnp.floating)]))
+        return bad + (~finite).astype(jnp.int32), dones + (te | tr).sum()
 
-        def body(carry, k):
-            state, bad = carry
-            ka, ks = jax.random.split(k)
-            a = env.action_space.sample(ka, (n,))
-            obs, state, r, te, tr, info = env.step_batch(ks, state, a, p)
-            finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
-            finite &= jnp.all(jnp.isfinite(state.ego.s)) & jnp.all(jnp.isfinite(state.traffic.v))
-            finite &= ~jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree.leaves((obs, r, info, state))
-                                          if jnp.issubdtype(x.dtype, jnp.floating)]))
-            return (state, bad + (~finite).astype(jnp.int32)), (te | tr).sum()
-
-        (state, bad), dones = jax.lax.scan(body, (state, jnp.int32(0)), jax.random.split(key, 1000))
-        return bad, dones.sum()
-
+    act = lambda k: env.action_space.sample(k, (n,))
+    run = folded_rollout(env, env.default_params, n, 1000, act, fold, (jnp.int32(0), jnp.int32(0)))
     bad, dones = run(jax.random.key(11))
     assert int(bad) == 0
     assert int(dones) > 1000      # episodes really end and restart throughout

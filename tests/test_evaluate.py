@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import assert_one_line_error
 from jaxfrenet.evaluate import PAPER_TABLE
 
 
@@ -31,10 +32,7 @@ def evaluate(args, **kw):
     (["agents=safe", "env.params.density_max=nan"], "must be finite"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
-    out = evaluate(args)
-    assert out.returncode == 2
-    err = out.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1 and expected in err, err
+    assert_one_line_error(evaluate(args), expected)
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet import runs as R
 from jaxfrenet import train as T
+from conftest import assert_one_line_error
 from test_train import train
 
 # 6 updates of 16 envs x 8 steps in 2 chunks; no validation or evaluation: the sweep's own paths only.
@@ -119,11 +120,7 @@ def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
     (["sweep.algo.log_std_init=[0,-0.5]"], "sweep.algo.log_std_init changes the program's shape or structure"),
 ])
 def test_a_sweep_the_program_cannot_vary_exits_2_with_one_line(args, expected, tmp_path):
-    out = train([*TINY, *args, f"run_dir={tmp_path / 'run'}"])
-    assert out.returncode == 2, out.stderr[-3000:]
-    err = out.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert expected in err, err
+    assert_one_line_error(train([*TINY, *args, f"run_dir={tmp_path / 'run'}"]), expected)
 
 
 @pytest.mark.parametrize("args, expected", [

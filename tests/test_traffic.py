@@ -3,7 +3,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from conftest import make_env
+from conftest import folded_rollout, make_env
 from jaxfrenet.sim.collision import pairwise_overlap
 
 
@@ -15,26 +15,18 @@ def test_idm_traffic_never_collides_over_1000_ticks_in_1024_scenarios():
     p = env.default_params.replace(max_steps=2000)
     n = 1024
 
-    @jax.jit
-    def run(key):
-        obs, state = env.reset_batch(key, p, n)
+    def fold(worst, out):
+        obs, state, r, te, tr, info = out
+        t = state.traffic
+        overlap = jax.vmap(lambda s, d, ln, w, a: pairwise_overlap(s, d, ln, w, a, env.road.length),
+                           in_axes=-1)(t.s, t.d, t.length, t.width, t.active)
+        too_fast = jnp.where(t.active, t.v - t.v0, -jnp.inf).max()
+        too_slow = jnp.where(t.active, -t.v, -jnp.inf).max()
+        return (worst[0] + overlap.any(axis=(1, 2)).sum(), jnp.maximum(worst[1], too_fast),
+                jnp.maximum(worst[2], too_slow), worst[3] + info["collision"].sum())
 
-        def body(carry, k):
-            state, worst = carry
-            obs, state, r, te, tr, info = env.step_batch(k, state, jnp.zeros(n, jnp.int32), p)
-            t = state.traffic
-            overlap = jax.vmap(lambda s, d, ln, w, a: pairwise_overlap(s, d, ln, w, a, env.road.length),
-                               in_axes=-1)(t.s, t.d, t.length, t.width, t.active)
-            too_fast = jnp.where(t.active, t.v - t.v0, -jnp.inf).max()
-            too_slow = jnp.where(t.active, -t.v, -jnp.inf).max()
-            worst = (worst[0] + overlap.any(axis=(1, 2)).sum(), jnp.maximum(worst[1], too_fast),
-                     jnp.maximum(worst[2], too_slow), worst[3] + info["collision"].sum())
-            return (state, worst), None
-
-        init = (jnp.int32(0), -jnp.inf, -jnp.inf, jnp.int32(0))
-        (state, worst), _ = jax.lax.scan(body, (state, init), jax.random.split(key, 1000))
-        return worst
-
+    init = (jnp.int32(0), -jnp.inf, -jnp.inf, jnp.int32(0))
+    run = folded_rollout(env, p, n, 1000, lambda k: jnp.zeros(n, jnp.int32), fold, init)
     overlaps, over_v0, under_0, ego_collisions = run(jax.random.key(0))
     assert int(overlaps) == 0
     assert float(over_v0) <= 1e-4 and float(under_0) <= 0.0

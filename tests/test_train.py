@@ -19,7 +19,7 @@ import pytest
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
-from conftest import optional_extra
+from conftest import assert_one_line_error, optional_extra
 from test_export import check_export
 from jaxfrenet import train as T
 from jaxfrenet.train import episode_moving_average
@@ -79,11 +79,7 @@ def test_help_lists_every_key_with_its_default():
     (["seed=4294967301"], "must lie in [0, 2**32)"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
-    out = train(args)
-    assert out.returncode == 2, out.stderr
-    err = out.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert expected in err, err
+    assert_one_line_error(train(args), expected)
 
 
 def test_episode_moving_average_matches_the_episodes_in_order():
