@@ -12,6 +12,7 @@ import importlib
 import os
 import shutil
 import tempfile
+import types
 
 import jax
 import pytest
@@ -102,6 +103,16 @@ def compiled_step(env):
 @functools.cache
 def compiled_reset(env, num_envs):
     return jax.jit(lambda key, params: env.reset_batch(key, params, num_envs))
+
+
+@functools.cache
+def compiled_single_env(env):
+    """The single-env API compiled once per env, for every test that calls it:
+    ``reset``/``step`` (one env) and ``vreset``/``vstep`` (vmapped over envs: keys, states and
+    actions batched, params shared)."""
+    return types.SimpleNamespace(reset=jax.jit(env.reset), step=jax.jit(env.step),
+                                 vreset=jax.jit(jax.vmap(env.reset, in_axes=(0, None))),
+                                 vstep=jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None))))
 
 
 ENV_CONFIGS = [("paper", "continuous"), ("paper", "discrete"), ("reference", "continuous"),

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import B, compiled_reset, compiled_step, folded_rollout, make_env
+from conftest import B, compiled_reset, compiled_single_env, compiled_step, folded_rollout, make_env
 from jaxfrenet.env.highway import env_slice
 from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature
@@ -51,20 +51,20 @@ def test_same_key_same_result_and_different_key_differs(env):
 def test_single_env_api_jits_vmaps_and_matches_the_batch():
     env = make_env("paper")
     p = env.default_params
+    single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(5), 3)
-    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    obs, state = single.vreset(keys, p)
     assert obs.shape == (3, 30, 30) and state.traffic.s.shape == (3, env.max_vehicles)
     acts = jax.random.uniform(jax.random.key(6), (3, 3), minval=-1, maxval=1)
-    vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    o_v, s_v, r_v, te_v, tr_v, info_v = vstep(keys, state, acts, p)
-    step1 = jax.jit(env.step)
+    o_v, s_v, r_v, te_v, tr_v, info_v = single.vstep(keys, state, acts, p)
+    step1 = single.step
     for i in range(3):
         o, s, r, te, tr, info = step1(keys[i], jax.tree.map(lambda x: x[i], state), acts[i], p)
         np.testing.assert_allclose(np.asarray(o), np.asarray(o_v[i]), atol=1e-6)
         np.testing.assert_allclose(float(r), float(r_v[i]), rtol=1e-6)
         np.testing.assert_allclose(np.asarray(s.ego.s), np.asarray(s_v.ego.s[i]), rtol=1e-6)
     # One environment of a batch is a slice of it.
-    ob, sb = env.reset_batch(jax.random.key(7), p, 4)
+    ob, sb = compiled_reset(env, B)(jax.random.key(7), p)
     one = env_slice(sb, 2)
     assert one.traffic.s.shape == (env.max_vehicles,) and one.history.shape == (30, 30)
 
@@ -91,23 +91,24 @@ def _scan_carry_shapes(jaxpr):
 def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
     """jax.vmap(env.step) equals step_batch with one key per env, and each env stepped alone."""
     env = make_env(preset, mode)
-    p, n = env.default_params, 5
+    p, n = env.default_params, 3         # the other single-env tests' batch: their compiled programs serve
+    single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(11), n)
-    obs_v, state_v = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    obs_v, state_v = single.vreset(keys, p)
     obs_b, state_b = jax.jit(lambda k: env.reset_batch(k, p, n))(keys)
     np.testing.assert_array_equal(np.asarray(obs_v), np.asarray(obs_b))
     np.testing.assert_array_equal(np.asarray(state_v.traffic.s), np.asarray(state_b.traffic.s).T)
     last = lambda tree: jax.tree.map(lambda x: x[-1], tree)
-    _leaves_close(jax.jit(env.reset)(keys[-1], p), (obs_v[-1], last(state_v)))
+    _leaves_close(single.reset(keys[-1], p), (obs_v[-1], last(state_v)))
 
     acts = env.action_space.sample(jax.random.key(12), (n,))
     ks = jax.random.split(jax.random.key(13), n)
     vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-    out_v = jax.jit(vstep)(ks, state_v, acts, p)
+    out_v = single.vstep(ks, state_v, acts, p)
     out_b = jax.jit(env.step_batch)(ks, state_b, acts, p)
     _leaves_close((out_v[0], out_v[2:]), (out_b[0], out_b[2:]))
     _leaves_close(out_v[1].traffic, jax.tree.map(lambda x: x.T, out_b[1].traffic))
-    _leaves_close(jax.jit(env.step)(ks[-1], last(state_v), acts[-1], p), last(out_v))
+    _leaves_close(single.step(ks[-1], last(state_v), acts[-1], p), last(out_v))
     # The tick scan carries the batched layout (vehicles x envs), not n copies of one env.
     shapes = _scan_carry_shapes(jax.make_jaxpr(vstep)(ks, state_v, acts, p).jaxpr)
     assert (env.max_vehicles, n) in shapes and (env.max_vehicles, 1) not in shapes
@@ -117,10 +118,11 @@ def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
 def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
     env = make_env("paper")
     p, n = env.default_params, 3
+    single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(21), n)
-    _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    _, state = single.vreset(keys, p)
     acts = env.action_space.sample(jax.random.key(22), (n,))
-    step = jax.jit(env.step)
+    step = single.step
     one = lambda i, k, q: step(k, jax.tree.map(lambda x: x[i], state), acts[i], q)
     # One key for every env: each steps as it would alone with that key.
     shared = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0, None)))(keys[0], state, acts, p)
@@ -134,7 +136,7 @@ def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
     # vmap over seeds of vmap over envs: the inner batch runs batched, the outer one maps it.
     nested = jax.jit(jax.vmap(jax.vmap(env.step, in_axes=(0, 0, 0, None)), in_axes=(0, None, None, None)))(
         jnp.stack([keys, keys[::-1]]), state, acts, p)
-    flat = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))(keys[::-1], state, acts, p)
+    flat = single.vstep(keys[::-1], state, acts, p)
     _leaves_close(jax.tree.map(lambda x: x[1], nested), flat)
 
 
@@ -143,9 +145,10 @@ def test_no_retracing_after_the_first_step(env):
     p = env.default_params
     chex.clear_trace_counter()               # chex counts traces per function, across the env configs
     step = jax.jit(chex.assert_max_traces(env.step_batch, n=1))
-    obs, state = compiled_reset(env, 4)(jax.random.key(0), p)
+    # B envs: the program compiled_step(env) compiles, so the session's compilation cache serves it
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
     for t in range(4):
-        a = env.action_space.sample(jax.random.key(t), (4,))
+        a = env.action_space.sample(jax.random.key(t), (B,))
         obs, state, *_ = step(jax.random.key(100 + t), state, a, p)
 
 

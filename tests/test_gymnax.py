@@ -14,7 +14,7 @@ def test_make_returns_env_and_params_with_gymnax_spaces_and_five_values():
     assert env.action_space(params).shape == (3,) and env.observation_space(params).shape == (30, 30)
     assert env.num_actions == 3
     key = jax.random.key(0)
-    obs, state = env.reset(key, params)
+    obs, state = jax.jit(env.reset)(key, params)       # compiled whole, not dispatched op by op
     assert obs.shape == (30, 30) and bool(env.observation_space(params).contains(obs))
     action = env.action_space(params).sample(jax.random.key(1))
     out = jax.jit(env.step)(key, state, action, params)
@@ -31,8 +31,8 @@ def test_discrete_and_gymnax1_step_api():
     env, params = jfx.make(preset="reference", action_mode="discrete", step_api="gymnax1")
     space = env.action_space(params)
     assert space.n == 3 and env.num_actions == 3
-    obs, state = env.reset(jax.random.key(2), params)
-    out = env.step(jax.random.key(3), state, space.sample(jax.random.key(4)), params)
+    obs, state = jax.jit(env.reset)(jax.random.key(2), params)
+    out = jax.jit(env.step)(jax.random.key(3), state, space.sample(jax.random.key(4)), params)
     assert len(out) == 6 and out[3].dtype == bool and out[4].dtype == bool
     with pytest.raises(ValueError, match="step_api"):
         jfx.make(step_api="five")
@@ -40,7 +40,7 @@ def test_discrete_and_gymnax1_step_api():
 
 def test_step_env_does_not_reset_and_matches_step_before_the_reset():
     env, params = jfx.make(preset="paper")
-    obs, state = env.reset(jax.random.key(5), params)
+    obs, state = jax.jit(env.reset)(jax.random.key(5), params)
     a = env.action_space(params).sample(jax.random.key(6))
     k_step = jax.random.split(jax.random.key(7))[0]          # the key ``step`` hands its transition
     o_env, s_env, r_env, term_env, _ = jax.jit(env.step_env)(k_step, state, a, params)
