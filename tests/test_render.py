@@ -27,6 +27,7 @@ from jaxfrenet.render import frenet as F
 from jaxfrenet.sim import road as road_lib
 
 
+@pytest.mark.slow
 def test_scene_draws_every_visible_vehicle_and_the_candidates():
     env = make_env("paper")
     p = env.default_params
@@ -96,6 +97,7 @@ def _rel_s(env, s0, s):
 
 # ----------------------------------------------------------------------------- Fig. 6
 
+@pytest.mark.slow
 def test_case_study_figure_draws_every_episode_where_its_states_are(tmp_path):
     env, params, agents = _setup()
     cases = ("case1", "case3")
@@ -155,6 +157,7 @@ def test_case_study_figure_draws_every_episode_where_its_states_are(tmp_path):
 
 # ----------------------------------------------------------------------------- Figs. 2 and 3
 
+@pytest.mark.slow
 def test_lattice_and_corridor_figures_draw_the_planners_candidates():
     env, params, _ = _setup()
     state = case_study_state(env, "case2", 1, params)[1]
