@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import B, compiled_reset, compiled_step, make_env
+from conftest import B, compiled_reset, compiled_single_env, compiled_step, folded_rollout, make_env
 from jaxfrenet.env.highway import env_slice
 from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature
@@ -51,20 +51,20 @@ def test_same_key_same_result_and_different_key_differs(env):
 def test_single_env_api_jits_vmaps_and_matches_the_batch():
     env = make_env("paper")
     p = env.default_params
+    single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(5), 3)
-    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    obs, state = single.vreset(keys, p)
     assert obs.shape == (3, 30, 30) and state.traffic.s.shape == (3, env.max_vehicles)
     acts = jax.random.uniform(jax.random.key(6), (3, 3), minval=-1, maxval=1)
-    vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    o_v, s_v, r_v, te_v, tr_v, info_v = vstep(keys, state, acts, p)
-    step1 = jax.jit(env.step)
+    o_v, s_v, r_v, te_v, tr_v, info_v = single.vstep(keys, state, acts, p)
+    step1 = single.step
     for i in range(3):
         o, s, r, te, tr, info = step1(keys[i], jax.tree.map(lambda x: x[i], state), acts[i], p)
         np.testing.assert_allclose(np.asarray(o), np.asarray(o_v[i]), atol=1e-6)
         np.testing.assert_allclose(float(r), float(r_v[i]), rtol=1e-6)
         np.testing.assert_allclose(np.asarray(s.ego.s), np.asarray(s_v.ego.s[i]), rtol=1e-6)
     # One environment of a batch is a slice of it.
-    ob, sb = env.reset_batch(jax.random.key(7), p, 4)
+    ob, sb = compiled_reset(env, B)(jax.random.key(7), p)
     one = env_slice(sb, 2)
     assert one.traffic.s.shape == (env.max_vehicles,) and one.history.shape == (30, 30)
 
@@ -86,39 +86,43 @@ def _scan_carry_shapes(jaxpr):
     return shapes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset, mode", [("paper", "continuous"), ("reference", "discrete")])
 def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
     """jax.vmap(env.step) equals step_batch with one key per env, and each env stepped alone."""
     env = make_env(preset, mode)
-    p, n = env.default_params, 5
+    p, n = env.default_params, 3         # the other single-env tests' batch: their compiled programs serve
+    single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(11), n)
-    obs_v, state_v = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    obs_v, state_v = single.vreset(keys, p)
     obs_b, state_b = jax.jit(lambda k: env.reset_batch(k, p, n))(keys)
     np.testing.assert_array_equal(np.asarray(obs_v), np.asarray(obs_b))
     np.testing.assert_array_equal(np.asarray(state_v.traffic.s), np.asarray(state_b.traffic.s).T)
     last = lambda tree: jax.tree.map(lambda x: x[-1], tree)
-    _leaves_close(jax.jit(env.reset)(keys[-1], p), (obs_v[-1], last(state_v)))
+    _leaves_close(single.reset(keys[-1], p), (obs_v[-1], last(state_v)))
 
     acts = env.action_space.sample(jax.random.key(12), (n,))
     ks = jax.random.split(jax.random.key(13), n)
     vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-    out_v = jax.jit(vstep)(ks, state_v, acts, p)
+    out_v = single.vstep(ks, state_v, acts, p)
     out_b = jax.jit(env.step_batch)(ks, state_b, acts, p)
     _leaves_close((out_v[0], out_v[2:]), (out_b[0], out_b[2:]))
     _leaves_close(out_v[1].traffic, jax.tree.map(lambda x: x.T, out_b[1].traffic))
-    _leaves_close(jax.jit(env.step)(ks[-1], last(state_v), acts[-1], p), last(out_v))
+    _leaves_close(single.step(ks[-1], last(state_v), acts[-1], p), last(out_v))
     # The tick scan carries the batched layout (vehicles x envs), not n copies of one env.
     shapes = _scan_carry_shapes(jax.make_jaxpr(vstep)(ks, state_v, acts, p).jaxpr)
     assert (env.max_vehicles, n) in shapes and (env.max_vehicles, 1) not in shapes
 
 
+@pytest.mark.slow
 def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
     env = make_env("paper")
     p, n = env.default_params, 3
+    single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(21), n)
-    _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    _, state = single.vreset(keys, p)
     acts = env.action_space.sample(jax.random.key(22), (n,))
-    step = jax.jit(env.step)
+    step = single.step
     one = lambda i, k, q: step(k, jax.tree.map(lambda x: x[i], state), acts[i], q)
     # One key for every env: each steps as it would alone with that key.
     shared = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0, None)))(keys[0], state, acts, p)
@@ -132,7 +136,7 @@ def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
     # vmap over seeds of vmap over envs: the inner batch runs batched, the outer one maps it.
     nested = jax.jit(jax.vmap(jax.vmap(env.step, in_axes=(0, 0, 0, None)), in_axes=(0, None, None, None)))(
         jnp.stack([keys, keys[::-1]]), state, acts, p)
-    flat = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))(keys[::-1], state, acts, p)
+    flat = single.vstep(keys[::-1], state, acts, p)
     _leaves_close(jax.tree.map(lambda x: x[1], nested), flat)
 
 
@@ -141,9 +145,10 @@ def test_no_retracing_after_the_first_step(env):
     p = env.default_params
     chex.clear_trace_counter()               # chex counts traces per function, across the env configs
     step = jax.jit(chex.assert_max_traces(env.step_batch, n=1))
-    obs, state = compiled_reset(env, 4)(jax.random.key(0), p)
+    # B envs: the program compiled_step(env) compiles, so the session's compilation cache serves it
+    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
     for t in range(4):
-        a = env.action_space.sample(jax.random.key(t), (4,))
+        a = env.action_space.sample(jax.random.key(t), (B,))
         obs, state, *_ = step(jax.random.key(100 + t), state, a, p)
 
 
@@ -227,12 +232,17 @@ def test_auto_reset_returns_final_obs_and_a_fresh_episode():
     assert float(info["final_obs"][0, -1, 0]) == pytest.approx(float(info["distance"][0]) / 500.0, abs=1e-5)
 
 
-@pytest.mark.parametrize("preset", ["paper", "reference"])
-def test_out_of_range_actions_are_clipped(preset):
+def _reset_and_random_actions(preset):
+    """The preset's continuous env, its default params, a reset of B envs (key 0) and random actions (key 1)."""
     env = make_env(preset)
     p = env.default_params
-    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
-    a = env.action_space.sample(jax.random.key(1), (B,))
+    _, state = compiled_reset(env, B)(jax.random.key(0), p)
+    return env, p, state, env.action_space.sample(jax.random.key(1), (B,))
+
+
+@pytest.mark.parametrize("preset", ["paper", "reference"])
+def test_out_of_range_actions_are_clipped(preset):
+    env, p, state, a = _reset_and_random_actions(preset)
     big = a * 7.0
     o1, s1, r1, *_ = compiled_step(env)(jax.random.key(2), state, jnp.clip(big, -1, 1), p)
     o2, s2, r2, *_ = compiled_step(env)(jax.random.key(2), state, big, p)
@@ -252,10 +262,7 @@ def test_discrete_actions_are_clipped_to_the_three_commands():
 
 @pytest.mark.parametrize("preset", ["paper", "reference"])
 def test_nan_actions_hold_and_are_flagged(preset):
-    env = make_env(preset)
-    p = env.default_params
-    obs, state = compiled_reset(env, B)(jax.random.key(0), p)
-    a = env.action_space.sample(jax.random.key(1), (B,))
+    env, p, state, a = _reset_and_random_actions(preset)
     a = a.at[::2].set(jnp.nan)
     obs, s, r, te, tr, info = compiled_step(env)(jax.random.key(2), state, a, p)
     flags = np.asarray(info["invalid_action"])
@@ -270,32 +277,25 @@ def test_nan_actions_hold_and_are_flagged(preset):
     np.testing.assert_array_equal(lanes0[held], lanes1[held])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset, options", [("paper", {}), ("reference", {}), ("paper", {"tracking": "controller"})],
                          ids=["paper", "reference", "paper-tracked"])
 def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset, options):
     """And no NaN anywhere: not in any output, not in the state (the tracked ego's body included)."""
     env = make_env(preset, **options)
-    p = env.default_params
     n = 1024
 
-    @jax.jit
-    def run(key):
-        obs, state = env.reset_batch(key, p, n)
+    def fold(acc, out):
+        bad, dones = acc
+        obs, state, r, te, tr, info = out
+        finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
+        finite &= jnp.all(jnp.isfinite(state.ego.s)) & jnp.all(jnp.isfinite(state.traffic.v))
+        finite &= ~jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree.leaves((obs, r, info, state))
+                                      if jnp.issubdtype(x.dtype, jnp.floating)]))
+        return bad + (~finite).astype(jnp.int32), dones + (te | tr).sum()
 
-        def body(carry, k):
-            state, bad = carry
-            ka, ks = jax.random.split(k)
-            a = env.action_space.sample(ka, (n,))
-            obs, state, r, te, tr, info = env.step_batch(ks, state, a, p)
-            finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
-            finite &= jnp.all(jnp.isfinite(state.ego.s)) & jnp.all(jnp.isfinite(state.traffic.v))
-            finite &= ~jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree.leaves((obs, r, info, state))
-                                          if jnp.issubdtype(x.dtype, jnp.floating)]))
-            return (state, bad + (~finite).astype(jnp.int32)), (te | tr).sum()
-
-        (state, bad), dones = jax.lax.scan(body, (state, jnp.int32(0)), jax.random.split(key, 1000))
-        return bad, dones.sum()
-
+    act = lambda k: env.action_space.sample(k, (n,))
+    run = folded_rollout(env, env.default_params, n, 1000, act, fold, (jnp.int32(0), jnp.int32(0)))
     bad, dones = run(jax.random.key(11))
     assert int(bad) == 0
     assert int(dones) > 1000      # episodes really end and restart throughout

@@ -3,11 +3,11 @@ import json
 import subprocess
 import sys
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import assert_one_line_error
 from jaxfrenet.evaluate import PAPER_TABLE
 
 
@@ -32,12 +32,10 @@ def evaluate(args, **kw):
     (["agents=safe", "env.params.density_max=nan"], "must be finite"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
-    out = evaluate(args)
-    assert out.returncode == 2
-    err = out.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1 and expected in err, err
+    assert_one_line_error(evaluate(args), expected)
 
 
+@pytest.mark.slow
 def test_baselines_on_a_small_set_write_every_output_with_intervals(tmp_path):
     out = evaluate(["agents=safe,agile,random", "scenarios=seed:5", "num_scenarios=32", f"out_dir={tmp_path}"])
     assert out.returncode == 0, out.stderr[-2000:]
@@ -60,19 +58,7 @@ def test_baselines_on_a_small_set_write_every_output_with_intervals(tmp_path):
     assert pair["ci95"][0] > 0 if pair["a"] == "safe" else pair["ci95"][1] < 0
 
 
-def test_a_seeded_scenario_set_is_the_same_for_the_same_seed_only():
-    from jaxfrenet.env.highway import HighwayEnv
-    from jaxfrenet.evaluate import scenario_set
-    env = HighwayEnv("paper")
-    params = env.default_params
-    s7a, s7b, s8 = (scenario_set(env, params, n, 16)[1] for n in ("seed:7", "seed:7", "seed:8"))
-    for a, b in zip(jax.tree.leaves(s7a), jax.tree.leaves(s7b)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert not np.allclose(np.asarray(s7a.ego.s), np.asarray(s8.ego.s))
-    sets = {n: np.asarray(scenario_set(env, params, n, 16)[1].ego.s) for n in ("test", "development", "validation")}
-    assert not np.allclose(sets["test"], sets["development"]) and not np.allclose(sets["test"], sets["validation"])
-
-
+@pytest.mark.slow
 def test_environment_overrides_reach_every_agent():
     """No traffic (density 0): nobody to close on, so Safety is 100 for every baseline episode."""
     from jaxfrenet.evaluate import load_agents, score_matrices

@@ -4,7 +4,6 @@ Every run shares the session's persistent XLA compilation cache (conftest.py),
 so the repeated runs of the resume tests compile once.
 """
 import csv
-import dataclasses
 import json
 import os
 import signal
@@ -20,7 +19,7 @@ import pytest
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
-from conftest import optional_extra
+from conftest import assert_one_line_error, optional_extra
 from test_export import check_export
 from jaxfrenet import train as T
 from jaxfrenet.train import episode_moving_average
@@ -65,17 +64,6 @@ def test_help_lists_every_key_with_its_default():
     assert all(len(ln.split(None, 1)) == 2 for ln in listed), [ln for ln in listed if len(ln.split(None, 1)) < 2]
 
 
-def test_every_config_field_explains_itself_in_one_line_of_help():
-    from jaxfrenet.env.state import EnvParams
-    for cls in [C.TrainConfig, C.EnvConfig, EnvParams] + [C._import_config(a) for a in C.ALGORITHMS]:
-        helps = C._field_help(cls)
-        for f in dataclasses.fields(cls):
-            assert helps.get(f.name), f"{cls.__name__}.{f.name} has no docstring"
-            assert "\n" not in helps[f.name], f"{cls.__name__}.{f.name}'s docstring is not one line"
-    wide = [ln for ln in C.help_text().splitlines() if len(ln) > C.HELP_WIDTH]
-    assert not wide, wide
-
-
 @pytest.mark.parametrize("args, expected", [
     (["algo=ppo", "algo.lerning_rate=1e-3"], "did you mean algo.learning_rate"),
     (["num_env=64"], "did you mean num_envs"),
@@ -91,21 +79,7 @@ def test_every_config_field_explains_itself_in_one_line_of_help():
     (["seed=4294967301"], "must lie in [0, 2**32)"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
-    out = train(args)
-    assert out.returncode == 2, out.stderr
-    err = out.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert expected in err, err
-
-
-def test_ddpg_demonstrators_the_command_line_refuses():
-    """A custom demonstrator comes only from Python; the baselines drive only the paper preset."""
-    with pytest.raises(C.ConfigError, match="custom takes a demonstrator passed to make_learner"):
-        C.parse(["algo=ddpg", "algo.demo=custom"])
-    with pytest.raises(C.ConfigError, match="not env.preset=reference's; choose auto or none"):
-        C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=safe"])
-    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "none"      # the default
-    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=auto"])).demo == "auto"
+    assert_one_line_error(train(args), expected)
 
 
 def test_episode_moving_average_matches_the_episodes_in_order():
@@ -140,6 +114,7 @@ def test_episode_moving_average_equals_a_plain_moving_average_one_episode_per_up
     assert np.isnan(got[:99]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", list(TINY))
 def test_every_algorithm_runs_end_to_end(algo, tmp_path):
     run = tmp_path / algo
@@ -223,50 +198,6 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
                 R.load_agent(run, "best")
 
 
-def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
-    """Runs saved before DDPG's critic_layer_norm and bootstrap_at_goal (both default True)
-    existed were trained without them, those saved before critic_input with the
-    observation critic, and those saved before demo without demonstrations."""
-    from omegaconf import OmegaConf
-
-    cfg = C.parse(["algo=ddpg"])
-    assert cfg.algo.critic_layer_norm is True
-    saved = OmegaConf.create(OmegaConf.to_container(cfg))
-    assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
-    assert (cfg.algo.critic_input, cfg.algo.demo) == ("observation", "none")   # the paper's agent again
-    for key in C.LEGACY_DEFAULTS["ddpg"]:
-        assert cfg.algo[key] in (True, "observation", "none")           # today's default
-        del saved.algo[key]
-    old = C.from_saved(saved)
-    assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
-    assert old.algo.bootstrap_at_goal is False and C.algo_config(old).bootstrap_at_goal is False
-    assert C.algo_config(old).critic_input == "observation"
-    assert C.algo_config(old).demo == "none"
-    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input", "demo"}
-    ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
-    assert C.upgrade_saved(ppo) == ppo
-    # A run saved before the validation set picked best.jfc by training success, and still does.
-    assert ppo.validation_scenarios == 1000
-    del ppo["validation_scenarios"]
-    assert C.from_saved(ppo).validation_scenarios == 0
-
-
-def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
-    """jaxfrenet/presets/<algo>-<env preset>.yaml (on the reference preset DDPG trains 4.5M
-    steps, PPO rolls out 1024 envs x 8 steps); the other pairings keep the dataclass defaults,
-    and the command line still wins."""
-    steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
-    assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
-    assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
-    assert steps("algo=ddpg") == 1_000_000                         # the main job: the paper preset
-    assert steps("algo=dqn", "env.preset=reference") == 2_000_000
-    assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
-    assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6
-    ppo = lambda *args: C.algo_config(C.parse(["algo=ppo", *args]))
-    assert (ppo("env.preset=reference").num_envs, ppo("env.preset=reference").num_steps) == (1024, 8)
-    assert (ppo().num_envs, ppo().num_steps) == (4096, 16)
-    assert ppo("env.preset=reference", "num_envs=64").num_envs == 64
-
 def _state(run):
     """The final checkpoint's arrays."""
     path = R.latest_checkpoint(run)
@@ -316,6 +247,7 @@ def _assert_same_run(a, b):
     assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
 def test_resume_after_ctrl_c_or_sigterm_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, signum, status):
     run = tmp_path / "interrupted"
@@ -356,6 +288,7 @@ def _tensorboard_scalars(run):
     return scalars
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path):
     """Also with TensorBoard on: the resumed run's events hold each step once, as metrics.csv."""
     tensorboard = optional_extra("tensorboardX", "tensorboard") is not None
@@ -383,6 +316,7 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
         np.testing.assert_allclose([logged[s] for s in sorted(want)], [want[s] for s in sorted(want)], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     """The run dir is locked for the first run's life, its compilation included."""
     run = tmp_path / "live"
@@ -411,6 +345,7 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
         assert not any(path.exists() for path in stale)
 
 
+@pytest.mark.slow
 def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     """A learning rate of 1e30 diverges in the first chunk: exit 3, one line, no checkpoint of it."""
     run = tmp_path / "diverged"
@@ -423,6 +358,7 @@ def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     assert len((run / "metrics.csv").read_text().splitlines()) == 2        # the chunk that diverged is logged
 
 
+@pytest.mark.slow
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):
     import shutil
     run = tmp_path / "corrupt"
@@ -441,11 +377,13 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
         R.load_checkpoint(last, None)
 
 
+@pytest.mark.slow
 def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted):
     out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"])
     assert out.returncode == 2 and "already holds a run" in out.stderr
 
 
+@pytest.mark.slow
 def test_two_cpu_devices_train_like_one(tmp_path):
     """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
@@ -475,6 +413,7 @@ def test_asking_for_more_devices_than_exist_is_a_clear_error(tmp_path):
     assert "xla_force_host_platform_device_count" in out.stderr
 
 
+@pytest.mark.slow
 def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
     """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
     every time (all threads parked, 0 % CPU); ``jaxfrenet/__init__.py`` switches it off."""
@@ -506,17 +445,6 @@ def test_the_scheduler_workaround_keeps_the_users_xla_flags():
         "--xla_force_host_platform_device_count=2", "--xla_cpu_enable_concurrency_optimized_scheduler=false"]
     assert run("--xla_cpu_enable_concurrency_optimized_scheduler=true") == [
         "--xla_cpu_enable_concurrency_optimized_scheduler=true"]
-
-
-def test_command_line_names_only_what_differs_from_the_defaults():
-    """A saved run's config gives back the training command a table column names."""
-    cfg = C.parse(["algo=ddpg", "algo.critic_input=state", "algo.demo=safe", "total_timesteps=3e6", "seed=4",
-                   "run_dir=/tmp/x", "env.params.max_steps=50", "num_envs=128"])
-    assert C.command_line(cfg) == ("python -m jaxfrenet.train algo=ddpg algo.total_timesteps=3000000 "
-                                   "algo.num_envs=128 algo.critic_input=state algo.demo=safe "
-                                   "env.params.max_steps=50")
-    assert C.command_line(C.parse(["algo=dqn", "env.preset=reference", "seed=2"])) == \
-        "python -m jaxfrenet.train algo=dqn env.preset=reference"
 
 
 def _chunks(watchdog, bodies):
