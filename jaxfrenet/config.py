@@ -23,7 +23,6 @@ from __future__ import annotations
 import ast
 import dataclasses
 import difflib
-import importlib
 import inspect
 import itertools
 import math
@@ -34,23 +33,16 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
+from jaxfrenet.agents import LEARNERS, LearnerSpec
 from jaxfrenet.env.state import check_params
 
-__all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
+__all__ = ["learner", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
            "upgrade_saved", "load_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
            "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "key_values",
            "PRESET_DIR", "command_line", "sweep_grid", "sweep_fields", "SWEEP_PREFIX"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
-# name -> (module, config class, the env's action mode it drives)
-ALGORITHMS = {
-    "ppo": ("jaxfrenet.agents.ppo", "PPOConfig", "continuous"),
-    "a2c": ("jaxfrenet.agents.a2c", "A2CConfig", "continuous"),
-    "trpo": ("jaxfrenet.agents.trpo", "TRPOConfig", "continuous"),
-    "ddpg": ("jaxfrenet.agents.ddpg", "DDPGConfig", "continuous"),
-    "dqn": ("jaxfrenet.agents.dqn", "DQNConfig", "discrete"),
-}
 
 
 class ConfigError(ValueError):
@@ -159,12 +151,12 @@ def _field_help(cls) -> dict[str, str]:
     return out
 
 
-def _import_config(algo: str):
-    if algo not in ALGORITHMS:
-        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(ALGORITHMS)}"
-                          + _suggest(algo, ALGORITHMS))
-    module, cls, _ = ALGORITHMS[algo]
-    return getattr(importlib.import_module(module), cls)
+def learner(algo: str) -> LearnerSpec:
+    """The registered learner ``algo`` (:data:`jaxfrenet.agents.LEARNERS`), or a :class:`ConfigError`."""
+    if algo not in LEARNERS:
+        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(LEARNERS)}"
+                          + _suggest(algo, LEARNERS))
+    return LEARNERS[algo]
 
 
 def key_values(args, defaults: dict, example: str) -> dict:
@@ -208,7 +200,7 @@ def schema(algo: str, env_preset: str = "paper", realism: str = "ideal") -> Dict
 
     ``env.params`` holds the defaults of the preset at the ``realism`` setting.
     """
-    cls = _import_config(algo)
+    cls = learner(algo).config
     algo_node = OmegaConf.structured(cls)
     OmegaConf.set_readonly(algo_node, False)
     root = OmegaConf.structured(TrainConfig)
@@ -548,8 +540,8 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.env.max_vehicles >= 0, "env.max_vehicles", "must be >= 1 (0 means the preset's)")
     need(cfg.env.ticks_per_step >= 0, "env.ticks_per_step", "must be >= 1 (0 means the preset's)")
     mode = _action_mode(cfg)
-    need(mode == ALGORITHMS[cfg.algo_name][2], "env.action_mode",
-         f"{cfg.algo_name} drives the {ALGORITHMS[cfg.algo_name][2]} action mode")
+    kind = learner(cfg.algo_name).action_kind
+    need(mode == kind, "env.action_mode", f"{cfg.algo_name} drives the {kind} action mode")
     # Let the learner's own validation speak (it names its fields).
     try:
         acfg = algo_config(cfg)
@@ -565,12 +557,13 @@ def _check_ranges(cfg: DictConfig):
 
 
 def _action_mode(cfg) -> str:
-    return ALGORITHMS[cfg.algo_name][2] if cfg.env.action_mode == "auto" else cfg.env.action_mode
+    return learner(cfg.algo_name).action_kind if cfg.env.action_mode == "auto" else cfg.env.action_mode
 
 
 def algo_config(cfg: DictConfig):
     """The learner's config dataclass, with the run-level num_envs / total_timesteps applied."""
-    cls = _import_config(cfg.algo_name)
+    spec = learner(cfg.algo_name)
+    cls = spec.config
     values = OmegaConf.to_container(cfg.algo, resolve=True)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for k, v in list(values.items()):
@@ -581,9 +574,7 @@ def algo_config(cfg: DictConfig):
     if cfg.total_timesteps and "total_timesteps" in fields:
         values["total_timesteps"] = int(cfg.total_timesteps)
     config = cls(**values)
-    validate = getattr(importlib.import_module(ALGORITHMS[cfg.algo_name][0]), "_validate", None)
-    if validate is not None:
-        validate(config)
+    spec.validate(config)
     return config
 
 
@@ -649,7 +640,7 @@ def _help_line(key: str, meaning: str) -> str:
 def help_text() -> str:
     """Every key with its default and its one-line help (the field's docstring), for ``--help``."""
     lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
-             _help_line("algo=<name>", "the learner: " + ", ".join(ALGORITHMS) + " (default ddpg)"), ""]
+             _help_line("algo=<name>", "the learner: " + ", ".join(LEARNERS) + " (default ddpg)"), ""]
 
     def section(title, cls, prefix):
         lines.append(title)
@@ -669,12 +660,8 @@ def help_text() -> str:
     for k, v in _env_params_fields().items():
         lines.append(_help_line(f"env.params.{k}={v!r}", helps.get(k, "")))
     lines.append("")
-    for name, (_, _, mode) in ALGORITHMS.items():
-        try:
-            cls = _import_config(name)
-        except ImportError:
-            continue
-        section(f"algo={name} ({mode} actions): algo.<key>", cls, "algo.")
+    for name, spec in LEARNERS.items():
+        section(f"algo={name} ({spec.action_kind} actions): algo.<key>", spec.config, "algo.")
     files = sorted(PRESET_DIR.glob("*.yaml"))
     if files:
         lines.append("tuned settings of one pairing (jaxfrenet/presets/<algo>-<env preset>.yaml; "

@@ -37,6 +37,8 @@ from flax import serialization
 
 import jaxfrenet
 from jaxfrenet import config as C
+from jaxfrenet.agents import baselines, ddpg
+from jaxfrenet.env.highway import env_slice
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
            "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state"]
@@ -268,14 +270,39 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
 
 
 def build(cfg, mesh=None):
-    """``(env, env_params, learner module, algo config, learner)`` of a resolved config."""
-    import importlib
+    """``(env, env_params, learner spec, algo config, learner)`` of a resolved config.
 
+    The spec is :func:`jaxfrenet.agents.get_learner`'s (``make_learner``, ``make_policy``, ...).
+    """
     env = C.make_env(cfg, mesh)
     params = C.env_params(cfg, env)
-    module = importlib.import_module(C.ALGORITHMS[cfg.algo_name][0])
+    spec = C.learner(cfg.algo_name)
     acfg = C.algo_config(cfg)
-    return env, params, module, acfg, module.make_learner(acfg, env, params)
+    return env, params, spec, acfg, make_learner(spec, acfg, env, params)
+
+
+def make_learner(spec, acfg, env, env_params):
+    """``spec.make_learner`` on ``env``, given the demonstrator ``acfg.demo`` names (DDPG's)."""
+    demo = demonstrator(acfg, env, env_params)
+    return spec.make_learner(acfg, env, env_params, *(() if demo is None else (demo,)))
+
+
+def demonstrator(acfg, env, env_params):
+    """The baseline that drives DDPG's demonstrating envs, ``act(env_state) -> [demo_envs, A]``, or None.
+
+    ``acfg.demo``: ``"safe"`` / ``"agile"`` name a baseline of
+    :mod:`jaxfrenet.agents.baselines`; ``"auto"`` is ``"safe"`` where the
+    baselines drive ``env`` (the paper preset's continuous trajectories) and
+    none elsewhere; a config without ``demo`` (every other learner) has none.
+    """
+    name = getattr(acfg, "demo", "none")
+    if name == "auto":
+        name = "safe" if getattr(env, "action_is_trajectory", False) else "none"
+    num_demo = ddpg.demo_envs(acfg) if name in ("safe", "agile") else 0
+    if num_demo == 0:
+        return None
+    baseline = baselines.make_policy(env, env_params, name)
+    return lambda env_state: baseline(env_slice(env_state, slice(0, num_demo)))
 
 
 def seed_keys(cfg):
@@ -295,4 +322,4 @@ def member_keys(cfg):
     return keys if repeats == 1 else keys[jnp.tile(jnp.arange(int(cfg.num_seeds)), repeats)]
 
 
-__all__ += ["build", "seed_keys", "load_run", "num_members", "member_keys"]
+__all__ += ["build", "make_learner", "demonstrator", "seed_keys", "load_run", "num_members", "member_keys"]

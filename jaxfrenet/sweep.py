@@ -95,7 +95,7 @@ class Sweep:
         hp = {f: self.hparams[f] for f in traced}
 
         def learner(values):
-            return module.make_learner(dataclasses.replace(acfg, **fixed, **values), env, env_params)
+            return R.make_learner(module, dataclasses.replace(acfg, **fixed, **values), env, env_params)
 
         def init(keys):
             return jax.vmap(lambda v, k: learner(v).init(k))(hp, keys)

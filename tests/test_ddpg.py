@@ -11,7 +11,10 @@ import numpy as np
 import pytest
 
 import probes
-from jaxfrenet.agents import ddpg
+from conftest import make_env
+from jaxfrenet import runs as R
+from jaxfrenet.agents import baselines, ddpg
+from jaxfrenet.env.highway import env_slice
 
 GAMMA = 0.9
 # Probe config: small MLPs, 16 envs, 2 critic steps (and 2 actor steps) per update.
@@ -234,7 +237,7 @@ def hidden_reward():
 def test_state_critic_learns_what_the_observation_hides(hidden_reward):
     """critic_input="auto" takes the env's state features: Q(s, 0.5) = s + 1 for s = +-1."""
     env, rs, rs_obs = hidden_reward
-    assert isinstance(rs.obs, tuple) and rs.buffer.data.obs[1].shape[1:] == (1,)
+    assert set(rs.obs) == {"obs", "state"} and rs.buffer.data.obs["state"].shape[1:] == (1,)
     _, critic = ddpg._networks(HIDDEN_CFG, env)
     s = jnp.asarray([[1.0], [-1.0]])
     a = jnp.full((2, 1), 0.5)
@@ -245,7 +248,7 @@ def test_state_critic_learns_what_the_observation_hides(hidden_reward):
     # The observation critic sees only 0: its Q is the mean over s, 1.
     obs_cfg = dataclasses.replace(HIDDEN_CFG, critic_input="observation")
     _, obs_critic = ddpg._networks(obs_cfg, env)
-    assert not isinstance(rs_obs.obs, tuple)
+    assert not isinstance(rs_obs.obs, dict)
     np.testing.assert_allclose(np.asarray(obs_critic.apply(rs_obs.critic_params, jnp.zeros((2, 1)), a)),
                                1.0, atol=0.15)
 
@@ -292,36 +295,32 @@ def test_demo_needs_its_demonstrator():
     const = lambda shape: (lambda state: jnp.zeros(shape))
     with pytest.raises(ValueError, match=r"demo='custom' needs make_learner\(..., demonstrator=act\)"):
         ddpg.make_learner(DEMO_CFG, probes.ConstantReward(), None)
-    for demo in ("auto", "none"):
-        with pytest.raises(ValueError, match=f"demo='{demo}' does not take a demonstrator argument"):
-            ddpg.make_learner(dataclasses.replace(CFG, demo=demo), probes.ConstantReward(), None, const((4, 1)))
-    with pytest.raises(ValueError, match="ConstantReward is not a HighwayEnv"):
+    with pytest.raises(ValueError, match="demo='none' takes no demonstrator"):
+        ddpg.make_learner(dataclasses.replace(CFG, demo="none"), probes.ConstantReward(), None, const((4, 1)))
+    with pytest.raises(ValueError, match=r"demo='safe' needs make_learner\(..., demonstrator=act\)"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo="safe"), probes.ConstantReward(), None)
     with pytest.raises(ValueError, match=r"the demonstrator returned \(16, 1\) .* shape \(4, 1\)"):
         ddpg.make_learner(DEMO_CFG, probes.ConstantReward(), None, const((16, 1)))
-    assert ddpg.demo_envs(DEMO_CFG, probes.ConstantReward()) == 4
+    assert ddpg.demo_envs(DEMO_CFG) == 4
     with pytest.raises(ValueError, match=r"demo_fraction=1.0 must be in \(0, 1\)"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, demo_fraction=1.0), probes.ConstantReward(), None,
                           lambda state: None)
     with pytest.raises(ValueError, match="demo='custom' needs num_envs >= 2"):
         ddpg.make_learner(dataclasses.replace(DEMO_CFG, num_envs=1, total_timesteps=400),
                           probes.ConstantReward(), None, lambda state: None)
-    assert ddpg.demo_envs(CFG, probes.ConstantReward()) == 0           # the default: no demonstrator
-    assert ddpg.demo_envs(dataclasses.replace(CFG, demo="auto"), probes.ConstantReward()) == 0  # no baselines
+    assert ddpg.demo_envs(CFG) == 0                                    # the default: no demonstrator
+    assert R.demonstrator(dataclasses.replace(CFG, demo="auto"), probes.ConstantReward(), None) is None
 
 
-def test_safe_baseline_drives_the_highway_demo_envs():
-    """On the paper preset ``demo="auto"`` is the safe baseline: after one update the replay's
-    slots of envs [0, 2) hold its actions on their states, the other envs' do not."""
-    from conftest import make_env
-    from jaxfrenet.agents import baselines
-    from jaxfrenet.env.highway import env_slice
+def test_the_front_end_demonstrates_the_highway_with_the_safe_baseline():
+    """On the paper preset ``demo="auto"`` is the safe baseline (runs.demonstrator): after one
+    update the replay's slots of envs [0, 2) hold its actions on their states, the others' do not."""
     env = make_env("paper")
     params = env.default_params
     config = dataclasses.replace(CFG, demo="auto", num_envs=8, total_timesteps=8 * 4, learning_starts=10**6)
-    assert ddpg.demo_envs(config, env) == 2
-    assert ddpg.demo_envs(config, make_env("reference")) == 0        # no baselines there
-    learner = ddpg.make_learner(config, env, None)                   # None: the env's default params
+    assert ddpg.demo_envs(config) == 2
+    assert R.demonstrator(config, make_env("reference"), None) is None        # no baselines there
+    learner = R.make_learner(R.C.learner("ddpg"), config, env, params)
     rs = jax.jit(learner.init)(jax.random.key(3))
     new, _ = jax.jit(learner.update)(rs)
     expert = jax.jit(baselines.make_policy(env, params, "safe"))(env_slice(rs.env_state, slice(0, 2)))

@@ -20,6 +20,7 @@ import pytest
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet.agents import LEARNERS
 from conftest import optional_extra
 from test_export import check_export
 from jaxfrenet import train as T
@@ -67,7 +68,7 @@ def test_help_lists_every_key_with_its_default():
 
 def test_every_config_field_explains_itself_in_one_line_of_help():
     from jaxfrenet.env.state import EnvParams
-    for cls in [C.TrainConfig, C.EnvConfig, EnvParams] + [C._import_config(a) for a in C.ALGORITHMS]:
+    for cls in [C.TrainConfig, C.EnvConfig, EnvParams] + [spec.config for spec in LEARNERS.values()]:
         helps = C._field_help(cls)
         for f in dataclasses.fields(cls):
             assert helps.get(f.name), f"{cls.__name__}.{f.name} has no docstring"

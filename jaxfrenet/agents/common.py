@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Learner", "train_from", "gae", "no_bootstrap", "polyak", "linear_schedule", "episode_metrics",
+__all__ = ["Learner", "train_from", "trainer", "gae", "no_bootstrap", "polyak", "linear_schedule", "episode_metrics",
            "EPISODE_KEYS"]
 
 
@@ -50,6 +50,15 @@ def train_from(learner: Learner) -> Callable:
         state = learner.init(key)
         return jax.lax.scan(lambda s, _: learner.update(s), state, None, length=learner.num_updates)
     return train
+
+
+def trainer(make_learner) -> Callable:
+    """``make_train(config, env, env_params, *args) -> train(key) -> (runner_state, metrics)``:
+    :func:`train_from` a ``make_learner``; metrics have a leading ``num_updates`` axis."""
+    def make_train(config, env, env_params, *args, **kwargs):
+        return train_from(make_learner(config, env, env_params, *args, **kwargs))
+    make_train.__doc__ = trainer.__doc__
+    return make_train
 
 
 def gae(rewards, values, next_values, terminated, done, gamma, lam):
@@ -168,3 +177,39 @@ def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=
     for name in concrete(nonnegative):
         if not getattr(config, name) >= 0:
             raise ValueError(f"{name}={getattr(config, name)!r} must be >= 0")
+
+
+OBS_KEY, STATE_KEY = "obs", "state"     # the keys of a PrivilegedObservation's observations
+__all__ += ["PrivilegedObservation", "OBS_KEY", "STATE_KEY"]
+
+
+class PrivilegedObservation:
+    """``env`` whose observations are ``{"obs": o, "state": x}``: what it observes, and its exact state.
+
+    ``x`` is ``env.state_features(env_state, params)`` ([B, P]), information the
+    agent does not perceive; a learner reads it by key for what only trains
+    (an asymmetric critic, like Brax's ``value_obs_key``) and acts on ``"obs"``
+    alone.  ``info["final_obs"]`` becomes the same pair, its state half
+    ``info["final_state_features"]``.  Every other attribute is ``env``'s.
+    """
+
+    def __init__(self, env):
+        if not hasattr(env, "state_features"):
+            raise ValueError(f"{getattr(env, 'name', type(env).__name__)} has no state_features(state, params) "
+                             f"to make privileged observations of")
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def _observed(self, obs, env_state, params):
+        return {OBS_KEY: obs, STATE_KEY: self.env.state_features(env_state, params)}
+
+    def reset_batch(self, key, params=None, num_envs=1):
+        obs, env_state = self.env.reset_batch(key, params, num_envs)
+        return self._observed(obs, env_state, params), env_state
+
+    def step_batch(self, key, env_state, action, params=None):
+        obs, env_state, reward, terminated, truncated, info = self.env.step_batch(key, env_state, action, params)
+        info = {**info, "final_obs": {OBS_KEY: info["final_obs"], STATE_KEY: info["final_state_features"]}}
+        return self._observed(obs, env_state, params), env_state, reward, terminated, truncated, info

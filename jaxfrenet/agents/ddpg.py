@@ -30,42 +30,38 @@ target, ``target_noise > 0`` adds clipped noise to the target action, and
 with the default delayed actor (``policy_frequency=2``) both make TD3
 (Fujimoto et al. 2018); the actor follows the first critic.
 
-**Asymmetric critic.**  With ``critic_input="state"`` (``"auto"``, the
-default, picks it where the env has ``state_features``: the highway) the
-critic learns ``Q(x, a)`` from the env's exact state ``x``
-(:meth:`~jaxfrenet.env.highway.HighwayEnv.state_features`: no perception
-noise, the other vehicles' relative speeds) while the actor still acts on the
-observation and follows ``grad_a Q(x, mu(o))`` (Pinto et al. 2018,
-"Asymmetric Actor Critic").  The replay stores ``(observation, state)`` pairs.
-The critic only trains the actor, so the trained agent drives on what it
-perceives, as the paper's does; ``critic_input="observation"`` is the paper's
+**Asymmetric critic.**  With ``critic_input="state"`` (``"auto"`` picks it
+where the env has ``state_features``) the learner sees the env through
+:class:`~jaxfrenet.agents.common.PrivilegedObservation`: observations become
+``{"obs": o, "state": x}`` with ``x`` the env's exact state (no perception
+noise, the other vehicles' relative speeds).  The actor reads ``"obs"`` and
+the critic ``"state"``, learning ``Q(x, a)`` while the actor follows
+``grad_a Q(x, mu(o))`` (Pinto et al. 2018, "Asymmetric Actor Critic"); the
+replay stores both.  The critic only trains the actor, so the trained agent
+drives on what it perceives; ``critic_input="observation"`` is the paper's
 critic on the observation.
 
-**Demonstrations.**  With ``demo="safe"`` or ``"agile"`` (DDPGfD, Vecerik
-et al. 2017; the default ``"auto"`` is ``"safe"`` wherever the baselines
-drive the env, i.e. the paper preset) that baseline of
-:mod:`jaxfrenet.agents.baselines` drives the first ``round(demo_fraction *
-num_envs)`` envs on their exact state, without noise, for the whole run, and
-its transitions go into the one replay beside the actor's (slot ``i`` holds
-env ``i % num_envs``, so a sampled slot tells whose it is).  The critic learns
-from both; the actor's loss adds behaviour cloning towards a demonstrated
-action only where the critic rates it above the actor's own (the Q-filter of
-Nair et al. 2018), so the actor can follow the demonstrator across valleys of
-Q that the deterministic policy gradient, local in the action, cannot cross,
-and ignores it where it has learned better.  On the highway the gain comes
-from the critic learning from the demonstrated transitions (``bc_weight=0``
-scored the same); the cloning is what crosses a valley (the TwoPeaks probe).
-The baseline only teaches: the trained agent drives on the observation alone.
+**Demonstrations.**  With a ``demonstrator`` (DDPGfD, Vecerik et al. 2017)
+-- ``act(env_state) -> [demo_envs, *action_shape]``, which the front end
+builds from a baseline of :mod:`jaxfrenet.agents.baselines` for ``demo="safe"``
+/ ``"agile"`` / ``"auto"`` and a caller passes for ``demo="custom"`` -- the
+first :func:`demo_envs` envs are driven by it, without noise, for the whole
+run, and their transitions go into the one replay beside the actor's (slot
+``i`` holds env ``i % num_envs``, so a sampled slot tells whose it is).  The
+critic learns from both; the actor's loss adds behaviour cloning towards a
+demonstrated action only where the critic rates it above the actor's own (the
+Q-filter of Nair et al. 2018), so the actor can follow the demonstrator across
+valleys of Q that the deterministic policy gradient, local in the action,
+cannot cross (the TwoPeaks probe).  The trained agent drives on the
+observation alone.
 
 **Exploration.**  Uniform random actions until ``learning_starts`` env steps
 (CleanRL / SB3), then the actor plus Gaussian noise (CleanRL, ``noise="gaussian"``)
 or an Ornstein-Uhlenbeck process per environment, reset when its episode
 ends (the paper's run, ``noise="ou"``), clipped to the action box.
 
-**Sharing.**  Config fields become an encoder through
-:func:`jaxfrenet.agents.networks.encoder_spec` and numbers are validated by
-:func:`check_config` (the shared one plus ``obs_dtype``), as in every learner;
-:mod:`jaxfrenet.agents.dqn` imports it from here.
+The replay sizing, warm-up gate, pushing and shared checks are
+:mod:`jaxfrenet.agents.offpolicy`'s, as DQN's.
 """
 from __future__ import annotations
 
@@ -77,19 +73,20 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxfrenet.agents import baselines, common, networks, replay
-from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
-                                     polyak, train_from)
-from jaxfrenet.env.highway import env_slice
+from jaxfrenet.agents import common, networks, offpolicy, replay
+from jaxfrenet.agents.common import (OBS_KEY, STATE_KEY, Learner, PrivilegedObservation, episode_metrics,
+                                     finish_episode_metrics, polyak, trainer)
 
-__all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy", "demo_envs",
-           "check_config", "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS",
-           "DEMOS"]
+__all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy", "validate", "demo_envs",
+           "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS", "DEMOS"]
 
 NETWORKS = networks.NETWORKS
 NOISES = ("gaussian", "ou")
 CRITIC_INPUTS = ("auto", "state", "observation")
 DEMOS = ("auto", "none", "safe", "agile", "custom")
+# The losses an update reports, without and with a demonstrator (NaN before learning starts).
+LOSS_KEYS = {False: ("critic_loss", "actor_loss", "q_mean"),
+             True: ("critic_loss", "actor_loss", "q_mean", "bc_fraction")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -218,21 +215,14 @@ class RunnerState(NamedTuple):
     window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
     env_state: Any
     obs: Any                  # [num_envs, *obs_shape] observations to act on next; with
-                              # critic_input="state" the pair (observations, state features [num_envs, P])
+                              # critic_input="state" {"obs": those, "state": state features [num_envs, P]}
     noise: jnp.ndarray        # [num_envs, A] OU state (zeros for Gaussian noise)
     rng: jnp.ndarray          # PRNG key
     env_steps: jnp.ndarray    # int32, env steps done (all envs)
     grad_steps: jnp.ndarray   # int32, critic gradient steps done
 
 
-# ----------------------------------------------------------------------------- shared helpers
-def check_config(config, **ranges) -> None:
-    """:func:`~jaxfrenet.agents.common.check_config` plus the replay storage dtype (``obs_dtype``)."""
-    common.check_config(config, **ranges)
-    if config.obs_dtype not in replay.OBS_DTYPES:
-        raise ValueError(f"obs_dtype={config.obs_dtype!r}; choose one of {tuple(replay.OBS_DTYPES)}")
-
-
+# ----------------------------------------------------------------------------- helpers
 def _networks(config: DDPGConfig, env):
     space = env.action_space
     if space.n is not None or len(env.action_shape) != 1:
@@ -260,19 +250,11 @@ def _asymmetric(config: DDPGConfig, env) -> bool:
     return has and config.critic_input != "observation"
 
 
-def _demo(config: DDPGConfig, env) -> str:
-    """The demonstrator ``demo`` names on ``env``: ``"auto"`` is ``"safe"`` where the baselines drive it."""
-    if config.demo != "auto":
-        return config.demo
-    return "safe" if getattr(env, "action_is_trajectory", False) else "none"
-
-
-def demo_envs(config: DDPGConfig, env) -> int:
-    """How many envs the demonstrator drives (envs ``[0, demo_envs)``): ``round(demo_fraction *
-    num_envs)``, at least 1, the actor at least one; 0 without demonstrations (and for ``"auto"``
-    with a single env)."""
+def demo_envs(config: DDPGConfig) -> int:
+    """How many envs a demonstrator drives (envs ``[0, demo_envs)``): ``round(demo_fraction *
+    num_envs)``, at least 1, the actor at least one; 0 for ``demo="none"`` or a single env."""
     n = config.num_envs
-    if _demo(config, env) == "none" or n < 2:
+    if config.demo == "none" or n < 2:
         return 0
     return int(min(max(round(config.demo_fraction * n), 1), n - 1))
 
@@ -283,22 +265,17 @@ def _to_env(action, env):
     return low + 0.5 * (action + 1.0) * (high - low)
 
 
-def _validate(config: DDPGConfig):
-    check_config(config, positive_ints=("total_timesteps", "num_envs", "gradient_steps", "batch_size",
-                                        "buffer_size", "policy_frequency", "num_seeds", "n_step"),
-                 positive=("actor_lr", "critic_lr", "max_replay_gib", "reward_scale"),
-                 unit=("gamma", "tau"),
-                 nonnegative=("learning_starts", "exploration_noise", "ou_sigma", "ou_theta", "ou_dt",
-                              "max_grad_norm", "target_noise", "target_noise_clip", "bc_weight"))
-    if config.noise not in NOISES:
-        raise ValueError(f"noise={config.noise!r}; choose one of {NOISES}")
-    if config.critic_input not in CRITIC_INPUTS:
-        raise ValueError(f"critic_input={config.critic_input!r}; choose one of {CRITIC_INPUTS}")
+def validate(config: DDPGConfig) -> None:
+    """Raises ``ValueError`` naming the first field of ``config`` out of range."""
+    offpolicy.validate(config, positive_ints=("policy_frequency",), positive=("actor_lr", "critic_lr"),
+                       nonnegative=("exploration_noise", "ou_sigma", "ou_theta", "ou_dt", "target_noise",
+                                    "target_noise_clip", "bc_weight"))
+    for name, allowed in (("noise", NOISES), ("critic_input", CRITIC_INPUTS), ("demo", DEMOS)):
+        if getattr(config, name) not in allowed:
+            raise ValueError(f"{name}={getattr(config, name)!r}; choose one of {allowed}")
     if len(config.state_critic_hidden) < 2 or min(config.state_critic_hidden) < 1:
         raise ValueError(f"state_critic_hidden={tuple(config.state_critic_hidden)} needs at least two "
                          f"positive layer sizes (the state layer, then the layers the action joins)")
-    if config.demo not in DEMOS:
-        raise ValueError(f"demo={config.demo!r}; choose one of {DEMOS}")
     if config.demo in ("safe", "agile", "custom") and config.num_envs < 2:
         raise ValueError(f"demo={config.demo!r} needs num_envs >= 2 (one for the demonstrator, one "
                          f"for the actor); num_envs={config.num_envs}")
@@ -308,9 +285,27 @@ def _validate(config: DDPGConfig):
     if config.gradient_steps % config.policy_frequency:
         raise ValueError(f"policy_frequency={config.policy_frequency} must divide "
                          f"gradient_steps={config.gradient_steps}")
-    if config.total_timesteps < config.num_envs:
-        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
-                         f"num_envs={config.num_envs} env steps")
+
+
+def _check_demonstrator(config: DDPGConfig, env, env_params, demonstrator) -> int:
+    """The envs ``demonstrator`` drives (0 without one); refuses one that ``demo`` does not take."""
+    if demonstrator is None:
+        if config.demo in ("safe", "agile", "custom"):
+            raise ValueError(f"demo={config.demo!r} needs make_learner(..., demonstrator=act), act(env_state) "
+                             f"-> [demo_envs, *action_shape] (for the baselines, runs.demonstrator builds it)")
+        return 0
+    if config.demo == "none":
+        raise ValueError("demo='none' takes no demonstrator; pass demo='custom' (or a baseline's name) "
+                         "to use yours")
+    num_demo = demo_envs(config)
+    state_shape = jax.eval_shape(lambda k: env.reset_batch(k, env_params, config.num_envs)[1],
+                                 jax.random.key(0))
+    got = jax.eval_shape(demonstrator, state_shape)
+    if getattr(got, "shape", None) != (num_demo, *env.action_shape):
+        raise ValueError(f"the demonstrator returned {getattr(got, 'shape', type(got).__name__)} for "
+                         f"num_envs={config.num_envs}; it acts for envs [0, demo_envs): shape "
+                         f"({num_demo}, {', '.join(map(str, env.action_shape))}) (ddpg.demo_envs)")
+    return num_demo
 
 
 def smoothed_action(action, key, std: float, clip: float):
@@ -328,83 +323,47 @@ def td_target(reward, discount, next_q, reward_scale: float):
     return reward * reward_scale + discount * next_q.min(axis=0)
 
 
-def _adam(lr, max_grad_norm, anneal_steps: int | None):
-    """Adam, optionally with the learning rate annealed linearly to 0 over ``anneal_steps``."""
-    if anneal_steps is not None:
-        lr = linear_schedule(lr, 0.0, anneal_steps)
-    if max_grad_norm > 0:
-        return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
-    return optax.adam(lr)
-
-
 # ----------------------------------------------------------------------------- the learner
 def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Learner:
     """DDPG as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API).
 
-    ``demonstrator`` (only with ``demo="custom"``): ``act(env_state) ->
-    [demo_envs, *action_shape]`` actions in [-1, 1] for envs ``[0, demo_envs)``
-    of the batched env state; ``demo="safe"`` / ``"agile"`` build it from
-    :mod:`jaxfrenet.agents.baselines`.
+    ``demonstrator``: ``act(env_state) -> [demo_envs, *action_shape]``
+    actions in [-1, 1] for envs ``[0, demo_envs)`` of the batched env state
+    (:func:`demo_envs`); required by ``demo="safe"`` / ``"agile"`` /
+    ``"custom"``, optional for ``"auto"``, refused by ``"none"``.
     """
-    _validate(config)
-    if config.demo == "custom" and demonstrator is None:
-        raise ValueError("demo='custom' needs make_learner(..., demonstrator=act), act(env_state) -> "
-                         "[demo_envs, *action_shape]")
-    if config.demo != "custom" and demonstrator is not None:
-        raise ValueError(f"demo={config.demo!r} does not take a demonstrator argument (the baselines "
-                         f"build their own); pass demo='custom' to use yours")
+    validate(config)
+    num_demo = _check_demonstrator(config, env, env_params, demonstrator)
     # -- derived sizes, once ---------------------------------------------------
     num_envs = config.num_envs
     num_updates = config.total_timesteps // num_envs
-    capacity = replay.round_capacity(config.buffer_size, num_envs)
     inner_steps = config.gradient_steps // config.policy_frequency   # actor updates per update
     actor, critic = _networks(config, env)
     action_dim = env.action_shape[0]
-    obs_shape = tuple(env.observation_shape)
-    asymmetric = _asymmetric(config, env)
-    example = replay.transition_example(obs_shape, replay.OBS_DTYPES[config.obs_dtype],
-                                        (action_dim,), jnp.float32)
-    if asymmetric:      # observations are (the actor's, the critic's) pairs
-        state = jax.ShapeDtypeStruct(tuple(env.state_features_shape), replay.OBS_DTYPES[config.obs_dtype])
-        pair = (example.obs, state)
+    obs_dtype = replay.OBS_DTYPES[config.obs_dtype]
+    example = replay.transition_example(tuple(env.observation_shape), obs_dtype, (action_dim,), jnp.float32)
+    if _asymmetric(config, env):    # observations are {"obs": the actor's, "state": the critic's}
+        pair = {OBS_KEY: example.obs,
+                STATE_KEY: jax.ShapeDtypeStruct(tuple(env.state_features_shape), obs_dtype)}
         example = example._replace(obs=pair, next_obs=pair)
-    actor_in = (lambda o: o[0]) if asymmetric else (lambda o: o)
-    critic_in = (lambda o: o[1]) if asymmetric else (lambda o: o)
-
-    def observed(obs, state_features):
-        obs = obs.astype(jnp.float32)
-        return (obs, state_features.astype(jnp.float32)) if asymmetric else obs
-    replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
-    # Updates that take gradient steps: those whose env step count reaches learning_starts.
-    learning_updates = max(num_updates - max(-(-config.learning_starts // num_envs), 1) + 1, 1)
+        env = PrivilegedObservation(env)
+        actor_in, critic_in = (lambda o: o[OBS_KEY]), (lambda o: o[STATE_KEY])
+    else:
+        actor_in = critic_in = lambda o: o
+    as_float = lambda obs: jax.tree.map(lambda x: x.astype(jnp.float32), obs)
+    capacity = offpolicy.replay_capacity(config, example)
+    learning_updates = offpolicy.learning_updates(config, num_updates)
     anneal = config.anneal_lr
-    actor_tx = _adam(config.actor_lr, config.max_grad_norm,
-                     learning_updates * inner_steps if anneal else None)
-    critic_tx = _adam(config.critic_lr, config.max_grad_norm,
-                      learning_updates * config.gradient_steps if anneal else None)
+    actor_tx = offpolicy.adam(config.actor_lr, config.max_grad_norm,
+                              learning_updates * inner_steps if anneal else None)
+    critic_tx = offpolicy.adam(config.critic_lr, config.max_grad_norm,
+                               learning_updates * config.gradient_steps if anneal else None)
     ou = config.noise == "ou"
     num_critics = 2 if config.twin_critics else 1
-    num_demo = demo_envs(config, env)
     demo = num_demo > 0
-    if demo:            # the demonstrator drives envs [0, demo_envs) on their state
-        if demonstrator is None:
-            if not hasattr(env, "preset"):
-                raise ValueError(f"demo={config.demo!r} drives the highway's paper preset, and "
-                                 f"{getattr(env, 'name', type(env).__name__)} is not a HighwayEnv; use "
-                                 f"demo='custom' with a demonstrator, or demo='none'")
-            if env_params is None:          # the env's own defaults, as reset/step take them
-                env_params = env.default_params
-            baseline = baselines.make_policy(env, env_params, _demo(config, env))
-            demonstrator = lambda env_state: baseline(env_slice(env_state, slice(0, num_demo)))
-        state_shape = jax.eval_shape(lambda k: env.reset_batch(k, env_params, num_envs)[1], jax.random.key(0))
-        got = jax.eval_shape(demonstrator, state_shape)
-        if getattr(got, "shape", None) != (num_demo, *env.action_shape):
-            raise ValueError(f"the demonstrator returned {getattr(got, 'shape', type(got).__name__)} for "
-                             f"num_envs={num_envs}; it acts for envs [0, demo_envs): shape "
-                             f"({num_demo}, {', '.join(map(str, env.action_shape))}) (ddpg.demo_envs)")
-        # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
-        is_demo = lambda slots: (slots % num_envs) < num_demo
-        learner_env = jnp.arange(num_envs) >= num_demo
+    # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
+    is_demo = lambda slots: (slots % num_envs) < num_demo
+    learner_env = jnp.arange(num_envs) >= num_demo
 
     # Twin critics' parameters are a pair (critic 1, critic 2), applied one
     # after the other; a single critic keeps plain DDPG's parameters (and its
@@ -428,14 +387,14 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     def init(key) -> RunnerState:
         k_actor, k_critic, k_env, rng = jax.random.split(key, 4)
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
-        obs = observed(obs, env.state_features(env_state, env_params) if asymmetric else None)
+        obs = as_float(obs)
         first = jax.tree.map(lambda x: x[:1], obs)
         actor_params = actor.init(k_actor, actor_in(first))
         critic_params = init_critic(k_critic, critic_in(first), jnp.zeros((1, action_dim)))
         return RunnerState(
             actor_params, critic_params, actor_params, critic_params,
             actor_tx.init(actor_params), critic_tx.init(critic_params),
-            replay.init(example, capacity), replay.nstep_init(example, config.n_step, num_envs),
+            *offpolicy.init_replay(config, example, capacity),
             env_state, obs,
             jnp.zeros((num_envs, action_dim)), rng, jnp.int32(0), jnp.int32(0))
 
@@ -506,10 +465,6 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
             out["bc_fraction"] = cloned.mean()
         return nets, out
 
-    def skip(nets, buffer, key):
-        nan = jnp.float32(jnp.nan)
-        return nets, {k: nan for k in ("critic_loss", "actor_loss", "q_mean") + (("bc_fraction",) if demo else ())}
-
     # -- one update: one step of all envs, then the gradient steps ----------------
     def update(rs: RunnerState):
         rng, k_rand, k_noise, k_env, k_learn = jax.random.split(rs.rng, 5)
@@ -533,20 +488,14 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         if ou:
             noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
         terminated = common.no_bootstrap(terminated, info, config.bootstrap_at_goal)
-        final = observed(info["final_obs"], info["final_state_features"] if asymmetric else None)
-        window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
-                                                      final, terminated, done, config.gamma)
-        buffer = replay.add(rs.buffer, transition, valid)
+        buffer, window = offpolicy.push(rs.buffer, rs.window, rs.obs, action, reward, as_float(info["final_obs"]),
+                                        terminated, done, config.gamma)
         env_steps = rs.env_steps + num_envs
         nets = (rs.actor_params, rs.critic_params, rs.actor_target, rs.critic_target,
                 rs.actor_opt, rs.critic_opt)
-        # The counter is never batched (not even under vmap over seeds), so
-        # this stays a real branch: no gradient work during the warm-up.
-        nets, losses = jax.lax.cond(env_steps >= config.learning_starts, learn, skip,
-                                    nets, buffer, k_learn)
-        learning = env_steps >= config.learning_starts
-        grad_steps = rs.grad_steps + jnp.where(learning, config.gradient_steps, 0).astype(jnp.int32)
-        obs = observed(obs, env.state_features(env_state, env_params) if asymmetric else None)
+        nets, losses, grad_steps = offpolicy.gated(config, env_steps, rs.grad_steps, learn, LOSS_KEYS[demo],
+                                                   nets, buffer, k_learn)
+        obs = as_float(obs)
         new = RunnerState(*nets, buffer, window, env_state, obs, noise, rng, env_steps, grad_steps)
         if demo:        # training metrics are the actor's episodes
             info = {**info, "episode_done": info["episode_done"] & learner_env}
@@ -557,10 +506,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
 
 
-def make_train(config: DDPGConfig, env, env_params, demonstrator=None):
-    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
-    return train_from(make_learner(config, env, env_params, demonstrator))
-
+make_train = trainer(make_learner)
 
 def make_policy(runner_state: RunnerState, config: DDPGConfig, env, deterministic: bool = True):
     """``act(obs [..., *obs_shape], key=None) -> action [..., A]`` in the env's action box.

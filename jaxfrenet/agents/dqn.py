@@ -42,13 +42,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxfrenet.agents import networks, replay
+from jaxfrenet.agents import networks, offpolicy, replay
 from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
-                                     polyak, train_from)
-from jaxfrenet.agents.ddpg import check_config
+                                     polyak, trainer)
 
 __all__ = ["DQNConfig", "RunnerState", "make_learner", "make_train", "make_policy", "double_q_target",
-           "LOSSES"]
+           "validate", "LOSSES"]
 
 LOSSES = ("huber", "mse")
 
@@ -174,48 +173,39 @@ def _network(config: DQNConfig, env) -> networks.QNetwork:
     return networks.QNetwork(int(space.n), networks.encoder_spec(config, env), tuple(config.q_hidden))
 
 
-def _validate(config: DQNConfig):
-    check_config(config, positive_ints=("total_timesteps", "num_envs", "gradient_steps", "batch_size",
-                                        "buffer_size", "target_update_interval", "num_seeds", "n_step"),
-                 positive=("learning_rate", "max_replay_gib", "reward_scale", "huber_delta"),
-                 unit=("gamma", "tau", "start_e", "end_e", "exploration_fraction"),
-                 nonnegative=("learning_starts", "max_grad_norm"))
+def validate(config: DQNConfig) -> None:
+    """Raises ``ValueError`` naming the first field of ``config`` out of range."""
+    offpolicy.validate(config, positive_ints=("target_update_interval",), positive=("learning_rate", "huber_delta"),
+                       unit=("start_e", "end_e", "exploration_fraction"))
     if config.loss not in LOSSES:
         raise ValueError(f"loss={config.loss!r}; choose one of {LOSSES}")
     if config.tau == 0:
         raise ValueError("tau=0 would never update the target network; use (0, 1]")
-    if config.total_timesteps < config.num_envs:
-        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
-                         f"num_envs={config.num_envs} env steps")
 
 
 def make_learner(config: DQNConfig, env, env_params) -> Learner:
     """Double DQN as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
-    _validate(config)
+    validate(config)
     # -- derived sizes, once ---------------------------------------------------
     num_envs = config.num_envs
     num_updates = config.total_timesteps // num_envs
-    capacity = replay.round_capacity(config.buffer_size, num_envs)
     network = _network(config, env)
     num_actions = int(env.action_space.n)
     obs_shape = tuple(env.observation_shape)
     obs_dtype = replay.OBS_DTYPES[config.obs_dtype]
     example = replay.transition_example(obs_shape, obs_dtype, (), jnp.int32)
-    replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
+    capacity = offpolicy.replay_capacity(config, example)
     epsilon = linear_schedule(config.start_e, config.end_e,
                               config.exploration_fraction * config.total_timesteps)
-    tx = optax.adam(config.learning_rate)
-    if config.max_grad_norm > 0:
-        tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), tx)
+    tx = offpolicy.adam(config.learning_rate, config.max_grad_norm)
 
     def init(key) -> RunnerState:
         k_net, k_env, rng = jax.random.split(key, 3)
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
         obs = obs.astype(jnp.float32)
         params = network.init(k_net, obs[:1])
-        return RunnerState(params, params, tx.init(params), replay.init(example, capacity),
-                           replay.nstep_init(example, config.n_step, num_envs), env_state, obs, rng,
-                           jnp.int32(0), jnp.int32(0))
+        return RunnerState(params, params, tx.init(params), *offpolicy.init_replay(config, example, capacity),
+                           env_state, obs, rng, jnp.int32(0), jnp.int32(0))
 
     def loss_fn(params, target_params, batch):
         """TD loss on a batch; returns ``(loss, mean Q(s, a))``."""
@@ -252,10 +242,6 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
             step, (*nets, grad_steps), jax.random.split(key, config.gradient_steps))
         return (params, target_params, opt_state), {"loss": loss.mean(), "q_mean": q.mean()}
 
-    def skip(nets, buffer, grad_steps, key):
-        nan = jnp.float32(jnp.nan)
-        return nets, {"loss": nan, "q_mean": nan}
-
     # -- one update: one epsilon-greedy step of all envs, then the gradient steps --
     def update(rs: RunnerState):
         rng, k_explore, k_random, k_env, k_learn = jax.random.split(rs.rng, 5)
@@ -265,18 +251,12 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         action = jnp.where(jax.random.uniform(k_explore, (num_envs,)) < eps, random, greedy)
         obs, env_state, reward, terminated, truncated, info = env.step_batch(
             k_env, rs.env_state, action, env_params)
-        window, transition, valid = replay.nstep_push(rs.window, rs.obs, action, reward,
-                                                      info["final_obs"], terminated,
-                                                      info["episode_done"], config.gamma)
-        buffer = replay.add(rs.buffer, transition, valid)
+        buffer, window = offpolicy.push(rs.buffer, rs.window, rs.obs, action, reward, info["final_obs"],
+                                        terminated, info["episode_done"], config.gamma)
         env_steps = rs.env_steps + num_envs
-        learning = env_steps >= config.learning_starts
-        # The counters are never batched (not even under vmap over seeds), so
-        # this stays a real branch: no gradient work before learning starts.
-        (params, target_params, opt_state), losses = jax.lax.cond(
-            learning, learn, skip, (rs.params, rs.target_params, rs.opt_state), buffer,
-            rs.grad_steps, k_learn)
-        grad_steps = rs.grad_steps + jnp.where(learning, config.gradient_steps, 0).astype(jnp.int32)
+        (params, target_params, opt_state), losses, grad_steps = offpolicy.gated(
+            config, env_steps, rs.grad_steps, learn, ("loss", "q_mean"),
+            (rs.params, rs.target_params, rs.opt_state), buffer, rs.grad_steps, k_learn)
         new = RunnerState(params, target_params, opt_state, buffer, window, env_state,
                           obs.astype(jnp.float32),
                           rng, env_steps, grad_steps)
@@ -287,10 +267,7 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
 
 
-def make_train(config: DQNConfig, env, env_params):
-    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
-    return train_from(make_learner(config, env, env_params))
-
+make_train = trainer(make_learner)
 
 def make_policy(runner_state: RunnerState, config: DQNConfig, env, deterministic: bool = True):
     """``act(obs [..., *obs_shape], key=None) -> action [...]`` int32.

@@ -13,8 +13,9 @@ here once (SB3 does the same with its ``OnPolicyAlgorithm``):
   of the state each transition really reached, so a truncated episode is
   bootstrapped from where it stopped and :func:`~jaxfrenet.agents.common.gae`
   only has to zero it for terminated ones.
-* :func:`gaussian_policy` is the evaluation policy behind each learner's
-  ``make_policy``.
+* :class:`RunnerState`, :func:`make_init`, :func:`rollout` (collect +
+  GAE), :func:`validate` and :func:`make_policy` are the scaffold every
+  on-policy learner fills in with its own loss and update.
 
 The learner configs carry the network fields by the same names
 (``network``, ``mlp_hidden``, ``conv_*`` ...); the functions here read them by
@@ -22,16 +23,16 @@ name, so each learner keeps one flat, CleanRL-style dataclass.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jaxfrenet.agents import networks
-from jaxfrenet.agents.common import check_config, episode_metrics, no_bootstrap  # noqa: F401 (check_config: re-exported)
+from jaxfrenet.agents.common import check_config, episode_metrics, gae, no_bootstrap
 
-__all__ = ["NETWORKS", "actor_critic", "action_bounds", "Rollout", "collect_rollout",
-           "gaussian_policy", "check_config", "flatten_time"]
+__all__ = ["NETWORKS", "actor_critic", "action_bounds", "Rollout", "collect_rollout", "rollout",
+           "gaussian_policy", "make_policy", "flatten_time", "RunnerState", "make_init", "validate"]
 
 NETWORKS = networks.NETWORKS
 
@@ -148,3 +149,61 @@ def gaussian_policy(network, params, env, deterministic: bool = True):
         return jnp.clip(action, low, high)
 
     return act
+
+
+# ----------------------------------------------------------------------------- scaffold
+class RunnerState(NamedTuple):
+    """Everything an on-policy ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
+
+    params: Any             # ActorCritic variables
+    opt_state: Any          # optax state (TRPO: of the value function's parameters only)
+    env_state: Any          # batched env state
+    obs: jnp.ndarray        # [num_envs, *obs_shape] observations to act on next
+    rng: jnp.ndarray        # PRNG key
+    update: jnp.ndarray     # int32, updates done
+    env_steps: jnp.ndarray  # int32, env steps done (all envs)
+
+
+def make_init(network, env, env_params, num_envs: int, opt_init):
+    """``init(key) -> RunnerState``: reset ``num_envs`` envs, init ``network``, ``opt_init(params)``."""
+    def init(key) -> RunnerState:
+        k_net, k_env, rng = jax.random.split(key, 3)
+        obs, env_state = env.reset_batch(k_env, env_params, num_envs)
+        params = network.init(k_net, obs[:1])
+        return RunnerState(params, opt_init(params), env_state, obs, rng, jnp.int32(0), jnp.int32(0))
+    return init
+
+
+def rollout(network, config, env, env_params, runner: RunnerState, key):
+    """One rollout of ``config.num_steps`` steps from ``runner`` and its GAE advantages.
+
+    Returns ``(env_state, obs, traj, episodes, adv, ret)``: :func:`collect_rollout`'s
+    results, then ``(advantages, returns)`` [T, B] by
+    :func:`~jaxfrenet.agents.common.gae` with ``config.gamma`` / ``gae_lambda``.
+    """
+    env_state, obs, traj, episodes = collect_rollout(
+        network, runner.params, env, env_params, runner.env_state, runner.obs, key,
+        config.num_steps, config.reward_scale, config.bootstrap_at_goal)
+    adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
+                   config.gamma, config.gae_lambda)
+    return env_state, obs, traj, episodes, adv, ret
+
+
+def validate(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
+    """The checks every on-policy config shares, plus the learner's own ranges.
+
+    Raises ``ValueError`` naming the first field out of range, or a
+    ``total_timesteps`` below one update's ``num_envs * num_steps``.
+    """
+    check_config(config, positive_ints=("total_timesteps", "num_envs", "num_steps") + tuple(positive_ints),
+                 positive=("reward_scale",) + tuple(positive), unit=("gamma", "gae_lambda") + tuple(unit),
+                 nonnegative=tuple(nonnegative))
+    batch = config.num_envs * config.num_steps
+    if config.total_timesteps < batch:
+        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
+                         f"num_envs * num_steps = {batch}")
+
+
+def make_policy(runner_state: RunnerState, config, env, deterministic: bool = True):
+    """``act(obs [..., *obs_shape], key) -> action [..., A]`` in the action box (mean if deterministic)."""
+    return gaussian_policy(actor_critic(config, env), runner_state.params, env, deterministic)

@@ -18,18 +18,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from jaxfrenet.agents import networks
-from jaxfrenet.agents.common import Learner, finish_episode_metrics, gae, linear_schedule, train_from
-from jaxfrenet.agents.onpolicy import (actor_critic, check_config, collect_rollout, flatten_time,
-                                       gaussian_policy)
+from jaxfrenet.agents import networks, onpolicy
+from jaxfrenet.agents.common import Learner, finish_episode_metrics, linear_schedule, trainer
+from jaxfrenet.agents.onpolicy import RunnerState, actor_critic, flatten_time
 
-__all__ = ["PPOConfig", "RunnerState", "make_learner", "make_train", "make_policy"]
+__all__ = ["PPOConfig", "RunnerState", "validate", "make_learner", "make_train", "make_policy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,35 +100,21 @@ class PPOConfig:
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy."""
 
-class RunnerState(NamedTuple):
-    """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
 
-    params: Any           # ActorCritic variables
-    opt_state: Any        # optax state
-    env_state: Any        # batched env state
-    obs: jnp.ndarray      # [num_envs, *obs_shape] observations to act on next
-    rng: jnp.ndarray      # PRNG key
-    update: jnp.ndarray   # int32, updates done
-    env_steps: jnp.ndarray  # int32, env steps done (all envs)
-
-
-def _validate(config: PPOConfig):
-    check_config(config, positive_ints=("total_timesteps", "num_envs", "num_steps", "num_epochs",
-                                        "num_minibatches"),
-                 positive=("learning_rate", "adam_eps", "clip_eps", "max_grad_norm", "reward_scale"),
-                 unit=("gamma", "gae_lambda"), nonnegative=("ent_coef", "vf_coef"))
+def validate(config: PPOConfig) -> None:
+    """Raises ``ValueError`` naming the first field of ``config`` out of range."""
+    onpolicy.validate(config, positive_ints=("num_epochs", "num_minibatches"),
+                      positive=("learning_rate", "adam_eps", "clip_eps", "max_grad_norm"),
+                      nonnegative=("ent_coef", "vf_coef"))
     batch = config.num_envs * config.num_steps
     if batch % config.num_minibatches:
         raise ValueError(f"num_minibatches={config.num_minibatches} must divide the batch "
-                         f"num_envs * num_steps = {batch}")
-    if config.total_timesteps < batch:
-        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
                          f"num_envs * num_steps = {batch}")
 
 
 def make_learner(config: PPOConfig, env, env_params) -> Learner:
     """PPO as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
-    _validate(config)
+    validate(config)
     # -- derived sizes, once ---------------------------------------------------
     num_envs, num_steps = config.num_envs, config.num_steps
     batch_size = num_envs * num_steps
@@ -143,11 +127,7 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
     tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
                      optax.adam(lr, eps=config.adam_eps))
 
-    def init(key) -> RunnerState:
-        k_net, k_env, rng = jax.random.split(key, 3)
-        obs, env_state = env.reset_batch(k_env, env_params, num_envs)
-        params = network.init(k_net, obs[:1])
-        return RunnerState(params, tx.init(params), env_state, obs, rng, jnp.int32(0), jnp.int32(0))
+    init = onpolicy.make_init(network, env, env_params, num_envs, tx.init)
 
     def loss_fn(params, mb):
         """Clipped surrogate + value + entropy on one minibatch ``[M, ...]``."""
@@ -190,11 +170,7 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
 
     def update(runner: RunnerState):
         rng, k_roll, k_epochs = jax.random.split(runner.rng, 3)
-        env_state, obs, traj, episodes = collect_rollout(
-            network, runner.params, env, env_params, runner.env_state, runner.obs, k_roll,
-            num_steps, config.reward_scale, config.bootstrap_at_goal)
-        adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
-                       config.gamma, config.gae_lambda)
+        env_state, obs, traj, episodes, adv, ret = onpolicy.rollout(network, config, env, env_params, runner, k_roll)
         batch = flatten_time((traj.obs, traj.action, traj.log_prob, traj.value, adv, ret), batch_size)
 
         def epoch(carry, key):
@@ -215,11 +191,5 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=batch_size)
 
 
-def make_train(config: PPOConfig, env, env_params):
-    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
-    return train_from(make_learner(config, env, env_params))
-
-
-def make_policy(runner_state: RunnerState, config: PPOConfig, env, deterministic: bool = True):
-    """``act(obs [..., *obs_shape], key) -> action [..., A]`` in the action box (mean if deterministic)."""
-    return gaussian_policy(actor_critic(config, env), runner_state.params, env, deterministic)
+make_train = trainer(make_learner)
+make_policy = onpolicy.make_policy

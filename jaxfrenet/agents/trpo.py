@@ -28,22 +28,18 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from jaxfrenet.agents import networks
-from jaxfrenet.agents.common import Learner, finish_episode_metrics, gae, train_from
-from jaxfrenet.agents.onpolicy import (actor_critic, check_config, collect_rollout, flatten_time,
-                                       gaussian_policy)
+from jaxfrenet.agents import networks, onpolicy
+from jaxfrenet.agents.common import Learner, finish_episode_metrics, trainer
+from jaxfrenet.agents.onpolicy import RunnerState, actor_critic, flatten_time
 
 __all__ = ["TRPOConfig", "RunnerState", "conjugate_gradient", "gaussian_fisher_vector_product",
-           "backtracking_line_search",
-           "make_learner", "make_train",
-           "make_policy"]
+           "backtracking_line_search", "validate", "make_learner", "make_train", "make_policy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,17 +114,6 @@ class TRPOConfig:
     """Activation of the MLP encoder."""
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy."""
-
-class RunnerState(NamedTuple):
-    """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
-
-    params: Any             # ActorCritic variables (policy and value)
-    vf_opt_state: Any       # Adam state of the value-function parameters
-    env_state: Any
-    obs: jnp.ndarray        # [num_envs, *obs_shape]
-    rng: jnp.ndarray
-    update: jnp.ndarray     # int32, updates done
-    env_steps: jnp.ndarray  # int32, env steps done (all envs)
 
 
 # The ActorCritic's top-level parameter groups that make up the policy.
@@ -240,13 +225,11 @@ def backtracking_line_search(surrogate_and_kl, x0, full_step, surrogate0, max_kl
     return jnp.where(accepted, x, x0), accepted, tries, surrogate, kl
 
 
-def _validate(config: TRPOConfig):
-    check_config(config, positive_ints=("total_timesteps", "num_envs", "num_steps", "cg_iters",
-                                        "line_search_steps", "fvp_subsample", "vf_iters",
-                                        "vf_minibatches"),
-                 positive=("max_kl", "vf_lr", "reward_scale"),
-                 unit=("gamma", "gae_lambda"),
-                 nonnegative=("cg_damping", "cg_residual_tol", "ent_coef"))
+def validate(config: TRPOConfig) -> None:
+    """Raises ``ValueError`` naming the first field of ``config`` out of range."""
+    onpolicy.validate(config, positive_ints=("cg_iters", "line_search_steps", "fvp_subsample", "vf_iters",
+                                             "vf_minibatches"),
+                      positive=("max_kl", "vf_lr"), nonnegative=("cg_damping", "cg_residual_tol", "ent_coef"))
     if not 0.0 < config.line_search_shrink < 1.0:
         raise ValueError(f"line_search_shrink={config.line_search_shrink!r} must be in (0, 1)")
     if config.shared_encoder:
@@ -259,14 +242,11 @@ def _validate(config: TRPOConfig):
     if config.fvp_subsample > batch:
         raise ValueError(f"fvp_subsample={config.fvp_subsample} exceeds the batch "
                          f"num_envs * num_steps = {batch}")
-    if config.total_timesteps < batch:
-        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
-                         f"num_envs * num_steps = {batch}")
 
 
 def make_learner(config: TRPOConfig, env, env_params) -> Learner:
     """TRPO as a :class:`~jaxfrenet.agents.common.Learner` on ``env`` (batched API)."""
-    _validate(config)
+    validate(config)
     # -- derived sizes, once ---------------------------------------------------
     num_envs, num_steps = config.num_envs, config.num_steps
     batch_size = num_envs * num_steps
@@ -276,12 +256,7 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
     network = actor_critic(config, env)
     vf_tx = optax.adam(config.vf_lr)
 
-    def init(key) -> RunnerState:
-        k_net, k_env, rng = jax.random.split(key, 3)
-        obs, env_state = env.reset_batch(k_env, env_params, num_envs)
-        params = network.init(k_net, obs[:1])
-        return RunnerState(params, vf_tx.init(_split(params)[1]), env_state, obs, rng,
-                           jnp.int32(0), jnp.int32(0))
+    init = onpolicy.make_init(network, env, env_params, num_envs, lambda params: vf_tx.init(_split(params)[1]))
 
     def policy_step(policy, value_params, obs, action, old_log_prob, old_mean, adv):
         """Steps the policy parameters; returns ``(policy, stats)``."""
@@ -340,11 +315,7 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
 
     def update(runner: RunnerState):
         rng, k_roll, k_vf = jax.random.split(runner.rng, 3)
-        env_state, obs, traj, episodes = collect_rollout(
-            network, runner.params, env, env_params, runner.env_state, runner.obs, k_roll,
-            num_steps, config.reward_scale, config.bootstrap_at_goal)
-        adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
-                       config.gamma, config.gae_lambda)
+        env_state, obs, traj, episodes, adv, ret = onpolicy.rollout(network, config, env, env_params, runner, k_roll)
         b_obs, b_action, b_log_prob, b_mean, b_adv, b_ret = flatten_time(
             (traj.obs, traj.action, traj.log_prob, traj.mean, adv, ret), batch_size)
         if config.normalize_advantages:
@@ -361,7 +332,7 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
             return jax.lax.scan(step, carry, perm)
 
         (value_params, vf_opt_state), vf_losses = jax.lax.scan(
-            epoch, (value_params, runner.vf_opt_state), jax.random.split(k_vf, config.vf_iters))
+            epoch, (value_params, runner.opt_state), jax.random.split(k_vf, config.vf_iters))
         env_steps = runner.env_steps + batch_size
         metrics = {**finish_episode_metrics(episodes), **stats,
                    "value_loss": vf_losses.mean(),
@@ -373,11 +344,5 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=batch_size)
 
 
-def make_train(config: TRPOConfig, env, env_params):
-    """``train(key) -> (runner_state, metrics)``; metrics have a leading ``num_updates`` axis."""
-    return train_from(make_learner(config, env, env_params))
-
-
-def make_policy(runner_state: RunnerState, config: TRPOConfig, env, deterministic: bool = True):
-    """``act(obs [..., *obs_shape], key) -> action [..., A]`` in the action box (mean if deterministic)."""
-    return gaussian_policy(actor_critic(config, env), runner_state.params, env, deterministic)
+make_train = trainer(make_learner)
+make_policy = onpolicy.make_policy
