@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
 from jaxfrenet.agents import LEARNERS, LearnerSpec
+from jaxfrenet.agents.networks import EncoderConfig
 from jaxfrenet.env.state import check_params
 
 __all__ = ["learner", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
@@ -42,6 +43,8 @@ __all__ = ["learner", "ConfigError", "TrainConfig", "EnvConfig", "schema", "pars
            "PRESET_DIR", "command_line", "sweep_grid", "sweep_fields", "SWEEP_PREFIX"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
+# The encoder's fields, which a config saved before algo.encoder held at algo.<field>.
+ENCODER_FIELDS = tuple(f.name for f in dataclasses.fields(EncoderConfig))
 
 
 
@@ -202,7 +205,8 @@ def schema(algo: str, env_preset: str = "paper", realism: str = "ideal") -> Dict
     """
     cls = learner(algo).config
     algo_node = OmegaConf.structured(cls)
-    OmegaConf.set_readonly(algo_node, False)
+    for node in [algo_node] + [algo_node[f.name] for f in dataclasses.fields(cls) if _nested(f)]:
+        OmegaConf.set_readonly(node, False)     # frozen dataclasses, nested ones (the encoder) too
     root = OmegaConf.structured(TrainConfig)
     env_node = OmegaConf.structured(EnvConfig)
     # env.params: the scalar EnvParams fields, typed by their defaults.
@@ -419,9 +423,8 @@ def command_line(cfg: DictConfig) -> str:
     fmt = lambda v: (f"[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
                      else str(v).lower() if isinstance(v, bool) else str(v))
     args = [f"algo={algo}"] + ([f"env.preset={preset}"] if preset != "paper" else [])
-    ours, base = algo_config(cfg), algo_config(default)
-    args += [f"algo.{f.name}={fmt(getattr(ours, f.name))}" for f in dataclasses.fields(ours)
-             if getattr(ours, f.name) != getattr(base, f.name)]
+    ours, base = _flat_fields(algo_config(cfg)), _flat_fields(algo_config(default))
+    args += [f"algo.{k}={fmt(v)}" for k, v in ours.items() if v != base[k]]
     skip = set(_BOOKKEEPING) | {"algo_name", "env.preset", "num_envs", "total_timesteps"}
     for k in sorted(_all_keys(default)):
         if k.startswith("algo.") or k in skip or k.split(".")[0] in skip:
@@ -462,13 +465,29 @@ LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # runs saved before the 
 
 def upgrade_saved(saved: DictConfig) -> DictConfig:
     """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`,
-    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values."""
+    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values, and the encoder's
+    fields of a config saved flat (``algo.network``, ``algo.conv_features``, ...)
+    moved into ``algo.encoder``."""
+    saved = _nest_encoder(saved)
     algo = saved.get("algo") or {}
     missing = {k: v for k, v in LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}).items() if k not in algo}
     top = {k: v for k, v in LEGACY_TRAIN_DEFAULTS.items() if k not in saved}
     if missing:
         top["algo"] = missing
     return OmegaConf.merge(saved, top) if top else saved
+
+
+def _nest_encoder(saved: DictConfig) -> DictConfig:
+    """``saved`` with a flat ``algo.<encoder field>`` moved to ``algo.encoder.<field>``."""
+    algo = saved.get("algo")
+    if not isinstance(algo, DictConfig) or not any(k in algo for k in ENCODER_FIELDS):
+        return saved
+    flat = OmegaConf.to_container(algo)
+    encoder = {k: flat.pop(k) for k in ENCODER_FIELDS if k in flat}
+    flat["encoder"] = {**flat.get("encoder", {}), **encoder}
+    out = saved.copy()
+    out.algo = flat
+    return out
 
 
 def load_saved(run_dir, overrides: list[str] = ()) -> DictConfig:
@@ -560,20 +579,51 @@ def _action_mode(cfg) -> str:
     return learner(cfg.algo_name).action_kind if cfg.env.action_mode == "auto" else cfg.env.action_mode
 
 
+def _nested(field) -> bool:
+    """Whether a config field is itself a dataclass (the learners' ``encoder``)."""
+    return dataclasses.is_dataclass(field.type) or (field.default_factory is not dataclasses.MISSING
+                                                    and dataclasses.is_dataclass(field.default_factory()))
+
+
+def _frozen(cls, values: dict):
+    """``cls(**values)`` with lists as tuples and nested dataclass fields built from their dicts."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        v = values[f.name]
+        if _nested(f) and isinstance(v, dict):
+            v = _frozen(type(f.default_factory()), v)
+        out[f.name] = tuple(v) if isinstance(v, list) else v
+    unknown = set(values) - set(out)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field {sorted(unknown)[0]!r}")
+    return cls(**out)
+
+
+def _flat_fields(config, prefix="") -> dict:
+    """``{dotted name: value}`` of a config dataclass, nested dataclasses' fields included."""
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(_flat_fields(v, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = v
+    return out
+
+
 def algo_config(cfg: DictConfig):
     """The learner's config dataclass, with the run-level num_envs / total_timesteps applied."""
     spec = learner(cfg.algo_name)
     cls = spec.config
     values = OmegaConf.to_container(cfg.algo, resolve=True)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    for k, v in list(values.items()):
-        if isinstance(v, list):
-            values[k] = tuple(v)
     if cfg.num_envs and "num_envs" in fields:
         values["num_envs"] = int(cfg.num_envs)
     if cfg.total_timesteps and "total_timesteps" in fields:
         values["total_timesteps"] = int(cfg.total_timesteps)
-    config = cls(**values)
+    config = _frozen(cls, values)
     spec.validate(config)
     return config
 
@@ -642,13 +692,20 @@ def help_text() -> str:
     lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
              _help_line("algo=<name>", "the learner: " + ", ".join(LEARNERS) + " (default ddpg)"), ""]
 
-    def section(title, cls, prefix):
-        lines.append(title)
+    def fields(cls, prefix, defaults=None):
         helps = _field_help(cls)
         for f in dataclasses.fields(cls):
-            default = (f.default if f.default is not dataclasses.MISSING else
+            default = (getattr(defaults, f.name) if defaults is not None else
+                       f.default if f.default is not dataclasses.MISSING else
                        (f.default_factory() if f.default_factory is not dataclasses.MISSING else None))
-            lines.append(_help_line(f"{prefix}{f.name}={default!r}", helps.get(f.name, "")))
+            if dataclasses.is_dataclass(default):      # a nested config: its fields, with this default
+                fields(type(default), f"{prefix}{f.name}.", default)
+            else:
+                lines.append(_help_line(f"{prefix}{f.name}={default!r}", helps.get(f.name, "")))
+
+    def section(title, cls, prefix):
+        lines.append(title)
+        fields(cls, prefix)
         lines.append("")
 
     section("run:", TrainConfig, "")

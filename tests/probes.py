@@ -22,6 +22,9 @@ TwoPeaks            1 step, reward 1 + max(0.6 - 0.5 (a +      a = 0.7, which th
                     0.5)^2, 1 - 10 (a - 0.7)^2): a broad peak  gradient from a = 0 misses
                     at -0.5, a narrower higher one at 0.7      (demonstrations find it)
 ==================  =========================================  ==============================
+
+:class:`AsTimeSeries` shows any of them as ``[rows, features]`` observations, the
+shape the paper's conv encoder takes.
 """
 from __future__ import annotations
 
@@ -196,3 +199,31 @@ class HiddenReward(Probe):
         hidden, new, r, terminated, truncated, info = super().step_batch(key, state, action, params)
         info = {**info, "final_state_features": info["final_obs"], "final_obs": jnp.zeros_like(hidden)}
         return jnp.zeros_like(hidden), new, r, terminated, truncated, info
+
+
+class AsTimeSeries:
+    """A probe whose flat observation ``[d]`` is shown as ``[rows, 2 d]`` (every entry repeated).
+
+    The first column is the "ego" feature: the learners take the paper's conv
+    encoder and float16 replay of 2-D observations, on a probe's known answer.
+    """
+
+    def __init__(self, probe, rows=3):
+        self.probe, self.rows = probe, rows
+        self.action_mode, self.action_shape = probe.action_mode, probe.action_shape
+        self.action_space, self.num_actions = probe.action_space, probe.num_actions
+        self.default_params = None
+        self.ego_features = 1
+        self.observation_shape = (rows, 2 * probe.obs_dim)
+
+    def show(self, obs):
+        """``[n, d] -> [n, rows, 2 d]``: flat observations as this env shows them."""
+        return jnp.broadcast_to(jnp.tile(obs, 2)[:, None, :], (obs.shape[0],) + self.observation_shape)
+
+    def reset_batch(self, key, params=None, num_envs=1):
+        obs, state = self.probe.reset_batch(key, params, num_envs)
+        return self.show(obs), state
+
+    def step_batch(self, key, state, action, params=None):
+        obs, state, r, term, trunc, info = self.probe.step_batch(key, state, action, params)
+        return self.show(obs), state, r, term, trunc, {**info, "final_obs": self.show(info["final_obs"])}

@@ -1,8 +1,6 @@
-"""DDPG on the probe environments: what each probe implies, truncation, vmap over seeds, config checks.
-
-Every compiled training run is built once per module (fixtures) and shared;
-networks are tiny MLPs and budgets a few hundred updates of 16 envs.
-"""
+"""What is DDPG's own: the goal bootstrap, TD3, the LayerNorm critic, the conv encoder, the
+asymmetric critic, demonstrations, exploration noise, its config checks.  What every learner
+must do is tests/test_learners.py's."""
 import dataclasses
 
 import jax
@@ -12,50 +10,17 @@ import pytest
 
 import probes
 from conftest import make_env
+from test_learners import CONFIGS, GAMMA, changed, compiled, trained
 from jaxfrenet import runs as R
 from jaxfrenet.agents import baselines, ddpg
 from jaxfrenet.env.highway import env_slice
 
-GAMMA = 0.9
-# Probe config: small MLPs, 16 envs, 2 critic steps (and 2 actor steps) per update.
-# The probes' episodes end in a terminal state, success or not, so the
-# default bootstrap_at_goal is off here (its own test turns it on).
-CFG = ddpg.DDPGConfig(bootstrap_at_goal=False,
-    total_timesteps=16 * 400, num_envs=16, batch_size=64, gradient_steps=2, policy_frequency=1,
-    buffer_size=2048, learning_starts=256, gamma=GAMMA, tau=0.05, actor_lr=3e-3, critic_lr=3e-3,
-    reward_scale=1.0, exploration_noise=0.2, n_step=1, anneal_lr=False, network="mlp",
-    mlp_hidden=(32,), actor_hidden=(32,), critic_hidden=(32, 32))
-
-
-class AsTimeSeries:
-    """A probe whose flat observation ``[d]`` is shown as ``[rows, 2 d]`` (every entry repeated).
-
-    The first column is the "ego" feature: the learners take the paper's conv
-    encoder and float16 replay of 2-D observations, on a probe's known answer.
-    """
-
-    def __init__(self, probe, rows=3):
-        self.probe, self.rows = probe, rows
-        self.action_mode, self.action_shape = probe.action_mode, probe.action_shape
-        self.action_space, self.num_actions = probe.action_space, probe.num_actions
-        self.default_params = None
-        self.ego_features = 1
-        self.observation_shape = (rows, 2 * probe.obs_dim)
-
-    def _show(self, obs):
-        return jnp.broadcast_to(jnp.tile(obs, 2)[:, None, :], (obs.shape[0],) + self.observation_shape)
-
-    def reset_batch(self, key, params=None, num_envs=1):
-        obs, state = self.probe.reset_batch(key, params, num_envs)
-        return self._show(obs), state
-
-    def step_batch(self, key, state, action, params=None):
-        obs, state, r, term, trunc, info = self.probe.step_batch(key, state, action, params)
-        return self._show(obs), state, r, term, trunc, {**info, "final_obs": self._show(info["final_obs"])}
+NAME = "ddpg"
+CFG = CONFIGS[NAME]
 
 
 def _trained(env, config=CFG, seed=0, demonstrator=None):
-    train = jax.jit(ddpg.make_train(config, env, None, demonstrator))
+    train = compiled(ddpg.make_train(config, env, None, demonstrator))
     runner_state, metrics = train(jax.random.key(seed))
     return train, runner_state, jax.device_get(metrics)
 
@@ -70,46 +35,9 @@ def _q(runner_state, config, env, obs, action=None):
 
 
 @pytest.fixture(scope="module")
-def constant():
-    # The OU process (the paper's noise) and two critic steps per actor step
-    # run here, so that both code paths are trained at least once.
-    config = dataclasses.replace(CFG, noise="ou", ou_sigma=1.0, ou_theta=0.5, ou_dt=0.1,
-                                 policy_frequency=2)
-    env = probes.ConstantReward()
-    return (config, env) + _trained(env, config)
-
-
-@pytest.fixture(scope="module")
 def action_reward():
-    env = probes.ActionReward()
-    return (env,) + _trained(env)
-
-
-def test_constant_reward_q_is_one(constant):
-    config, env, _, rs, metrics = constant
-    for a in (-0.5, 0.0, 0.5, None):
-        np.testing.assert_allclose(_q(rs, config, env, [0.0], a), 1.0, atol=0.1)
-    assert np.all(np.isfinite(metrics["critic_loss"][-10:]))
-    assert float(metrics["success_rate"][-1]) == 1.0
-
-
-def test_two_step_q_is_discounted():
-    env = probes.TwoStep()
-    _, rs, _ = _trained(env)
-    np.testing.assert_allclose(_q(rs, CFG, env, [0.0]), GAMMA, atol=0.1)
-    np.testing.assert_allclose(_q(rs, CFG, env, [1.0]), 1.0, atol=0.1)
-
-
-def test_truncation_is_bootstrapped_with_3_step_returns():
-    """Q = 1 / (1 - gamma) = 10; without the bootstrap at truncation it would be 1 / (1 - 0.8 gamma) = 3.6.
-
-    The 5-step episodes are cut into 3-step transitions whose last one is
-    truncated: the n-step window must bootstrap it from the final observation.
-    """
-    env = probes.Truncation()
-    config = dataclasses.replace(CFG, total_timesteps=16 * 600, n_step=3)
-    _, rs, _ = _trained(env, config)
-    np.testing.assert_allclose(_q(rs, config, env, [0.0]), 1.0 / (1.0 - GAMMA), rtol=0.1)
+    env, _, _, rs, metrics = trained(NAME, "ActionReward")
+    return env, rs, metrics
 
 
 class _ConstantFailure(probes.ConstantReward):
@@ -203,24 +131,22 @@ def test_smoothed_action_noise_is_clipped_and_stays_in_the_box():
     assert abs(eps[:, 2].mean()) < 0.02
 
 
-def test_action_reward_finds_the_best_action(action_reward):
-    env, _, rs, metrics = action_reward
-    act = ddpg.make_policy(rs, CFG, env)
-    np.testing.assert_allclose(np.asarray(act(jnp.zeros((4, 1)))), 0.5, atol=0.1)
+def test_action_reward_q_peaks_at_the_best_action(action_reward):
+    env, rs, _ = action_reward
     np.testing.assert_allclose(_q(rs, CFG, env, [0.0], 0.5), 1.0, atol=0.1)
 
 
 def test_target_probe_acts_on_the_observation_through_the_conv_encoder():
     """Target probe as [3, 2] observations: network="auto" picks the conv encoder."""
-    env = AsTimeSeries(probes.Target())
-    config = dataclasses.replace(CFG, network="auto", conv_kernel=2, conv_stride=1, conv_features=8,
+    env = probes.AsTimeSeries(probes.Target())
+    config = changed(CFG, network="auto", conv_kernel=2, conv_stride=1, conv_features=8,
                                  ego_conv_features=4, conv_hidden=(32,), total_timesteps=16 * 1600,
                                  anneal_lr=True)    # 16 * 800 missed one target by 0.101 on an Intel Xeon
     _, rs, _ = _trained(env, config)
     assert rs.buffer.data.obs.dtype == jnp.float16 and rs.buffer.data.obs.shape[1:] == (3, 2)
     assert "vehicle_conv" in rs.actor_params["params"]["encoder"]
     target = jnp.linspace(-0.7, 0.7, 8)[:, None]
-    action = np.asarray(ddpg.make_policy(rs, config, env)(env._show(target)))
+    action = np.asarray(ddpg.make_policy(rs, config, env)(env.show(target)))
     np.testing.assert_allclose(action, np.asarray(target), atol=0.1)
 
 
@@ -329,42 +255,18 @@ def test_the_front_end_demonstrates_the_highway_with_the_safe_baseline():
     assert np.abs(stored[2:, None] - np.asarray(expert)[None]).max(axis=-1).min() > 1e-3
 
 
-def test_vmap_over_seeds_matches_separate_runs(constant):
-    config, env, train, _, _ = constant
-    keys = jax.random.split(jax.random.key(7), 2)
-    rs_v, m_v = jax.jit(jax.vmap(train))(keys)
-    for i in range(2):
-        rs_i, m_i = train(keys[i])
-        for a, b in zip(jax.tree.leaves(rs_i.critic_params), jax.tree.leaves(rs_v.critic_params)):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b[i]), rtol=1e-4, atol=1e-5)
-        for a, b in zip(jax.tree.leaves(rs_i.actor_params), jax.tree.leaves(rs_v.actor_params)):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b[i]), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(np.asarray(m_i["q_mean"]), np.asarray(m_v["q_mean"][i]),
-                                   rtol=1e-4, atol=1e-5)
-    # Different seeds do train differently.
-    # (all weights: biases start at zero, and some stay there on a probe)
-    flat = lambda p, i: np.concatenate([np.ravel(x[i]) for x in jax.tree.leaves(p)])
-    assert not np.allclose(flat(rs_v.actor_params, 0), flat(rs_v.actor_params, 1))
-
-
-def test_metrics_and_counters(action_reward):
-    env, _, rs, m = action_reward
-    n = CFG.total_timesteps // CFG.num_envs
-    np.testing.assert_array_equal(m["env_steps"], CFG.num_envs * np.arange(1, n + 1))
+def test_no_gradient_steps_before_learning_starts(action_reward):
+    env, rs, m = action_reward
     learning = m["env_steps"] >= CFG.learning_starts
     assert np.all(np.isnan(m["critic_loss"][~learning])) and np.all(np.isfinite(m["critic_loss"][learning]))
     np.testing.assert_array_equal(m["grad_steps"], np.cumsum(learning * CFG.gradient_steps))
-    assert int(rs.env_steps) == n * CFG.num_envs and int(rs.grad_steps) == m["grad_steps"][-1]
-    for k in ("episode_return", "episode_length", "success_rate", "actor_loss", "q_mean"):
-        assert m[k].shape == (n,)
-    # Every env ends an episode every step (horizon 1): 16 episodes per update.
-    np.testing.assert_array_equal(m["episodes"], 16)
+    assert int(rs.grad_steps) == m["grad_steps"][-1]
     # Noisy actions (std 0.2) near 0.5 return ~0.96; uniform random ones 0.42.
     assert np.mean(m["episode_return"][-20:]) > 0.9
 
 
 def test_stochastic_policy_needs_a_key_and_stays_in_bounds(action_reward):
-    env, _, rs, _ = action_reward
+    env, rs, _ = action_reward
     act = ddpg.make_policy(rs, dataclasses.replace(CFG, exploration_noise=5.0), env, deterministic=False)
     a = np.asarray(act(jnp.zeros((256, 1)), jax.random.key(0)))
     assert a.shape == (256, 1) and a.min() >= -1.0 and a.max() <= 1.0 and a.std() > 0.3
@@ -376,11 +278,9 @@ def test_stochastic_policy_needs_a_key_and_stays_in_bounds(action_reward):
     ("gradient_steps", 3, "policy_frequency=2 must divide gradient_steps=3"),
     ("noise", "pink", "noise='pink'"),
     ("tau", 1.5, "tau=1.5 must be in"),
-    ("num_envs", 0, "num_envs=0 must be a positive integer"),
     ("obs_dtype", "int8", "obs_dtype='int8'"),
     ("network", "conv", "network='conv' needs"),
     ("buffer_size", 10**9, "replay memory estimate"),
-    ("total_timesteps", 8, "total_timesteps=8 is less than"),
     ("target_noise", -0.2, "target_noise=-0.2 must be >= 0"),
     ("critic_input", "oracle", "critic_input='oracle'"),
     ("state_critic_hidden", (64,), "state_critic_hidden=\\(64,\\) needs at least two"),
@@ -388,11 +288,6 @@ def test_stochastic_policy_needs_a_key_and_stays_in_bounds(action_reward):
     ("bc_weight", -1.0, "bc_weight=-1.0 must be >= 0"),
 ])
 def test_bad_config_raises_naming_the_field(field, value, match):
-    config = dataclasses.replace(CFG, policy_frequency=2, **{field: value})
+    config = changed(CFG, policy_frequency=2, **{field: value})
     with pytest.raises(ValueError, match=match):
         ddpg.make_learner(config, probes.ConstantReward(), None)
-
-
-def test_discrete_env_is_refused():
-    with pytest.raises(ValueError, match="continuous action space"):
-        ddpg.make_learner(CFG, probes.ActionReward("discrete"), None)

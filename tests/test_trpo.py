@@ -1,9 +1,5 @@
-"""TRPO: conjugate gradient, Fisher-vector products, line search, the trust region, probes, vmap.
-
-Each training run is compiled once per module (fixtures) and shared, at XLA's
-lowest backend optimisation level (the probes' programs are tiny; compiling,
-not running, dominates a CPU test run).
-"""
+"""What is TRPO's own: conjugate gradient, Fisher-vector products, the line search, the trust
+region, its config checks.  What every learner must do is tests/test_learners.py's."""
 import dataclasses
 
 import jax
@@ -15,45 +11,15 @@ from jax.flatten_util import ravel_pytree
 import probes
 from jaxfrenet.agents import networks, trpo
 from jaxfrenet.agents.onpolicy import actor_critic
+from test_learners import CONFIGS, FAST, policy_value, trained
 
-GAMMA = 0.9
-FAST = {"xla_backend_optimization_level": 0}
-# 32 envs x 8 steps, 60 updates; tiny separate MLPs.  A wider trust region than
-# the default 0.01 so that 60 steps can move a policy all the way, and a larger
-# value step so the value function keeps up.
-CFG = trpo.TRPOConfig(
-    total_timesteps=32 * 8 * 60, num_envs=32, num_steps=8, gamma=GAMMA, max_kl=0.05,
-    vf_lr=1e-2, reward_scale=1.0, network="mlp", mlp_hidden=(16, 16))
-
-
-def _compile(config, env, vmapped=False):
-    train = trpo.make_train(config, env, None)
-    if vmapped:
-        return jax.jit(jax.vmap(train)).lower(jax.random.split(jax.random.key(0), 2)).compile(FAST)
-    return jax.jit(train).lower(jax.random.key(0)).compile(FAST)
-
-
-def _trained(env, config=CFG, seed=0):
-    train = _compile(config, env)
-    runner_state, metrics = train(jax.random.key(seed))
-    return train, runner_state, jax.device_get(metrics)
-
-
-def _policy_value(runner_state, config, env, obs):
-    """``(mean [n, A], std [A], value [n])`` of the trained network at ``obs``."""
-    obs = jnp.asarray(obs, jnp.float32).reshape((-1,) + tuple(env.observation_shape))
-    mean, log_std, value = actor_critic(config, env).apply(runner_state.params, obs)
-    return np.asarray(mean), np.exp(np.asarray(log_std)), np.asarray(value)
-
-
-def _run(probe, config=CFG):
-    env = probe()
-    return (env,) + _trained(env, config)
+NAME = "trpo"
+CFG = CONFIGS[NAME]
 
 
 @pytest.fixture(scope="module")
 def target():
-    return _run(probes.Target)
+    return trained(NAME, "Target")
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -148,74 +114,22 @@ def test_one_update_stays_in_the_trust_region():
         assert kl > config.max_kl / 16
 
 
-# ----------------------------------------------------------------------------- values
-def test_constant_reward_value_is_one():
-    env, _, rs, metrics = _run(probes.ConstantReward)
-    np.testing.assert_allclose(_policy_value(rs, CFG, env, [0.0])[2], 1.0, atol=0.05)
-    assert float(metrics["success_rate"][-1]) == 1.0
-
-
-def test_observation_reward_value_follows_the_observation():
-    env, _, rs, _ = _run(probes.ObservationReward)
-    np.testing.assert_allclose(_policy_value(rs, CFG, env, [-1.0, 1.0])[2], [-1.0, 1.0], atol=0.1)
-
-
-def test_two_step_value_is_discounted():
-    env, _, rs, _ = _run(probes.TwoStep)
-    np.testing.assert_allclose(_policy_value(rs, CFG, env, [0.0, 1.0])[2], [GAMMA, 1.0], atol=0.1)
-
-
-def test_truncation_is_bootstrapped():
-    """V = 1 / (1 - gamma) = 10; without the bootstrap at truncation it would be ~3.6."""
-    env, _, rs, _ = _run(probes.Truncation)
-    np.testing.assert_allclose(_policy_value(rs, CFG, env, [0.0])[2], 1.0 / (1.0 - GAMMA), rtol=0.1)
-
-
-# ----------------------------------------------------------------------------- actions
-def test_action_reward_finds_the_best_action():
-    env, _, rs, _ = _run(probes.ActionReward)
-    mean, std, _ = _policy_value(rs, CFG, env, [0.0])
-    np.testing.assert_allclose(mean, 0.5, atol=0.1)
-    assert std[0] < 0.5
-    np.testing.assert_allclose(np.asarray(trpo.make_policy(rs, CFG, env)(jnp.zeros((1, 1)), None)),
-                               0.5, atol=0.1)
-
-
+# ----------------------------------------------------------------------------- the Target probe
 def test_target_action_tracks_the_observation(target):
-    env, _, rs, metrics = target
+    env, _, _, rs, metrics = target
     obs = np.linspace(-0.6, 0.6, 7)
-    np.testing.assert_allclose(_policy_value(rs, CFG, env, obs)[0][:, 0], obs, atol=0.1)
+    np.testing.assert_allclose(policy_value(rs, CFG, env, obs)[0][:, 0], obs, atol=0.1)
     assert float(metrics["episode_return"][-1]) > -0.1    # -E[(a - t)^2]; random: ~ -0.55
 
 
-# ----------------------------------------------------------------------------- metrics, seeds
-def test_metrics_are_per_update_scalars(target):
-    _, _, _, m = target
-    n = CFG.total_timesteps // (CFG.num_envs * CFG.num_steps)
-    for k in ("episode_return", "episode_length", "success_rate", "episodes", "value_loss",
-              "entropy", "approx_kl", "surrogate_improvement", "expected_improvement",
-              "step_accepted", "line_search_steps", "env_steps"):
-        assert m[k].shape == (n,), k
-    np.testing.assert_array_equal(m["env_steps"], np.arange(1, n + 1) * CFG.num_envs * CFG.num_steps)
+def test_metrics_stay_in_the_trust_region(target):
+    *_, m = target
     assert np.all(m["approx_kl"] <= CFG.max_kl)
     assert m["step_accepted"].mean() > 0.9
     # Where a step was taken it improved the surrogate, and about as the linear model predicted.
     taken = m["step_accepted"] == 1
     assert np.all(m["surrogate_improvement"][taken] > 0)
     assert np.all(m["surrogate_improvement"][taken] <= 2.0 * m["expected_improvement"][taken])
-
-
-def test_vmap_over_seeds_matches_separate_runs(target):
-    env, train, _, _ = target
-    keys = jax.random.split(jax.random.key(7), 2)
-    batched_state, batched_metrics = _compile(CFG, env, vmapped=True)(keys)
-    for i in range(2):
-        state, metrics = train(keys[i])
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b[i], rtol=1e-5, atol=1e-5),
-                     state.params, batched_state.params)
-        for k in ("episode_return", "value_loss", "approx_kl", "line_search_steps"):
-            np.testing.assert_allclose(metrics[k], batched_metrics[k][i], rtol=1e-4, atol=1e-6)
-    assert not np.allclose(batched_metrics["episode_return"][0], batched_metrics["episode_return"][1])
 
 
 # ----------------------------------------------------------------------------- config errors
@@ -227,7 +141,6 @@ def test_vmap_over_seeds_matches_separate_runs(target):
     ({"cg_damping": -1.0}, "cg_damping"),
     ({"line_search_shrink": 1.0}, "line_search_shrink"),
     ({"fvp_subsample": 1000}, "fvp_subsample"),
-    ({"total_timesteps": 100}, "total_timesteps"),
 ])
 def test_bad_config_raises_naming_the_field(change, field):
     with pytest.raises(ValueError, match=field):

@@ -163,24 +163,8 @@ class DDPGConfig:
     target_noise_clip: float = 0.5
     """Clip of the target smoothing noise, in action units (TD3's)."""
     # -- networks: actor and critic have their own encoders (the paper's DDPG: each its own copy).
-    network: str = "auto"
-    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
-    conv_features: int = 16
-    """Filters of the other vehicles' 1-D convolution along time."""
-    ego_conv_features: int = 4
-    """Filters of the ego's 1-D convolution along time."""
-    conv_kernel: int = 0
-    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
-    conv_stride: int = 0
-    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
-    conv_hidden: tuple[int, ...] = (64,)
-    """Dense layers after the convolutions."""
-    conv_activation: str = "relu"
-    """Activation of the conv encoder (the paper's extractor: ReLU)."""
-    mlp_hidden: tuple[int, ...] = (256,)
-    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
-    mlp_activation: str = "relu"
-    """Activation of the MLP encoder."""
+    encoder: networks.EncoderConfig = networks.encoder_field(mlp_hidden=(256,), mlp_activation="relu")
+    """The observation encoder (algo.encoder.<key>)."""
     actor_hidden: tuple[int, ...] = (64, 64)
     """The actor's hidden layers after its encoder (the paper's heads)."""
     critic_hidden: tuple[int, ...] = (64, 64)
@@ -231,7 +215,7 @@ def _networks(config: DDPGConfig, env):
                          f"{env.action_shape}, num_actions={env.num_actions}")
     if space.low is None or space.high is None:
         raise ValueError("DDPG needs a bounded action box (action_space.low / high)")
-    spec = networks.encoder_spec(config, env)
+    spec = networks.encoder_spec(config.encoder, env)
     actor = networks.DeterministicActor(env.action_shape[0], spec, tuple(config.actor_hidden))
     if _asymmetric(config, env):
         hidden = tuple(config.state_critic_hidden)

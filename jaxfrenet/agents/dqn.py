@@ -112,24 +112,8 @@ class DQNConfig:
     exploration_fraction: float = 0.5
     """Fraction of the run epsilon decays over (CleanRL's; SB2: 0.1)."""
     # -- network: the continuous agent's encoder (the paper; DDPGConfig's fields), then Q over actions
-    network: str = "auto"
-    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
-    conv_features: int = 16
-    """Filters of the other vehicles' 1-D convolution along time."""
-    ego_conv_features: int = 4
-    """Filters of the ego's 1-D convolution along time."""
-    conv_kernel: int = 0
-    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
-    conv_stride: int = 0
-    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
-    conv_hidden: tuple[int, ...] = (64,)
-    """Dense layers after the convolutions."""
-    conv_activation: str = "relu"
-    """Activation of the conv encoder."""
-    mlp_hidden: tuple[int, ...] = (256,)
-    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
-    mlp_activation: str = "relu"
-    """Activation of the MLP encoder."""
+    encoder: networks.EncoderConfig = networks.encoder_field(mlp_hidden=(256,), mlp_activation="relu")
+    """The observation encoder (algo.encoder.<key>)."""
     q_hidden: tuple[int, ...] = (64,)
     """Hidden layers of the Q head after the encoder."""
 
@@ -170,7 +154,7 @@ def _network(config: DQNConfig, env) -> networks.QNetwork:
         raise ValueError(f"DQN needs a discrete action space (action_mode='discrete'); "
                          f"{getattr(env, 'name', type(env).__name__)} has action_shape="
                          f"{env.action_shape}, num_actions={env.num_actions}")
-    return networks.QNetwork(int(space.n), networks.encoder_spec(config, env), tuple(config.q_hidden))
+    return networks.QNetwork(int(space.n), networks.encoder_spec(config.encoder, env), tuple(config.q_hidden))
 
 
 def validate(config: DQNConfig) -> None:

@@ -28,12 +28,41 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["EncoderSpec", "Conv1D", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
+__all__ = ["EncoderConfig", "EncoderSpec", "Conv1D", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
            "QCritic", "QNetwork", "gaussian", "encoder_spec", "NETWORKS"]
 
-NETWORKS = ("auto", "conv", "mlp")     # the learners' ``network`` field
+NETWORKS = ("auto", "conv", "mlp")     # EncoderConfig.network
 
 _ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """A learner's observation encoder, the ``encoder`` field of every learner config (``algo.encoder.<key>``)."""
+
+    network: str = "auto"
+    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
+    conv_features: int = 16
+    """Filters of the other vehicles' 1-D convolution along time."""
+    ego_conv_features: int = 4
+    """Filters of the ego's 1-D convolution along time."""
+    conv_kernel: int = 0
+    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
+    conv_stride: int = 0
+    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
+    conv_hidden: tuple[int, ...] = (64,)
+    """Dense layers after the convolutions."""
+    conv_activation: str = "relu"
+    """Activation of the conv encoder (the paper's extractor: ReLU)."""
+    mlp_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
+    mlp_activation: str = "tanh"
+    """Activation of the MLP encoder."""
+
+
+def encoder_field(**defaults):
+    """A learner config's ``encoder`` field: an :class:`EncoderConfig` with these defaults."""
+    return dataclasses.field(default_factory=lambda: EncoderConfig(**defaults))
 
 
 def _symmetric_uniform(limit: float):
@@ -257,38 +286,38 @@ def _auto_window(rows: int, ticks_per_step: int | None) -> tuple[int, int]:
     return min(2, rows), 1
 
 
-def encoder_spec(config, env) -> EncoderSpec:
-    """The encoder the config's network fields describe, for ``env``'s observations.
+def encoder_spec(config: EncoderConfig, env) -> EncoderSpec:
+    """The encoder an :class:`EncoderConfig` describes, for ``env``'s observations.
 
     ``config.network``: ``"conv"`` (the paper's, needs ``[time, features]``
     observations), ``"mlp"``, or ``"auto"`` (conv for 2-D observations, MLP
-    for flat ones).  Raises ``ValueError`` naming the field at fault.
+    for flat ones).  Raises ``ValueError`` naming the field at fault (``encoder.<field>``).
     """
     obs_shape = tuple(env.observation_shape)
     kind = config.network
     if kind not in NETWORKS:
-        raise ValueError(f"network={kind!r}; choose one of {NETWORKS}")
+        raise ValueError(f"encoder.network={kind!r}; choose one of {NETWORKS}")
     if kind == "auto":
         kind = "conv" if len(obs_shape) == 2 else "mlp"
     activation = config.conv_activation if kind == "conv" else config.mlp_activation
     if activation not in _ACTIVATIONS:
-        field = "conv_activation" if kind == "conv" else "mlp_activation"
+        field = "encoder.conv_activation" if kind == "conv" else "encoder.mlp_activation"
         raise ValueError(f"{field}={activation!r}; choose one of {tuple(_ACTIVATIONS)}")
     if kind == "mlp":
         return EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
                                     hidden=tuple(config.mlp_hidden), activation=activation)
     if len(obs_shape) != 2:
-        raise ValueError(f"network='conv' needs [time, features] observations; this env's are "
-                         f"{obs_shape} (use network='mlp')")
+        raise ValueError(f"encoder.network='conv' needs [time, features] observations; this env's are "
+                         f"{obs_shape} (use encoder.network='mlp')")
     kernel, stride = config.conv_kernel, config.conv_stride
     if kernel == 0 or stride == 0:
         auto_kernel, auto_stride = _auto_window(obs_shape[0], getattr(env, "ticks_per_step", None))
         kernel, stride = kernel or auto_kernel, stride or auto_stride
     if not 1 <= kernel <= obs_shape[0]:
-        raise ValueError(f"conv_kernel={kernel} must be in [1, {obs_shape[0]}] (the "
+        raise ValueError(f"encoder.conv_kernel={kernel} must be in [1, {obs_shape[0]}] (the "
                          f"observation has {obs_shape[0]} time rows; 0 picks one)")
     if stride < 1:
-        raise ValueError(f"conv_stride={stride} must be >= 1 (0 picks one)")
+        raise ValueError(f"encoder.conv_stride={stride} must be >= 1 (0 picks one)")
     ego = int(env.ego_features)
     if not 0 <= ego < obs_shape[1]:
         raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")

@@ -17,8 +17,8 @@ here once (SB3 does the same with its ``OnPolicyAlgorithm``):
   GAE), :func:`validate` and :func:`make_policy` are the scaffold every
   on-policy learner fills in with its own loss and update.
 
-The learner configs carry the network fields by the same names
-(``network``, ``mlp_hidden``, ``conv_*`` ...); the functions here read them by
+The learner configs share their field names (``encoder``, ``shared_encoder``,
+``log_std_init``, ``num_steps``, ``gamma`` ...); the functions here read them by
 name, so each learner keeps one flat, CleanRL-style dataclass.
 """
 from __future__ import annotations
@@ -41,15 +41,14 @@ NETWORKS = networks.NETWORKS
 def actor_critic(config, env) -> networks.ActorCritic:
     """The Gaussian actor-critic a learner config describes, for ``env``'s spaces.
 
-    ``config.network``: ``"conv"`` (the paper's encoder; needs ``[time, features]``
-    observations), ``"mlp"``, or ``"auto"`` (conv for 2-D observations, MLP
-    for flat ones).  Raises ``ValueError`` naming the field at fault.
+    ``config.encoder`` (:class:`~jaxfrenet.agents.networks.EncoderConfig`) picks the
+    encoder.  Raises ``ValueError`` naming the field at fault.
     """
     if env.num_actions is not None or len(env.action_shape) != 1:
         raise ValueError(f"{type(config).__name__} needs a continuous action space of shape (A,); "
                          f"{getattr(env, 'name', type(env).__name__)} has action_shape="
                          f"{env.action_shape}, num_actions={env.num_actions}")
-    spec = networks.encoder_spec(config, env)
+    spec = networks.encoder_spec(config.encoder, env)
     return networks.ActorCritic(action_dim=env.action_shape[0], encoder=spec,
                                 shared=bool(config.shared_encoder),
                                 log_std_init=float(config.log_std_init))

@@ -77,26 +77,10 @@ class PPOConfig:
     bootstrap_at_goal: bool = False
     """Bootstrap the goal-reaching step as if truncated (the paper: terminal)."""
     # -- network
-    network: str = "auto"
-    """Encoder: conv (the paper's), mlp, or auto (conv for [time, features] obs)."""
+    encoder: networks.EncoderConfig = networks.encoder_field()
+    """The observation encoder (algo.encoder.<key>)."""
     shared_encoder: bool = True
     """Policy and value share one encoder (the released PPO2's)."""
-    conv_features: int = 16
-    """Filters of the other vehicles' 1-D convolution along time."""
-    ego_conv_features: int = 4
-    """Filters of the ego's 1-D convolution along time."""
-    conv_kernel: int = 0
-    """Conv width in history rows; 0 = one RL step's rows, else 2 (released code)."""
-    conv_stride: int = 0
-    """Conv stride in history rows; 0 = the auto kernel's, else 1 (released code)."""
-    conv_hidden: tuple[int, ...] = (64,)
-    """Dense layers after the convolutions."""
-    conv_activation: str = "relu"
-    """Activation of the conv encoder (the paper's extractor: ReLU)."""
-    mlp_hidden: tuple[int, ...] = (64, 64)
-    """Hidden layers of the MLP encoder (network=mlp or flat observations)."""
-    mlp_activation: str = "tanh"
-    """Activation of the MLP encoder."""
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy."""
 
