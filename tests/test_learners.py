@@ -16,8 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
 import probes
+from jaxfrenet import config as C
 from jaxfrenet.agents import LEARNERS, a2c, ddpg, dqn, get_learner, ppo, trpo
 from jaxfrenet.agents.networks import EncoderConfig
 from jaxfrenet.agents.onpolicy import actor_critic
@@ -236,3 +238,19 @@ def test_a_bad_config_names_its_field(name, field, bad, match):
     with pytest.raises(ValueError, match=match):
         spec.validate(config)
         spec.make_learner(config, env, None)         # the network is checked against the env
+
+
+# ----------------------------------------------------------------------------- saved configs
+@learners
+def test_a_flat_saved_config_loads_onto_the_nested_encoder(name, tmp_path):
+    """A run saved before ``algo.encoder`` held the encoder's fields at ``algo.<field>``: it loads,
+    with those values in ``algo.encoder``, and its command line names the nested keys."""
+    cfg = C.parse([f"algo={name}", "algo.encoder.conv_features=8", "algo.encoder.mlp_hidden=[32]"])
+    saved = OmegaConf.to_container(cfg)
+    saved["algo"].update(saved["algo"].pop("encoder"))            # the flat layout
+    assert "conv_features" in saved["algo"] and "encoder" not in saved["algo"]
+    OmegaConf.save(OmegaConf.create(saved), tmp_path / "config.yaml")
+    loaded = C.load_saved(tmp_path)
+    assert C.algo_config(loaded) == C.algo_config(cfg)
+    assert C.algo_config(loaded).encoder.mlp_hidden == (32,)
+    assert "algo.encoder.conv_features=8" in C.command_line(loaded)
