@@ -74,7 +74,7 @@ def _interval(values) -> dict:
 class Sweep:
     """The members of a sweep run and the vmapped ``init(keys)`` / ``update(state)`` that train them."""
 
-    def __init__(self, cfg, module, acfg, env, env_params):
+    def __init__(self, cfg, spec, acfg, env, env_params):
         self.algo = cfg.algo_name
         self.grid = C.sweep_grid(cfg)
         self.fields = list(C.sweep_fields(cfg))
@@ -82,7 +82,7 @@ class Sweep:
         self.num_seeds = int(cfg.num_seeds)
         self.num_members = self.num_configs * self.num_seeds
         self.keys = R.member_keys(cfg)
-        self._build = (module, acfg, env, env_params)
+        self._build = (spec, acfg, env, env_params)
         # [members] float32 per swept field, configuration-major like the keys.
         self.hparams = {f: jnp.asarray([g[f] for g in self.grid for _ in range(self.num_seeds)], jnp.float32)
                         for f in self.fields}
@@ -90,12 +90,12 @@ class Sweep:
 
     def _vmapped(self, traced):
         """``(init, update)`` over the members, the ``traced`` fields traced and the others at configuration 0."""
-        module, acfg, env, env_params = self._build
+        spec, acfg, env, env_params = self._build
         fixed = {f: self.grid[0][f] for f in self.fields if f not in traced}
         hp = {f: self.hparams[f] for f in traced}
 
         def learner(values):
-            return R.make_learner(module, dataclasses.replace(acfg, **fixed, **values), env, env_params)
+            return R.make_learner(spec, dataclasses.replace(acfg, **fixed, **values), env, env_params)
 
         def init(keys):
             return jax.vmap(lambda v, k: learner(v).init(k))(hp, keys)
