@@ -213,10 +213,11 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
                                learning_updates * config.gradient_steps if anneal else None)
     ou = config.noise == "ou"
     num_critics = 2 if config.twin_critics else 1
-    demo = num_demo > 0
-    # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
-    is_demo = lambda slots: (slots % num_envs) < num_demo
-    learner_env = jnp.arange(num_envs) >= num_demo
+    demo = num_demo > 0             # a demonstrator drives envs [0, num_demo)
+    if demo:
+        # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
+        is_demo = lambda slots: (slots % num_envs) < num_demo
+        learner_env = jnp.arange(num_envs) >= num_demo
 
     # Twin critics' parameters are a pair (critic 1, critic 2), applied one
     # after the other; a single critic keeps plain DDPG's parameters (and its
