@@ -140,8 +140,8 @@ def test_target_probe_acts_on_the_observation_through_the_conv_encoder():
     """Target probe as [3, 2] observations: network="auto" picks the conv encoder."""
     env = probes.AsTimeSeries(probes.Target())
     config = changed(CFG, network="auto", conv_kernel=2, conv_stride=1, conv_features=8,
-                                 ego_conv_features=4, conv_hidden=(32,), total_timesteps=16 * 1600,
-                                 anneal_lr=True)    # 16 * 800 missed one target by 0.101 on an Intel Xeon
+                   ego_conv_features=4, conv_hidden=(32,), total_timesteps=16 * 1600,
+                   anneal_lr=True)    # 16 * 800 missed one target by 0.101 on an Intel Xeon
     _, rs, _ = _trained(env, config)
     assert rs.buffer.data.obs.dtype == jnp.float16 and rs.buffer.data.obs.shape[1:] == (3, 2)
     assert "vehicle_conv" in rs.actor_params["params"]["encoder"]

@@ -74,7 +74,7 @@ def test_conv_encoder_learns_target_from_2d_observations():
     """``network='auto'`` picks the paper's conv encoder for [time, features] observations."""
     env = probes.AsTimeSeries(probes.Target(), rows=4)
     config = changed(CFG, network="auto", conv_features=8, ego_conv_features=2,
-                                 conv_kernel=2, conv_stride=2, conv_hidden=(16,), shared_encoder=True)
+                   conv_kernel=2, conv_stride=2, conv_hidden=(16,), shared_encoder=True)
     assert actor_critic(config, env).encoder.kind == "conv"
     rs, _ = compiled(ppo.make_train(config, env, None))(jax.random.key(0))
     obs = np.linspace(-0.6, 0.6, 5)
