@@ -206,9 +206,15 @@ def test_metrics_are_one_scalar_per_update(name):
     np.testing.assert_array_equal(m["episodes"], per_update)     # one-step episodes: every env, every step
 
 
+# The probe each learner's vmap check trains on: the on-policy learners normalise their
+# advantages, which on a constant reward are rounding noise that differs between programs.
+VMAP_PROBES = {"ppo": "Target", "a2c": "Target", "trpo": "Target", "ddpg": "ConstantReward",
+               "dqn": "ConstantReward"}
+
+
 @learners
 def test_vmap_over_seeds_matches_separate_runs(name):
-    env, config, train, _, _ = trained(name, "ConstantReward")
+    env, config, train, _, _ = trained(name, VMAP_PROBES[name])
     keys = jax.random.split(jax.random.key(7), 2)
     batched_state, batched_metrics = compiled(get_learner(name).make_train(config, env, None), vmapped=True)(keys)
     for i in range(2):
