@@ -23,7 +23,6 @@ from __future__ import annotations
 import ast
 import dataclasses
 import difflib
-import importlib
 import inspect
 import itertools
 import math
@@ -34,23 +33,19 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException, ValidationError
 
+from jaxfrenet.agents import LEARNERS, LearnerSpec
+from jaxfrenet.agents.networks import EncoderConfig
 from jaxfrenet.env.state import check_params
 
-__all__ = ["ALGORITHMS", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
+__all__ = ["learner", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
            "upgrade_saved", "load_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
            "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "key_values",
            "PRESET_DIR", "command_line", "sweep_grid", "sweep_fields", "SWEEP_PREFIX"]
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
+# The encoder's fields, which a config saved before algo.encoder held at algo.<field>.
+ENCODER_FIELDS = tuple(f.name for f in dataclasses.fields(EncoderConfig))
 
-# name -> (module, config class, the env's action mode it drives)
-ALGORITHMS = {
-    "ppo": ("jaxfrenet.agents.ppo", "PPOConfig", "continuous"),
-    "a2c": ("jaxfrenet.agents.a2c", "A2CConfig", "continuous"),
-    "trpo": ("jaxfrenet.agents.trpo", "TRPOConfig", "continuous"),
-    "ddpg": ("jaxfrenet.agents.ddpg", "DDPGConfig", "continuous"),
-    "dqn": ("jaxfrenet.agents.dqn", "DQNConfig", "discrete"),
-}
 
 
 class ConfigError(ValueError):
@@ -159,12 +154,12 @@ def _field_help(cls) -> dict[str, str]:
     return out
 
 
-def _import_config(algo: str):
-    if algo not in ALGORITHMS:
-        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(ALGORITHMS)}"
-                          + _suggest(algo, ALGORITHMS))
-    module, cls, _ = ALGORITHMS[algo]
-    return getattr(importlib.import_module(module), cls)
+def learner(algo: str) -> LearnerSpec:
+    """The registered learner ``algo`` (:data:`jaxfrenet.agents.LEARNERS`), or a :class:`ConfigError`."""
+    if algo not in LEARNERS:
+        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(LEARNERS)}"
+                          + _suggest(algo, LEARNERS))
+    return LEARNERS[algo]
 
 
 def key_values(args, defaults: dict, example: str) -> dict:
@@ -208,9 +203,10 @@ def schema(algo: str, env_preset: str = "paper", realism: str = "ideal") -> Dict
 
     ``env.params`` holds the defaults of the preset at the ``realism`` setting.
     """
-    cls = _import_config(algo)
+    cls = learner(algo).config
     algo_node = OmegaConf.structured(cls)
-    OmegaConf.set_readonly(algo_node, False)
+    for node in [algo_node] + [algo_node[f.name] for f in dataclasses.fields(cls) if _nested(f)]:
+        OmegaConf.set_readonly(node, False)     # frozen dataclasses, nested ones (the encoder) too
     root = OmegaConf.structured(TrainConfig)
     env_node = OmegaConf.structured(EnvConfig)
     # env.params: the scalar EnvParams fields, typed by their defaults.
@@ -427,9 +423,8 @@ def command_line(cfg: DictConfig) -> str:
     fmt = lambda v: (f"[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
                      else str(v).lower() if isinstance(v, bool) else str(v))
     args = [f"algo={algo}"] + ([f"env.preset={preset}"] if preset != "paper" else [])
-    ours, base = algo_config(cfg), algo_config(default)
-    args += [f"algo.{f.name}={fmt(getattr(ours, f.name))}" for f in dataclasses.fields(ours)
-             if getattr(ours, f.name) != getattr(base, f.name)]
+    ours, base = _flat_fields(algo_config(cfg)), _flat_fields(algo_config(default))
+    args += [f"algo.{k}={fmt(v)}" for k, v in ours.items() if v != base[k]]
     skip = set(_BOOKKEEPING) | {"algo_name", "env.preset", "num_envs", "total_timesteps"}
     for k in sorted(_all_keys(default)):
         if k.startswith("algo.") or k in skip or k.split(".")[0] in skip:
@@ -470,13 +465,29 @@ LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # runs saved before the 
 
 def upgrade_saved(saved: DictConfig) -> DictConfig:
     """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`,
-    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values."""
+    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values, and the encoder's
+    fields of a config saved flat (``algo.network``, ``algo.conv_features``, ...)
+    moved into ``algo.encoder``."""
+    saved = _nest_encoder(saved)
     algo = saved.get("algo") or {}
     missing = {k: v for k, v in LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}).items() if k not in algo}
     top = {k: v for k, v in LEGACY_TRAIN_DEFAULTS.items() if k not in saved}
     if missing:
         top["algo"] = missing
     return OmegaConf.merge(saved, top) if top else saved
+
+
+def _nest_encoder(saved: DictConfig) -> DictConfig:
+    """``saved`` with a flat ``algo.<encoder field>`` moved to ``algo.encoder.<field>``."""
+    algo = saved.get("algo")
+    if not isinstance(algo, DictConfig) or not any(k in algo for k in ENCODER_FIELDS):
+        return saved
+    flat = OmegaConf.to_container(algo)
+    encoder = {k: flat.pop(k) for k in ENCODER_FIELDS if k in flat}
+    flat["encoder"] = {**flat.get("encoder", {}), **encoder}
+    out = saved.copy()
+    out.algo = flat
+    return out
 
 
 def load_saved(run_dir, overrides: list[str] = ()) -> DictConfig:
@@ -548,8 +559,8 @@ def _check_ranges(cfg: DictConfig):
     need(cfg.env.max_vehicles >= 0, "env.max_vehicles", "must be >= 1 (0 means the preset's)")
     need(cfg.env.ticks_per_step >= 0, "env.ticks_per_step", "must be >= 1 (0 means the preset's)")
     mode = _action_mode(cfg)
-    need(mode == ALGORITHMS[cfg.algo_name][2], "env.action_mode",
-         f"{cfg.algo_name} drives the {ALGORITHMS[cfg.algo_name][2]} action mode")
+    kind = learner(cfg.algo_name).action_kind
+    need(mode == kind, "env.action_mode", f"{cfg.algo_name} drives the {kind} action mode")
     # Let the learner's own validation speak (it names its fields).
     try:
         acfg = algo_config(cfg)
@@ -565,25 +576,55 @@ def _check_ranges(cfg: DictConfig):
 
 
 def _action_mode(cfg) -> str:
-    return ALGORITHMS[cfg.algo_name][2] if cfg.env.action_mode == "auto" else cfg.env.action_mode
+    return learner(cfg.algo_name).action_kind if cfg.env.action_mode == "auto" else cfg.env.action_mode
+
+
+def _nested(field) -> bool:
+    """Whether a config field is itself a dataclass (the learners' ``encoder``)."""
+    return dataclasses.is_dataclass(field.type) or (field.default_factory is not dataclasses.MISSING
+                                                    and dataclasses.is_dataclass(field.default_factory()))
+
+
+def _frozen(cls, values: dict):
+    """``cls(**values)`` with lists as tuples and nested dataclass fields built from their dicts."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        v = values[f.name]
+        if _nested(f) and isinstance(v, dict):
+            v = _frozen(type(f.default_factory()), v)
+        out[f.name] = tuple(v) if isinstance(v, list) else v
+    unknown = set(values) - set(out)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field {sorted(unknown)[0]!r}")
+    return cls(**out)
+
+
+def _flat_fields(config, prefix="") -> dict:
+    """``{dotted name: value}`` of a config dataclass, nested dataclasses' fields included."""
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(_flat_fields(v, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = v
+    return out
 
 
 def algo_config(cfg: DictConfig):
     """The learner's config dataclass, with the run-level num_envs / total_timesteps applied."""
-    cls = _import_config(cfg.algo_name)
+    spec = learner(cfg.algo_name)
+    cls = spec.config
     values = OmegaConf.to_container(cfg.algo, resolve=True)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    for k, v in list(values.items()):
-        if isinstance(v, list):
-            values[k] = tuple(v)
     if cfg.num_envs and "num_envs" in fields:
         values["num_envs"] = int(cfg.num_envs)
     if cfg.total_timesteps and "total_timesteps" in fields:
         values["total_timesteps"] = int(cfg.total_timesteps)
-    config = cls(**values)
-    validate = getattr(importlib.import_module(ALGORITHMS[cfg.algo_name][0]), "_validate", None)
-    if validate is not None:
-        validate(config)
+    config = _frozen(cls, values)
+    spec.validate(config)
     return config
 
 
@@ -649,15 +690,22 @@ def _help_line(key: str, meaning: str) -> str:
 def help_text() -> str:
     """Every key with its default and its one-line help (the field's docstring), for ``--help``."""
     lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
-             _help_line("algo=<name>", "the learner: " + ", ".join(ALGORITHMS) + " (default ddpg)"), ""]
+             _help_line("algo=<name>", "the learner: " + ", ".join(LEARNERS) + " (default ddpg)"), ""]
+
+    def fields(cls, prefix, defaults=None):
+        helps = _field_help(cls)
+        for f in dataclasses.fields(cls):
+            default = (getattr(defaults, f.name) if defaults is not None else
+                       f.default if f.default is not dataclasses.MISSING else
+                       (f.default_factory() if f.default_factory is not dataclasses.MISSING else None))
+            if dataclasses.is_dataclass(default):      # a nested config: its fields, with this default
+                fields(type(default), f"{prefix}{f.name}.", default)
+            else:
+                lines.append(_help_line(f"{prefix}{f.name}={default!r}", helps.get(f.name, "")))
 
     def section(title, cls, prefix):
         lines.append(title)
-        helps = _field_help(cls)
-        for f in dataclasses.fields(cls):
-            default = (f.default if f.default is not dataclasses.MISSING else
-                       (f.default_factory() if f.default_factory is not dataclasses.MISSING else None))
-            lines.append(_help_line(f"{prefix}{f.name}={default!r}", helps.get(f.name, "")))
+        fields(cls, prefix)
         lines.append("")
 
     section("run:", TrainConfig, "")
@@ -669,12 +717,8 @@ def help_text() -> str:
     for k, v in _env_params_fields().items():
         lines.append(_help_line(f"env.params.{k}={v!r}", helps.get(k, "")))
     lines.append("")
-    for name, (_, _, mode) in ALGORITHMS.items():
-        try:
-            cls = _import_config(name)
-        except ImportError:
-            continue
-        section(f"algo={name} ({mode} actions): algo.<key>", cls, "algo.")
+    for name, spec in LEARNERS.items():
+        section(f"algo={name} ({spec.action_kind} actions): algo.<key>", spec.config, "algo.")
     files = sorted(PRESET_DIR.glob("*.yaml"))
     if files:
         lines.append("tuned settings of one pairing (jaxfrenet/presets/<algo>-<env preset>.yaml; "

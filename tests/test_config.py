@@ -4,11 +4,13 @@ import dataclasses
 import pytest
 
 from jaxfrenet import config as C
+from jaxfrenet.agents import LEARNERS
+from jaxfrenet.agents.networks import EncoderConfig
+from jaxfrenet.env.state import EnvParams
 
 
 def test_every_config_field_explains_itself_in_one_line_of_help():
-    from jaxfrenet.env.state import EnvParams
-    for cls in [C.TrainConfig, C.EnvConfig, EnvParams] + [C._import_config(a) for a in C.ALGORITHMS]:
+    for cls in [C.TrainConfig, C.EnvConfig, EnvParams, EncoderConfig] + [spec.config for spec in LEARNERS.values()]:
         helps = C._field_help(cls)
         for f in dataclasses.fields(cls):
             assert helps.get(f.name), f"{cls.__name__}.{f.name} has no docstring"
