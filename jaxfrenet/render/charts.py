@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.lines import Line2D
 
-from jaxfrenet.evaluate import ROWS, TABLE_METRICS
+from jaxfrenet.evaluation import ROWS, TABLE_METRICS
 from jaxfrenet.render.figures import AGENT_COLOURS, AGENT_NAMES, DPI, PAPER_COLUMNS
 from jaxfrenet.render.frenet import FONT
 from jaxfrenet.render.scene import _plt

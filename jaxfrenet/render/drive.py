@@ -19,7 +19,7 @@ from jaxfrenet import runs as R
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import HighwayEnv
 from jaxfrenet.env.scenarios import CASE_STUDIES, TEST_SET_SIZE, case_study_state
-from jaxfrenet.evaluate import RANDOM_SETS, scenario_set
+from jaxfrenet.evaluation import RANDOM_SETS, scenario_set
 from jaxfrenet.render import frenet as F
 from jaxfrenet.render.figures import AGENT_NAMES
 from jaxfrenet.render.scene import _plt

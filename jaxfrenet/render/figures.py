@@ -26,7 +26,7 @@ from matplotlib.patches import Patch
 
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state
-from jaxfrenet.evaluate import PAPER_TABLE
+from jaxfrenet.evaluation import PAPER_TABLE
 from jaxfrenet.render import frenet as F
 from jaxfrenet.render.scene import _plt
 

@@ -28,6 +28,7 @@ from matplotlib import patheffects
 from matplotlib.patches import Rectangle
 
 from jaxfrenet import metrics as M
+from jaxfrenet.evaluation import EVAL_SEED      # the episodes' key: the figures show the episodes it scores
 from jaxfrenet.render.scene import planning_step
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.polynomials import polyval
@@ -38,7 +39,6 @@ __all__ = ["Episode", "episode", "draw_road", "draw_vehicle", "draw_traffic", "L
 EGO_COLOUR = "#d62728"
 KIND_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")     # car, van, truck
 FONT = 8.0            # pt: the smallest text of every figure, read at the figure's own width
-EVAL_SEED = 1         # jaxfrenet.evaluate's default episode key: the figures show the episodes it scores
 
 
 @dataclasses.dataclass
