@@ -5,7 +5,7 @@
 Each ``LABEL=GLOB`` names one learner of the figure; the glob's run
 directories (each may train several seeds, ``num_seeds``) are pooled under
 the label, one curve per seed.  Measured: for every seed, the mean return of
-the last 100 training episodes to end (:func:`jaxfrenet.train.episode_moving_average`
+the last 100 training episodes to end (:func:`jaxfrenet.training.runlog.episode_moving_average`
 on ``episodes.npz``), placed at the environment-step count -- all envs of the
 run together -- of the update in which the newest of them ended.  Plotted:
 the mean over seeds, with a band of +- one standard deviation over seeds
@@ -50,7 +50,7 @@ from benchmarks._common import RESULTS, machine, write
 from benchmarks.learning import PAPER_LOGS
 from jaxfrenet.config import ConfigError, upgrade_saved
 from jaxfrenet.runs import CheckpointError
-from jaxfrenet.train import MA_WINDOW, episode_moving_average
+from jaxfrenet.training.runlog import MA_WINDOW, episode_moving_average
 
 GRID_POINTS = 200
 # Paper's names for the learners of its logs (its PPO is stable-baselines' PPO2).

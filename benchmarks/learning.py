@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._common import RESULTS, machine, write
-from jaxfrenet.train import episode_moving_average
+from jaxfrenet.training.runlog import episode_moving_average
 
 # The paper's logs (PAPER_CODE.md §10): final and best MA100 return, hours of training.
 PAPER_LOGS = {

@@ -16,7 +16,7 @@ episodes finish first), beside the mean and standard deviation.
 
 A DQN or DDPG run's ``summary.json`` holds the statistic taken on its own
 training episodes, as the paper's logs take it (``training_ma100``; see
-:func:`jaxfrenet.train.episode_moving_average`).
+:func:`jaxfrenet.training.runlog.episode_moving_average`).
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet import runs as R
 from jaxfrenet import train as T
+from jaxfrenet.training.safety import Watchdog
 from test_train import train
 
 # 6 updates of 16 envs x 8 steps in 2 chunks; no validation or evaluation: the sweep's own paths only.
@@ -99,7 +100,7 @@ def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
     again = tmp_path / "again"
     cfg, _ = T.resolve([*TINY, *SWEEP, f"run_dir={again}"])
     # Asked to stop from the start: one chunk, a checkpoint, then resumed to the end.
-    unwatched = T._Watchdog(on_hang=None, after_s=0)
+    unwatched = Watchdog(on_hang=None, after_s=0)
     summary = T._train(cfg, False, io.StringIO(), types.SimpleNamespace(requested=True, signum=None), unwatched)
     assert summary["interrupted"]
     assert len(R.list_checkpoints(again)) == 1

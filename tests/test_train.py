@@ -22,8 +22,8 @@ from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from conftest import optional_extra
 from test_export import check_export
-from jaxfrenet import train as T
-from jaxfrenet.train import episode_moving_average
+from jaxfrenet.training.runlog import episode_moving_average
+from jaxfrenet.training.safety import HANG_STATUS, RunDirLock, Watchdog
 
 # Small but real: every algorithm's own update path, a few chunks, a quick development-set evaluation.
 TINY = {
@@ -396,7 +396,7 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
             assert second.returncode == 2 and "is in use by a live run (pid" in second.stderr, second.stderr
             assert len(second.stderr.strip().splitlines()) == 1
         t = time.perf_counter()                  # the refusal itself, without the interpreter's start
-        with pytest.raises(C.ConfigError, match="is in use by a live run"), T._RunDirLock(run):
+        with pytest.raises(C.ConfigError, match="is in use by a live run"), RunDirLock(run):
             pass
         assert time.perf_counter() - t < 1.0
     finally:
@@ -407,7 +407,7 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     for path in stale:
         path.parent.mkdir(exist_ok=True)
         path.write_text("left by a killed writer")
-    with T._RunDirLock(run):
+    with RunDirLock(run):
         assert not any(path.exists() for path in stale)
 
 
@@ -539,7 +539,7 @@ def test_watchdog_names_a_stalled_chunk_and_not_a_busy_one():
             pass
 
     calls = []
-    with T._Watchdog(lambda elapsed, median: calls.append(elapsed), after_s=0.5, factor=5.0, poll_s=0.1) as wd:
+    with Watchdog(lambda elapsed, median: calls.append(elapsed), after_s=0.5, factor=5.0, poll_s=0.1) as wd:
         _chunks(wd, [quick, quick, busy])
         assert not calls                       # 1.5 s is > 0.5 s and > 5x the median, but the CPU was busy
         t = time.perf_counter()
@@ -548,9 +548,10 @@ def test_watchdog_names_a_stalled_chunk_and_not_a_busy_one():
 
 
 def test_a_hung_run_ends_with_one_line_and_the_resume_command(tmp_path):
-    code = f"from jaxfrenet import train; train._end_hung_run(__import__('pathlib').Path({str(tmp_path)!r}), 900, 2.0)"
+    code = (f"from jaxfrenet.training import safety; "
+            f"safety.end_hung_run(__import__('pathlib').Path({str(tmp_path)!r}), 900, 2.0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == T.HANG_STATUS == 124
+    assert out.returncode == HANG_STATUS == 124
     err = out.stderr.strip()
     assert len(err.splitlines()) == 1 and "hang: a chunk has run 900 s (median 2.0 s)" in err
     assert f"resume={tmp_path}" in err
