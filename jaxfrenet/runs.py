@@ -23,6 +23,7 @@ file of a newer format version than this jaxfrenet reads.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import importlib.metadata
 import json
 import os
@@ -34,9 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization
+from jax.experimental import multihost_utils
 
 import jaxfrenet
 from jaxfrenet import config as C
+from jaxfrenet.agents.replay import ReplayBuffer
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
            "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state"]
@@ -101,7 +104,6 @@ def save_checkpoint(path, state, meta: dict) -> Path:
     leaves = jax.tree.leaves(state)
     if any(getattr(x, "is_fully_addressable", True) is False for x in leaves):
         # Multi-host: every process gathers, process 0 writes.
-        from jax.experimental import multihost_utils
         leaves = [multihost_utils.process_allgather(x, tiled=True) if not _is_key(x) else x for x in leaves]
     if jax.process_index() != 0:
         return Path(path)
@@ -203,8 +205,6 @@ def policy_state(state, batch_dims: int = 1):
     ``jax.eval_shape``).  ``batch_dims``: the leading axes before a buffer's
     slot axis (1: the seed axis of the trainer's vmapped state).
     """
-    from jaxfrenet.agents.replay import ReplayBuffer
-
     def slim(x):
         if isinstance(x, ReplayBuffer):
             cut = lambda d: jax.lax.slice_in_dim(d, 0, 0, axis=batch_dims)
@@ -269,13 +269,17 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
 
 def build(cfg, mesh=None):
     """``(env, env_params, learner module, algo config, learner)`` of a resolved config."""
-    import importlib
-
     env = C.make_env(cfg, mesh)
     params = C.env_params(cfg, env)
-    module = importlib.import_module(C.ALGORITHMS[cfg.algo_name][0])
+    module = learner_module(cfg.algo_name)
     acfg = C.algo_config(cfg)
     return env, params, module, acfg, module.make_learner(acfg, env, params)
+
+
+def learner_module(algo_name: str):
+    """The learner module (``make_learner``, ``make_policy``) of an algorithm name: the one place
+    the front ends look a learner up by name."""
+    return importlib.import_module(C.ALGORITHMS[algo_name][0])
 
 
 def seed_keys(cfg):
@@ -295,4 +299,4 @@ def member_keys(cfg):
     return keys if repeats == 1 else keys[jnp.tile(jnp.arange(int(cfg.num_seeds)), repeats)]
 
 
-__all__ += ["build", "seed_keys", "load_run", "num_members", "member_keys"]
+__all__ += ["build", "learner_module", "seed_keys", "load_run", "num_members", "member_keys"]
