@@ -25,6 +25,7 @@ from jaxfrenet import config as C
 from jaxfrenet import metrics as M
 from jaxfrenet import runs as R
 from jaxfrenet import stats as S
+from jaxfrenet import xla_flags
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import REALISM, REALISTIC, HighwayEnv
 from jaxfrenet.env.scenarios import scenario_seed
@@ -343,6 +344,7 @@ def compare(agents: str, scenarios: str = "development", num_scenarios: int = 10
 
 def main(argv=None) -> int:
     """``python -m jaxfrenet.evaluate``: the exit status (0; 2 for bad input or no arguments)."""
+    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or any(a in ("-h", "--help", "help") for a in args):
         print(USAGE)

@@ -42,6 +42,7 @@ from tqdm import tqdm
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
+from jaxfrenet import xla_flags
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
 from jaxfrenet.training.summary import finish, one_line
@@ -275,6 +276,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m jaxfrenet.train``: the exit status (0; 2 bad input; 3 diverged; 124 hung; 128 + signal)."""
+    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
     args = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help", "help") for a in args):
         print(C.help_text())

@@ -16,7 +16,11 @@ import tempfile
 import jax
 import pytest
 
-from jaxfrenet import HighwayEnv
+from jaxfrenet import HighwayEnv, xla_flags
+
+# Before any test's JAX computation, as jaxfrenet's commands do (docs/known-issues.md); the
+# `python -m jaxfrenet.train` subprocesses and notebook kernels inherit it.
+xla_flags.disable_concurrency_optimized_scheduler()
 
 B = 64          # batch used by the contract tests
 

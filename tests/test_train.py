@@ -22,6 +22,7 @@ from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from conftest import optional_extra
 from test_export import check_export
+from jaxfrenet import xla_flags
 from jaxfrenet.training.runlog import episode_moving_average
 from jaxfrenet.training.safety import HANG_STATUS, RunDirLock, Watchdog
 
@@ -475,15 +476,24 @@ def test_asking_for_more_devices_than_exist_is_a_clear_error(tmp_path):
     assert "xla_force_host_platform_device_count" in out.stderr
 
 
+def _without_the_scheduler_flag():
+    """The subprocess's environment without the XLA-CPU scheduler flag that conftest.py sets."""
+    env = _env()
+    flags = env.get("XLA_FLAGS", "").split()
+    env["XLA_FLAGS"] = " ".join(f for f in flags if not f.startswith(xla_flags.SCHEDULER_FLAG))
+    return env
+
+
 def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
     """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
-    every time (all threads parked, 0 % CPU); ``jaxfrenet/__init__.py`` switches it off."""
+    every time (all threads parked, 0 % CPU); ``python -m jaxfrenet.train`` switches it off itself,
+    so the subprocess gets no flag from the tests."""
     args = ["algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128", "total_timesteps=1280",
             "eval_scenarios=0", "validation_scenarios=4", "progress=false", "tensorboard=false",
             f"run_dir={tmp_path / 'run'}"]
     try:
         out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                             env=_env(), timeout=300)
+                             env=_without_the_scheduler_flag(), timeout=300)
     except subprocess.TimeoutExpired:
         pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
     assert out.returncode == 0, out.stderr[-3000:]
@@ -498,14 +508,32 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
     assert best["chunk"] == int(np.nanargmax(per_seed.mean(axis=1))) + 1
 
 
-def test_the_scheduler_workaround_keeps_the_users_xla_flags():
-    code = "import jaxfrenet, os; print(os.environ['XLA_FLAGS'])"
-    run = lambda flags: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                                       env={**os.environ, "XLA_FLAGS": flags}).stdout.split()
-    assert run("--xla_force_host_platform_device_count=2") == [
-        "--xla_force_host_platform_device_count=2", "--xla_cpu_enable_concurrency_optimized_scheduler=false"]
-    assert run("--xla_cpu_enable_concurrency_optimized_scheduler=true") == [
-        "--xla_cpu_enable_concurrency_optimized_scheduler=true"]
+def test_the_train_command_sets_the_scheduler_flag_before_jax_starts_and_keeps_the_users_flags():
+    """Importing ``jaxfrenet.train`` sets no flag and starts no JAX backend; its ``main`` (run as
+    ``python -m`` runs it) then adds the flag first thing, so XLA's CPU backend starts with it."""
+    code = ("import os, runpy, sys\n"
+            "import jaxfrenet.train\n"
+            "from jax._src import xla_bridge\n"
+            "print('@import', xla_bridge.backends_are_initialized(), os.environ.get('XLA_FLAGS', ''))\n"
+            "sys.argv = ['jaxfrenet.train', '--help']\n"
+            "try:\n"
+            "    runpy.run_module('jaxfrenet.train', run_name='__main__', alter_sys=True)\n"
+            "except SystemExit as e:\n"
+            "    print('@status', e.code)\n"
+            "print('@main', os.environ['XLA_FLAGS'])\n")
+
+    def run(flags):
+        out = subprocess.run([sys.executable, "-W", "ignore::RuntimeWarning", "-c", code], capture_output=True,
+                             text=True, timeout=300, env={**_env(), "XLA_FLAGS": flags})
+        lines = {ln.split()[0]: ln.split()[1:] for ln in out.stdout.splitlines() if ln.startswith("@")}
+        assert lines["@status"] == ["0"], out.stderr[-2000:]
+        return lines["@import"], lines["@main"]
+
+    flag = xla_flags.SCHEDULER_FLAG
+    assert run("--xla_force_host_platform_device_count=2") == (
+        ["False", "--xla_force_host_platform_device_count=2"],
+        ["--xla_force_host_platform_device_count=2", f"{flag}=false"])
+    assert run(f"{flag}=true") == (["False", f"{flag}=true"], [f"{flag}=true"])
 
 
 def test_command_line_names_only_what_differs_from_the_defaults():

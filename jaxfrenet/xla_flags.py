@@ -1,0 +1,34 @@
+"""The XLA setting that jaxfrenet's commands make for their process (``docs/known-issues.md``).
+
+XLA-CPU (jaxlib 0.10) can deadlock -- every thread parked, the computation never
+finishing -- when its concurrency-optimised thunk scheduler runs some of our
+programs: double DQN on the reference preset with ``num_seeds >= 2`` and 128 or
+256 envs hangs in its first chunk.  The other scheduler runs them all, with
+bit-identical results.  ``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``, the
+benchmarks (``python -m benchmarks...``) and the tests call
+:func:`disable_concurrency_optimized_scheduler` first thing; importing jaxfrenet changes nothing.
+
+XLA reads ``XLA_FLAGS`` once, when its CPU backend starts (the first JAX computation of
+the process), so a library user who wants the same sets the flag in the environment
+(``XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false``) or calls the
+function before any JAX computation.
+"""
+from __future__ import annotations
+
+import os
+
+__all__ = ["SCHEDULER_FLAG", "disable_concurrency_optimized_scheduler"]
+
+SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def disable_concurrency_optimized_scheduler() -> str:
+    """Adds ``SCHEDULER_FLAG=false`` to ``os.environ["XLA_FLAGS"]``, keeping the other flags there.
+
+    A flag already set (``=true`` keeps XLA's concurrency-optimised scheduler) is left as it
+    is.  Takes effect only before the process's first JAX computation.  Returns ``XLA_FLAGS``.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if SCHEDULER_FLAG not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {SCHEDULER_FLAG}=false".strip()
+    return os.environ["XLA_FLAGS"]
