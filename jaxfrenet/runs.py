@@ -34,10 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization
+from jax.experimental import multihost_utils
 
 import jaxfrenet
 from jaxfrenet import config as C
 from jaxfrenet.agents import baselines, ddpg
+from jaxfrenet.agents.replay import ReplayBuffer
 from jaxfrenet.env.highway import env_slice
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
@@ -103,7 +105,6 @@ def save_checkpoint(path, state, meta: dict) -> Path:
     leaves = jax.tree.leaves(state)
     if any(getattr(x, "is_fully_addressable", True) is False for x in leaves):
         # Multi-host: every process gathers, process 0 writes.
-        from jax.experimental import multihost_utils
         leaves = [multihost_utils.process_allgather(x, tiled=True) if not _is_key(x) else x for x in leaves]
     if jax.process_index() != 0:
         return Path(path)
@@ -205,8 +206,6 @@ def policy_state(state, batch_dims: int = 1):
     ``jax.eval_shape``).  ``batch_dims``: the leading axes before a buffer's
     slot axis (1: the seed axis of the trainer's vmapped state).
     """
-    from jaxfrenet.agents.replay import ReplayBuffer
-
     def slim(x):
         if isinstance(x, ReplayBuffer):
             cut = lambda d: jax.lax.slice_in_dim(d, 0, 0, axis=batch_dims)
