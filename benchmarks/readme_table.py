@@ -82,7 +82,123 @@ def throughput() -> str:
         out.append(f"\nhighway-env's `{fast['env']}` steps {_fmt(fast['steps_per_s'], ',.1f')} times a second in one "
                    f"process on {_cpu(hw['machine']['cpu'])}: the paper preset at {best['num_envs']} envs is "
                    f"{_fmt(best['steps_per_s'] / fast['steps_per_s'])}x faster.")
+    out += [f"\n{line}" for line in (peers_summary(), roofline_summary()) if line]
     return "\n".join(out) + "\n"
+
+
+PEER_LABELS = {"jaxfrenet": "jaxfrenet", "highjax": "HighJax", "envpool": "EnvPool", "highway-env": "highway-env"}
+
+
+def _setting(r: dict) -> str:
+    """A peer's setting in words: its API, batch size and threads."""
+    unit = "processes" if r["peer"] == "highway-env" else "threads"
+    threads = "" if r.get("threads") is None else f", {r['threads']} {unit}"
+    return f"`{r['api']}`, {r['num_envs']} envs{threads}"
+
+
+def peers_summary() -> str:
+    """The README's line on the peers: each one's best setting against jaxfrenet's best (``results/peers.json``)."""
+    p = _load("peers")
+    if not p or "jaxfrenet" not in p["best"]:
+        return ""
+    ours = p["best"]["jaxfrenet"]
+    parts = [f"{PEER_LABELS[k]} {_fmt(b['steps_per_s'])} ({_setting(b)}; jaxfrenet "
+             f"{ours['steps_per_s'] / b['steps_per_s']:,.1f}x)" for k, b in p["best"].items() if k != "jaxfrenet" and b]
+    ahead = sorted({(c["num_envs"], k) for c in p["comparison"] for k, v in c["peer_best"].items()
+                    if v["ahead"] != "jaxfrenet"})
+    line = (f"Against the other highway simulators at each one's best setting (`python -m benchmarks.peers`, "
+            f"{p['settings']['vehicles']} vehicles, 1 simulated s a step): jaxfrenet {_fmt(ours['steps_per_s'])} env "
+            f"steps/s ({_setting(ours)}); " + ", ".join(parts) + ".")
+    if ahead:
+        line += (" A peer's best is ahead of jaxfrenet at "
+                 + ", ".join(f"{n} envs ({PEER_LABELS[k]})" for n, k in ahead)
+                 + " ([why](docs/performance.md#the-other-highway-simulators)).")
+    return line
+
+
+def peers_section() -> str:
+    """The Performance page's peers tables: each peer's best setting, and every batch size side by side."""
+    p = _load("peers")
+    if not p:
+        return ""
+    m, s = p["machine"], p["settings"]
+    versions = ", ".join(f"{k} {v}" for k, v in p["versions"].items() if v)
+    out = [f"`python -m benchmarks.peers --target-seconds {s['target_seconds']:g} --repeats {s['repeats']}` on "
+           f"{m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); {versions}. {s['vehicles']} other "
+           "vehicles and 1 simulated second a step for every peer; random actions, observations consumed, median of "
+           "repeated runs, the runs at one batch size alternating; vehicle-seconds count the ego.\n"]
+    for k, why in p.get("missing", {}).items():
+        out.append(f"- not measured: {PEER_LABELS.get(k, k)}: {why}")
+    if p.get("missing"):
+        out.append("")
+    ours = p["best"].get("jaxfrenet")
+    out += ["| peer | best setting | loop | env steps/s | vehicle-s per wall s | jaxfrenet's best is |",
+            "|---|---|---|---:|---:|---:|"]
+    for k, b in p["best"].items():
+        if b:
+            ratio = f"{ours['steps_per_s'] / b['steps_per_s']:,.1f}x" if ours and k != "jaxfrenet" else ""
+            out.append(f"| {PEER_LABELS[k]} | {_setting(b)} | {b.get('loop', '')} | {_fmt(b['steps_per_s'])} | "
+                       f"{_fmt(b['vehicle_s_per_wall_s'])} | {ratio} |")
+    peers = [k for k in p["best"] if k != "jaxfrenet"]
+    out += ["", "At each of jaxfrenet's batch sizes (each peer at the same batch size where it was measured, at its "
+            "best thread count; ratio = jaxfrenet's faster API / the peer):\n",
+            "| envs | `step_batch` | `jax.vmap(env.step)` | " + " | ".join(PEER_LABELS[k] for k in peers)
+            + " | behind a peer's best |", "|---:|---:|---:|" + "---:|" * len(peers) + "---|"]
+    by = {(r["peer"], r["api"], r["num_envs"]): r for r in p["rows"]}
+    for c in p["comparison"]:
+        n = c["num_envs"]
+        cells = [_fmt(by[("jaxfrenet", api, n)]["steps_per_s"]) if ("jaxfrenet", api, n) in by else ""
+                 for api in ("batch", "vmap")]
+        for k in peers:
+            v = c["same_batch"].get(k)
+            cells.append(f"{_fmt(v['steps_per_s'])} ({v['ratio']:,.1f}x)" if v else "")
+        behind = [f"{PEER_LABELS[k]} ({v['ratio']:.2f}x)" for k, v in c["peer_best"].items()
+                  if v["ahead"] != "jaxfrenet"]
+        out.append(f"| {n} | " + " | ".join(cells) + f" | {', '.join(behind)} |")
+    return "\n".join(out) + "\n"
+
+
+def roofline_summary() -> str:
+    """The README's roofline line (``results/roofline.json``)."""
+    r = _load("roofline")
+    if not r:
+        return ""
+    st, ro = r["step"], r["roofline"]
+    return (f"The limit (`python -m benchmarks.roofline`): one `step_batch` of {st['num_envs']} envs "
+            f"({st['preset']}) does {st['flops'] / 1e9:.2f} GFLOP and moves {st['bytes'] / 1e9:.2f} GB in "
+            f"{st['step_s'] * 1e3:.1f} ms, {ro['fraction_of_peak_flops']:.1%} of this CPU's measured peak "
+            f"f32 rate and {ro['fraction_of_bandwidth']:.1%} of its memory bandwidth (intensity "
+            f"{ro['arithmetic_intensity']:.2f} flop/B, {ro['bound']}-bound: {ro['fraction_of_roofline']:.1%} "
+            "of the roofline).")
+
+
+def roofline_section() -> str:
+    """The Performance page's roofline table."""
+    r = _load("roofline")
+    if not r:
+        return ""
+    m, s, st, pk, bw, ro = r["machine"], r["settings"], r["step"], r["peak"], r["bandwidth"], r["roofline"]
+    g = lambda x: f"{x / 1e9:,.2f}"
+    rows = [("one step's flops, G (cost_analysis x loop factor)",
+             f"{g(st['flops'])} ({g(st['cost_analysis_flops'])} x {st['flops_factor']:.2f})"),
+            ("one step's bytes, G (cost_analysis x loop factor)",
+             f"{g(st['bytes'])} ({g(st['cost_analysis_bytes'])} x {st['bytes_factor']:.2f})"),
+            ("per env step: flops / bytes", f"{ro['flops_per_env_step']:,.0f} / {ro['bytes_per_env_step']:,.0f}"),
+            ("one step's time, ms (median)", f"{st['step_s'] * 1e3:.2f}"),
+            (f"peak f32, GFLOP/s ({pk['matmul_n']}^2 matmul / FMA loop)",
+             f"{g(pk['peak_flops_per_s'])} ({g(pk['matmul_flops_per_s'])} / {g(pk['fma_loop_flops_per_s'])})"),
+            (f"memory bandwidth, GB/s ({bw['array_mib']} MiB sum / copy)",
+             f"{g(bw['bandwidth_bytes_per_s'])} ({g(bw['sum_bytes_per_s'])} / {g(bw['copy_bytes_per_s'])})"),
+            ("achieved GFLOP/s, fraction of peak",
+             f"{g(ro['achieved_flops_per_s'])}, {ro['fraction_of_peak_flops']:.1%}"),
+            ("achieved GB/s, fraction of bandwidth",
+             f"{g(ro['achieved_bytes_per_s'])}, {ro['fraction_of_bandwidth']:.1%}"),
+            ("arithmetic intensity / machine balance, flop/B",
+             f"{ro['arithmetic_intensity']:.2f} / {ro['machine_balance']:.2f} ({ro['bound']}-bound)"),
+            ("fraction of the roofline, min(peak, intensity x bandwidth)", f"{ro['fraction_of_roofline']:.1%}")]
+    return (f"`python -m benchmarks.roofline --envs {s['envs']} --preset {s['preset']}` on {m['cpu']}, {m['cores']} "
+            f"cores, jax {m['jax']} ({m['backend']}); `env.step_batch`, random actions, auto-reset.\n\n"
+            "| | |\n|---|---:|\n" + "\n".join(f"| {a} | {b} |" for a, b in rows) + "\n")
 
 
 def section() -> str:
@@ -377,7 +493,7 @@ TARGETS = {
     DOCS / "evaluation.md": {"evaluation": lambda: evaluation(DOCS / "evaluation.md"),
                              "sensitivity": sensitivity,
                              "difficulty": lambda: difficulty(DOCS / "evaluation.md")},
-    DOCS / "performance.md": {"benchmarks": section,
+    DOCS / "performance.md": {"benchmarks": section, "peers": peers_section, "roofline": roofline_section,
                               "learning-curve": lambda: learning_curve(DOCS / "performance.md")},
     DOCS / "training.md": {"help": help_reference, "sweep": sweep},
 }

@@ -68,3 +68,76 @@ def test_the_realism_comparison_pairs_each_scenario_across_settings(tmp_path):
     assert "| safe |" in table and "(tie)" in table
     # missing scores: one line and exit 2
     assert realism.main(["--ideal", str(tmp_path), "--realistic", str(tmp_path)]) == 2
+
+
+def test_the_peers_benchmark_runs_jaxfrenet_and_reports_a_missing_peer(tmp_path, monkeypatch):
+    """benchmarks.peers at one env: both jaxfrenet APIs measured, a peer that cannot be imported listed
+    under ``missing`` with its reason (not a crash, no row), the comparison and the docs blocks built."""
+    import json
+    import sys
+
+    from benchmarks import _common, peers, readme_table
+    monkeypatch.setattr(_common, "RESULTS", tmp_path)
+    monkeypatch.setattr(readme_table, "RESULTS", tmp_path)
+    monkeypatch.setitem(sys.modules, "highjax", None)          # import highjax now raises ImportError
+    peers.main(["--peers", "jaxfrenet", "highjax", "--envs", "1", "--target-seconds", "1e-4", "--repeats", "1"])
+    out = json.loads((tmp_path / "peers.json").read_text())
+    assert {"machine", "settings", "versions", "missing", "rows", "best", "comparison"} <= set(out)
+    assert "highjax" in out["missing"] and "pip install" in out["missing"]["highjax"]
+    assert {(r["peer"], r["api"], r["num_envs"]) for r in out["rows"]} == {("jaxfrenet", "batch", 1),
+                                                                            ("jaxfrenet", "vmap", 1)}
+    for r in out["rows"]:
+        assert r["steps_per_s"] > 0 and r["sim_s_per_step"] == 1.0 and r["vehicles"] == 20
+        assert r["vehicle_s_per_wall_s"] == pytest.approx(r["steps_per_s"] * 21)
+    assert [c["num_envs"] for c in out["comparison"]] == [1] and out["comparison"][0]["same_batch"] == {}
+    section = readme_table.peers_section()
+    assert "not measured: HighJax" in section and "| 1 |" in section
+    assert "jaxfrenet" in readme_table.peers_summary()
+
+
+def test_the_peers_comparison_names_who_is_ahead_at_each_batch_size():
+    from benchmarks.peers import compare
+    row = lambda peer, api, n, sps, threads=None: {"peer": peer, "api": api, "num_envs": n, "threads": threads,
+                                                   "steps_per_s": sps, "vehicle_s_per_wall_s": 21.0 * sps}
+    rows = [row("jaxfrenet", "batch", 1, 1000.0), row("jaxfrenet", "vmap", 1, 900.0),
+            row("jaxfrenet", "batch", 4, 8000.0), row("jaxfrenet", "vmap", 4, 9000.0),
+            row("envpool", "make_gymnasium", 1, 800.0, 1), row("envpool", "make_gymnasium", 4, 4000.0, 1),
+            row("envpool", "make_gymnasium", 4, 5000.0, 2)]
+    at1, at4 = compare(rows)
+    assert at1["jaxfrenet_api"] == "batch" and at1["same_batch"]["envpool"]["ahead"] == "jaxfrenet"
+    assert at1["peer_best"]["envpool"]["num_envs"] == 4 and at1["peer_best"]["envpool"]["threads"] == 2
+    assert at1["peer_best"]["envpool"]["ahead"] == "envpool" and at1["peer_best"]["envpool"]["ratio"] == 0.2
+    assert at4["jaxfrenet_api"] == "vmap" and at4["same_batch"]["envpool"]["ratio"] == pytest.approx(1.8)
+
+
+def test_the_roofline_scales_cost_analysis_by_each_loops_trip_count():
+    """XLA's cost_analysis counts a while body once; loop_factors finds the trip count in the HLO."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks.roofline import loop_factors
+    x = jnp.ones((64, 64))
+    once = jax.jit(lambda a: jnp.tanh(a @ a)).lower(x).compile()
+    looped = jax.jit(lambda a: jax.lax.fori_loop(0, 7, lambda i, y: jnp.tanh(y @ a), a)).lower(x).compile()
+    assert looped.cost_analysis()["flops"] == pytest.approx(once.cost_analysis()["flops"], rel=0.05)
+    f = loop_factors(looped.as_text())
+    assert f["flops_factor"] == pytest.approx(7.0, rel=0.01)
+    assert f["flops_once"] == pytest.approx(once.cost_analysis()["flops"], rel=0.05)
+    assert loop_factors(once.as_text())["flops_factor"] == 1.0
+
+
+def test_the_roofline_benchmark_runs_at_a_tiny_size(tmp_path, monkeypatch):
+    import json
+
+    from benchmarks import _common, readme_table, roofline
+    monkeypatch.setattr(_common, "RESULTS", tmp_path)
+    monkeypatch.setattr(readme_table, "RESULTS", tmp_path)
+    roofline.main(["--envs", "4", "--repeats", "1", "--calls", "1", "--matmul", "64", "--stream-mib", "1"])
+    out = json.loads((tmp_path / "roofline.json").read_text())
+    assert {"machine", "settings", "step", "peak", "bandwidth", "roofline"} <= set(out)
+    st, ro = out["step"], out["roofline"]
+    assert st["flops"] >= st["cost_analysis_flops"] > 0 and st["bytes"] > 0 and st["step_s"] > 0
+    assert st["flops_factor"] > 1.0                 # the env's ticks run in a loop
+    assert 0 < ro["fraction_of_peak_flops"] and 0 < ro["fraction_of_bandwidth"] and ro["bound"] in ("compute", "memory")
+    assert "of the roofline" in readme_table.roofline_summary() and "| fraction of the roofline" in \
+        readme_table.roofline_section()
