@@ -28,6 +28,10 @@ PARTS = {
     "gym_vector": ("benchmarks.gym_vector", ["--envs", "64", "4096", "--repeats", "1"],
                    ["--envs", "64", "512", "4096"]),
     "highway_env": ("benchmarks.highway_env_speed", ["--seconds", "8"], ["--seconds", "30"]),
+    # the peers that are not installed are listed as missing (pip install -e ".[peers]"; HighJax: see performance.md)
+    "peers": ("benchmarks.peers", ["--envs", "1", "16", "256", "4096", "--repeats", "1", "--target-seconds", "0.5"],
+              []),
+    "roofline": ("benchmarks.roofline", ["--repeats", "3"], []),
     "planner": ("benchmarks.planner_throughput", ["--envs", "4096"], ["--envs", "256", "1024", "4096", "16384"]),
     "devices": ("benchmarks.devices", ["--envs", "4096"], ["--envs", "4096", "16384", "--presets", "paper",
                                                            "reference"]),

@@ -91,9 +91,10 @@ PEER_LABELS = {"jaxfrenet": "jaxfrenet", "highjax": "HighJax", "envpool": "EnvPo
 
 def _setting(r: dict) -> str:
     """A peer's setting in words: its API, batch size and threads."""
-    unit = "processes" if r["peer"] == "highway-env" else "threads"
-    threads = "" if r.get("threads") is None else f", {r['threads']} {unit}"
-    return f"`{r['api']}`, {r['num_envs']} envs{threads}"
+    n, t = r["num_envs"], r.get("threads")
+    unit = ("process" if r["peer"] == "highway-env" else "thread") + ("es" if r["peer"] == "highway-env" else "s") * (
+        t != 1)
+    return f"`{r['api']}`, {n} env{'s' * (n != 1)}" + ("" if t is None else f", {t} {unit}")
 
 
 def peers_summary() -> str:
@@ -111,7 +112,7 @@ def peers_summary() -> str:
             f"steps/s ({_setting(ours)}); " + ", ".join(parts) + ".")
     if ahead:
         line += (" A peer's best is ahead of jaxfrenet at "
-                 + ", ".join(f"{n} envs ({PEER_LABELS[k]})" for n, k in ahead)
+                 + ", ".join(f"{n} env{'s' * (n != 1)} ({PEER_LABELS[k]})" for n, k in ahead)
                  + " ([why](docs/performance.md#the-other-highway-simulators)).")
     return line
 

@@ -158,12 +158,21 @@ def peak_flops(n: int, repeats: int) -> dict:
 
 
 def bandwidth(mib: int, repeats: int) -> dict:
-    """This machine's memory bandwidth: the sum (reads) and a scaled copy (reads + writes) of ``mib`` MiB."""
+    """This machine's memory bandwidth: the sum (reads) and an in-place multiply-add (reads + writes) of
+    ``mib`` MiB."""
     x = jnp.ones(mib * (1 << 20) // 4, jnp.float32)
     s = jax.jit(jnp.sum).lower(x).compile()
-    c = jax.jit(lambda v: v * 2.0).lower(x).compile()
     smed, sbest = _best_time(s, x, repeats=repeats)
-    cmed, cbest = _best_time(c, x, repeats=repeats)
+    # The copy writes into its donated input, as a rollout's state update does: a fresh output buffer
+    # each call would time the page faults of new memory instead of the bandwidth.
+    c = jax.jit(lambda v: v * 0.5 + 0.5, donate_argnums=0).lower(x).compile()
+    x = jax.block_until_ready(c(x))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        x = jax.block_until_ready(c(x))
+        times.append(time.perf_counter() - t0)
+    cmed, cbest = statistics.median(times), min(times)
     nbytes = x.size * 4
     return {"array_mib": mib, "sum_bytes_per_s": nbytes / sbest, "copy_bytes_per_s": 2 * nbytes / cbest,
             "sum_bytes_per_s_median": nbytes / smed, "copy_bytes_per_s_median": 2 * nbytes / cmed,
