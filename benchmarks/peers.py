@@ -18,7 +18,8 @@ observation consumed:
 - ``highway-env``: ``highway-v0`` with ``vehicles_count=--vehicles`` (15 Hz simulation, 1 Hz
   policy), one process, or ``gymnasium.vector.AsyncVectorEnv`` with one process per env.
 
-A peer whose package is missing is reported under ``missing`` with the reason, never guessed.
+A peer whose package is missing is reported under ``missing`` with the reason, never guessed; one
+that fails at a setting under ``failed`` (and is not tried at larger ones).
 Within each batch size every variant's timed runs alternate (A B C A B C ...), so a slow spell
 of the machine falls on all alike; each reports the median of ``--repeats`` runs.  A peer's
 grid stops growing once its rate falls below half its best so far (it is past its peak and only
@@ -28,6 +29,7 @@ each peer at the same batch size, and against each peer at its best setting.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import time
@@ -177,19 +179,26 @@ def envpool_variants(num_envs: int, vehicles: int, target_s: float, threads: lis
     return out
 
 
+def _make_highway_env(name: str, config: dict):
+    """One highway-env environment; at module level so a spawned vector-env worker can unpickle it, and
+    importing ``highway_env`` there registers its environments in that process."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401                 (optional peer; importing registers its environments)
+    return gym.make(name, config=config)
+
+
 def highway_env_variants(num_envs: int, vehicles: int, target_s: float) -> list[Variant]:
     """``highway-v0`` at 15 Hz (as HighJax and EnvPool simulate), and at one env also ``highway-fast-v0``,
     highway-env's own fast setting (5 Hz simulation, 3 lanes)."""
-    import gymnasium as gym
-    import highway_env  # noqa: F401                 (optional peer; importing registers its environments)
+    import gymnasium as gym                          # optional peer, as is highway_env (in _make_highway_env)
     out = []
     for name, hz in (("highway-v0", 15), ("highway-fast-v0", 5))[:2 if num_envs == 1 else 1]:
         config = {"vehicles_count": vehicles, "simulation_frequency": hz, "policy_frequency": 1}
         if num_envs == 1:
-            env = gym.make(name, config=config)
+            env = _make_highway_env(name, config)
         else:                                        # spawned, not forked: this process runs JAX's threads
-            env = gym.vector.AsyncVectorEnv([lambda name=name, config=config: gym.make(name, config=config)]
-                                            * num_envs, context="spawn")
+            env = gym.vector.AsyncVectorEnv([functools.partial(_make_highway_env, name, config)] * num_envs,
+                                            context="spawn")
         env.reset(seed=0)
 
         def step(a, env=env):
@@ -256,12 +265,19 @@ def main(argv=None):
                  "envpool": lambda n: envpool_variants(n, args.vehicles, args.target_seconds, threads),
                  "highway-env": lambda n: highway_env_variants(n, args.vehicles, args.target_seconds)}
     measured = [p for p in args.peers if p not in missing]
-    stopped, rows, best = set(), [], {}
+    stopped, rows, best, failed = set(), [], {}, {}
     for n in sorted(set().union(*(grids[p] for p in measured))):
         variants = []
         for p in measured:
             if n in grids[p] and p not in stopped:
-                variants += factories[p](n)
+                try:
+                    variants += factories[p](n)
+                except Exception as e:            # a peer that breaks at one setting is reported, not fatal
+                    if p == "jaxfrenet":
+                        raise
+                    failed[f"{p} at {n} envs"] = f"{type(e).__name__}: {e}"
+                    print(f"{n:6d} envs  {p:11s} failed: {failed[f'{p} at {n} envs']}", flush=True)
+                    stopped.add(p)
         for _ in range(args.repeats):                # alternate: A B C A B C ...
             for v in variants:
                 v.rates.append(v.timed())
@@ -284,7 +300,8 @@ def main(argv=None):
                                             ("gymnasium", "gymnasium"))}
     settings = {"vehicles": args.vehicles, "sim_s_per_step": 1.0, "target_seconds": args.target_seconds,
                 "repeats": args.repeats, "envs": sorted(args.envs), "threads": threads}
-    path = write(args.out, {"settings": settings, "versions": versions, "missing": missing, "rows": rows,
+    path = write(args.out, {"settings": settings, "versions": versions, "missing": missing, "failed": failed,
+                            "rows": rows,
                             "best": {p: _best(rows, p) for p in measured}, "comparison": comparison})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); versions {versions}")

@@ -130,7 +130,9 @@ def peers_section() -> str:
            "repeated runs, the runs at one batch size alternating; vehicle-seconds count the ego.\n"]
     for k, why in p.get("missing", {}).items():
         out.append(f"- not measured: {PEER_LABELS.get(k, k)}: {why}")
-    if p.get("missing"):
+    for k, why in p.get("failed", {}).items():
+        out.append(f"- failed, and not tried at larger batches: {k}: {why}")
+    if p.get("missing") or p.get("failed"):
         out.append("")
     ours = p["best"].get("jaxfrenet")
     out += ["| peer | best setting | loop | env steps/s | vehicle-s per wall s | jaxfrenet's best is |",
