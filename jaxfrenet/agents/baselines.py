@@ -151,9 +151,9 @@ def make_policy(env, env_params, params: BaselineParams | str, perception: str =
         if params not in STYLES:
             raise ValueError(f"unknown baseline style {params!r}; choose one of {sorted(STYLES)}")
         params = STYLES[params]()
-    if not (env.preset == "paper" and env.action_mode == "continuous"):
-        raise ValueError("the baselines drive the paper preset's continuous (v_f, d_f, t_f) mode; "
-                         f"got preset={env.preset!r}, action_mode={env.action_mode!r}")
+    if not env.action_is_trajectory:
+        raise ValueError("the baselines drive trajectory actions (v_f, d_f, t_f), the paper preset's continuous "
+                         f"mode; got preset={env.preset!r}, action_mode={env.action_mode!r}")
     if params.v0 != float(env_params.v_target):
         params = params.replace(v0=float(env_params.v_target))
 
