@@ -219,6 +219,9 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
                 f"the run stopped without saving them; its last good checkpoint is "
                 f"{last.name if last else 'none'} and best.jfc is unchanged. Lower the learning rate or "
                 f"clip gradients, and start a new run")
+        if row.get("invalid_actions", 0) > 0:
+            print(f"warning: chunk {c + 1}: {row['invalid_actions']:.0f} NaN actions a seed (mean) were "
+                  f"replaced by the hold action (metrics.csv: invalid_actions)", file=out)
         episode_log.add(c + 1, metrics)
         if evaluator.validating:
             t = time.perf_counter()

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from jaxfrenet.agents.common import episode_metrics, finish_episode_metrics, gae, linear_schedule, polyak
+from jaxfrenet.training.runlog import chunk_metrics
 
 
 def gae_loop(rewards, values, next_values, terminated, done, gamma, lam):
@@ -61,3 +62,16 @@ def test_episode_metrics_average_only_finished_episodes():
     assert float(m["episode_length"]) == 3.0 and float(m["success_rate"]) == 0.5
     none = finish_episode_metrics(episode_metrics(jax.tree.map(lambda x: x & False if x.dtype == bool else x, info)))
     assert np.isnan(float(none["episode_return"]))
+    assert "invalid_actions" not in m                   # an env that flags none reports none
+
+
+def test_invalid_actions_are_counted_per_batch_and_summed_per_chunk():
+    info = {"episode_done": jnp.zeros((3, 4), bool), "episode_return": jnp.zeros((3, 4)),
+            "episode_length": jnp.zeros((3, 4), jnp.int32), "success": jnp.zeros((3, 4), bool),
+            "invalid_action": jnp.asarray([[True, False, False, True], [False] * 4, [True, True, True, False]])}
+    m = finish_episode_metrics(episode_metrics(info))
+    assert float(m["invalid_actions"]) == 5.0
+    # A chunk of 2 updates x 2 seeds: each seed's total over the chunk, then the seeds' mean.
+    chunk = chunk_metrics({"invalid_actions": np.asarray([[1.0, 0.0], [2.0, 4.0]]),
+                           "episodes": np.ones((2, 2)), "episode_return": np.ones((2, 2))})
+    assert chunk["invalid_actions"] == 3.5

@@ -132,12 +132,16 @@ def episode_metrics(info) -> dict:
     Returns:
       ``{"episodes": n, "episode_return_sum": ..., "episode_length_sum": ...,
       "success_sum": ...}`` -- combine over updates, then divide by ``episodes``
-      (:func:`finish_episode_metrics`).
+      (:func:`finish_episode_metrics`) -- and, where the env flags them
+      (``info["invalid_action"]``, a NaN action replaced by the hold action),
+      ``"invalid_actions"``: how many of the batch's actions were invalid.
     """
     done = info["episode_done"].astype(jnp.float32)
     out = {"episodes": done.sum()}
     for k in EPISODE_KEYS:
         out[k + "_sum"] = (done * info[k].astype(jnp.float32)).sum()
+    if "invalid_action" in info:
+        out["invalid_actions"] = info["invalid_action"].astype(jnp.float32).sum()
     return out
 
 
@@ -149,6 +153,8 @@ def finish_episode_metrics(sums: dict) -> dict:
     for k in EPISODE_KEYS:
         out[k] = jnp.where(n > 0, sums[k + "_sum"] / safe, jnp.nan)
     out["success_rate"] = out.pop("success")
+    if "invalid_actions" in sums:
+        out["invalid_actions"] = sums["invalid_actions"]
     return out
 
 

@@ -38,7 +38,7 @@ EPISODE_COLUMNS = ("episode_return", "episode_length", "success_rate")
 
 
 def chunk_metrics(metrics: dict) -> dict:
-    """Means over a chunk's updates and seeds (episode statistics weighted by episodes)."""
+    """Means over a chunk's updates and seeds (episode statistics weighted by episodes; counts summed)."""
     out = {}
     episodes = np.asarray(metrics.get("episodes", np.zeros(1)), np.float64)
     per_seed_ep = episodes.sum(axis=0)
@@ -55,6 +55,8 @@ def chunk_metrics(metrics: dict) -> dict:
             out[k] = float(v[-1].mean())
         elif k == "episodes":
             out[k] = float(per_seed_ep.mean())
+        elif k == "invalid_actions":      # a count: the chunk's total, per seed, then the seeds' mean
+            out[k] = float(v.sum(axis=0).mean())
         else:
             with np.errstate(all="ignore"):
                 out[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
