@@ -74,12 +74,12 @@ def parse(args) -> dict:
             raise C.ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. ddpg=runs/ddpg-s0")
         if key not in DEFAULTS:
             raise C.ConfigError(f"unknown key {key!r}: allowed keys are {', '.join(DEFAULTS)}"
-                                + C._suggest(key, DEFAULTS))
+                                + C.suggest(key, DEFAULTS))
         values[key] = value
     values["only"] = [x.strip() for x in values["only"].split(",") if x.strip()]
     for x in values["only"]:
         if x not in FIGURES:
-            raise C.ConfigError(f"bad value {x!r} in only: choose from {', '.join(FIGURES)}" + C._suggest(x, FIGURES))
+            raise C.ConfigError(f"bad value {x!r} in only: choose from {', '.join(FIGURES)}" + C.suggest(x, FIGURES))
     if values["scene"] not in CASE_STUDIES:
         raise C.ConfigError(f"bad value {values['scene']!r} for scene: one of {', '.join(CASE_STUDIES)}")
     if values["gif_baseline"] not in BL.STYLES:

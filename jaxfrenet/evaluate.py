@@ -97,7 +97,7 @@ def _parse(args):
     allowed = {"agents": "", "scenarios": "development", "num_scenarios": "1000", "out_dir": "eval",
                "seed": str(EVAL_SEED), "render": "false", "resamples": str(S.NUM_RESAMPLES),
                "env.realism": "ideal", "baseline_perception": "auto"}
-    env_fields = C._env_params_fields()
+    env_fields = C.env_params_fields()
     values, env_overrides = dict(allowed), {}
     for a in args:
         if "=" not in a:
@@ -106,12 +106,12 @@ def _parse(args):
         if k.startswith("env.params."):
             name = k[len("env.params."):]
             if name not in env_fields:
-                raise C.ConfigError(f"unknown environment parameter {name!r}" + C._suggest(name, env_fields))
+                raise C.ConfigError(f"unknown environment parameter {name!r}" + C.suggest(name, env_fields))
             env_overrides[name] = _parse_value(k, v, env_fields[name])
             continue
         if k not in allowed:
             raise C.ConfigError(f"unknown key {k!r}: allowed keys are {', '.join(allowed)}, env.params.<name>"
-                                + C._suggest(k, allowed))
+                                + C.suggest(k, allowed))
         values[k] = v
     if not values["agents"]:
         raise C.ConfigError("agents is required, e.g. agents=safe,agile,ddpg:runs/a")
@@ -127,11 +127,11 @@ def _parse(args):
         raise C.ConfigError(f"bad value {values['render']!r} for render: true or false")
     if values["env.realism"] not in REALISM:
         raise C.ConfigError(f"bad value {values['env.realism']!r} for env.realism: choose one of "
-                            f"{', '.join(REALISM)}" + C._suggest(values["env.realism"], REALISM))
+                            f"{', '.join(REALISM)}" + C.suggest(values["env.realism"], REALISM))
     perceptions = ("auto",) + BL.PERCEPTION
     if values["baseline_perception"] not in perceptions:
         raise C.ConfigError(f"bad value {values['baseline_perception']!r} for baseline_perception: choose one of "
-                            f"{', '.join(perceptions)}" + C._suggest(values["baseline_perception"], perceptions))
+                            f"{', '.join(perceptions)}" + C.suggest(values["baseline_perception"], perceptions))
     values["env_overrides"] = env_overrides
     agents = []
     for spec in values["agents"].split(","):
@@ -142,7 +142,7 @@ def _parse(args):
         parts = spec.split(":")
         if len(parts) not in (2, 3) or not parts[0] or not parts[1]:
             raise C.ConfigError(f"bad agent {spec!r}: use a baseline name ({', '.join(BASELINES + tuple(RANDOM))}) "
-                                "or label:run_dir" + C._suggest(spec, BASELINES + tuple(RANDOM)))
+                                "or label:run_dir" + C.suggest(spec, BASELINES + tuple(RANDOM)))
         which = parts[2] if len(parts) == 3 else "best"
         if which not in ("best", "last"):
             raise C.ConfigError(f"bad agent {spec!r}: the checkpoint is best or last, not {which!r}")
@@ -169,7 +169,7 @@ def _scenario_names(text: str) -> list[str]:
                     raise C.ConfigError(str(e)) from None
             else:
                 raise C.ConfigError(f"bad value {one!r} for scenarios: choose one of {', '.join(SCENARIO_SETS)}"
-                                    + C._suggest(one, SCENARIO_SETS) + " (several: comma-separated)")
+                                    + C.suggest(one, SCENARIO_SETS) + " (several: comma-separated)")
             if one not in names:
                 names.append(one)
     return names

@@ -11,7 +11,7 @@ from jaxfrenet.env.state import EnvParams
 
 def test_every_config_field_explains_itself_in_one_line_of_help():
     for cls in [C.TrainConfig, C.EnvConfig, EnvParams, EncoderConfig] + [spec.config for spec in LEARNERS.values()]:
-        helps = C._field_help(cls)
+        helps = C.field_help(cls)
         for f in dataclasses.fields(cls):
             assert helps.get(f.name), f"{cls.__name__}.{f.name} has no docstring"
             assert "\n" not in helps[f.name], f"{cls.__name__}.{f.name}'s docstring is not one line"
