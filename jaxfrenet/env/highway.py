@@ -103,9 +103,7 @@ from jaxfrenet.env import actions, dynamics
 from jaxfrenet.env import traffic as traffic_lib
 from jaxfrenet.env import observation as obs_lib
 from jaxfrenet.env.actions import Space
-from jaxfrenet.env.batching import SingleEnvCalls, env_slice, split_key
-from jaxfrenet.env.batching import as_batch_of_one as _as_batch_of_one  # noqa: F401  (render/, wrappers/ import it from here)
-from jaxfrenet.env.batching import select_env as _select_env
+from jaxfrenet.env.batching import SingleEnvCalls, env_slice, select_env, split_key
 from jaxfrenet.env.presets import PRESETS, Options, Preset, get_preset
 from jaxfrenet.env.scenarios import make_ego, padded_traffic
 from jaxfrenet.env.sharding import shard_batch_first, shard_state
@@ -303,7 +301,7 @@ class HighwayEnv(SingleEnvCalls):
         fresh = dynamics.new_state(opts, fresh, params, gate)
         # Computed only where a caller uses it (jit drops unused outputs).
         info["final_state_features"] = self.state_features(next_state, params)
-        next_state = shard_state(_select_env(done, fresh, next_state), mesh, axis)
+        next_state = shard_state(select_env(done, fresh, next_state), mesh, axis)
         info["final_obs"] = obs
         info = shard_batch_first(info, mesh, axis)
         reward, terminated, truncated = shard_batch_first((reward, terminated, truncated), mesh, axis)

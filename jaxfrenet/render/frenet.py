@@ -71,13 +71,13 @@ def _decide_and_step(key, state, obs, params, *, env, policy):
     """One decision and simulator step, keyed like ``evaluate_policy``'s scan, without the auto-reset.
 
     ``step_batch`` splits its key into the step's and the reset's; the step
-    proper (``_step``) with the first half is the same step, and its state is
+    proper (``step_env_batch``) with the first half is the same step, and its state is
     the one the episode ended in rather than a fresh one.
     """
     k_act, k_env = jax.random.split(key)
     action = policy(state, obs, k_act)
     k_step, _ = jax.random.split(k_env)
-    obs, nxt, _, terminated, truncated, info, _ = env._step(k_step, state, action, params)
+    obs, nxt, _, terminated, truncated, info = env.step_env_batch(k_step, state, action, params)
     return obs, nxt, terminated | truncated, info
 
 

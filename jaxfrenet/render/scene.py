@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfrenet.agents import baselines as BL
-from jaxfrenet.env.highway import _as_batch_of_one, env_slice
+from jaxfrenet.env.batching import as_batch_of_one, env_slice
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.planner import candidate_grid, evaluate_candidates
 from jaxfrenet.sim.polynomials import polyval
@@ -97,7 +97,7 @@ def draw_scene(env, state, index: int = 0, *, ax=None, window=(-30.0, 110.0), sh
     """
     plt = _plt()
     if np.ndim(state.step) == 0:                  # one environment: make it a batch of one
-        state, index = _as_batch_of_one(state), 0
+        state, index = as_batch_of_one(state), 0
     one = env_slice(state, index)
     ego, tr = one.ego, one.traffic
     s_e, d_e = float(ego.s), float(ego.d)
@@ -175,7 +175,7 @@ def planning_step(env):
 
 
 def _draw_candidates(ax, view, env, state, index, baseline):
-    state = _as_batch_of_one(env_slice(state, index))
+    state = as_batch_of_one(env_slice(state, index))
     chosen, _, (v_f, d_f, t_f, on_road), (_, ok, lon, lat), _ = planning_step(env)(state, baseline)
     ego = state.ego
     index = 0

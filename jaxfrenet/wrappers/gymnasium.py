@@ -54,7 +54,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from jaxfrenet.env.highway import HighwayEnv, _select_env
+from jaxfrenet.env.batching import select_env
+from jaxfrenet.env.highway import HighwayEnv
 
 __all__ = ["HighwayVectorEnv", "HighwayGymEnv", "to_gym_space", "ENV_ID"]
 
@@ -146,7 +147,7 @@ class _Core:
             if hold is not None:
                 # Keep the state where ``hold`` [B]: NEXT_STEP autoreset shows the
                 # already-reset state for one more step.
-                next_state = _select_env(hold, state, next_state)
+                next_state = select_env(hold, state, next_state)
             # Only what the adapters return, so XLA drops the rest (per-tick traces, state features).
             info = {k: info[k] for k in _INFO_KEYS + ("reward_terms", "final_obs")}
             return obs, next_state, reward, terminated, truncated, info

@@ -28,7 +28,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxfrenet.env.highway import HighwayEnv, _as_batch_of_one, env_slice
+from jaxfrenet.env.batching import as_batch_of_one, env_slice
+from jaxfrenet.env.highway import HighwayEnv
 
 try:                                             # optional: pip install "jaxfrenet[gymnax]"
     from gymnax.environments import environment as _gymnax_env
@@ -129,13 +130,13 @@ class GymnaxHighway(_Base):
     def step_env(self, key, state, action, params):
         """One step without auto-reset: ``(obs, state, reward, terminated, info)``."""
         obs, state, reward, terminated, truncated, info = self.env.step_env_batch(
-            key, _as_batch_of_one(state), jnp.asarray(action)[None], params)
+            key, as_batch_of_one(state), jnp.asarray(action)[None], params)
         first = lambda x: x[0]
         info = {**jax.tree.map(first, info), "truncated": truncated[0]}
         return obs[0], env_slice(state, 0), reward[0], terminated[0], info
 
     def get_obs(self, state, params=None, key=None):
-        return self.env.observe(_as_batch_of_one(state))[0]
+        return self.env.observe(as_batch_of_one(state))[0]
 
 
 def make(preset: str = "paper", action_mode: str = "continuous", *, step_api: str = "classic", **env_kwargs):
