@@ -197,7 +197,7 @@ def _learned(label, run_dirs, which, overrides, metric_params=None, realism=None
         if C.sweep_grid(cfg):
             raise C.ConfigError(f"{run_dir} is a sweep of {len(C.sweep_grid(cfg))} configurations, which one agent "
                                 "cannot pool; its summary.json ranks them (R.load_agent loads one member)")
-        env, params, module, acfg = built
+        env, params, spec, acfg = built
         if first is None:
             first = (cfg, built)
         else:
@@ -208,7 +208,7 @@ def _learned(label, run_dirs, which, overrides, metric_params=None, realism=None
                 raise C.ConfigError(f"agent {label!r} pools runs of different configurations: {run_dirs[0]} and "
                                     f"{run_dir} differ beyond their seeds")
         states += [jax.tree.map(lambda x, i=i: x[i], st) for i in range(int(cfg.num_seeds))]
-    cfg, (env, params, module, acfg) = first
+    cfg, (env, params, spec, acfg) = first
     if realism is not None and realism != cfg.env.get("realism", "ideal"):
         # The trained policy, driven in the other world: that realism's env and its traced parameters.
         cfg = OmegaConf.merge(cfg, {"env": {"realism": realism}})
@@ -217,14 +217,14 @@ def _learned(label, run_dirs, which, overrides, metric_params=None, realism=None
     params = C.checked_params(params.replace(**overrides))
 
     def make_act(agent):
-        act = module.make_policy(agent, acfg, env, deterministic=True)
+        act = spec.make_policy(agent, acfg, env, deterministic=True)
         return lambda s, obs, key: act(obs, key)
 
     scores = make_evaluator(env, params, make_act, metric_params=metric_params)
     return Agent(label, "learned", env, params,
                  lambda state, obs, key, p=None: [scores(a, state, obs, key, p) for a in states],
                  runs=tuple(str(d) for d in run_dirs), command=C.command_line(cfg),
-                 policy=lambda s, obs, key, act=module.make_policy(states[0], acfg, env): act(obs, key))
+                 policy=lambda s, obs, key, act=spec.make_policy(states[0], acfg, env): act(obs, key))
 
 
 def realism_params(realism: str) -> dict:

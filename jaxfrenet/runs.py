@@ -222,7 +222,7 @@ def policy_state(state, batch_dims: int = 1):
 def load_run(run_dir, which: str = "best"):
     """Every seed's policy state of a run directory, for evaluation.
 
-    Returns ``(states, cfg, (env, env_params, module, algo_config))`` where
+    Returns ``(states, cfg, (env, env_params, spec, algo_config))`` where
     ``states`` is the checkpoint's runner state with a leading seed axis of
     ``cfg.num_seeds`` (of every member of a sweep, configuration-major; its
     replay buffers cut to zero slots) and ``cfg`` the
@@ -234,13 +234,13 @@ def load_run(run_dir, which: str = "best"):
     path = chosen_checkpoint(run_dir, which)
     if path is None:
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")
-    env, params, module, acfg, learner = build(cfg)
+    env, params, spec, acfg, learner = build(cfg)
     # A sweep's members differ from seeds only in traced hyper-parameters: the shapes are the seeds'.
     template = jax.eval_shape(jax.vmap(learner.init), member_keys(cfg))
     if path.name == "best.jfc":
         template = policy_state(template)
     state, meta = load_checkpoint(path, template)
-    return policy_state(state), cfg, (env, params, module, acfg)
+    return policy_state(state), cfg, (env, params, spec, acfg)
 
 
 def chosen_checkpoint(run_dir, which: str = "best") -> Path | None:
@@ -259,12 +259,12 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
     ``seed_index`` picks one of a ``num_seeds`` run's seeds (of a sweep: member
     ``config * num_seeds + seed``).
     """
-    states, cfg, (env, params, module, acfg) = load_run(run_dir, which)
+    states, cfg, (env, params, spec, acfg) = load_run(run_dir, which)
     if not 0 <= seed_index < num_members(cfg):
         raise CheckpointError(f"run {run_dir} trained {num_members(cfg)} member(s) (seeds, times a sweep's "
                               f"configurations): seed_index {seed_index} is out of range")
     one = jax.tree.map(lambda x: x[seed_index], states)
-    act = module.make_policy(one, acfg, env, deterministic=deterministic)
+    act = spec.make_policy(one, acfg, env, deterministic=deterministic)
     return (lambda s, obs, key: act(obs, key)), env, params, cfg
 
 

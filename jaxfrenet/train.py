@@ -1,6 +1,6 @@
 """``python -m jaxfrenet.train``: train an agent from the command line.
 
-    python -m jaxfrenet.train algo=ddpg                 # the default job: ~7 min on 2 CPU cores
+    python -m jaxfrenet.train algo=ddpg                 # the default job
     python -m jaxfrenet.train algo=ppo env.preset=reference num_envs=1024 total_timesteps=2e6 \\
         seed=3 num_seeds=4 run_dir=runs/x algo.learning_rate=3e-4
     python -m jaxfrenet.train resume=runs/x             # continue from the last checkpoint
@@ -111,7 +111,7 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
 def _train(cfg, resuming, out, stop, watchdog) -> dict:
     run_dir = Path(cfg.run_dir)
     mesh = C.make_mesh(cfg)
-    env, params, module, acfg, learner = R.build(cfg, mesh)
+    env, params, spec, acfg, learner = R.build(cfg, mesh)
     num_updates = learner.num_updates
     if num_updates < 1:
         raise C.ConfigError(f"total_timesteps={acfg.total_timesteps} is less than one update "
@@ -122,7 +122,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     num_chunks = math.ceil(num_updates / chunk)
     if C.sweep_grid(cfg):
         # Every configuration x seed in one program; shapes as for that many seeds.
-        sweep = SW.Sweep(cfg, module, acfg, env, params)
+        sweep = SW.Sweep(cfg, spec, acfg, env, params)
         keys, init_all, update_all, guard = sweep.keys, sweep.init, sweep.update, sweep.refusing_structure
     else:
         sweep = None
@@ -181,7 +181,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
                    unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr,
                    desc=f"{cfg.algo_name}/{cfg.env.preset}")
 
-    evaluator = Evaluator(cfg, env, params, module, acfg, num_chunks, members)
+    evaluator = Evaluator(cfg, env, params, spec, acfg, num_chunks, members)
     best_agent = None                              # the policy state of best.jfc, once this process wrote it
 
     def checkpoint(c, wall):

@@ -141,7 +141,7 @@ def test_target_probe_acts_on_the_observation_through_the_conv_encoder():
     env = probes.AsTimeSeries(probes.Target())
     config = changed(CFG, network="auto", conv_kernel=2, conv_stride=1, conv_features=8,
                    ego_conv_features=4, conv_hidden=(32,), total_timesteps=16 * 1600,
-                   anneal_lr=True)    # 16 * 800 missed one target by 0.101 on an Intel Xeon
+                   anneal_lr=True)    # half these steps can leave one target just outside atol=0.1
     _, rs, _ = _trained(env, config)
     assert rs.buffer.data.obs.dtype == jnp.float16 and rs.buffer.data.obs.shape[1:] == (3, 2)
     assert "vehicle_conv" in rs.actor_params["params"]["encoder"]

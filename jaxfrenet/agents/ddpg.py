@@ -223,7 +223,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     # after the other; a single critic keeps plain DDPG's parameters (and its
     # checkpoints).  (Stacking the pair and vmapping the critic over it
     # deadlocks XLA-CPU under vmap over seeds, like the DQN case in
-    # jaxfrenet/__init__.py, even with that workaround.)
+    # jaxfrenet/xla_flags.py, even with that workaround.)
     def q_values(critic_params, obs, action):
         """``[num_critics, B]``: every critic's Q."""
         if num_critics == 1:

@@ -27,7 +27,7 @@ class Evaluator:
 
     FIELDS = ("speed", "safety", "comfort", "average", "success_rate", "mean_return")
 
-    def __init__(self, cfg, env, params, module, acfg, num_chunks: int, num_members: int):
+    def __init__(self, cfg, env, params, spec, acfg, num_chunks: int, num_members: int):
         # A sweep's members are scored as seeds: the policy does not depend on the swept values.
         self.env, self.params, self.num_seeds = env, params, num_members
         self.validating = int(cfg.validation_scenarios) > 0
@@ -39,7 +39,7 @@ class Evaluator:
         self.num_validation = int(cfg.validation_scenarios)
 
         def make_act(agent):
-            act = module.make_policy(agent, acfg, env, deterministic=True)
+            act = spec.make_policy(agent, acfg, env, deterministic=True)
             return lambda s, obs, key: act(obs, key)
 
         self.scores = make_evaluator(env, params, make_act)
