@@ -5,17 +5,36 @@ for the Long-term Short-term Planning on the Frenet Space" (arXiv 2011.13098)
 with a pure-functional, jit/vmap-compiled simulator.
 
 The public face: the environment (:class:`HighwayEnv`, :class:`EnvParams`,
-:class:`EnvState`, :data:`PRESETS`) and the library evaluation
-(:func:`evaluate_policy`).  Importing jaxfrenet imports jax and flax, not the
-front ends' omegaconf, matplotlib or tqdm, and sets no XLA flags
+:class:`EnvState`, :data:`PRESETS`), the learner registry (``LEARNERS``,
+``get_learner``, from :mod:`jaxfrenet.agents.registry`) and the library
+evaluation (:func:`evaluate_policy`).  Importing jaxfrenet imports jax and
+flax, not the learners' optax and distrax (the registry loads them on first
+use of ``jaxfrenet.LEARNERS`` or ``jaxfrenet.get_learner``), nor the front
+ends' omegaconf, matplotlib or tqdm, and sets no XLA flags
 (:mod:`jaxfrenet.xla_flags`, ``docs/known-issues.md``).
 """
+import importlib
+
 from jaxfrenet.env import PRESETS, EnvParams, EnvState, HighwayEnv
 from jaxfrenet.evaluation import evaluate_policy
 
-# The learner registry (jaxfrenet.agents) joins the public face here.  Where it imports the
-# learners (optax, distrax), serve it through a module-level __getattr__ so that a bare
-# `import jaxfrenet` stays as light as above.
+# Served from jaxfrenet.agents.registry by __getattr__: the registry imports every learner,
+# and with them optax and distrax, which a bare `import jaxfrenet` leaves out.
+_REGISTRY_NAMES = ("LEARNERS", "get_learner")
 
 __version__ = "0.1.0"
-__all__ = ["HighwayEnv", "EnvParams", "EnvState", "PRESETS", "evaluate_policy", "__version__"]
+__all__ = ["HighwayEnv", "EnvParams", "EnvState", "PRESETS", "LEARNERS", "get_learner", "evaluate_policy",
+           "__version__"]
+
+
+def __getattr__(name: str):
+    """``jaxfrenet.LEARNERS`` and ``jaxfrenet.get_learner``, importing the registry on first use."""
+    if name in _REGISTRY_NAMES:
+        value = getattr(importlib.import_module("jaxfrenet.agents.registry"), name)
+        globals()[name] = value         # later look-ups find it without this function
+        return value
+    raise AttributeError(f"module 'jaxfrenet' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_REGISTRY_NAMES))
