@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet import xla_flags
 
 __all__ = ["export_policy", "load_exported", "main"]
 
@@ -99,6 +100,7 @@ def _parse(args):
 
 
 def main(argv=None) -> int:
+    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or any(a in ("-h", "--help", "help") for a in args):
         print(USAGE)

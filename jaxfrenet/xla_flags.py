@@ -4,8 +4,9 @@ XLA-CPU (jaxlib 0.10) can deadlock -- every thread parked, the computation never
 finishing -- when its concurrency-optimised thunk scheduler runs some of our
 programs: double DQN on the reference preset with ``num_seeds >= 2`` and 128 or
 256 envs hangs in its first chunk.  The other scheduler runs them all, with
-bit-identical results.  ``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``, the
-benchmarks (``python -m benchmarks...``) and the tests call
+bit-identical results.  ``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``,
+``python -m jaxfrenet.export``, ``python -m jaxfrenet.render``, the benchmarks
+(``python -m benchmarks...``) and the tests call
 :func:`disable_concurrency_optimized_scheduler` first thing; importing jaxfrenet changes nothing.
 
 XLA reads ``XLA_FLAGS`` once, when its CPU backend starts (the first JAX computation of

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet import xla_flags
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.render.drive import check_scenario, gif_from_run
 
@@ -62,6 +63,7 @@ def parse(args) -> dict:
 
 
 def main(argv=None) -> int:
+    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or any(a in ("-h", "--help", "help") for a in args):
         print(USAGE)
