@@ -20,10 +20,10 @@ def test_every_config_field_explains_itself_in_one_line_of_help():
 
 
 def test_ddpg_demonstrators_the_command_line_refuses():
-    """A custom demonstrator comes only from Python; the baselines drive only the paper preset."""
+    """A custom demonstrator comes only from Python; the baselines drive only trajectory actions."""
     with pytest.raises(C.ConfigError, match="custom takes a demonstrator passed to make_learner"):
         C.parse(["algo=ddpg", "algo.demo=custom"])
-    with pytest.raises(C.ConfigError, match="not env.preset=reference's; choose auto or none"):
+    with pytest.raises(C.ConfigError, match="env.preset=reference with action mode continuous; choose auto or none"):
         C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=safe"])
     assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "none"      # the default
     assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=auto"])).demo == "auto"

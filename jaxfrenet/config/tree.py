@@ -232,10 +232,11 @@ def check_ranges(cfg: DictConfig):
     demo = getattr(acfg, "demo", "none")       # DDPG's demonstrator (the env decides what auto is)
     need(demo != "custom", "algo.demo", "custom takes a demonstrator passed to make_learner from Python; "
          "choose auto, none, safe or agile")
-    need(demo in ("auto", "none") or (cfg.env.preset == "paper" and mode == "continuous"), "algo.demo",
-         f"the baselines demonstrate the paper preset's continuous trajectories, not env.preset="
-         f"{cfg.env.preset}'s; choose auto or none")
-    env_params(cfg, make_env(cfg))             # every env.params value in its physical range
+    env = make_env(cfg)
+    need(demo in ("auto", "none") or env.action_is_trajectory, "algo.demo",
+         f"the baselines demonstrate trajectory actions (the paper preset's continuous mode), not "
+         f"env.preset={cfg.env.preset} with action mode {mode}; choose auto or none")
+    env_params(cfg, env)                       # every env.params value in its physical range
 
 
 def _action_mode(cfg) -> str:
