@@ -25,7 +25,7 @@ from jaxfrenet import config as C
 from jaxfrenet import metrics as M
 from jaxfrenet import runs as R
 from jaxfrenet import stats as S
-from jaxfrenet import xla_flags
+from jaxfrenet import commands
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import REALISM, REALISTIC, HighwayEnv
 from jaxfrenet.env.scenarios import scenario_seed
@@ -344,17 +344,12 @@ def compare(agents: str, scenarios: str = "development", num_scenarios: int = 10
 
 def main(argv=None) -> int:
     """``python -m jaxfrenet.evaluate``: the exit status (0; 2 for bad input or no arguments)."""
-    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
-    args = sys.argv[1:] if argv is None else list(argv)
-    if not args or any(a in ("-h", "--help", "help") for a in args):
-        print(USAGE)
-        return 0 if args else 2
-    try:
-        values, agents = _parse(args)
-        run(values, agents)
-    except (C.ConfigError, R.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return commands.run(argv, USAGE, _main)
+
+
+def _main(args: list[str]) -> int:
+    values, agents = _parse(args)
+    run(values, agents)
     return 0
 
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
-from jaxfrenet import xla_flags
+from jaxfrenet import commands
 
 __all__ = ["export_policy", "load_exported", "main"]
 
@@ -100,17 +100,12 @@ def _parse(args):
 
 
 def main(argv=None) -> int:
-    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
-    args = sys.argv[1:] if argv is None else list(argv)
-    if not args or any(a in ("-h", "--help", "help") for a in args):
-        print(USAGE)
-        return 0 if args else 2
-    try:
-        run_dir, out, which, seed_index, platforms = _parse(args)
-        path = export_policy(run_dir, out, which=which, seed_index=seed_index, platforms=platforms)
-    except (C.ConfigError, R.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return commands.run(argv, USAGE, _main)
+
+
+def _main(args: list[str]) -> int:
+    run_dir, out, which, seed_index, platforms = _parse(args)
+    path = export_policy(run_dir, out, which=which, seed_index=seed_index, platforms=platforms)
     print(f"wrote {path} and {path.with_name('policy.json')}")
     return 0
 

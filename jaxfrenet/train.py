@@ -42,7 +42,7 @@ from tqdm import tqdm
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
-from jaxfrenet import xla_flags
+from jaxfrenet import commands
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
 from jaxfrenet.training.summary import finish, one_line
@@ -279,23 +279,16 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m jaxfrenet.train``: the exit status (0; 2 bad input; 3 diverged; 124 hung; 128 + signal)."""
-    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
-    args = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help", "help") for a in args):
-        print(C.help_text())
-        return 0
+    return commands.run(argv, C.help_text, _main, needs_args=False)
+
+
+def _main(args: list[str]) -> int:
     if any(a.replace(" ", "") in ("distributed=true", "distributed=True") for a in args):
         # Before anything touches a JAX backend: one process per host, the same command everywhere.
         jax.distributed.initialize()
     try:
         cfg, resuming = resolve(args)
         summary = train(cfg, resuming)
-    except C.ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except R.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("aborted (second Ctrl-C): no checkpoint written for the chunk in flight", file=sys.stderr)
         return 130

@@ -10,8 +10,7 @@ import sys
 from pathlib import Path
 
 from jaxfrenet import config as C
-from jaxfrenet import runs as R
-from jaxfrenet import xla_flags
+from jaxfrenet import commands
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.render.drive import check_scenario, gif_from_run
 
@@ -63,17 +62,12 @@ def parse(args) -> dict:
 
 
 def main(argv=None) -> int:
-    xla_flags.disable_concurrency_optimized_scheduler()    # before any JAX computation of the process
-    args = sys.argv[1:] if argv is None else list(argv)
-    if not args or any(a in ("-h", "--help", "help") for a in args):
-        print(USAGE)
-        return 0 if args else 2
-    try:
-        values = parse(args)
-        path = gif_from_run(values.pop("run_dir"), values.pop("out"), **values)
-    except (C.ConfigError, R.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return commands.run(argv, USAGE, _main)
+
+
+def _main(args: list[str]) -> int:
+    values = parse(args)
+    path = gif_from_run(values.pop("run_dir"), values.pop("out"), **values)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
     return 0
 
