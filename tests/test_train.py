@@ -78,6 +78,7 @@ def test_help_lists_every_key_with_its_default():
     (["select_by=averge"], "choose one of auto, average, return, success (did you mean average?)"),
     (["env.params.max_steps=-5"], "bad env.params.max_steps: must be >= 1, got -5"),
     (["seed=4294967301"], "must lie in [0, 2**32)"),
+    (["total_timesteps=3000000000"], "overflow the learners' int32 step counters"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert_one_line_error(train(args), expected)

@@ -229,6 +229,10 @@ def check_ranges(cfg: DictConfig):
         acfg = algo_config(cfg)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"bad algo setting: {e}") from e
+    # The learners count env steps and updates in int32 (JAX's default integer): past 2**31 they would wrap.
+    need(acfg.total_timesteps < 2 ** 31, "total_timesteps",
+         f"{acfg.total_timesteps} env steps a seed overflow the learners' int32 step counters; "
+         f"train at most {2 ** 31 - 1} a seed")
     demo = getattr(acfg, "demo", "none")       # DDPG's demonstrator (the env decides what auto is)
     need(demo != "custom", "algo.demo", "custom takes a demonstrator passed to make_learner from Python; "
          "choose auto, none, safe or agile")
