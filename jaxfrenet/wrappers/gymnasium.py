@@ -347,7 +347,7 @@ class HighwayGymEnv(gym.Env):
 
 def _render_rgb(env, state, index) -> np.ndarray:
     """An RGB image (H, W, 3) uint8 of environment ``index``."""
-    from jaxfrenet import render
+    from jaxfrenet import render       # imports matplotlib (~0.4 s): only an env that renders pays for it
     plt = render._plt()
     fig, ax = plt.subplots(figsize=(8, 2.4), dpi=80)
     render.draw_scene(env, state, index, ax=ax)
