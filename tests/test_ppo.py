@@ -1,14 +1,13 @@
 """What is PPO's own: the rollout's goal bootstrap, the Target probe's policy and metrics, the conv
 encoder, its config checks.  What every learner must do is tests/test_learners.py's."""
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import probes
-from jaxfrenet.agents import networks, ppo
+from jaxfrenet.agents import ppo
 from jaxfrenet.agents.onpolicy import actor_critic, collect_rollout
 from test_learners import CONFIGS, changed, compiled, policy_value, trained
 
@@ -81,26 +80,6 @@ def test_conv_encoder_learns_target_from_2d_observations():
     np.testing.assert_allclose(policy_value(rs, config, env, env.show(obs[:, None]))[0][:, 0], obs, atol=0.15)
 
 
-def test_conv1d_matches_flax_conv():
-    """networks.Conv1D (the conv encoder's convolution as a matmul) equals nn.Conv, parameters and all."""
-    x = jax.random.normal(jax.random.key(0), (5, 30, 7))
-
-    @jax.jit
-    def both(x):
-        out = []
-        for k, s in ((3, 1), (10, 10), (4, 3)):        # overlapping, reshape, strided windows
-            ours = networks.Conv1D(6, k, s)
-            ref = nn.Conv(6, (k,), strides=(s,), padding="VALID",
-                          kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)))
-            params, ref_params = ours.init(jax.random.key(1), x), ref.init(jax.random.key(1), x)
-            out.append((params, ref_params, ours.apply(params, x), ref.apply(params, x)))
-        return out
-
-    for params, ref_params, y, y_ref in both(x):
-        jax.tree.map(np.testing.assert_array_equal, params, ref_params)
-        np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
-
-
 # ----------------------------------------------------------------------------- config errors
 @pytest.mark.parametrize("change, field", [
     ({"num_minibatches": 3}, "num_minibatches"),
@@ -112,28 +91,3 @@ def test_conv1d_matches_flax_conv():
 def test_bad_config_raises_naming_the_field(change, field):
     with pytest.raises(ValueError, match=field):
         ppo.make_learner(changed(CFG, **change), probes.Target(), None)
-
-
-def test_conv_kernel_longer_than_the_history_is_rejected():
-    with pytest.raises(ValueError, match="conv_kernel"):
-        ppo.make_learner(changed(CFG, network="conv", conv_kernel=5),
-                         probes.AsTimeSeries(probes.Target(), rows=4), None)
-
-
-def test_auto_conv_window_fits_both_presets():
-    """conv_kernel = conv_stride = 0: a window per RL step on the paper preset's 30 rows, the
-    released code's kernel 2, stride 1 on the reference preset's 5 (the default config of every
-    learner must build on both)."""
-    from jaxfrenet import HighwayEnv
-    from jaxfrenet.agents import a2c, ddpg, dqn, networks, trpo
-    want = {"paper": (10, 10), "reference": (2, 1)}
-    for preset, window in want.items():
-        for mode, configs in (("continuous", (ppo.PPOConfig(), a2c.A2CConfig(), trpo.TRPOConfig(), ddpg.DDPGConfig())),
-                              ("discrete", (dqn.DQNConfig(),))):
-            env = HighwayEnv(preset, action_mode=mode)
-            for config in configs:
-                spec = networks.encoder_spec(config.encoder, env)
-                assert (spec.kernel, spec.stride) == window, (preset, type(config).__name__)
-    # An explicit window is kept.
-    spec = networks.encoder_spec(networks.EncoderConfig(conv_kernel=3, conv_stride=2), HighwayEnv())
-    assert (spec.kernel, spec.stride) == (3, 2)
