@@ -1,6 +1,13 @@
-"""Run-directory files: checkpoint format versions, the software record, concurrent writers."""
+"""Run-directory files: checkpoint format versions, the software record, concurrent writers, killed writers."""
 import json
+import random
+import signal
+import subprocess
+import sys
+import textwrap
 import threading
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -75,3 +82,94 @@ def test_a_bad_saved_config_is_named_when_an_agent_is_loaded(tmp_path, text, mes
         (tmp_path / "config.yaml").write_text(text)
     with pytest.raises(C.ConfigError, match=message):
         R.load_agent(tmp_path)
+
+
+# The writer of the fault-injection test: it resumes from the run dir as `train resume=` does (the run-dir
+# lock, which removes stale temporaries, then latest_checkpoint and load_checkpoint with a template), then
+# writes checkpoint k = _state(k) and rotates the periodic ones as train's checkpoint() does, forever,
+# printing "saved k" once checkpoint k and the rotation are complete.
+_WRITER = textwrap.dedent("""
+    import sys
+    from pathlib import Path
+    import numpy as np
+    from jaxfrenet import runs as R
+    from jaxfrenet.training.safety import RunDirLock
+    sys.path.insert(0, sys.argv[2])
+    from test_runs import _state, _assert_is_state
+
+    run_dir, keep = Path(sys.argv[1]), 2
+    stale = len(list(run_dir.glob("checkpoints/*.tmp")))
+    with RunDirLock(run_dir):
+        left = len(list(run_dir.glob("checkpoints/*.tmp")))
+        k, path = 0, R.latest_checkpoint(run_dir)
+        if path is not None:
+            state, meta = R.load_checkpoint(path, _state(0))
+            _assert_is_state(state, meta["chunk"])
+            k = meta["chunk"] + 1
+        print("ready", k, stale, left, flush=True)
+        while True:
+            state = _state(k)
+            R.save_checkpoint(run_dir / "checkpoints" / f"ckpt-{k:06d}.jfc", state, {"chunk": k})
+            for old in R.list_checkpoints(run_dir)[:-keep]:
+                old.unlink(missing_ok=True)
+            R.save_checkpoint(run_dir / "checkpoints" / "best.jfc", state, {"chunk": k})
+            print("saved", k, flush=True)
+            k += 1
+""")
+
+
+def _state(k: int):
+    """Checkpoint k of the fault-injection test: a runner-state-like pytree of about 4 MB, a function of k."""
+    return {"params": {"w": np.arange(1 << 20, dtype=np.float32) * np.float32(1e-3) + np.float32(k),
+                       "b": np.full((64,), k, np.int32)},
+            "key": jax.random.split(jax.random.key(k), 4), "step": np.int32(k), "done": np.arange(8) < k % 8}
+
+
+def _assert_is_state(state, k: int):
+    """``state`` is bit-identical to ``_state(k)``."""
+    want = _state(k)
+    assert jax.tree.structure(state) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(want)):
+        if jax.dtypes.issubdtype(b.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("tries", [3, pytest.param(20, marks=pytest.mark.slow)])
+def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_last_checkpoint(tmp_path, tries):
+    rng = random.Random(27)                        # the kill delays are reproducible
+    run_dir, last_saved, stale = tmp_path / "run", -1, 0
+    for t in range(tries):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(run_dir), str(Path(__file__).parent)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        ready = proc.stdout.readline().split()
+        assert ready[:1] == ["ready"], (ready, proc.stderr.read() if proc.poll() is not None else "")
+        # The writer resumed from the last complete checkpoint and the killed writer's temporaries are gone.
+        assert int(ready[1]) == last_saved + 1 and int(ready[3]) == 0, (t, ready, last_saved)
+        stale += int(ready[2])
+        lines = []
+        reader = threading.Thread(target=lambda: lines.extend(proc.stdout))
+        reader.start()
+        time.sleep(rng.uniform(0.0, 0.8))          # seconds: several ~4 MB writes, so kills land in every phase
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        reader.join()
+        assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
+        saved = [int(ln.split()[1]) for ln in lines if ln.startswith("saved")]
+        last_saved = saved[-1] if saved else int(ready[1]) - 1
+        # Resume as `train resume=` does: the newest periodic checkpoint, loaded with the template.  It is the
+        # last one reported complete, or the one in flight if the kill came after its rename.
+        path = R.latest_checkpoint(run_dir)
+        assert path is not None or last_saved < 0
+        if path is not None:
+            state, meta = R.load_checkpoint(path, _state(0))
+            assert meta["chunk"] in (last_saved, last_saved + 1), (t, path, last_saved)
+            _assert_is_state(state, meta["chunk"])
+            last_saved = meta["chunk"]
+        best = run_dir / "checkpoints" / "best.jfc"
+        if best.exists():
+            state, meta = R.load_checkpoint(best, _state(0))
+            assert meta["chunk"] <= last_saved     # a separate file: it may lag when kills land between the two
+            _assert_is_state(state, meta["chunk"])
+    print(f"{tries} kills, {stale} temporaries left by them, {last_saved + 1} checkpoints written")
