@@ -1,4 +1,5 @@
 """Run-directory files: checkpoint format versions, the software record, concurrent writers, killed writers."""
+import dataclasses
 import json
 import random
 import signal
@@ -16,6 +17,7 @@ import pytest
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet.agents.networks import EncoderConfig
 
 STATE = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.key(3), "n": jnp.int32(7)}
 
@@ -173,3 +175,62 @@ def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_la
             assert meta["chunk"] <= last_saved     # a separate file: it may lag when kills land between the two
             _assert_is_state(state, meta["chunk"])
     print(f"{tries} kills, {stale} temporaries left by them, {last_saved + 1} checkpoints written")
+
+
+# Run dirs written by earlier versions of jaxfrenet (tests/fixtures/runs/<algo>-<commit>): config.yaml and
+# best.jfc as that version wrote them, plus obs.npy (a fixed batch of 8 observations) and actions.npy (that
+# version's deterministic actions on them).  tests/fixtures/runs/README.md says how they were made.
+FIXTURES = Path(__file__).parent / "fixtures" / "runs"
+
+# Fields of today's schema that a fixture's config.yaml predates and that have no LEGACY_DEFAULTS entry,
+# each reviewed: today's default does what the old version did.  A field added since, with neither a
+# legacy default nor a place here, fails the test below.
+PREDATED_WITH_TODAYS_DEFAULT = {
+    "425d4b9": set(),
+    "8216f6c": {
+        # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
+        "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
+        "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
+        # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
+        "select_by", "validations", "hang_after_s",
+        # PPO's option defaults to off, the old rollout.
+        "algo.bootstrap_at_goal",
+        # DDPG's: read only with a demonstrator or the state critic, which the legacy demo=none and
+        # critic_input=observation turn off.
+        "algo.bc_weight", "algo.demo_fraction", "algo.state_critic_hidden",
+    },
+}
+
+
+def _flat(tree, prefix="") -> dict:
+    """A nested config container as ``{"a.b.c": leaf}``."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}     # a YAML list is a tuple field
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in FIXTURES.iterdir() if p.is_dir()))
+def test_a_run_dir_of_an_earlier_format_loads_with_its_config_and_acts_as_it_did(name):
+    from omegaconf import OmegaConf
+
+    run_dir = FIXTURES / name
+    saved = _flat(OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml")))
+    algo = saved["algo_name"]
+    # An earlier version's flat algo.<encoder field> is algo.encoder.<field> today.
+    encoder = {f.name for f in dataclasses.fields(EncoderConfig)}
+    saved = {(f"algo.encoder.{k[5:]}" if k[5:] in encoder and k.startswith("algo.") else k): v
+             for k, v in saved.items()}
+    policy, env, params, cfg = R.load_agent(run_dir)
+    now = _flat(OmegaConf.to_container(cfg))
+    assert {k: now.get(k, "(missing)") for k in saved if now.get(k, "(missing)") != saved[k]} == {}
+    legacy = {**{f"algo.{k}": v for k, v in C.LEGACY_DEFAULTS.get(algo, {}).items()}, **C.LEGACY_TRAIN_DEFAULTS}
+    predated = set(now) - set(saved)
+    assert {k: now[k] for k in predated & set(legacy) if now[k] != legacy[k]} == {}
+    unreviewed = predated - set(legacy) - PREDATED_WITH_TODAYS_DEFAULT[name.rsplit("-", 1)[1]]
+    assert not unreviewed, (f"{name}'s config.yaml predates {sorted(unreviewed)}: give each a LEGACY_DEFAULTS "
+                            "entry, or list it in PREDATED_WITH_TODAYS_DEFAULT if today's default does what "
+                            "the old version did")
+    obs, want = np.load(run_dir / "obs.npy"), np.load(run_dir / "actions.npy")
+    got = np.asarray(policy(None, jnp.asarray(obs), jax.random.key(0)))
+    assert got.dtype == want.dtype and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)          # bit-identical: the same parameters, the same network
