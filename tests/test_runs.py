@@ -1,6 +1,14 @@
-"""Run-directory files: checkpoint format versions, the software record, concurrent writers."""
+"""Run-directory files: checkpoint format versions, the software record, concurrent writers, killed writers."""
+import dataclasses
 import json
+import random
+import signal
+import subprocess
+import sys
+import textwrap
 import threading
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +17,7 @@ import pytest
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet.agents.networks import EncoderConfig
 
 STATE = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.key(3), "n": jnp.int32(7)}
 
@@ -75,3 +84,153 @@ def test_a_bad_saved_config_is_named_when_an_agent_is_loaded(tmp_path, text, mes
         (tmp_path / "config.yaml").write_text(text)
     with pytest.raises(C.ConfigError, match=message):
         R.load_agent(tmp_path)
+
+
+# The writer of the fault-injection test: it resumes from the run dir as `train resume=` does (the run-dir
+# lock, which removes stale temporaries, then latest_checkpoint and load_checkpoint with a template), then
+# writes checkpoint k = _state(k) and rotates the periodic ones as train's checkpoint() does, forever,
+# printing "saved k" once checkpoint k and the rotation are complete.
+_WRITER = textwrap.dedent("""
+    import sys
+    from pathlib import Path
+    import numpy as np
+    from jaxfrenet import runs as R
+    from jaxfrenet.training.safety import RunDirLock
+    sys.path.insert(0, sys.argv[2])
+    from test_runs import _state, _assert_is_state
+
+    run_dir, keep = Path(sys.argv[1]), 2
+    stale = len(list(run_dir.glob("checkpoints/*.tmp")))
+    with RunDirLock(run_dir):
+        left = len(list(run_dir.glob("checkpoints/*.tmp")))
+        k, path = 0, R.latest_checkpoint(run_dir)
+        if path is not None:
+            state, meta = R.load_checkpoint(path, _state(0))
+            _assert_is_state(state, meta["chunk"])
+            k = meta["chunk"] + 1
+        print("ready", k, stale, left, flush=True)
+        while True:
+            state = _state(k)
+            R.save_checkpoint(run_dir / "checkpoints" / f"ckpt-{k:06d}.jfc", state, {"chunk": k})
+            for old in R.list_checkpoints(run_dir)[:-keep]:
+                old.unlink(missing_ok=True)
+            R.save_checkpoint(run_dir / "checkpoints" / "best.jfc", state, {"chunk": k})
+            print("saved", k, flush=True)
+            k += 1
+""")
+
+
+def _state(k: int):
+    """Checkpoint k of the fault-injection test: a runner-state-like pytree of about 4 MB, a function of k."""
+    return {"params": {"w": np.arange(1 << 20, dtype=np.float32) * np.float32(1e-3) + np.float32(k),
+                       "b": np.full((64,), k, np.int32)},
+            "key": jax.random.split(jax.random.key(k), 4), "step": np.int32(k), "done": np.arange(8) < k % 8}
+
+
+def _assert_is_state(state, k: int):
+    """``state`` is bit-identical to ``_state(k)``."""
+    want = _state(k)
+    assert jax.tree.structure(state) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(want)):
+        if jax.dtypes.issubdtype(b.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("tries", [3, pytest.param(20, marks=pytest.mark.slow)])
+def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_last_checkpoint(tmp_path, tries):
+    rng = random.Random(27)                        # the kill delays are reproducible
+    run_dir, last_saved, stale = tmp_path / "run", -1, 0
+    for t in range(tries):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(run_dir), str(Path(__file__).parent)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        ready = proc.stdout.readline().split()
+        assert ready[:1] == ["ready"], (ready, proc.stderr.read() if proc.poll() is not None else "")
+        # The writer resumed from the last complete checkpoint and the killed writer's temporaries are gone.
+        assert int(ready[1]) == last_saved + 1 and int(ready[3]) == 0, (t, ready, last_saved)
+        stale += int(ready[2])
+        lines = []
+        reader = threading.Thread(target=lambda: lines.extend(proc.stdout))
+        reader.start()
+        time.sleep(rng.uniform(0.0, 0.8))          # seconds: several ~4 MB writes, so kills land in every phase
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        reader.join()
+        assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
+        saved = [int(ln.split()[1]) for ln in lines if ln.startswith("saved")]
+        last_saved = saved[-1] if saved else int(ready[1]) - 1
+        # Resume as `train resume=` does: the newest periodic checkpoint, loaded with the template.  It is the
+        # last one reported complete, or the one in flight if the kill came after its rename.
+        path = R.latest_checkpoint(run_dir)
+        assert path is not None or last_saved < 0
+        if path is not None:
+            state, meta = R.load_checkpoint(path, _state(0))
+            assert meta["chunk"] in (last_saved, last_saved + 1), (t, path, last_saved)
+            _assert_is_state(state, meta["chunk"])
+            last_saved = meta["chunk"]
+        best = run_dir / "checkpoints" / "best.jfc"
+        if best.exists():
+            state, meta = R.load_checkpoint(best, _state(0))
+            assert meta["chunk"] <= last_saved     # a separate file: it may lag when kills land between the two
+            _assert_is_state(state, meta["chunk"])
+    print(f"{tries} kills, {stale} temporaries left by them, {last_saved + 1} checkpoints written")
+
+
+# Run dirs written by earlier versions of jaxfrenet (tests/fixtures/runs/<algo>-<commit>): config.yaml and
+# best.jfc as that version wrote them, plus obs.npy (a fixed batch of 8 observations) and actions.npy (that
+# version's deterministic actions on them).  tests/fixtures/runs/README.md says how they were made.
+FIXTURES = Path(__file__).parent / "fixtures" / "runs"
+
+# Fields of today's schema that a fixture's config.yaml predates and that have no LEGACY_DEFAULTS entry,
+# each reviewed: today's default does what the old version did.  A field added since, with neither a
+# legacy default nor a place here, fails the test below.
+PREDATED_WITH_TODAYS_DEFAULT = {
+    "425d4b9": set(),
+    "8216f6c": {
+        # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
+        "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
+        "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
+        # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
+        "select_by", "validations", "hang_after_s",
+        # PPO's option defaults to off, the old rollout.
+        "algo.bootstrap_at_goal",
+        # DDPG's: read only with a demonstrator or the state critic, which the legacy demo=none and
+        # critic_input=observation turn off.
+        "algo.bc_weight", "algo.demo_fraction", "algo.state_critic_hidden",
+    },
+}
+
+
+def _flat(tree, prefix="") -> dict:
+    """A nested config container as ``{"a.b.c": leaf}``."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}     # a YAML list is a tuple field
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in FIXTURES.iterdir() if p.is_dir()))
+def test_a_run_dir_of_an_earlier_format_loads_with_its_config_and_acts_as_it_did(name):
+    from omegaconf import OmegaConf
+
+    run_dir = FIXTURES / name
+    saved = _flat(OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml")))
+    algo = saved["algo_name"]
+    # An earlier version's flat algo.<encoder field> is algo.encoder.<field> today.
+    encoder = {f.name for f in dataclasses.fields(EncoderConfig)}
+    saved = {(f"algo.encoder.{k[5:]}" if k[5:] in encoder and k.startswith("algo.") else k): v
+             for k, v in saved.items()}
+    policy, env, params, cfg = R.load_agent(run_dir)
+    now = _flat(OmegaConf.to_container(cfg))
+    assert {k: now.get(k, "(missing)") for k in saved if now.get(k, "(missing)") != saved[k]} == {}
+    legacy = {**{f"algo.{k}": v for k, v in C.LEGACY_DEFAULTS.get(algo, {}).items()}, **C.LEGACY_TRAIN_DEFAULTS}
+    predated = set(now) - set(saved)
+    assert {k: now[k] for k in predated & set(legacy) if now[k] != legacy[k]} == {}
+    unreviewed = predated - set(legacy) - PREDATED_WITH_TODAYS_DEFAULT[name.rsplit("-", 1)[1]]
+    assert not unreviewed, (f"{name}'s config.yaml predates {sorted(unreviewed)}: give each a LEGACY_DEFAULTS "
+                            "entry, or list it in PREDATED_WITH_TODAYS_DEFAULT if today's default does what "
+                            "the old version did")
+    obs, want = np.load(run_dir / "obs.npy"), np.load(run_dir / "actions.npy")
+    got = np.asarray(policy(None, jnp.asarray(obs), jax.random.key(0)))
+    assert got.dtype == want.dtype and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)          # bit-identical: the same parameters, the same network
