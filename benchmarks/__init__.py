@@ -1,5 +1,4 @@
 """jaxfrenet benchmarks.  Each script prints a table and writes JSON to ``benchmarks/results/``."""
-
 from jaxfrenet import xla_flags
 
 # Every `python -m benchmarks.<script>` imports this package first, before any JAX computation:

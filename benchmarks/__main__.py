@@ -7,7 +7,6 @@ performance tables from those files (no hand-typed figures).
     quick   ~10 min on 2 cores: the headline figures at reduced budgets
     full    the complete sweeps and the 10-minute training runs (hours)
 """
-
 from __future__ import annotations
 
 import argparse
@@ -17,64 +16,25 @@ import time
 
 PARTS = {
     # part: (module, quick argv, full argv)
-    "env_throughput": (
-        "benchmarks.env_throughput",
-        ["--envs", "1", "512", "4096", "--repeats", "2", "--target-seconds", "0.6", "--apis", "batch", "vmap"],
-        ["--envs", "1", "64", "512", "4096", "16384", "--repeats", "5", "--apis", "batch", "vmap", "gymnax"],
-    ),
-    "env_throughput_realism": (
-        "benchmarks.env_throughput",
-        [
-            "--envs",
-            "4096",
-            "--presets",
-            "paper",
-            "--realism",
-            "ideal",
-            "realistic",
-            "--repeats",
-            "2",
-            "--target-seconds",
-            "0.6",
-            "--out",
-            "env_throughput_realism",
-        ],
-        [
-            "--envs",
-            "64",
-            "512",
-            "4096",
-            "16384",
-            "--presets",
-            "paper",
-            "--realism",
-            "ideal",
-            "realistic",
-            "--repeats",
-            "5",
-            "--out",
-            "env_throughput_realism",
-        ],
-    ),
-    "gym_vector": (
-        "benchmarks.gym_vector",
-        ["--envs", "64", "4096", "--repeats", "1"],
-        ["--envs", "64", "512", "4096"],
-    ),
+    "env_throughput": ("benchmarks.env_throughput", ["--envs", "1", "512", "4096", "--repeats", "2",
+                                                     "--target-seconds", "0.6", "--apis", "batch", "vmap"],
+                       ["--envs", "1", "64", "512", "4096", "16384", "--repeats", "5", "--apis", "batch", "vmap",
+                        "gymnax"]),
+    "env_throughput_realism": ("benchmarks.env_throughput",
+                               ["--envs", "4096", "--presets", "paper", "--realism", "ideal", "realistic",
+                                "--repeats", "2", "--target-seconds", "0.6", "--out", "env_throughput_realism"],
+                               ["--envs", "64", "512", "4096", "16384", "--presets", "paper", "--realism", "ideal",
+                                "realistic", "--repeats", "5", "--out", "env_throughput_realism"]),
+    "gym_vector": ("benchmarks.gym_vector", ["--envs", "64", "4096", "--repeats", "1"],
+                   ["--envs", "64", "512", "4096"]),
     "highway_env": ("benchmarks.highway_env_speed", ["--seconds", "8"], ["--seconds", "30"]),
     # the peers that are not installed are listed as missing (pip install -e ".[peers]"; HighJax: see performance.md)
-    "peers": (
-        "benchmarks.peers",
-        ["--envs", "1", "16", "256", "4096", "--repeats", "1", "--target-seconds", "0.5"],
-        [],
-    ),
+    "peers": ("benchmarks.peers", ["--envs", "1", "16", "256", "4096", "--repeats", "1", "--target-seconds", "0.5"],
+              []),
     "roofline": ("benchmarks.roofline", ["--repeats", "3"], []),
     "planner": ("benchmarks.planner_throughput", ["--envs", "4096"], ["--envs", "256", "1024", "4096", "16384"]),
-    "devices": (
-        "benchmarks.devices",
-        ["--envs", "4096"],
-        ["--envs", "4096", "16384", "--presets", "paper", "reference"],
-    ),
+    "devices": ("benchmarks.devices", ["--envs", "4096"], ["--envs", "4096", "16384", "--presets", "paper",
+                                                           "reference"]),
     "compile_memory": ("benchmarks.compile_memory", ["--envs", "4096", "16384"], ["--envs", "4096", "16384"]),
     "learning": ("benchmarks.learning", ["--budget", "quick"], ["--budget", "full"]),
     "sweep": ("benchmarks.sweep", ["--steps", "20000"], []),
@@ -85,9 +45,8 @@ PARTS = {
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(
-        prog="python -m benchmarks", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("budget", choices=["quick", "full"])
     ap.add_argument("--only", nargs="+", choices=list(PARTS), help="run only these parts")
     args = ap.parse_args(argv)
@@ -101,7 +60,6 @@ def main(argv=None):
         print(f"--- {name}: {time.perf_counter() - t:.0f} s", flush=True)
     print(f"\nall parts: {time.perf_counter() - t_all:.0f} s")
     from benchmarks import readme_table
-
     readme_table.main([])
 
 

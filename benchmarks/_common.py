@@ -1,5 +1,4 @@
 """Shared helpers for the benchmark scripts: machine description, timing, JSON output."""
-
 from __future__ import annotations
 
 import json
@@ -67,5 +66,6 @@ def table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     """Markdown table; ``columns`` = [(key, header, format)]."""
     head = "| " + " | ".join(h for _, h, _ in columns) + " |"
     sep = "|" + "|".join("---:" for _ in columns) + "|"
-    body = ["| " + " | ".join(format(r[k], f) if f else str(r[k]) for k, _, f in columns) + " |" for r in rows]
+    body = ["| " + " | ".join(format(r[k], f) if f else str(r[k]) for k, _, f in columns) + " |"
+            for r in rows]
     return "\n".join([head, sep] + body)

@@ -6,7 +6,6 @@ Each measurement runs in a fresh subprocess (so its peak RSS is its own):
 ``env.step_batch`` of the paper preset at 4096 and 16384 environments, and
 one training chunk of PPO (the learner with the largest per-step graph).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -47,9 +46,8 @@ print(json.dumps({"what": what, "num_envs": n, "compile_s": compile_s, "peak_rss
 
 
 def measure(what: str, num_envs: int) -> dict:
-    out = subprocess.run(
-        [sys.executable, "-c", CHILD, what, str(num_envs)], capture_output=True, text=True, timeout=1800
-    )
+    out = subprocess.run([sys.executable, "-c", CHILD, what, str(num_envs)], capture_output=True, text=True,
+                         timeout=1800)
     if out.returncode != 0:
         raise RuntimeError(f"{what} at {num_envs} envs failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -64,10 +62,8 @@ def main(argv=None):
     rows = [measure("env", n) for n in args.envs] + [measure("train_chunk", args.train_envs)]
     for r in rows:
         label = "env.step_batch" if r["what"] == "env" else "PPO training chunk"
-        print(
-            f"{label:20s} {r['num_envs']:6d} envs: compile {r['compile_s']:6.1f} s, "
-            f"peak RSS {r['peak_rss_mib']:7.0f} MiB"
-        )
+        print(f"{label:20s} {r['num_envs']:6d} envs: compile {r['compile_s']:6.1f} s, "
+              f"peak RSS {r['peak_rss_mib']:7.0f} MiB")
     print(f"wrote {write(args.out, {'rows': rows})}")
     return rows
 

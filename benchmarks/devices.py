@@ -7,7 +7,6 @@ is (one CPU device; XLA parallelises each operation over the cores), once
 with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` and the
 environments split over a 2-device mesh (``HighwayEnv(mesh=...)``).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -41,13 +40,8 @@ def measure(num_envs: int, devices: int, preset: str) -> dict:
     env = dict(os.environ)
     if devices > 1:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
-    out = subprocess.run(
-        [sys.executable, "-c", CHILD, str(num_envs), str(devices), preset],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=1800,
-    )
+    out = subprocess.run([sys.executable, "-c", CHILD, str(num_envs), str(devices), preset], capture_output=True,
+                         text=True, env=env, timeout=1800)
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-2000:])
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -64,10 +58,8 @@ def main(argv=None):
         for n in args.envs:
             one, two = measure(n, 1, preset), measure(n, 2, preset)
             rows += [one, two]
-            print(
-                f"{preset:9s} {n:6d} envs: XLA threads on 1 device {one['steps_per_s']:10,.0f} steps/s, "
-                f"2 host devices {two['steps_per_s']:10,.0f} steps/s"
-            )
+            print(f"{preset:9s} {n:6d} envs: XLA threads on 1 device {one['steps_per_s']:10,.0f} steps/s, "
+                  f"2 host devices {two['steps_per_s']:10,.0f} steps/s")
     faster = max(rows, key=lambda r: r["steps_per_s"])
     print(f"faster: {'2 forced host devices' if faster['devices'] == 2 else 'XLA threading (1 device, the default)'}")
     print(f"wrote {write(args.out, {'rows': rows})}")

@@ -39,7 +39,6 @@ full`` (6 densities x 1000 scenarios) scores only the agents given.
 Writes ``benchmarks/results/<out>.json`` and ``<out>.png`` (``--out`` with a
 ``/`` is a path: ``/tmp/x`` writes ``/tmp/x.json`` and ``/tmp/x.png``).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -65,26 +64,13 @@ BUDGETS = {
 }
 SCENARIO_SET = "development"
 # (score-matrix key, title): Average first, the one the plot and the leads are about.
-METRICS = (
-    ("average", "Average"),
-    ("speed", "Speed"),
-    ("safety", "Safety"),
-    ("comfort", "Comfort"),
-    ("success", "Success %"),
-    ("collision", "Collision %"),
-)
+METRICS = (("average", "Average"), ("speed", "Speed"), ("safety", "Safety"), ("comfort", "Comfort"),
+           ("success", "Success %"), ("collision", "Collision %"))
 # The quick budget's learned agent: DDPG for 100k environment steps (25k of them uniform random
 # actions before learning starts), best of 2 validation points on 200 validation scenarios.
 QUICK_LABEL = "ddpg-100k"
-QUICK_TRAIN = [
-    "algo=ddpg",
-    "total_timesteps=100000",
-    "validations=2",
-    "validation_scenarios=200",
-    "eval_scenarios=0",
-    "progress=false",
-    "tensorboard=false",
-]
+QUICK_TRAIN = ["algo=ddpg", "total_timesteps=100000", "validations=2", "validation_scenarios=200",
+               "eval_scenarios=0", "progress=false", "tensorboard=false"]
 
 
 def _densities(texts) -> list[float]:
@@ -143,14 +129,8 @@ def _train_quick(tmpdir: Path, log) -> tuple[tuple, dict]:
         raise KeyboardInterrupt
     wall = time.perf_counter() - t0
     log(f"trained {QUICK_LABEL}: {summary['env_steps']:,} env steps in {wall:.0f} s")
-    info = {
-        "label": QUICK_LABEL,
-        "overrides": QUICK_TRAIN,
-        "env_steps": summary["env_steps"],
-        "wall_s": wall,
-        "compile_s": summary.get("compile_s"),
-        "best": summary.get("best"),
-    }
+    info = {"label": QUICK_LABEL, "overrides": QUICK_TRAIN, "env_steps": summary["env_steps"], "wall_s": wall,
+            "compile_s": summary.get("compile_s"), "best": summary.get("best")}
     return (QUICK_LABEL, (str(run_dir),), "best"), info
 
 
@@ -168,12 +148,8 @@ def _lead_text(lead: dict) -> str:
 
 def markdown(densities, labels, results, leads, n) -> str:
     head = ["density", *labels, "leader on Average (paired lead over the runner-up)"]
-    lines = [
-        f"Average (Table II, %), {n} {SCENARIO_SET} scenarios per density; mean [95 % interval]",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "|".join(["---:"] * (len(head) - 1) + ["---"]) + "|",
-    ]
+    lines = [f"Average (Table II, %), {n} {SCENARIO_SET} scenarios per density; mean [95 % interval]", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join(["---:"] * (len(head) - 1) + ["---"]) + "|"]
     for i, d in enumerate(densities):
         cells = [_cell(results[a][i]["average"]) for a in labels]
         lines.append(f"| {d:.2f} | " + " | ".join(cells) + f" | {_lead_text(leads[i])} |")
@@ -182,9 +158,8 @@ def markdown(densities, labels, results, leads, n) -> str:
 
 def plot(densities, labels, kinds, results, leads, n, path: Path):
     """Average against density, one line per agent with its shaded 95 % band; significant leads ringed."""
-    from matplotlib.figure import Figure  # no pyplot: leaves a notebook's backend alone
+    from matplotlib.figure import Figure          # no pyplot: leaves a notebook's backend alone
     from matplotlib.lines import Line2D
-
     fig = Figure(figsize=(7.5, 3.6))
     ax = fig.subplots()
     x = np.asarray(densities)
@@ -196,37 +171,20 @@ def plot(densities, labels, kinds, results, leads, n, path: Path):
         hi = np.array([r["ci95"][1] for r in rows])
         colour = f"C{j % 10}"
         colours[label] = colour
-        style = "--" if kinds[label] != "learned" else "-"  # baselines dashed, learned agents solid
+        style = "--" if kinds[label] != "learned" else "-"       # baselines dashed, learned agents solid
         ax.fill_between(x, lo, hi, color=colour, alpha=0.2, linewidth=0)
         ax.plot(x, mean, style, color=colour, marker="o", markersize=4, linewidth=1.5, label=label)
     ringed = False
     for i, lead in enumerate(leads):
         if lead["significant"]:
             ringed = True
-            ax.plot(
-                densities[i],
-                results[lead["leader"]][i]["average"]["mean"],
-                linestyle="none",
-                marker="o",
-                markersize=11,
-                markerfacecolor="none",
-                markeredgecolor=colours[lead["leader"]],
-                markeredgewidth=1.5,
-            )
+            ax.plot(densities[i], results[lead["leader"]][i]["average"]["mean"], linestyle="none", marker="o",
+                    markersize=11, markerfacecolor="none", markeredgecolor=colours[lead["leader"]],
+                    markeredgewidth=1.5)
     handles, names = ax.get_legend_handles_labels()
     if ringed:
-        handles.append(
-            Line2D(
-                [],
-                [],
-                linestyle="none",
-                marker="o",
-                markersize=9,
-                markerfacecolor="none",
-                markeredgecolor="0.3",
-                markeredgewidth=1.5,
-            )
-        )
+        handles.append(Line2D([], [], linestyle="none", marker="o", markersize=9, markerfacecolor="none",
+                              markeredgecolor="0.3", markeredgewidth=1.5))
         names.append("lead significant\n(paired 95 %)")
     ax.legend(handles, names, fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     ax.set_xticks(x)
@@ -248,18 +206,15 @@ def sweep(specs, densities, n, log, t_start, realism: str = "ideal") -> tuple[di
     agents = E.load_agents(specs, realism=realism)
     for agent in agents:
         if agent.env.preset != "paper":
-            raise C.ConfigError(
-                f"agent {agent.label!r} drives the {agent.env.preset} preset, whose scenarios "
-                "place a fixed number of vehicles: density sweeps the paper preset only"
-            )
+            raise C.ConfigError(f"agent {agent.label!r} drives the {agent.env.preset} preset, whose scenarios "
+                                "place a fixed number of vehicles: density sweeps the paper preset only")
     for d in densities:
         # Density is a traced EnvParams field: every density reuses each agent's compiled rollout.
         mats = {}
         for agent in agents:
             t0 = time.perf_counter()
-            m = E.score_matrices([agent], SCENARIO_SET, n, env_overrides={"density_min": d, "density_max": d})[
-                agent.label
-            ]
+            m = E.score_matrices([agent], SCENARIO_SET, n,
+                                 env_overrides={"density_min": d, "density_max": d})[agent.label]
             mats[agent.label] = m
             row = {"density": d}
             for i, (k, _) in enumerate(METRICS):
@@ -268,53 +223,31 @@ def sweep(specs, densities, n, log, t_start, realism: str = "ideal") -> tuple[di
             row["n_seeds"], row["n_scenarios"] = int(m["average"].shape[0]), int(m["average"].shape[1])
             results.setdefault(agent.label, []).append(row)
             kinds[agent.label], runs[agent.label] = agent.kind, list(agent.runs)
-            log(
-                f"[{time.perf_counter() - t_start:6.0f} s] density {d:.2f}  {agent.label:<12s} "
-                f"Average {_cell(row['average'])}  ({time.perf_counter() - t0:.0f} s, {row['n_seeds']} seed(s))"
-            )
+            log(f"[{time.perf_counter() - t_start:6.0f} s] density {d:.2f}  {agent.label:<12s} "
+                f"Average {_cell(row['average'])}  ({time.perf_counter() - t0:.0f} s, {row['n_seeds']} seed(s))")
         order = sorted(mats, key=lambda a: results[a][-1]["average"]["mean"], reverse=True)
-        lead = {
-            "density": d,
-            "leader": order[0],
-            "runner_up": None,
-            "difference": None,
-            "ci95": None,
-            "significant": None,
-        }
+        lead = {"density": d, "leader": order[0], "runner_up": None, "difference": None, "ci95": None,
+                "significant": None}
         if len(order) > 1:
             diff = S.paired_difference(mats[order[0]]["average"], mats[order[1]]["average"], seed=100)
-            lead.update(
-                runner_up=order[1], difference=diff.mean, ci95=[diff.low, diff.high], significant=bool(diff.low > 0.0)
-            )
+            lead.update(runner_up=order[1], difference=diff.mean, ci95=[diff.low, diff.high],
+                        significant=bool(diff.low > 0.0))
         leads.append(lead)
     return results, kinds, runs, leads
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m benchmarks.difficulty",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.difficulty", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--budget", choices=list(BUDGETS), default="full")
-    ap.add_argument(
-        "--agents",
-        default="safe,agile",
-        help="agents as the evaluate command takes them: safe,agile,label:run_dir (globs, a+b pools)",
-    )
+    ap.add_argument("--agents", default="safe,agile",
+                    help="agents as the evaluate command takes them: safe,agile,label:run_dir (globs, a+b pools)")
     ap.add_argument("--densities", nargs="+", default=None, help="traffic densities in [0, 1] (default: the budget's)")
     ap.add_argument("--scenarios", default=None, help="development scenarios per density (default: the budget's)")
-    ap.add_argument(
-        "--realism",
-        choices=["ideal", "realistic"],
-        default="ideal",
-        help="the realism setting every agent drives in (see docs/environment.md)",
-    )
-    ap.add_argument(
-        "--out",
-        default="difficulty",
-        help="results name in benchmarks/results, or a path (with a /) for <path>.json and .png",
-    )
+    ap.add_argument("--realism", choices=["ideal", "realistic"], default="ideal",
+                    help="the realism setting every agent drives in (see docs/environment.md)")
+    ap.add_argument("--out", default="difficulty",
+                    help="results name in benchmarks/results, or a path (with a /) for <path>.json and .png")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     log = lambda msg: print(msg, flush=True)
@@ -324,10 +257,8 @@ def main(argv=None) -> int:
         n = _scenarios(args.scenarios if args.scenarios is not None else budget["scenarios"])
         specs = E.parse_agents(args.agents)
         json_path, png_path = _out_paths(args.out)
-        log(
-            f"difficulty ({args.budget}, {args.realism}): densities {', '.join(f'{d:g}' for d in densities)}; "
-            f"{n} {SCENARIO_SET} scenarios each; agents {', '.join(s[0] for s in specs)}"
-        )
+        log(f"difficulty ({args.budget}, {args.realism}): densities {', '.join(f'{d:g}' for d in densities)}; "
+            f"{n} {SCENARIO_SET} scenarios each; agents {', '.join(s[0] for s in specs)}")
         training = None
         with tempfile.TemporaryDirectory(prefix="difficulty-") as tmp:
             if args.budget == "quick" and all(s[1] is None for s in specs):
@@ -341,22 +272,11 @@ def main(argv=None) -> int:
         print("\n" + text + "\n")
         plot(densities, labels, kinds, results, leads, n, png_path)
         wall = time.perf_counter() - t_start
-        payload = {
-            "budget": args.budget,
-            "realism": args.realism,
-            "scenario_set": SCENARIO_SET,
-            "episode_seed": E.EVAL_SEED,
-            "n_scenarios": n,
-            "densities": densities,
-            "confidence": S.CONFIDENCE,
-            "resamples": S.NUM_RESAMPLES,
-            "agents_spec": args.agents,
-            "agents": {a: {"kind": kinds[a], "runs": runs[a], "by_density": results[a]} for a in labels},
-            "leads": leads,
-            "training": training,
-            "wall_s": wall,
-            "png": str(png_path),
-        }
+        payload = {"budget": args.budget, "realism": args.realism, "scenario_set": SCENARIO_SET,
+                   "episode_seed": E.EVAL_SEED, "n_scenarios": n, "densities": densities, "confidence": S.CONFIDENCE,
+                   "resamples": S.NUM_RESAMPLES, "agents_spec": args.agents,
+                   "agents": {a: {"kind": kinds[a], "runs": runs[a], "by_density": results[a]} for a in labels},
+                   "leads": leads, "training": training, "wall_s": wall, "png": str(png_path)}
         path = _write_json(json_path, args.out, payload)
         path.with_suffix(".md").write_text(text + "\n")
     except (C.ConfigError, R.CheckpointError) as e:

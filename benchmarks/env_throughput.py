@@ -14,7 +14,6 @@ actions are drawn inside the compiled loop, and the loop consumes each observati
 learner does; XLA would drop unused ones); compile time is measured apart from run time.
 Reports the median of ``--repeats`` runs (and the best).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -23,8 +22,8 @@ import statistics
 
 import jax
 
-import jaxfrenet.wrappers.gymnax as jfx
 from benchmarks._common import compile_timed, machine, table, time_call, write
+import jaxfrenet.wrappers.gymnax as jfx
 from jaxfrenet import HighwayEnv
 from jaxfrenet.env.highway import REALISM
 
@@ -44,8 +43,7 @@ def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
             action = env.action_space.sample(ka, (num_envs,))
             if api == "vmap":
                 obs, state, reward, terminated, truncated, info = vmapped(
-                    jax.random.split(ks, num_envs), state, action, params
-                )
+                    jax.random.split(ks, num_envs), state, action, params)
             elif api == "gymnax":
                 obs, state, reward, done, info = gymnax_step(jax.random.split(ks, num_envs), state, action, params)
             else:
@@ -53,28 +51,19 @@ def rollout_fn(env, params, num_envs: int, steps: int, api: str = "batch"):
             # Consume the observation as a learner would: otherwise XLA drops its
             # computation from the loop (measured: 157k instead of 97k steps/s).
             return state, (reward.mean(), obs.mean())
-
         return jax.lax.scan(body, state, jax.random.split(key, steps))
-
     return jax.jit(run)
 
 
 def _initial_state(env, params, num_envs: int, api: str):
-    if api in ("vmap", "gymnax"):  # the state as jax.vmap(env.reset) returns it: batch-leading
+    if api in ("vmap", "gymnax"):        # the state as jax.vmap(env.reset) returns it: batch-leading
         reset = jax.vmap(env.reset, in_axes=(0, None))
         return jax.jit(lambda k: reset(jax.random.split(k, num_envs), params))(jax.random.key(0))[1]
     return jax.jit(lambda k: env.reset_batch(k, params, num_envs))(jax.random.key(0))[1]
 
 
-def measure(
-    preset: str,
-    num_envs: int,
-    action_mode: str = "continuous",
-    target_s: float = 1.0,
-    repeats: int = 3,
-    apis: tuple[str, ...] = ("batch",),
-    realisms: tuple[str, ...] = ("ideal",),
-) -> list[dict]:
+def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
+            repeats: int = 3, apis: tuple[str, ...] = ("batch",), realisms: tuple[str, ...] = ("ideal",)) -> list[dict]:
     """One row per API and realism setting.  Their timed runs alternate (A B A B ...), so that a slow
     spell of the machine falls on all of them alike and their ratio stays fair."""
     envs = {r: HighwayEnv(preset, action_mode=action_mode, realism=r) for r in realisms}
@@ -84,19 +73,17 @@ def measure(
     probe_steps = 4
     first = variants[0]
     env0 = envs[first[0]]
-    probe, _ = compile_timed(
-        rollout_fn(env0, env0.default_params, num_envs, probe_steps, first[1]), states[first], jax.random.key(1)
-    )
+    probe, _ = compile_timed(rollout_fn(env0, env0.default_params, num_envs, probe_steps, first[1]), states[first],
+                             jax.random.key(1))
     jax.block_until_ready(probe(states[first], jax.random.key(1)))
     t_probe, _, _ = time_call(probe, states[first], jax.random.key(2), repeats=2)
     steps = int(max(8, min(4000, target_s / max(t_probe / probe_steps, 1e-6))))
     fns, compile_s, times = {}, {}, {v: [] for v in variants}
     for v in variants:
         env = envs[v[0]]
-        fns[v], compile_s[v] = compile_timed(
-            rollout_fn(env, env.default_params, num_envs, steps, v[1]), states[v], jax.random.key(3)
-        )
-        states[v], _ = jax.block_until_ready(fns[v](states[v], jax.random.key(4)))  # warm-up
+        fns[v], compile_s[v] = compile_timed(rollout_fn(env, env.default_params, num_envs, steps, v[1]), states[v],
+                                             jax.random.key(3))
+        states[v], _ = jax.block_until_ready(fns[v](states[v], jax.random.key(4)))    # warm-up
     for r in range(repeats):
         for v in variants:
             t, _, _ = time_call(fns[v], states[v], jax.random.key(5 + r), repeats=1)
@@ -107,24 +94,14 @@ def measure(
         env, params = envs[realism], envs[realism].default_params
         med, best = statistics.median(times[v]), min(times[v])
         sps = steps * num_envs / med
-        rows.append(
-            {
-                "preset": preset,
-                "api": api,
-                "realism": realism,
-                "action_mode": action_mode,
-                "num_envs": num_envs,
-                "steps": steps,
-                "ticks_per_step": env.ticks_per_step,
-                "max_vehicles": env.max_vehicles,
-                "compile_s": compile_s[v],
-                "run_s_median": med,
-                "run_s_best": best,
-                "steps_per_s": sps,
-                "steps_per_s_best": steps * num_envs / best,
-                "sim_s_per_wall_s": sps * env.ticks_per_step * float(params.dt),
-            }
-        )
+        rows.append({
+            "preset": preset, "api": api, "realism": realism, "action_mode": action_mode, "num_envs": num_envs,
+            "steps": steps,
+            "ticks_per_step": env.ticks_per_step, "max_vehicles": env.max_vehicles,
+            "compile_s": compile_s[v], "run_s_median": med, "run_s_best": best,
+            "steps_per_s": sps, "steps_per_s_best": steps * num_envs / best,
+            "sim_s_per_wall_s": sps * env.ticks_per_step * float(params.dt),
+        })
     return rows
 
 
@@ -141,32 +118,19 @@ def main(argv=None):
     args = ap.parse_args(argv)
     rows = []
     for preset, n in itertools.product(args.presets, args.envs):
-        for row in measure(
-            preset, n, args.action_mode, args.target_seconds, args.repeats, tuple(args.apis), tuple(args.realism)
-        ):
+        for row in measure(preset, n, args.action_mode, args.target_seconds, args.repeats, tuple(args.apis),
+                           tuple(args.realism)):
             rows.append(row)
-            print(
-                f"{preset:9s} {row['api']:5s} {row['realism']:9s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
-                f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)",
-                flush=True,
-            )
+            print(f"{preset:9s} {row['api']:5s} {row['realism']:9s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
+                  f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
     path = write(args.out, {"rows": rows})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")
-    print(
-        table(
-            rows,
-            [
-                ("preset", "preset", ""),
-                ("api", "api", ""),
-                ("realism", "realism", ""),
-                ("num_envs", "envs", "d"),
-                ("steps_per_s", "env steps/s", ",.0f"),
-                ("sim_s_per_wall_s", "simulated s / wall s", ",.0f"),
-                ("compile_s", "compile s", ".1f"),
-            ],
-        )
-    )
+    print(table(rows, [("preset", "preset", ""), ("api", "api", ""), ("realism", "realism", ""),
+                       ("num_envs", "envs", "d"),
+                       ("steps_per_s", "env steps/s", ",.0f"),
+                       ("sim_s_per_wall_s", "simulated s / wall s", ",.0f"),
+                       ("compile_s", "compile s", ".1f")]))
     print(f"\nwrote {path}")
     return rows
 

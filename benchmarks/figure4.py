@@ -31,7 +31,6 @@ PNG, the JSON going beside it.  A run directory without ``summary.json`` is
 still training and is skipped with a note.  Bad input exits 2 with one line
 on stderr.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -97,12 +96,10 @@ def update_env_steps(run_dir: Path, chunks: np.ndarray, spu: int) -> np.ndarray:
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     last_update = {int(r["chunk"]): int(r["update"]) for r in rows}
-    for r in rows:  # the config and the log must agree on the steps an update takes
+    for r in rows:        # the config and the log must agree on the steps an update takes
         if int(float(r["env_steps"])) != int(r["update"]) * spu:
-            raise CheckpointError(
-                f"{run_dir}: metrics.csv has {r['env_steps']} env steps after update "
-                f"{r['update']}, not {spu} per update as its config.yaml says"
-            )
+            raise CheckpointError(f"{run_dir}: metrics.csv has {r['env_steps']} env steps after update "
+                                  f"{r['update']}, not {spu} per update as its config.yaml says")
     updates = np.empty(chunks.shape, np.int64)
     for c in np.unique(chunks):
         if int(c) not in last_update:
@@ -128,41 +125,24 @@ def load_run(run_dir: Path) -> dict:
     spu = steps_per_update(cfg)
     steps = update_env_steps(run_dir, chunks, spu)
     if int(chunks.min()) != 1:
-        print(
-            f"note: {run_dir}: episodes.npz starts at chunk {int(chunks.min())} (resumed from a run "
-            "without it): its MA100 starts there"
-        )
+        print(f"note: {run_dir}: episodes.npz starts at chunk {int(chunks.min())} (resumed from a run "
+              "without it): its MA100 starts there")
     summary = json.loads((run_dir / "summary.json").read_text())
     seeds = []
     for i in range(num_seeds):
         ma, ended = episode_moving_average(episodes[:, i], return_sum[:, i])
         ok = np.isfinite(ma)
         if not ok.any():
-            raise CheckpointError(
-                f"{run_dir}: seed {int(cfg.seed) + i} ended fewer than {MA_WINDOW} training episodes: no MA100"
-            )
-        seeds.append(
-            {
-                "run_dir": str(run_dir),
-                "seed": int(cfg.seed) + i,
-                "env_steps": steps[ok],
-                "ma100": ma[ok],
-                "episodes": int(ended[-1]),
-            }
-        )
+            raise CheckpointError(f"{run_dir}: seed {int(cfg.seed) + i} ended fewer than {MA_WINDOW} "
+                                  "training episodes: no MA100")
+        seeds.append({"run_dir": str(run_dir), "seed": int(cfg.seed) + i, "env_steps": steps[ok],
+                      "ma100": ma[ok], "episodes": int(ended[-1])})
         logged = (summary.get("training_ma100") or {}).get("final")
         if logged and abs(logged[i] - ma[-1]) > 1e-6 * max(1.0, abs(ma[-1])):
-            print(
-                f"note: {run_dir} seed {int(cfg.seed) + i}: final MA100 {ma[-1]:.3f} here, "
-                f"{logged[i]:.3f} in summary.json"
-            )
-    return {
-        "run_dir": str(run_dir),
-        "algo": str(cfg.algo_name),
-        "preset": str(cfg.env.preset),
-        "steps_per_update": spu,
-        "seeds": seeds,
-    }
+            print(f"note: {run_dir} seed {int(cfg.seed) + i}: final MA100 {ma[-1]:.3f} here, "
+                  f"{logged[i]:.3f} in summary.json")
+    return {"run_dir": str(run_dir), "algo": str(cfg.algo_name), "preset": str(cfg.env.preset),
+            "steps_per_update": spu, "seeds": seeds}
 
 
 def collect(label: str, pattern: str) -> dict | None:
@@ -172,7 +152,7 @@ def collect(label: str, pattern: str) -> dict | None:
         raise ConfigError(f"{label}={pattern}: the glob matches no directory")
     runs = []
     for d in dirs:
-        load_config(d)  # every match must be a run directory
+        load_config(d)                                  # every match must be a run directory
         if not (d / "summary.json").exists():
             print(f"note: skipping {d}: still training (no summary.json)")
             continue
@@ -183,7 +163,8 @@ def collect(label: str, pattern: str) -> dict | None:
     seeds = [s for r in runs for s in r["seeds"]]
     ids = [s["seed"] for s in seeds]
     if len(set(ids)) < len(ids):
-        print(f"note: {label} pools runs that share a seed number ({sorted(ids)}): they count as separate seeds")
+        print(f"note: {label} pools runs that share a seed number ({sorted(ids)}): "
+              "they count as separate seeds")
     # Each seed's curve is interpolated (linearly, in env steps) onto one grid
     # before the mean and std are taken: the seeds' updates need not end at the
     # same env steps (other num_envs, other totals), and a mean needs one x.  The
@@ -196,20 +177,10 @@ def collect(label: str, pattern: str) -> dict | None:
     mean = curves.mean(axis=0)
     std = curves.std(axis=0, ddof=1) if len(seeds) > 1 else None
     algos = sorted({r["algo"] for r in runs})
-    return {
-        "label": label,
-        "glob": pattern,
-        "algo": algos[0] if len(algos) == 1 else "+".join(algos),
-        "preset": runs[0]["preset"],
-        "presets": {r["preset"] for r in runs},
-        "run_dirs": [r["run_dir"] for r in runs],
-        "steps_per_update": sorted({r["steps_per_update"] for r in runs}),
-        "n_seeds": len(seeds),
-        "grid": grid,
-        "mean": mean,
-        "std": std,
-        "seeds": seeds,
-    }
+    return {"label": label, "glob": pattern, "algo": algos[0] if len(algos) == 1 else "+".join(algos),
+            "preset": runs[0]["preset"], "presets": {r["preset"] for r in runs},
+            "run_dirs": [r["run_dir"] for r in runs], "steps_per_update": sorted({r["steps_per_update"] for r in runs}),
+            "n_seeds": len(seeds), "grid": grid, "mean": mean, "std": std, "seeds": seeds}
 
 
 def _finite(x):
@@ -230,7 +201,7 @@ def paper_table() -> str:
 
 
 def plot(labels: list[dict], preset: str, path: Path):
-    from matplotlib.figure import Figure  # no pyplot: no backend or global state needed
+    from matplotlib.figure import Figure          # no pyplot: no backend or global state needed
     from matplotlib.lines import Line2D
 
     fig = Figure(figsize=(7.5, 3.8), dpi=130)
@@ -248,45 +219,26 @@ def plot(labels: list[dict], preset: str, path: Path):
         line.set_label(f"{lab['label']} ({lab['algo']}, {lab['n_seeds']} seed{'s' * (lab['n_seeds'] > 1)})")
         handles.append(line)
         paper = PAPER_LOGS.get(lab["algo"])
-        if on_reference and paper:  # the paper's scale is the reference preset's
+        if on_reference and paper:             # the paper's scale is the reference preset's
             ax.axhline(paper["final_ma100"], color=color, ls="--", lw=0.9, alpha=0.9)
             ax.axhline(paper["best_ma100"], color=color, ls=":", lw=0.9, alpha=0.9)
     if on_reference and any(PAPER_LOGS.get(lab["algo"]) for lab in labels):
-        handles += [
-            Line2D([], [], color="0.35", ls="--", lw=0.9, label="paper's final MA100"),
-            Line2D([], [], color="0.35", ls=":", lw=0.9, label="paper's best MA100"),
-        ]
+        handles += [Line2D([], [], color="0.35", ls="--", lw=0.9, label="paper's final MA100"),
+                    Line2D([], [], color="0.35", ls=":", lw=0.9, label="paper's best MA100")]
     ax.set_xlabel("environment steps (millions, all envs)", fontsize=9)
     ax.set_ylabel(f"MA{MA_WINDOW} episode return\n(sum of rewards per episode)", fontsize=9)
     ax.tick_params(labelsize=8)
     ax.grid(alpha=0.3)
     ax.set_xlim(left=0)
     seeds = "seeds per learner: " + ", ".join(f"{lab['label']} {lab['n_seeds']}" for lab in labels)
-    title = [
-        f"Fig. 4 on the {preset} preset: MA{MA_WINDOW} of training returns, mean \u00b1 std over seeds",
-        *textwrap.wrap(seeds, 100),
-    ]
+    title = [f"Fig. 4 on the {preset} preset: MA{MA_WINDOW} of training returns, mean \u00b1 std over seeds",
+             *textwrap.wrap(seeds, 100)]
     fig.suptitle("\n".join(title), fontsize=9.5, x=0.5, y=0.985, va="top")
-    fig.legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(0.675, 0.885),
-        fontsize=8,
-        frameon=False,
-        title="band: \u00b1 1 std over seeds",
-        title_fontsize=8,
-        alignment="left",
-    )
+    fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.675, 0.885), fontsize=8,
+               frameon=False, title="band: \u00b1 1 std over seeds", title_fontsize=8, alignment="left")
     scale = "" if on_reference else "\n(another reward scale than\nthis preset's: not comparable)"
-    fig.text(
-        0.685,
-        0.13,
-        f"Paper's CARLA logs, reference\nsetting, 1 run each: MA{MA_WINDOW}{scale}\n\n" + paper_table(),
-        fontsize=8,
-        family="monospace",
-        va="bottom",
-        ha="left",
-    )
+    fig.text(0.685, 0.13, f"Paper's CARLA logs, reference\nsetting, 1 run each: MA{MA_WINDOW}{scale}\n\n"
+             + paper_table(), fontsize=8, family="monospace", va="bottom", ha="left")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
     return path
@@ -294,13 +246,10 @@ def plot(labels: list[dict], preset: str, path: Path):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument(
-        "specs",
-        nargs="+",
-        metavar="LABEL=GLOB",
-        help="a learner's label and a glob of its run directories (quote the glob)",
-    )
-    ap.add_argument("--out", default=None, help="output name (default figure4-<preset>); with a slash, the PNG's path")
+    ap.add_argument("specs", nargs="+", metavar="LABEL=GLOB",
+                    help="a learner's label and a glob of its run directories (quote the glob)")
+    ap.add_argument("--out", default=None,
+                    help="output name (default figure4-<preset>); with a slash, the PNG's path")
     args = ap.parse_args(argv)
     try:
         specs = [parse_spec(s) for s in args.specs]
@@ -328,45 +277,26 @@ def main(argv=None) -> int:
 
     rows = {}
     for lab in labels:
-        per_seed = [
-            {
-                "run_dir": s["run_dir"],
-                "seed": s["seed"],
-                "episodes": s["episodes"],
-                "env_steps": int(s["env_steps"][-1]),
-                "final_ma100": _finite(s["ma100"][-1]),
-                "best_ma100": _finite(np.max(s["ma100"])),
-                "best_at_env_steps": int(s["env_steps"][np.argmax(s["ma100"])]),
-            }
-            for s in lab["seeds"]
-        ]
+        per_seed = [{"run_dir": s["run_dir"], "seed": s["seed"], "episodes": s["episodes"],
+                     "env_steps": int(s["env_steps"][-1]), "final_ma100": _finite(s["ma100"][-1]),
+                     "best_ma100": _finite(np.max(s["ma100"])),
+                     "best_at_env_steps": int(s["env_steps"][np.argmax(s["ma100"])])} for s in lab["seeds"]]
         rows[lab["label"]] = {
-            "algo": lab["algo"],
-            "glob": lab["glob"],
-            "run_dirs": lab["run_dirs"],
-            "steps_per_update": lab["steps_per_update"],
-            "n_seeds": lab["n_seeds"],
+            "algo": lab["algo"], "glob": lab["glob"], "run_dirs": lab["run_dirs"],
+            "steps_per_update": lab["steps_per_update"], "n_seeds": lab["n_seeds"],
             "env_steps": [int(round(x)) for x in lab["grid"]],
             "mean": [round(float(x), 4) for x in lab["mean"]],
             "std": None if lab["std"] is None else [round(float(x), 4) for x in lab["std"]],
-            "seeds": per_seed,
-        }
+            "seeds": per_seed}
         finals = [s["final_ma100"] for s in per_seed]
         bests = [s["best_ma100"] for s in per_seed]
         spread = lambda v: f" \u00b1 {np.std(v, ddof=1):.1f}" if len(v) > 1 else ""
-        print(
-            f"{lab['label']:>12s} ({lab['algo']}, {lab['n_seeds']} seed(s), to {int(lab['grid'][-1]):,} env steps): "
-            f"final MA{MA_WINDOW} {np.mean(finals):.1f}{spread(finals)}, best {np.mean(bests):.1f}{spread(bests)}"
-        )
-    payload = {
-        "preset": preset,
-        "window": MA_WINDOW,
-        "grid_points": GRID_POINTS,
-        "std": "sample (ddof=1) over seeds",
-        "figure": str(png),
-        "labels": rows,
-        "paper_logs": {"what": "the paper's CARLA training logs, reference setting, one run per learner", **PAPER_LOGS},
-    }
+        print(f"{lab['label']:>12s} ({lab['algo']}, {lab['n_seeds']} seed(s), to {int(lab['grid'][-1]):,} env steps): "
+              f"final MA{MA_WINDOW} {np.mean(finals):.1f}{spread(finals)}, best {np.mean(bests):.1f}{spread(bests)}")
+    payload = {"preset": preset, "window": MA_WINDOW, "grid_points": GRID_POINTS, "std": "sample (ddof=1) over seeds",
+               "figure": str(png), "labels": rows,
+               "paper_logs": {"what": "the paper's CARLA training logs, reference setting, one run per learner",
+                              **PAPER_LOGS}}
     if "/" in name:
         path = png.with_suffix(".json")
         tmp = path.with_suffix(".json.tmp")

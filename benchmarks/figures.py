@@ -27,7 +27,6 @@ comma-separated subset of fig6, lattice, corridors, table2, curves, gif),
 ``out_dir``.  A figure whose trained runs are absent stops the command before
 it draws anything, with one line naming the key to pass.  Bad input exits 2.
 """
-
 from __future__ import annotations
 
 import glob
@@ -38,7 +37,7 @@ from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")  # a command: no display, and no notebook backend to keep
+matplotlib.use("Agg")                    # a command: no display, and no notebook backend to keep
 
 from benchmarks._common import RESULTS, machine  # noqa: E402
 from jaxfrenet import config as C  # noqa: E402
@@ -54,7 +53,7 @@ DEFAULTS = {
     "ddpg": f"{RUNS}/ddpg-s0",
     "dqn": f"{RUNS}/dqn-lattice-s0",
     "curves": f"dqn-lattice:{RUNS}/dqn-lattice-s[0-9],ddpg:{RUNS}/ddpg-s[0-9],"
-    f"ddpgfd+state-critic:{RUNS}/ddpgfd-state-s[0-9]",
+              f"ddpgfd+state-critic:{RUNS}/ddpgfd-state-s[0-9]",
     "table": str(RESULTS / "evaluation" / "table-test.json"),
     "scene": "case2",
     "gif_scenario": "case1",
@@ -74,9 +73,8 @@ def parse(args) -> dict:
         if not sep:
             raise C.ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. ddpg=runs/ddpg-s0")
         if key not in DEFAULTS:
-            raise C.ConfigError(
-                f"unknown key {key!r}: allowed keys are {', '.join(DEFAULTS)}" + C.suggest(key, DEFAULTS)
-            )
+            raise C.ConfigError(f"unknown key {key!r}: allowed keys are {', '.join(DEFAULTS)}"
+                                + C.suggest(key, DEFAULTS))
         values[key] = value
     values["only"] = [x.strip() for x in values["only"].split(",") if x.strip()]
     for x in values["only"]:
@@ -95,10 +93,8 @@ def parse(args) -> dict:
     for fig, keys in needs.items():
         for key in keys if fig in values["only"] else ():
             if not (Path(values[key]) / "config.yaml").exists():
-                raise C.ConfigError(
-                    f"{fig} needs a trained run: {values[key]} is not a run directory (pass "
-                    f"{key}=<run_dir>, or leave {fig} out with only=)"
-                )
+                raise C.ConfigError(f"{fig} needs a trained run: {values[key]} is not a run directory (pass "
+                                    f"{key}=<run_dir>, or leave {fig} out with only=)")
     if "table2" in values["only"] and not Path(values["table"]).exists():
         raise C.ConfigError(f"table2 needs {values['table']} (python -m jaxfrenet.evaluate writes it; pass table=)")
     return values
@@ -143,23 +139,12 @@ def run(values: dict) -> list[Path]:
             agents[label] = (policy, e, p)
         episodes = figures.case_episodes(CASES, agents)
         save(figures.draw_cases(episodes, agents), out / "fig6-case-studies.png", made)
-        scores = {
-            case: {
-                label: {k: round(ep.scores[k], 2) for k in ("speed", "safety", "comfort", "average")}
-                | {"outcome": ep.outcome, "seconds": round(float(ep.t[-1]), 1)}
-                for (c, label), ep in episodes.items()
-                if c == case
-            }
-            for case in CASES
-        }
-        payload = {
-            "machine": machine(),
-            "unix_time": time.time(),
-            "what": "each agent's episode of each case "
-            "study (seed 0 of a learned agent), keyed as python -m jaxfrenet.evaluate's",
-            "runs": {"dqn-lattice": values["dqn"], "ddpg": values["ddpg"]},
-            "scores": scores,
-        }
+        scores = {case: {label: {k: round(ep.scores[k], 2) for k in ("speed", "safety", "comfort", "average")}
+                         | {"outcome": ep.outcome, "seconds": round(float(ep.t[-1]), 1)}
+                         for (c, label), ep in episodes.items() if c == case} for case in CASES}
+        payload = {"machine": machine(), "unix_time": time.time(), "what": "each agent's episode of each case "
+                   "study (seed 0 of a learned agent), keyed as python -m jaxfrenet.evaluate's",
+                   "runs": {"dqn-lattice": values["dqn"], "ddpg": values["ddpg"]}, "scores": scores}
         R.atomic_write(out / "fig6-case-studies.json", json.dumps(payload, indent=1))
         made.append(out / "fig6-case-studies.json")
     if "lattice" in values["only"] or "corridors" in values["only"]:
@@ -176,18 +161,10 @@ def run(values: dict) -> list[Path]:
         found = curve_runs(values["curves"])
         if found:
             curves = charts.learning_curves(found)
-            R.atomic_write(
-                data_path,
-                json.dumps(
-                    {
-                        "what": "per chunk of updates: env steps, and each seed's "
-                        "validation average score (%) and training success rate "
-                        "(fraction), from the runs' metrics.csv",
-                        "curves": curves,
-                    },
-                    indent=1,
-                ),
-            )
+            R.atomic_write(data_path, json.dumps({"what": "per chunk of updates: env steps, and each seed's "
+                                                  "validation average score (%) and training success rate "
+                                                  "(fraction), from the runs' metrics.csv", "curves": curves},
+                                                 indent=1))
             made.append(data_path)
         elif data_path.exists():
             print(f"note: no run of curves={values['curves']} found; drawing the committed {data_path}")
@@ -196,11 +173,8 @@ def run(values: dict) -> list[Path]:
             raise C.ConfigError(f"curves needs runs (curves=label:glob,...) or {data_path}")
         save(charts.learning_chart(curves), out / "learning-curves.png", made)
     if "gif" in values["only"]:
-        made.append(
-            drive.gif_from_run(
-                values["ddpg"], out / "drive.gif", values["gif_baseline"], values["gif_scenario"], values["gif_seconds"]
-            )
-        )
+        made.append(drive.gif_from_run(values["ddpg"], out / "drive.gif", values["gif_baseline"],
+                                       values["gif_scenario"], values["gif_seconds"]))
     return made
 
 

@@ -9,7 +9,6 @@ steps it.  The core env is stepped the same way: ``jax.jit(env.step_batch)`` onc
 Python, with the observation, reward and done flags brought to NumPy each step, which is the
 least any Python loop over the raw env does.  The actions are drawn before the timed loop.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -43,7 +42,7 @@ def core_loop(preset: str, num_envs: int, steps: int) -> float:
 
     actions = _actions(num_envs, steps + 5, env.action_shape)
     key = jax.random.key(1)
-    for t in range(5):  # compile and warm up
+    for t in range(5):                                              # compile and warm up
         key, state, out = step(key, state, actions[t])
     jax.block_until_ready(out)
     t0 = time.perf_counter()
@@ -81,39 +80,22 @@ def main(argv=None):
     rows = []
     for n in args.envs:
         core, vec, kind = [], [], ""
-        for _ in range(args.repeats):  # alternate, so a slow spell falls on both
+        for _ in range(args.repeats):                 # alternate, so a slow spell falls on both
             core.append(core_loop(args.preset, n, args.steps))
             sps, kind = vector_loop(args.preset, n, args.steps)
             vec.append(sps)
-        row = {
-            "preset": args.preset,
-            "num_envs": n,
-            "steps": args.steps,
-            "vector_env": kind,
-            "core_steps_per_s": float(np.median(core)),
-            "vector_steps_per_s": float(np.median(vec)),
-        }
+        row = {"preset": args.preset, "num_envs": n, "steps": args.steps, "vector_env": kind,
+               "core_steps_per_s": float(np.median(core)), "vector_steps_per_s": float(np.median(vec))}
         row["ratio"] = row["vector_steps_per_s"] / row["core_steps_per_s"]
         rows.append(row)
-        print(
-            f"{n:6d} envs: core {row['core_steps_per_s']:10,.0f}  {kind} {row['vector_steps_per_s']:10,.0f} "
-            f"steps/s  ({row['ratio']:.2f})",
-            flush=True,
-        )
+        print(f"{n:6d} envs: core {row['core_steps_per_s']:10,.0f}  {kind} {row['vector_steps_per_s']:10,.0f} "
+              f"steps/s  ({row['ratio']:.2f})", flush=True)
     path = write(args.out, {"rows": rows})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")
-    print(
-        table(
-            rows,
-            [
-                ("num_envs", "envs", "d"),
-                ("core_steps_per_s", "core env, Python loop", ",.0f"),
-                ("vector_steps_per_s", "gym.make_vec + RecordEpisodeStatistics", ",.0f"),
-                ("ratio", "ratio", ".2f"),
-            ],
-        )
-    )
+    print(table(rows, [("num_envs", "envs", "d"), ("core_steps_per_s", "core env, Python loop", ",.0f"),
+                       ("vector_steps_per_s", "gym.make_vec + RecordEpisodeStatistics", ",.0f"),
+                       ("ratio", "ratio", ".2f")]))
     print(f"\nwrote {path}")
     return rows
 

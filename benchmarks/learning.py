@@ -20,7 +20,6 @@ on the run's own training episodes (``summary.json``'s ``training_ma100``):
 its final and best value, and its best over the run's last 13,653 episodes,
 as many as the paper's TRPO run had in all.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -46,7 +45,7 @@ PAPER_LOGS = {
 }
 ALGOS = ("ppo", "trpo", "ddpg", "a2c", "dqn")
 QUICK = {"ppo": ["total_timesteps=1500000"], "ddpg": ["total_timesteps=300000"]}
-PAPER_TRPO_EPISODES = 13_653  # the paper's TRPO run: its best MA100 is over this many episodes
+PAPER_TRPO_EPISODES = 13_653          # the paper's TRPO run: its best MA100 is over this many episodes
 
 
 def best_ma100_of_last(run_dir: Path, episodes: int = PAPER_TRPO_EPISODES) -> float | None:
@@ -64,17 +63,8 @@ def run_one(algo: str, preset: str, extra: list[str], out_root: Path) -> dict:
     run_dir = out_root / f"{algo}-{preset}"
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    cmd = [
-        sys.executable,
-        "-m",
-        "jaxfrenet.train",
-        f"algo={algo}",
-        f"env.preset={preset}",
-        f"run_dir={run_dir}",
-        "progress=false",
-        "tensorboard=false",
-        *extra,
-    ]
+    cmd = [sys.executable, "-m", "jaxfrenet.train", f"algo={algo}", f"env.preset={preset}", f"run_dir={run_dir}",
+           "progress=false", "tensorboard=false", *extra]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     total = time.perf_counter() - t0
@@ -92,57 +82,34 @@ def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     num = lambda r, k: float(r[k]) if r.get(k) not in (None, "", "nan") else float("nan")
-    curve = [
-        {
-            "env_steps": num(r, "env_steps"),
-            "wall_s": num(r, "wall_s"),
-            "episode_return": num(r, "episode_return"),
-            "success_rate": num(r, "success_rate"),
-        }
-        for r in rows
-    ]
+    curve = [{"env_steps": num(r, "env_steps"), "wall_s": num(r, "wall_s"), "episode_return": num(r, "episode_return"),
+              "success_rate": num(r, "success_rate")} for r in rows]
     t80 = next((c["wall_s"] + summary["compile_s"] for c in curve if c["success_rate"] >= 0.8), None)
     returns = [c["episode_return"] for c in curve if c["episode_return"] == c["episode_return"]]
     ev = summary.get("evaluation", {})
-    row = {
-        "algo": algo,
-        "preset": preset,
-        "env_steps": summary["env_steps"],
-        "wall_s": total,
-        "train_wall_s": summary["wall_s"],
-        "compile_s": summary["compile_s"],
-        "steps_per_s": summary["steps_per_s"],
-        "time_to_80_s": t80,
-        "success_rate": ev.get("success_rate", float("nan")),
-        "test_return": ev.get("mean_return", float("nan")),
-        "speed": ev.get("speed"),
-        "safety": ev.get("safety"),
-        "comfort": ev.get("comfort"),
-        "average": ev.get("average"),
-        "final_train_return": returns[-1] if returns else float("nan"),
-        "best_train_return": max(returns) if returns else float("nan"),
-        "curve": curve,
-        "overrides": extra,
-        "run_dir": str(run_dir),
-        # The paper logs' statistic on the run's own training episodes (DQN and DDPG only:
-        # an on-policy update ends its episodes in no order).
-        "training_ma100_final": (summary.get("training_ma100") or {}).get("final", [None])[0],
-        "training_ma100_best": (summary.get("training_ma100") or {}).get("best", [None])[0],
-        "training_ma100_best_last": best_ma100_of_last(run_dir) if summary.get("training_ma100") else None,
-        # Learned outcomes differ between CPUs (XLA's floating-point paths do), so each row names its own.
-        "cpu": command.get("machine", {}).get("cpu", machine()["cpu"]),
-    }
+    row = {"algo": algo, "preset": preset, "env_steps": summary["env_steps"], "wall_s": total,
+           "train_wall_s": summary["wall_s"], "compile_s": summary["compile_s"], "steps_per_s": summary["steps_per_s"],
+           "time_to_80_s": t80, "success_rate": ev.get("success_rate", float("nan")),
+           "test_return": ev.get("mean_return", float("nan")), "speed": ev.get("speed"), "safety": ev.get("safety"),
+           "comfort": ev.get("comfort"), "average": ev.get("average"),
+           "final_train_return": returns[-1] if returns else float("nan"),
+           "best_train_return": max(returns) if returns else float("nan"), "curve": curve,
+           "overrides": extra, "run_dir": str(run_dir),
+           # The paper logs' statistic on the run's own training episodes (DQN and DDPG only:
+           # an on-policy update ends its episodes in no order).
+           "training_ma100_final": (summary.get("training_ma100") or {}).get("final", [None])[0],
+           "training_ma100_best": (summary.get("training_ma100") or {}).get("best", [None])[0],
+           "training_ma100_best_last": best_ma100_of_last(run_dir) if summary.get("training_ma100") else None,
+           # Learned outcomes differ between CPUs (XLA's floating-point paths do), so each row names its own.
+           "cpu": command.get("machine", {}).get("cpu", machine()["cpu"])}
     if preset == "reference" and algo in PAPER_LOGS:
         row["paper"] = PAPER_LOGS[algo]
     if preset == "paper" and algo in PAPER_LOGS:
         row["paper_hours"] = f"{PAPER_LOGS[algo]['hours']:.0f} h"
-    print(
-        f"{algo:5s} {preset:9s}: {row['env_steps']:>12,} steps in {total:6.0f} s "
-        f"({row['steps_per_s']:9,.0f} steps/s), test-set success {row['success_rate']:.1%}, "
-        f"return {row['test_return']:.1f}, 80 % training success "
-        f"{f'after {t80:.0f} s' if t80 is not None else 'not reached'}",
-        flush=True,
-    )
+    print(f"{algo:5s} {preset:9s}: {row['env_steps']:>12,} steps in {total:6.0f} s "
+          f"({row['steps_per_s']:9,.0f} steps/s), test-set success {row['success_rate']:.1%}, "
+          f"return {row['test_return']:.1f}, 80 % training success "
+          f"{f'after {t80:.0f} s' if t80 is not None else 'not reached'}", flush=True)
     return row
 
 
@@ -152,9 +119,8 @@ def main(argv=None):
     ap.add_argument("--algos", nargs="+", choices=ALGOS)
     ap.add_argument("--presets", nargs="+", default=None, choices=["paper", "reference"])
     ap.add_argument("--out", default="learning")
-    ap.add_argument(
-        "--collect", action="store_true", help="rebuild the rows from the run directories already in results/learning/"
-    )
+    ap.add_argument("--collect", action="store_true",
+                    help="rebuild the rows from the run directories already in results/learning/")
     args = ap.parse_args(argv)
     algos = args.algos or (tuple(QUICK) if args.budget == "quick" else ALGOS)
     presets = args.presets or (["paper"] if args.budget == "quick" else ["paper", "reference"])
@@ -180,14 +146,12 @@ def main(argv=None):
         if old.get("budget") == args.budget:
             done = {(r["algo"], r["preset"]) for r in rows}
             kept = [r for r in old.get("rows", []) if (r["algo"], r["preset"]) not in done]
-            for r in kept:  # rows from before rows named their CPU: the file's
+            for r in kept:                  # rows from before rows named their CPU: the file's
                 r.setdefault("cpu", old.get("machine", {}).get("cpu"))
             rows = kept + rows
     # The table's order, whichever rows were rerun: by preset, then learner.
-    order = lambda r: (
-        ("paper", "reference").index(r["preset"]) if r["preset"] in ("paper", "reference") else 2,
-        ALGOS.index(r["algo"]) if r["algo"] in ALGOS else len(ALGOS),
-    )
+    order = lambda r: (("paper", "reference").index(r["preset"]) if r["preset"] in ("paper", "reference") else 2,
+                       ALGOS.index(r["algo"]) if r["algo"] in ALGOS else len(ALGOS))
     rows.sort(key=order)
     print(f"wrote {write(args.out, {'budget': args.budget, 'rows': rows})}")
     return rows

@@ -18,7 +18,6 @@ This is not a learner: it reads the true state and plans with the true model.
 It bounds from below what a policy can reach, beside the learners' returns in
 ``learning.json`` and the paper's logged MA100 returns.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -32,7 +31,7 @@ from jaxfrenet import HighwayEnv
 from jaxfrenet.evaluate import evaluate_policy
 from jaxfrenet.sim import road as road_lib
 
-COMMANDS = (-1.0, 0.0, 1.0)  # right, keep, left (the code's 1-D lateral action)
+COMMANDS = (-1.0, 0.0, 1.0)          # right, keep, left (the code's 1-D lateral action)
 
 
 def base_policy(env: HighwayEnv, name: str, along: float = 8.0, advantage: float = 5.0):
@@ -43,7 +42,7 @@ def base_policy(env: HighwayEnv, name: str, along: float = 8.0, advantage: float
 
     def greedy(state):
         ego, traffic = state.ego, state.traffic
-        ds = road_lib.delta_s(env.road, ego.s, traffic.s)  # [N, B]
+        ds = road_lib.delta_s(env.road, ego.s, traffic.s)               # [N, B]
         lane = lanes.index(traffic.d)
 
         def free_ahead(target):
@@ -70,8 +69,7 @@ def make_run(env: HighwayEnv, params, num_envs: int, horizon: int, base: str):
 
     def simulated_return(state, command, key):
         _, state, reward, terminated, truncated, _ = env.step_env_batch(
-            key, state, jnp.full((num_envs, 1), command, jnp.float32), params
-        )
+            key, state, jnp.full((num_envs, 1), command, jnp.float32), params)
 
         def body(carry, k):
             state, total, done = carry
@@ -114,40 +112,20 @@ def main(argv=None):
     rows = []
     for base in args.bases:
         for horizon in args.horizons:
-            done, ret, success = map(
-                np.asarray, make_run(env, params, args.envs, horizon, base)(jax.random.key(args.seed))
-            )
+            done, ret, success = map(np.asarray, make_run(env, params, args.envs, horizon, base)(
+                jax.random.key(args.seed)))
             if not done.all():
                 raise RuntimeError("an episode outlived max_steps: the truncation did not fire")
-            rows.append(
-                {
-                    "base": base,
-                    "horizon": horizon,
-                    "episodes": int(done.size),
-                    "mean_return": float(ret.mean()),
-                    "std_return": float(ret.std()),
-                    "success_rate": float(success.mean()),
-                }
-            )
-            print(
-                f"base {base:6s} horizon {horizon}: mean return {ret.mean():6.1f} "
-                f"(std {ret.std():.1f}), success {success.mean():.1%}",
-                flush=True,
-            )
+            rows.append({"base": base, "horizon": horizon, "episodes": int(done.size),
+                         "mean_return": float(ret.mean()), "std_return": float(ret.std()),
+                         "success_rate": float(success.mean())})
+            print(f"base {base:6s} horizon {horizon}: mean return {ret.mean():6.1f} "
+                  f"(std {ret.std():.1f}), success {success.mean():.1%}", flush=True)
     path = write(args.out, {"preset": "reference", "rows": rows})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")
-    print(
-        table(
-            rows,
-            [
-                ("base", "base policy", ""),
-                ("horizon", "lookahead steps", "d"),
-                ("mean_return", "mean return", ".1f"),
-                ("success_rate", "success", ".1%"),
-            ],
-        )
-    )
+    print(table(rows, [("base", "base policy", ""), ("horizon", "lookahead steps", "d"),
+                       ("mean_return", "mean return", ".1f"), ("success_rate", "success", ".1%")]))
     print(f"\nwrote {path}")
 
 

@@ -18,7 +18,6 @@ A DQN or DDPG run's ``summary.json`` holds the statistic taken on its own
 training episodes, as the paper's logs take it (``training_ma100``; see
 :func:`jaxfrenet.training.runlog.episode_moving_average`).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -35,7 +34,8 @@ WINDOW = 100
 POLICIES = ("deterministic", "exploring")
 
 
-def episode_returns(run_dir: str, episodes: int, num_envs: int = 1024, seed: int = 12345, exploring: bool = False):
+def episode_returns(run_dir: str, episodes: int, num_envs: int = 1024, seed: int = 12345,
+                    exploring: bool = False):
     """At least ``episodes`` returns of the run's policy, and their lengths (steps).
 
     Each batch of ``num_envs`` fresh random scenarios is scored on its first
@@ -60,9 +60,8 @@ def best_moving_average(returns: np.ndarray, episodes: int, shuffles: int, seed:
     """Max of the WINDOW-episode moving average over ``episodes`` shuffled returns, per shuffle."""
     rng = np.random.default_rng(seed)
     kernel = np.ones(WINDOW) / WINDOW
-    return np.asarray(
-        [np.convolve(rng.permutation(returns)[:episodes], kernel, "valid").max() for _ in range(shuffles)]
-    )
+    return np.asarray([np.convolve(rng.permutation(returns)[:episodes], kernel, "valid").max()
+                       for _ in range(shuffles)])
 
 
 def main(argv=None):
@@ -70,14 +69,9 @@ def main(argv=None):
     ap.add_argument("run_dirs", nargs="+", metavar="run_dir", help="one row of the JSON each")
     ap.add_argument("--episodes", type=int, default=13653, help="the paper's TRPO run had 13,653")
     ap.add_argument("--shuffles", type=int, default=20)
-    ap.add_argument(
-        "--policies",
-        nargs="+",
-        choices=POLICIES,
-        default=list(POLICIES),
-        help="deterministic: the evaluation policy; exploring: the one that made the training "
-        "episodes (Gaussian samples, DDPG's action noise, DQN's final epsilon)",
-    )
+    ap.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES),
+                    help="deterministic: the evaluation policy; exploring: the one that made the training "
+                         "episodes (Gaussian samples, DDPG's action noise, DQN's final epsilon)")
     ap.add_argument("--out", default="ma100")
     args = ap.parse_args(argv)
     if args.episodes < WINDOW:
@@ -86,26 +80,17 @@ def main(argv=None):
     for run_dir, policy in itertools.product(args.run_dirs, args.policies):
         returns, lengths = episode_returns(run_dir, args.episodes, exploring=policy == "exploring")
         best = best_moving_average(returns, args.episodes, args.shuffles)
-        row = {
-            "run_dir": run_dir,
-            "policy": policy,
-            "episodes": args.episodes,
-            "collected": int(returns.size),
-            "mean_return": float(returns.mean()),
-            "std_return": float(returns.std()),
-            "mean_length": float(lengths.mean()),
-            "best_ma100_median": float(np.median(best)),
-            "best_ma100_min": float(best.min()),
-            "best_ma100_max": float(best.max()),
-            "shuffles": args.shuffles,
-        }
-        print(
-            f"{run_dir} ({row['policy']}): {returns.size} episodes, mean return {row['mean_return']:.1f} "
-            f"(std {row['std_return']:.1f}, {row['mean_length']:.1f} steps); best MA{WINDOW} over "
-            f"{args.episodes} shuffled episodes: median {row['best_ma100_median']:.1f} (range "
-            f"{row['best_ma100_min']:.1f}-{row['best_ma100_max']:.1f} over {args.shuffles} shuffles)",
-            flush=True,
-        )
+        row = {"run_dir": run_dir, "policy": policy,
+               "episodes": args.episodes, "collected": int(returns.size),
+               "mean_return": float(returns.mean()), "std_return": float(returns.std()),
+               "mean_length": float(lengths.mean()), "best_ma100_median": float(np.median(best)),
+               "best_ma100_min": float(best.min()), "best_ma100_max": float(best.max()),
+               "shuffles": args.shuffles}
+        print(f"{run_dir} ({row['policy']}): {returns.size} episodes, mean return {row['mean_return']:.1f} "
+              f"(std {row['std_return']:.1f}, {row['mean_length']:.1f} steps); best MA{WINDOW} over "
+              f"{args.episodes} shuffled episodes: median {row['best_ma100_median']:.1f} (range "
+              f"{row['best_ma100_min']:.1f}-{row['best_ma100_max']:.1f} over {args.shuffles} shuffles)",
+              flush=True)
         rows.append(row)
     print("wrote", write(args.out, {"rows": rows}))
 

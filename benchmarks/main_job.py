@@ -13,7 +13,6 @@ succeed 80 % of the time, in environment steps and seconds into the run,
 compilation included).  Measure on a quiet machine: another process timing at
 once spoils both figures.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -37,11 +36,9 @@ def time_to(metrics_csv: Path, compile_s: float, threshold: float = 0.8) -> dict
     with open(metrics_csv) as f:
         for row in csv.DictReader(f):
             if row.get("success_rate") not in (None, "", "nan") and float(row["success_rate"]) >= threshold:
-                return {
-                    "env_steps": int(float(row["env_steps"])),
-                    "seconds": round(float(row["wall_s"]) + compile_s, 3),
-                    "chunk": int(row["chunk"]),
-                }
+                return {"env_steps": int(float(row["env_steps"])),
+                        "seconds": round(float(row["wall_s"]) + compile_s, 3),
+                        "chunk": int(row["chunk"])}
     return None
 
 
@@ -61,12 +58,8 @@ def main(argv=None) -> int:
             return proc.returncode
         peak_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
         summary = json.loads((run_dir / "summary.json").read_text())
-        summary.update(
-            command=" ".join(COMMAND + args.overrides),
-            wall_clock_s=round(wall, 1),
-            peak_rss_mib=round(peak_mib, 1),
-            machine=machine(),
-        )
+        summary.update(command=" ".join(COMMAND + args.overrides), wall_clock_s=round(wall, 1),
+                       peak_rss_mib=round(peak_mib, 1), machine=machine())
         out.mkdir(parents=True, exist_ok=True)
         for name in ("metrics.csv", "config.yaml", "learning_curve.png"):
             shutil.copy(run_dir / name, out / name)

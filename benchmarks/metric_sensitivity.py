@@ -19,7 +19,6 @@ Comfort and Average with their 95 % intervals, and the spread of the
 Averages (largest minus smallest agent mean), against the paper's 17 points
 (52 to 69).  Writes ``results/metric_sensitivity.json`` and ``.md``.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -41,21 +40,15 @@ from jaxfrenet.runs import CheckpointError
 
 TTC_MIN = (1.0, 2.0, 3.0, "episode")
 MAX_JERK = (2.0, 5.0, 10.0)
-PAPER_SPREAD = 69 - 52  # the paper's Table II Averages span 52 (Agile) to 69 (End-to-end RL)
+PAPER_SPREAD = 69 - 52         # the paper's Table II Averages span 52 (Agile) to 69 (End-to-end RL)
 
 
 def readings(target_speed: float):
     """``[(ttc_min, max_jerk)]`` and their stacked MetricParams; the rest at the defaults."""
     combos = list(itertools.product(TTC_MIN, MAX_JERK))
-    params = [
-        M.MetricParams(
-            target_speed=target_speed,
-            max_jerk=j,
-            ttc_min=1.0 if t == "episode" else t,
-            ttc_min_from_episode=t == "episode",
-        )
-        for t, j in combos
-    ]
+    params = [M.MetricParams(target_speed=target_speed, max_jerk=j,
+                             ttc_min=1.0 if t == "episode" else t, ttc_min_from_episode=t == "episode")
+              for t, j in combos]
     return combos, M.stack(params)
 
 
@@ -75,15 +68,11 @@ def main(argv=None) -> int:
         scores = {}
         for agent in loaded:
             obs, state = initial_states("development", agent, num)
-            per_seed = agent.score(state, obs, jax.random.key(EVAL_SEED))  # each [K, B]
-            scores[agent.label] = {
-                k: np.stack([np.asarray(s[k], np.float64) for s in per_seed])
-                for k in ("speed", "safety", "comfort", "average")
-            }  # [S, K, B]
-            print(
-                f"  {agent.label}: {len(per_seed)} seed(s) x {num} scenarios, {time.perf_counter() - t0:.0f} s",
-                flush=True,
-            )
+            per_seed = agent.score(state, obs, jax.random.key(EVAL_SEED))      # each [K, B]
+            scores[agent.label] = {k: np.stack([np.asarray(s[k], np.float64) for s in per_seed])
+                                   for k in ("speed", "safety", "comfort", "average")}   # [S, K, B]
+            print(f"  {agent.label}: {len(per_seed)} seed(s) x {num} scenarios, {time.perf_counter() - t0:.0f} s",
+                  flush=True)
     except (ConfigError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -99,16 +88,9 @@ def main(argv=None) -> int:
         row["average_spread"] = max(avgs) - min(avgs)
         row["ranking"] = sorted(row["agents"], key=lambda a: -row["agents"][a]["average"]["mean"])
         rows.append(row)
-    payload = {
-        "machine": machine(),
-        "scenario_set": "development",
-        "n_scenarios": num,
-        "budget": args.budget,
-        "agents": list(scores),
-        "paper_average_spread": PAPER_SPREAD,
-        "rows": rows,
-        "defaults": {"ttc_min": 1.0, "max_jerk": 5.0},
-    }
+    payload = {"machine": machine(), "scenario_set": "development", "n_scenarios": num, "budget": args.budget,
+               "agents": list(scores), "paper_average_spread": PAPER_SPREAD, "rows": rows,
+               "defaults": {"ttc_min": 1.0, "max_jerk": 5.0}}
     out = RESULTS / f"{args.out}.json"
     out.write_text(json.dumps(payload, indent=1))
     text = markdown(payload)
@@ -120,30 +102,19 @@ def main(argv=None) -> int:
 
 def markdown(p: dict) -> str:
     labels = p["agents"]
-    head = (
-        "| TTC_min | max jerk | "
-        + " | ".join(f"{a}: Safety / Comfort / Average" for a in labels)
-        + " | spread of Averages | ranking by Average |"
-    )
-    lines = [
-        f"Table II under other metric constants: `{p['scenario_set']}` set, {p['n_scenarios']} scenarios, "
-        "means (95 % intervals in the JSON). Ours are TTC_min 1 s, max jerk 5 m/s^3; the paper's "
-        f"Averages spread over {p['paper_average_spread']} points.",
-        "",
-        head,
-        "|---|---|" + "---|" * (len(labels) + 2),
-    ]
+    head = "| TTC_min | max jerk | " + " | ".join(f"{a}: Safety / Comfort / Average" for a in labels) + \
+           " | spread of Averages | ranking by Average |"
+    lines = [f"Table II under other metric constants: `{p['scenario_set']}` set, {p['n_scenarios']} scenarios, "
+             "means (95 % intervals in the JSON). Ours are TTC_min 1 s, max jerk 5 m/s^3; the paper's "
+             f"Averages spread over {p['paper_average_spread']} points.", "", head,
+             "|---|---|" + "---|" * (len(labels) + 2)]
     for r in p["rows"]:
         ttc = "episode min" if r["ttc_min"] == "episode" else f"{r['ttc_min']:g} s"
         mark = " (ours)" if (r["ttc_min"], r["max_jerk"]) == (1.0, 5.0) else ""
-        cells = [
-            " / ".join(f"{r['agents'][a][k]['mean']:.1f}" for k in ("safety", "comfort", "average")) for a in labels
-        ]
-        lines.append(
-            f"| {ttc}{mark} | {r['max_jerk']:g} | "
-            + " | ".join(cells)
-            + f" | {r['average_spread']:.1f} | {' > '.join(r['ranking'])} |"
-        )
+        cells = [" / ".join(f"{r['agents'][a][k]['mean']:.1f}" for k in ("safety", "comfort", "average"))
+                 for a in labels]
+        lines.append(f"| {ttc}{mark} | {r['max_jerk']:g} | " + " | ".join(cells) +
+                     f" | {r['average_spread']:.1f} | {' > '.join(r['ranking'])} |")
     return "\n".join(lines)
 
 

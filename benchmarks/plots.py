@@ -1,5 +1,4 @@
 """One figure per benchmark part, from ``benchmarks/results/*.json`` (PNG beside each file)."""
-
 from __future__ import annotations
 
 import json
@@ -14,10 +13,8 @@ def _load(name):
 
 def main(argv=None):
     import matplotlib
-
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     made = []
     env, hw = _load("env_throughput"), _load("highway_env")
     if env:
@@ -56,19 +53,15 @@ def main(argv=None):
         fig.tight_layout()
         fig.savefig(RESULTS / "learning.png", dpi=120)
         made.append("learning.png")
-    for name, key, label in (
-        ("planner_throughput", "jax_candidates_per_s", "candidates / s"),
-        ("devices", "steps_per_s", "environment steps / s"),
-        ("compile_memory", "peak_rss_mib", "peak RSS (MiB)"),
-    ):
+    for name, key, label in (("planner_throughput", "jax_candidates_per_s", "candidates / s"),
+                             ("devices", "steps_per_s", "environment steps / s"),
+                             ("compile_memory", "peak_rss_mib", "peak RSS (MiB)")):
         data = _load(name)
         if not data:
             continue
         fig, ax = plt.subplots(figsize=(6, 3.0))
-        labels = [
-            " ".join(str(r.get(k, "")) for k in ("what", "preset", "devices", "num_envs") if k in r)
-            for r in data["rows"]
-        ]
+        labels = [" ".join(str(r.get(k, "")) for k in ("what", "preset", "devices", "num_envs") if k in r)
+                  for r in data["rows"]]
         ax.bar(range(len(labels)), [r[key] for r in data["rows"]])
         ax.set_xticks(range(len(labels)))
         ax.set_xticklabels(labels, rotation=20, fontsize=7)

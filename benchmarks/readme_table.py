@@ -11,7 +11,6 @@ the docs pages hold the rest (the claims, the metric readings, the difficulty sw
 job's run, every benchmark table, the ``--help`` reference).  Figures are linked relative to the
 page that shows them.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -54,22 +53,15 @@ def _throughput_table(env) -> list[str]:
     batch = [r for r in rows if r.get("api", "batch") == "batch"]
     if not vmapped:
         out = ["| preset | envs | env steps/s | simulated s per wall s |", "|---|---:|---:|---:|"]
-        return out + [
-            f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | {_fmt(r['sim_s_per_wall_s'])} |"
-            for r in batch
-        ]
-    out = [
-        "| preset | envs | `step_batch` env steps/s | `jax.vmap(env.step)` env steps/s | vmap / batch | "
-        "simulated s per wall s |",
-        "|---|---:|---:|---:|---:|---:|",
-    ]
+        return out + [f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | "
+                      f"{_fmt(r['sim_s_per_wall_s'])} |" for r in batch]
+    out = ["| preset | envs | `step_batch` env steps/s | `jax.vmap(env.step)` env steps/s | vmap / batch | "
+           "simulated s per wall s |", "|---|---:|---:|---:|---:|---:|"]
     for r in batch:
         v = vmapped.get((r["preset"], r["num_envs"]))
         v_sps, ratio = (v["steps_per_s"], f"{v['steps_per_s'] / r['steps_per_s']:.2f}") if v else ("", "")
-        out.append(
-            f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | {_fmt(v_sps)} | {ratio} | "
-            f"{_fmt(r['sim_s_per_wall_s'])} |"
-        )
+        out.append(f"| {r['preset']} | {r['num_envs']} | {_fmt(r['steps_per_s'])} | {_fmt(v_sps)} | {ratio} | "
+                   f"{_fmt(r['sim_s_per_wall_s'])} |")
     return out
 
 
@@ -79,24 +71,17 @@ def throughput() -> str:
     if not env:
         return ""
     m = env["machine"]
-    out = [
-        f"`python -m benchmarks.env_throughput --apis batch vmap` on {_cpu(m['cpu'])}, {m['cores']} cores, "
-        f"jax {m['jax']} ({m['backend']}); random actions, compile time excluded, median of repeated runs "
-        "(the two paths' runs alternate).\n",
-        *_throughput_table(env),
-    ]
+    out = [f"`python -m benchmarks.env_throughput --apis batch vmap` on {_cpu(m['cpu'])}, {m['cores']} cores, "
+           f"jax {m['jax']} ({m['backend']}); random actions, compile time excluded, median of repeated runs "
+           "(the two paths' runs alternate).\n", *_throughput_table(env)]
     hw = _load("highway_env")
     if hw:
-        best = max(
-            (r for r in env["rows"] if r["preset"] == "paper" and r.get("api", "batch") == "batch"),
-            key=lambda r: r["steps_per_s"],
-        )
+        best = max((r for r in env["rows"] if r["preset"] == "paper" and r.get("api", "batch") == "batch"),
+                   key=lambda r: r["steps_per_s"])
         fast = max(hw["rows"], key=lambda r: r["steps_per_s"])
-        out.append(
-            f"\nhighway-env's `{fast['env']}` steps {_fmt(fast['steps_per_s'], ',.1f')} times a second in one "
-            f"process on {_cpu(hw['machine']['cpu'])}: the paper preset at {best['num_envs']} envs is "
-            f"{_fmt(best['steps_per_s'] / fast['steps_per_s'])}x faster."
-        )
+        out.append(f"\nhighway-env's `{fast['env']}` steps {_fmt(fast['steps_per_s'], ',.1f')} times a second in one "
+                   f"process on {_cpu(hw['machine']['cpu'])}: the paper preset at {best['num_envs']} envs is "
+                   f"{_fmt(best['steps_per_s'] / fast['steps_per_s'])}x faster.")
     out += [f"\n{line}" for line in (peers_summary(), roofline_summary()) if line]
     return "\n".join(out) + "\n"
 
@@ -108,8 +93,7 @@ def _setting(r: dict) -> str:
     """A peer's setting in words: its API, batch size and threads."""
     n, t = r["num_envs"], r.get("threads")
     unit = ("process" if r["peer"] == "highway-env" else "thread") + ("es" if r["peer"] == "highway-env" else "s") * (
-        t != 1
-    )
+        t != 1)
     return f"`{r['api']}`, {n} env{'s' * (n != 1)}" + ("" if t is None else f", {t} {unit}")
 
 
@@ -119,26 +103,17 @@ def peers_summary() -> str:
     if not p or "jaxfrenet" not in p["best"]:
         return ""
     ours = p["best"]["jaxfrenet"]
-    parts = [
-        f"{PEER_LABELS[k]} {_fmt(b['steps_per_s'])} ({_setting(b)}; jaxfrenet "
-        f"{ours['steps_per_s'] / b['steps_per_s']:,.1f}x)"
-        for k, b in p["best"].items()
-        if k != "jaxfrenet" and b
-    ]
-    ahead = sorted(
-        {(c["num_envs"], k) for c in p["comparison"] for k, v in c["peer_best"].items() if v["ahead"] != "jaxfrenet"}
-    )
-    line = (
-        f"Against the other highway simulators at each one's best setting (`python -m benchmarks.peers`, "
-        f"{p['settings']['vehicles']} vehicles, 1 simulated s a step): jaxfrenet {_fmt(ours['steps_per_s'])} env "
-        f"steps/s ({_setting(ours)}); " + ", ".join(parts) + "."
-    )
+    parts = [f"{PEER_LABELS[k]} {_fmt(b['steps_per_s'])} ({_setting(b)}; jaxfrenet "
+             f"{ours['steps_per_s'] / b['steps_per_s']:,.1f}x)" for k, b in p["best"].items() if k != "jaxfrenet" and b]
+    ahead = sorted({(c["num_envs"], k) for c in p["comparison"] for k, v in c["peer_best"].items()
+                    if v["ahead"] != "jaxfrenet"})
+    line = (f"Against the other highway simulators at each one's best setting (`python -m benchmarks.peers`, "
+            f"{p['settings']['vehicles']} vehicles, 1 simulated s a step): jaxfrenet {_fmt(ours['steps_per_s'])} env "
+            f"steps/s ({_setting(ours)}); " + ", ".join(parts) + ".")
     if ahead:
-        line += (
-            " A peer's best is ahead of jaxfrenet at "
-            + ", ".join(f"{n} env{'s' * (n != 1)} ({PEER_LABELS[k]})" for n, k in ahead)
-            + " ([why](docs/performance.md#the-other-highway-simulators))."
-        )
+        line += (" A peer's best is ahead of jaxfrenet at "
+                 + ", ".join(f"{n} env{'s' * (n != 1)} ({PEER_LABELS[k]})" for n, k in ahead)
+                 + " ([why](docs/performance.md#the-other-highway-simulators)).")
     return line
 
 
@@ -149,12 +124,10 @@ def peers_section() -> str:
         return ""
     m, s = p["machine"], p["settings"]
     versions = ", ".join(f"{k} {v}" for k, v in p["versions"].items() if v)
-    out = [
-        f"`python -m benchmarks.peers --target-seconds {s['target_seconds']:g} --repeats {s['repeats']}` on "
-        f"{m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); {versions}. {s['vehicles']} other "
-        "vehicles and 1 simulated second a step for every peer; random actions, observations consumed, median of "
-        "repeated runs, the runs at one batch size alternating; vehicle-seconds count the ego.\n"
-    ]
+    out = [f"`python -m benchmarks.peers --target-seconds {s['target_seconds']:g} --repeats {s['repeats']}` on "
+           f"{m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); {versions}. {s['vehicles']} other "
+           "vehicles and 1 simulated second a step for every peer; random actions, observations consumed, median of "
+           "repeated runs, the runs at one batch size alternating; vehicle-seconds count the ego.\n"]
     for k, why in p.get("missing", {}).items():
         out.append(f"- not measured: {PEER_LABELS.get(k, k)}: {why}")
     for k, why in p.get("failed", {}).items():
@@ -162,40 +135,28 @@ def peers_section() -> str:
     if p.get("missing") or p.get("failed"):
         out.append("")
     ours = p["best"].get("jaxfrenet")
-    out += [
-        "| peer | best setting | loop | env steps/s | vehicle-s per wall s | jaxfrenet's best is |",
-        "|---|---|---|---:|---:|---:|",
-    ]
+    out += ["| peer | best setting | loop | env steps/s | vehicle-s per wall s | jaxfrenet's best is |",
+            "|---|---|---|---:|---:|---:|"]
     for k, b in p["best"].items():
         if b:
             ratio = f"{ours['steps_per_s'] / b['steps_per_s']:,.1f}x" if ours and k != "jaxfrenet" else ""
-            out.append(
-                f"| {PEER_LABELS[k]} | {_setting(b)} | {b.get('loop', '')} | {_fmt(b['steps_per_s'])} | "
-                f"{_fmt(b['vehicle_s_per_wall_s'])} | {ratio} |"
-            )
+            out.append(f"| {PEER_LABELS[k]} | {_setting(b)} | {b.get('loop', '')} | {_fmt(b['steps_per_s'])} | "
+                       f"{_fmt(b['vehicle_s_per_wall_s'])} | {ratio} |")
     peers = [k for k in p["best"] if k != "jaxfrenet"]
-    out += [
-        "",
-        "At each of jaxfrenet's batch sizes (each peer at the same batch size where it was measured, at its "
-        "best thread count; ratio = jaxfrenet's faster API / the peer):\n",
-        "| envs | `step_batch` | `jax.vmap(env.step)` | "
-        + " | ".join(PEER_LABELS[k] for k in peers)
-        + " | behind a peer's best |",
-        "|---:|---:|---:|" + "---:|" * len(peers) + "---|",
-    ]
+    out += ["", "At each of jaxfrenet's batch sizes (each peer at the same batch size where it was measured, at its "
+            "best thread count; ratio = jaxfrenet's faster API / the peer):\n",
+            "| envs | `step_batch` | `jax.vmap(env.step)` | " + " | ".join(PEER_LABELS[k] for k in peers)
+            + " | behind a peer's best |", "|---:|---:|---:|" + "---:|" * len(peers) + "---|"]
     by = {(r["peer"], r["api"], r["num_envs"]): r for r in p["rows"]}
     for c in p["comparison"]:
         n = c["num_envs"]
-        cells = [
-            _fmt(by[("jaxfrenet", api, n)]["steps_per_s"]) if ("jaxfrenet", api, n) in by else ""
-            for api in ("batch", "vmap")
-        ]
+        cells = [_fmt(by[("jaxfrenet", api, n)]["steps_per_s"]) if ("jaxfrenet", api, n) in by else ""
+                 for api in ("batch", "vmap")]
         for k in peers:
             v = c["same_batch"].get(k)
             cells.append(f"{_fmt(v['steps_per_s'])} ({v['ratio']:,.1f}x)" if v else "")
-        behind = [
-            f"{PEER_LABELS[k]} ({v['ratio']:.2f}x)" for k, v in c["peer_best"].items() if v["ahead"] != "jaxfrenet"
-        ]
+        behind = [f"{PEER_LABELS[k]} ({v['ratio']:.2f}x)" for k, v in c["peer_best"].items()
+                  if v["ahead"] != "jaxfrenet"]
         out.append(f"| {n} | " + " | ".join(cells) + f" | {', '.join(behind)} |")
     return "\n".join(out) + "\n"
 
@@ -206,14 +167,12 @@ def roofline_summary() -> str:
     if not r:
         return ""
     st, ro = r["step"], r["roofline"]
-    return (
-        f"The limit (`python -m benchmarks.roofline`): one `step_batch` of {st['num_envs']} envs "
-        f"({st['preset']}) does {st['flops'] / 1e9:.2f} GFLOP and moves {st['bytes'] / 1e9:.2f} GB in "
-        f"{st['step_s'] * 1e3:.1f} ms, {ro['fraction_of_peak_flops']:.1%} of this CPU's measured peak "
-        f"f32 rate and {ro['fraction_of_bandwidth']:.1%} of its memory bandwidth (intensity "
-        f"{ro['arithmetic_intensity']:.2f} flop/B, {ro['bound']}-bound: {ro['fraction_of_roofline']:.1%} "
-        "of the roofline)."
-    )
+    return (f"The limit (`python -m benchmarks.roofline`): one `step_batch` of {st['num_envs']} envs "
+            f"({st['preset']}) does {st['flops'] / 1e9:.2f} GFLOP and moves {st['bytes'] / 1e9:.2f} GB in "
+            f"{st['step_s'] * 1e3:.1f} ms, {ro['fraction_of_peak_flops']:.1%} of this CPU's measured peak "
+            f"f32 rate and {ro['fraction_of_bandwidth']:.1%} of its memory bandwidth (intensity "
+            f"{ro['arithmetic_intensity']:.2f} flop/B, {ro['bound']}-bound: {ro['fraction_of_roofline']:.1%} "
+            "of the roofline).")
 
 
 def roofline_section() -> str:
@@ -223,38 +182,26 @@ def roofline_section() -> str:
         return ""
     m, s, st, pk, bw, ro = r["machine"], r["settings"], r["step"], r["peak"], r["bandwidth"], r["roofline"]
     g = lambda x: f"{x / 1e9:,.2f}"
-    rows = [
-        (
-            "one step's flops, G (cost_analysis x loop factor)",
-            f"{g(st['flops'])} ({g(st['cost_analysis_flops'])} x {st['flops_factor']:.2f})",
-        ),
-        (
-            "one step's bytes, G (cost_analysis x loop factor)",
-            f"{g(st['bytes'])} ({g(st['cost_analysis_bytes'])} x {st['bytes_factor']:.2f})",
-        ),
-        ("per env step: flops / bytes", f"{ro['flops_per_env_step']:,.0f} / {ro['bytes_per_env_step']:,.0f}"),
-        ("one step's time, ms (median)", f"{st['step_s'] * 1e3:.2f}"),
-        (
-            f"peak f32, GFLOP/s ({pk['matmul_n']}^2 matmul / FMA loop)",
-            f"{g(pk['peak_flops_per_s'])} ({g(pk['matmul_flops_per_s'])} / {g(pk['fma_loop_flops_per_s'])})",
-        ),
-        (
-            f"memory bandwidth, GB/s ({bw['array_mib']} MiB sum / copy)",
-            f"{g(bw['bandwidth_bytes_per_s'])} ({g(bw['sum_bytes_per_s'])} / {g(bw['copy_bytes_per_s'])})",
-        ),
-        ("achieved GFLOP/s, fraction of peak", f"{g(ro['achieved_flops_per_s'])}, {ro['fraction_of_peak_flops']:.1%}"),
-        ("achieved GB/s, fraction of bandwidth", f"{g(ro['achieved_bytes_per_s'])}, {ro['fraction_of_bandwidth']:.1%}"),
-        (
-            "arithmetic intensity / machine balance, flop/B",
-            f"{ro['arithmetic_intensity']:.2f} / {ro['machine_balance']:.2f} ({ro['bound']}-bound)",
-        ),
-        ("fraction of the roofline, min(peak, intensity x bandwidth)", f"{ro['fraction_of_roofline']:.1%}"),
-    ]
-    return (
-        f"`python -m benchmarks.roofline --envs {s['envs']} --preset {s['preset']}` on {m['cpu']}, {m['cores']} "
-        f"cores, jax {m['jax']} ({m['backend']}); `env.step_batch`, random actions, auto-reset.\n\n"
-        "| | |\n|---|---:|\n" + "\n".join(f"| {a} | {b} |" for a, b in rows) + "\n"
-    )
+    rows = [("one step's flops, G (cost_analysis x loop factor)",
+             f"{g(st['flops'])} ({g(st['cost_analysis_flops'])} x {st['flops_factor']:.2f})"),
+            ("one step's bytes, G (cost_analysis x loop factor)",
+             f"{g(st['bytes'])} ({g(st['cost_analysis_bytes'])} x {st['bytes_factor']:.2f})"),
+            ("per env step: flops / bytes", f"{ro['flops_per_env_step']:,.0f} / {ro['bytes_per_env_step']:,.0f}"),
+            ("one step's time, ms (median)", f"{st['step_s'] * 1e3:.2f}"),
+            (f"peak f32, GFLOP/s ({pk['matmul_n']}^2 matmul / FMA loop)",
+             f"{g(pk['peak_flops_per_s'])} ({g(pk['matmul_flops_per_s'])} / {g(pk['fma_loop_flops_per_s'])})"),
+            (f"memory bandwidth, GB/s ({bw['array_mib']} MiB sum / copy)",
+             f"{g(bw['bandwidth_bytes_per_s'])} ({g(bw['sum_bytes_per_s'])} / {g(bw['copy_bytes_per_s'])})"),
+            ("achieved GFLOP/s, fraction of peak",
+             f"{g(ro['achieved_flops_per_s'])}, {ro['fraction_of_peak_flops']:.1%}"),
+            ("achieved GB/s, fraction of bandwidth",
+             f"{g(ro['achieved_bytes_per_s'])}, {ro['fraction_of_bandwidth']:.1%}"),
+            ("arithmetic intensity / machine balance, flop/B",
+             f"{ro['arithmetic_intensity']:.2f} / {ro['machine_balance']:.2f} ({ro['bound']}-bound)"),
+            ("fraction of the roofline, min(peak, intensity x bandwidth)", f"{ro['fraction_of_roofline']:.1%}")]
+    return (f"`python -m benchmarks.roofline --envs {s['envs']} --preset {s['preset']}` on {m['cpu']}, {m['cores']} "
+            f"cores, jax {m['jax']} ({m['backend']}); `env.step_batch`, random actions, auto-reset.\n\n"
+            "| | |\n|---|---:|\n" + "\n".join(f"| {a} | {b} |" for a, b in rows) + "\n")
 
 
 def section() -> str:
@@ -264,25 +211,19 @@ def section() -> str:
     hw = _load("highway_env")
     if env:
         m = env["machine"]
-        out.append(
-            f"Measured on {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); "
-            "random actions, compile time excluded, median of repeated runs.\n"
-        )
+        out.append(f"Measured on {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}); "
+                   "random actions, compile time excluded, median of repeated runs.\n")
         out += _throughput_table(env)
         out.append("")
     if env and hw:
-        best = max(
-            (r for r in env["rows"] if r["preset"] == "paper" and r.get("api", "batch") == "batch"),
-            key=lambda r: r["steps_per_s"],
-        )
+        best = max((r for r in env["rows"] if r["preset"] == "paper" and r.get("api", "batch") == "batch"),
+                   key=lambda r: r["steps_per_s"])
         out.append("| system (1 simulated s per step) | env steps/s | jaxfrenet paper preset is |")
         out.append("|---|---:|---:|")
         out.append(f"| jaxfrenet, paper preset, {best['num_envs']} envs | {_fmt(best['steps_per_s'])} | |")
         for r in hw["rows"]:
-            out.append(
-                f"| highway-env `{r['env']}`, 1 process | {_fmt(r['steps_per_s'], ',.1f')} | "
-                f"{_fmt(best['steps_per_s'] / r['steps_per_s'])}x faster |"
-            )
+            out.append(f"| highway-env `{r['env']}`, 1 process | {_fmt(r['steps_per_s'], ',.1f')} | "
+                       f"{_fmt(best['steps_per_s'] / r['steps_per_s'])}x faster |")
         out.append("")
     gx = _load("env_throughput_gymnax")
     if gx:
@@ -290,40 +231,29 @@ def section() -> str:
         base = rows.get("batch")
         out.append("| paper preset, 4096 envs, one run, alternating | env steps/s | of `step_batch` |")
         out.append("|---|---:|---:|")
-        for api, label in (
-            ("batch", "`env.step_batch`"),
-            ("vmap", "`jax.vmap(env.step)`"),
-            ("gymnax", "`jax.vmap` of the gymnax adapter's `step`"),
-        ):
+        for api, label in (("batch", "`env.step_batch`"), ("vmap", "`jax.vmap(env.step)`"),
+                           ("gymnax", "`jax.vmap` of the gymnax adapter's `step`")):
             if api in rows and base:
-                out.append(
-                    f"| {label} | {_fmt(rows[api]['steps_per_s'])} | "
-                    f"{rows[api]['steps_per_s'] / base['steps_per_s']:.2f} |"
-                )
+                out.append(f"| {label} | {_fmt(rows[api]['steps_per_s'])} | "
+                           f"{rows[api]['steps_per_s'] / base['steps_per_s']:.2f} |")
         out.append("")
     gv = _load("gym_vector")
     if gv:
-        out.append(
-            "| Python loop, paper preset | envs | core env steps/s | `gym.make_vec` + "
-            "`RecordEpisodeStatistics` | ratio |"
-        )
+        out.append("| Python loop, paper preset | envs | core env steps/s | `gym.make_vec` + "
+                   "`RecordEpisodeStatistics` | ratio |")
         out.append("|---|---:|---:|---:|---:|")
         for r in gv["rows"]:
-            out.append(
-                f"| `python -m benchmarks.gym_vector` | {r['num_envs']} | {_fmt(r['core_steps_per_s'])} | "
-                f"{_fmt(r['vector_steps_per_s'])} | {r['ratio']:.2f} |"
-            )
+            out.append(f"| `python -m benchmarks.gym_vector` | {r['num_envs']} | {_fmt(r['core_steps_per_s'])} | "
+                       f"{_fmt(r['vector_steps_per_s'])} | {r['ratio']:.2f} |")
         out.append("")
     plan = _load("planner_throughput")
     if plan:
         out.append("| lattice planner | envs | candidates/s | NumPy per-candidate loop | ratio |")
         out.append("|---|---:|---:|---:|---:|")
         for r in plan["rows"]:
-            out.append(
-                f"| 45 candidates, 20 vehicles, 20 samples | {r['num_envs']} | "
-                f"{_fmt(r['jax_candidates_per_s'])} | {_fmt(r['numpy_candidates_per_s'])} | "
-                f"{_fmt(r['speedup'])}x |"
-            )
+            out.append(f"| 45 candidates, 20 vehicles, 20 samples | {r['num_envs']} | "
+                       f"{_fmt(r['jax_candidates_per_s'])} | {_fmt(r['numpy_candidates_per_s'])} | "
+                       f"{_fmt(r['speedup'])}x |")
         out.append("")
     dev = _load("devices")
     if dev:
@@ -343,37 +273,29 @@ def section() -> str:
         out.append("")
     learn = _load("learning")
     if learn:
-        out.append(
-            "| learner (preset) | env steps | wall-clock | env steps/s incl. learning | "
-            "development-set success | time to 80 % success | the paper's run | measured on |"
-        )
+        out.append("| learner (preset) | env steps | wall-clock | env steps/s incl. learning | "
+                   "development-set success | time to 80 % success | the paper's run | measured on |")
         out.append("|---|---:|---:|---:|---:|---:|---:|---|")
         for r in learn["rows"]:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
             cpu = r.get("cpu") or learn.get("machine", {}).get("cpu", "")
-            out.append(
-                f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | "
-                f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {t80} | "
-                f"{r.get('paper_hours', '')} | {_cpu(cpu)} |"
-            )
+            out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | "
+                       f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {t80} | "
+                       f"{r.get('paper_hours', '')} | {_cpu(cpu)} |")
         out.append("")
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
         if ref:
-            out.append(
-                "| reference preset | development-set return | last chunk's training return | best chunk's | "
-                "training MA100: final | best | best of the last 13,653 episodes | paper: final MA100 | "
-                "paper: best MA100 | paper: hours |"
-            )
+            out.append("| reference preset | development-set return | last chunk's training return | best chunk's | "
+                       "training MA100: final | best | best of the last 13,653 episodes | paper: final MA100 | "
+                       "paper: best MA100 | paper: hours |")
             out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
             ma = lambda r, k: f"{r[k]:.1f}" if r.get(k) is not None else ""
             for r in ref:
-                p = r.get("paper")  # the paper's logs have no DQN
-                paper = f"{p['final_ma100']:.1f} | {p['best_ma100']:.1f} | {p['hours']:.0f}" if p else " | | "
-                out.append(
-                    f"| {r['algo']} | {r['test_return']:.1f} | {r['final_train_return']:.1f} | "
-                    f"{r['best_train_return']:.1f} | {ma(r, 'training_ma100_final')} | "
-                    f"{ma(r, 'training_ma100_best')} | {ma(r, 'training_ma100_best_last')} | {paper} |"
-                )
+                p = r.get("paper")          # the paper's logs have no DQN
+                paper = (f"{p['final_ma100']:.1f} | {p['best_ma100']:.1f} | {p['hours']:.0f}" if p else " | | ")
+                out.append(f"| {r['algo']} | {r['test_return']:.1f} | {r['final_train_return']:.1f} | "
+                           f"{r['best_train_return']:.1f} | {ma(r, 'training_ma100_final')} | "
+                           f"{ma(r, 'training_ma100_best')} | {ma(r, 'training_ma100_best_last')} | {paper} |")
             out.append("")
     return "\n".join(out).rstrip() + "\n"
 
@@ -388,47 +310,33 @@ def learning_curve(page: Path = README) -> str:
     cmd = s.get("command", f"python -m jaxfrenet.train algo={s['algo']}")
     m = s.get("machine")
     where = f"on {_cpu(m['cpu'])} ({m['cores']} cores, jax {m['jax']})" if m else "on this machine"
-    lines = [
-        f"`{cmd}` {where}: {s['env_steps']:,} environment steps in "
-        f"{s['wall_s'] + s['compile_s']:.0f} s ({s['compile_s']:.0f} s of it compiling), "
-        f"{s['steps_per_s']:,.0f} environment steps per second with learning"
-        + (
-            f"; the whole command, with start-up, {s['validation_s']:.0f} s of validation, checkpoints and "
-            f"the final evaluation, took {s['wall_clock_s'] / 60:.1f} min and peaked at "
-            f"{s['peak_rss_mib'] / 1024:.1f} GiB of memory."
-            if "wall_clock_s" in s and "validation_s" in s
-            else "."
-        )
-        + (f" ({s['note']}.)" if s.get("note") else "")
-    ]
+    lines = [f"`{cmd}` {where}: {s['env_steps']:,} environment steps in "
+             f"{s['wall_s'] + s['compile_s']:.0f} s ({s['compile_s']:.0f} s of it compiling), "
+             f"{s['steps_per_s']:,.0f} environment steps per second with learning"
+             + (f"; the whole command, with start-up, {s['validation_s']:.0f} s of validation, checkpoints and "
+                f"the final evaluation, took {s['wall_clock_s'] / 60:.1f} min and peaked at "
+                f"{s['peak_rss_mib'] / 1024:.1f} GiB of memory."
+                if "wall_clock_s" in s and "validation_s" in s else ".")
+             + (f" ({s['note']}.)" if s.get("note") else "")]
     best = s.get("best")
     if ev:
-        which = (
-            f"its best checkpoint (chunk {best['chunk']} of {best['of_chunks']}, validation Average "
-            f"{best['score'][0]:.1f})"
-            if best and best["by"] == "validation average"
-            else "its deterministic policy"
-        )
+        which = (f"its best checkpoint (chunk {best['chunk']} of {best['of_chunks']}, validation Average "
+                 f"{best['score'][0]:.1f})" if best and best["by"] == "validation average"
+                 else "its deterministic policy")
         where_ = {"development": "development", "test": "test"}.get(ev.get("scenario_set"), "test")
-        lines.append(
-            f"On the {ev['scenarios']} {where_} scenarios {which} reaches the "
-            f"end of the 500 m in {ev['success_rate']:.1%} of them (collisions {ev['collision_rate']:.1%}; "
-            f"Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / Comfort {ev['comfort']:.0f}, "
-            f"Average {ev['average']:.1f})."
-        )
+        lines.append(f"On the {ev['scenarios']} {where_} scenarios {which} reaches the "
+                     f"end of the 500 m in {ev['success_rate']:.1%} of them (collisions {ev['collision_rate']:.1%}; "
+                     f"Speed {ev['speed']:.0f} / Safety {ev['safety']:.0f} / Comfort {ev['comfort']:.0f}, "
+                     f"Average {ev['average']:.1f}).")
     last = s.get("evaluation_last")
     if last:
-        lines.append(
-            f"The last chunk's policy: {last['success_rate']:.1%} (collisions {last['collision_rate']:.1%}; "
-            f"Speed {last['speed']:.0f} / Safety {last['safety']:.0f} / Comfort {last['comfort']:.0f}, "
-            f"Average {last['average']:.1f})."
-        )
+        lines.append(f"The last chunk's policy: {last['success_rate']:.1%} (collisions {last['collision_rate']:.1%}; "
+                     f"Speed {last['speed']:.0f} / Safety {last['safety']:.0f} / Comfort {last['comfort']:.0f}, "
+                     f"Average {last['average']:.1f}).")
     if (d / "time_to_80.json").exists():
         t = json.loads((d / "time_to_80.json").read_text())
-        lines.append(
-            f"Training success (exploring) first passed 80 % after {t['env_steps']:,} environment steps, "
-            f"{t['seconds']:.0f} s into the run (compile included)."
-        )
+        lines.append(f"Training success (exploring) first passed 80 % after {t['env_steps']:,} environment steps, "
+                     f"{t['seconds']:.0f} s into the run (compile included).")
     if (d / "learning_curve.png").exists():
         lines.append("\n" + _figure("learning curve of the main job", d / "learning_curve.png", page))
     return "\n".join(lines) + "\n"
@@ -441,16 +349,12 @@ def evaluation(page: Path = README, full: bool = True) -> str:
     if not (d / "table-test.json").exists():
         return ""
     t = json.loads((d / "table-test.json").read_text())
-    out = [
-        f"`python -m jaxfrenet.evaluate agents={','.join(_agent_specs(t))} scenarios=test`, "
-        f"{t['n_scenarios']} scenarios of the sealed test set (key {t['scenario_seed']}); each learned column "
-        "pools every seed's `best.jfc` (picked on the validation set). The columns:\n"
-    ]
+    out = [f"`python -m jaxfrenet.evaluate agents={','.join(_agent_specs(t))} scenarios=test`, "
+           f"{t['n_scenarios']} scenarios of the sealed test set (key {t['scenario_seed']}); each learned column "
+           "pools every seed's `best.jfc` (picked on the validation set). The columns:\n"]
     for label, a in t["agents"].items():
-        what = {
-            "baseline": "an IDM + MOBIL + lattice-planner baseline (`jaxfrenet/agents/baselines.py`)",
-            "random": "uniform random actions",
-        }.get(a["kind"])
+        what = {"baseline": "an IDM + MOBIL + lattice-planner baseline (`jaxfrenet/agents/baselines.py`)",
+                "random": "uniform random actions"}.get(a["kind"])
         if what is None:
             n = a["metrics"]["speed"]["n_seeds"]
             what = f"{n} seeds of `{t['commands'][label]} seed=<k>`"
@@ -481,23 +385,14 @@ def sensitivity() -> str:
     default = (d["defaults"]["ttc_min"], d["defaults"]["max_jerk"])
     ours = next(r for r in rows if (r["ttc_min"], r["max_jerk"]) == default)
     wide = max(rows, key=lambda r: r["average_spread"])
-    name = lambda r: (
-        ("the episode's own minimum TTC" if r["ttc_min"] == "episode" else f"TTC_min {r['ttc_min']:g} s")
+    name = lambda r: ("the episode's own minimum TTC" if r["ttc_min"] == "episode" else f"TTC_min {r['ttc_min']:g} s") \
         + f" and max jerk {r['max_jerk']:g} m/s^3"
-    )
     rankings = {tuple(r["ranking"]) for r in rows}
-    summary = (
-        f"The Averages of these agents spread over {ours['average_spread']:.1f} points with our constants and "
-        f"over {wide['average_spread']:.1f} at most ({name(wide)}), against the paper's "
-        f"{d['paper_average_spread']}; the {len(rows)} readings give {len(rankings)} different rankings."
-    )
-    return (
-        "`python -m benchmarks.metric_sensitivity --agents <the Table II agents>`:\n\n"
-        + p.read_text().strip()
-        + "\n\n"
-        + summary
-        + "\n"
-    )
+    summary = (f"The Averages of these agents spread over {ours['average_spread']:.1f} points with our constants and "
+               f"over {wide['average_spread']:.1f} at most ({name(wide)}), against the paper's "
+               f"{d['paper_average_spread']}; the {len(rows)} readings give {len(rankings)} different rankings.")
+    return ("`python -m benchmarks.metric_sensitivity --agents <the Table II agents>`:\n\n"
+            + p.read_text().strip() + "\n\n" + summary + "\n")
 
 
 def difficulty(page: Path = README) -> str:
@@ -514,7 +409,6 @@ def difficulty(page: Path = README) -> str:
 def help_reference() -> str:
     """``python -m jaxfrenet.train --help``: every key, its default and its one line."""
     from jaxfrenet.config import help_text
-
     return "```text\n" + help_text() + "\n```\n"
 
 
@@ -526,62 +420,48 @@ def realism(page: Path = README, full: bool = False) -> str:
     if not r:
         return ""
     from benchmarks.realism import markdown as realism_markdown
-
     sensor = sorted({v for v in r.get("baseline_perception", {}).values()})
     seen = f"the baselines plan on the `{'`, `'.join(sensor)}` view" if sensor else "the baselines' view as recorded"
-    out = [
-        f"`python -m benchmarks.realism`: the {r['scenario_set']} set scored in both settings (the same scenarios "
-        f"and keys; realistic: {seen}); change = realistic - ideal, a paired 95 % interval over seeds and "
-        "scenarios; (tie) where it holds zero. Trained agents drive as they were trained.\n",
-        realism_markdown(r, ("safety", "comfort", "speed", "average") if full else ("safety", "comfort")) + "\n",
-    ]
+    out = [f"`python -m benchmarks.realism`: the {r['scenario_set']} set scored in both settings (the same scenarios "
+           f"and keys; realistic: {seen}); change = realistic - ideal, a paired 95 % interval over seeds and "
+           "scenarios; (tie) where it holds zero. Trained agents drive as they were trained.\n",
+           realism_markdown(r, ("safety", "comfort", "speed", "average") if full else ("safety", "comfort")) + "\n"]
     if not full:
         return "\n".join(out)
     d = RESULTS / "evaluation-realistic"
     if (d / "table-test.json").exists():
         t = json.loads((d / "table-test.json").read_text())
-        out.append(
-            f"Table II in the realistic setting (`python -m jaxfrenet.evaluate agents="
-            f"{','.join(_agent_specs(t))} scenarios=test env.realism=realistic`):\n"
-        )
+        out.append(f"Table II in the realistic setting (`python -m jaxfrenet.evaluate agents="
+                   f"{','.join(_agent_specs(t))} scenarios=test env.realism=realistic`):\n")
         out.append(markdown_table(t) + "\n")
     if (d / "claims.md").exists():
-        out.append(
-            "The paper's orderings in the realistic setting (`python -m benchmarks.claims --scores "
-            "benchmarks/results/evaluation-realistic`):\n"
-        )
+        out.append("The paper's orderings in the realistic setting (`python -m benchmarks.claims --scores "
+                   "benchmarks/results/evaluation-realistic`):\n")
         out.append((d / "claims.md").read_text().strip() + "\n")
     thr = _load("env_throughput_realism")
     if thr:
         m = thr["machine"]
         rows = {(x["realism"], x["num_envs"]): x for x in thr["rows"]}
-        out.append(
-            f"Throughput of both settings (`python -m benchmarks.env_throughput --realism ideal realistic "
-            f"--presets paper`, {_cpu(m['cpu'])}, {m['cores']} cores; the settings' runs alternate):\n"
-        )
+        out.append(f"Throughput of both settings (`python -m benchmarks.env_throughput --realism ideal realistic "
+                   f"--presets paper`, {_cpu(m['cpu'])}, {m['cores']} cores; the settings' runs alternate):\n")
         out += ["| envs | ideal env steps/s | realistic env steps/s | realistic / ideal |", "|---:|---:|---:|---:|"]
         for n in sorted({x["num_envs"] for x in thr["rows"]}):
             a, b = rows.get(("ideal", n)), rows.get(("realistic", n))
             if a and b:
-                out.append(
-                    f"| {n} | {_fmt(a['steps_per_s'])} | {_fmt(b['steps_per_s'])} | "
-                    f"{b['steps_per_s'] / a['steps_per_s']:.2f} |"
-                )
+                out.append(f"| {n} | {_fmt(a['steps_per_s'])} | {_fmt(b['steps_per_s'])} | "
+                           f"{b['steps_per_s'] / a['steps_per_s']:.2f} |")
         out.append("")
     p = RESULTS / "difficulty-realistic.md"
     if p.exists():
         out.append("The difficulty sweep with realism on (`python -m benchmarks.difficulty --realism realistic`):\n")
         out.append(p.read_text().strip() + "\n")
         if (RESULTS / "difficulty-realistic.png").exists():
-            out.append(
-                _figure("Average against traffic density, realistic", RESULTS / "difficulty-realistic.png", page) + "\n"
-            )
+            out.append(_figure("Average against traffic density, realistic", RESULTS / "difficulty-realistic.png",
+                               page) + "\n")
     return "\n".join(out)
 
 
 DOCS = ROOT / "docs"
-
-
 # file -> {block name: what fills it}
 def sweep() -> str:
     """The sweep benchmark: one program against the same runs one after another."""
@@ -590,32 +470,22 @@ def sweep() -> str:
         return ""
     one, seq, cmd, m = r["one_program"], r["one_after_another"], r["command"], r["machine"]
     lrs = ", ".join(cmd["learning_rates"])
-    out = [
-        f"`python -m benchmarks.sweep` on {_cpu(m['cpu'])}, {m['cores']} cores: {cmd['algo']} on the "
-        f"{cmd['preset']} preset, learning rates {lrs} x {cmd['seeds']} seeds, {cmd['envs']} envs and "
-        f"{_fmt(cmd['steps_per_run'])} steps a run.\n",
-        "| | one program | one after another |",
-        "|---|---:|---:|",
-    ]
-    for key, label, spec in (
-        ("elapsed_s", "elapsed, s", ",.0f"),
-        ("compile_s", "of which compiling, s", ",.0f"),
-        ("steps_per_s", "env steps/s, compilation included", ",.0f"),
-        ("training_steps_per_s", "env steps/s, training alone", ",.0f"),
-    ):
+    out = [f"`python -m benchmarks.sweep` on {_cpu(m['cpu'])}, {m['cores']} cores: {cmd['algo']} on the "
+           f"{cmd['preset']} preset, learning rates {lrs} x {cmd['seeds']} seeds, {cmd['envs']} envs and "
+           f"{_fmt(cmd['steps_per_run'])} steps a run.\n",
+           "| | one program | one after another |", "|---|---:|---:|"]
+    for key, label, spec in (("elapsed_s", "elapsed, s", ",.0f"), ("compile_s", "of which compiling, s", ",.0f"),
+                             ("steps_per_s", "env steps/s, compilation included", ",.0f"),
+                             ("training_steps_per_s", "env steps/s, training alone", ",.0f")):
         out.append(f"| {label} | {_fmt(one[key], spec)} | {_fmt(seq[key], spec)} |")
-    out.append(
-        f"\nThe sweep is {one['steps_per_s'] / seq['steps_per_s']:.1f}x faster end to end; training alone "
-        f"runs at {one['training_steps_per_s'] / seq['training_steps_per_s']:.2f}x, so the gain is the one "
-        "compilation instead of nine." + (f" {r['note']}" if r.get("note") else "")
-    )
+    out.append(f"\nThe sweep is {one['steps_per_s'] / seq['steps_per_s']:.1f}x faster end to end; training alone "
+               f"runs at {one['training_steps_per_s'] / seq['training_steps_per_s']:.2f}x, so the gain is the one "
+               "compilation instead of nine." + (f" {r['note']}" if r.get("note") else ""))
     timed = r.get("one_after_another_timed")
     if timed and timed.get("totals_scaled_by", 1) != 1:
-        out.append(
-            f"One after another: {timed['runs']} runs were timed ({timed['seeds_per_learning_rate']} seed "
-            f"per learning rate; a learning rate's seeds run the same program) and the totals scaled by "
-            f"{timed['totals_scaled_by']:g}."
-        )
+        out.append(f"One after another: {timed['runs']} runs were timed ({timed['seeds_per_learning_rate']} seed "
+                   f"per learning rate; a learning rate's seeds run the same program) and the totals scaled by "
+                   f"{timed['totals_scaled_by']:g}.")
     return "\n".join(out) + "\n"
 
 
@@ -623,17 +493,11 @@ TARGETS = {
     README: {"evaluation": lambda: evaluation(README, full=False), "realism": realism, "benchmarks": throughput},
     DOCS / "environment.md": {"realism": lambda: realism(DOCS / "environment.md")},
     DOCS / "experiments" / "realism.md": {"realism": lambda: realism(DOCS / "experiments" / "realism.md", full=True)},
-    DOCS / "evaluation.md": {
-        "evaluation": lambda: evaluation(DOCS / "evaluation.md"),
-        "sensitivity": sensitivity,
-        "difficulty": lambda: difficulty(DOCS / "evaluation.md"),
-    },
-    DOCS / "performance.md": {
-        "benchmarks": section,
-        "peers": peers_section,
-        "roofline": roofline_section,
-        "learning-curve": lambda: learning_curve(DOCS / "performance.md"),
-    },
+    DOCS / "evaluation.md": {"evaluation": lambda: evaluation(DOCS / "evaluation.md"),
+                             "sensitivity": sensitivity,
+                             "difficulty": lambda: difficulty(DOCS / "evaluation.md")},
+    DOCS / "performance.md": {"benchmarks": section, "peers": peers_section, "roofline": roofline_section,
+                              "learning-curve": lambda: learning_curve(DOCS / "performance.md")},
     DOCS / "training.md": {"help": help_reference, "sweep": sweep},
 }
 
@@ -673,9 +537,8 @@ def main(argv=None):
                 path.write_text(text)
                 print(f"updated {path.relative_to(ROOT)}")
     if args.check and stale:
-        sys.exit(
-            "out of date (run python -m benchmarks.readme_table): " + ", ".join(str(p.relative_to(ROOT)) for p in stale)
-        )
+        sys.exit("out of date (run python -m benchmarks.readme_table): "
+                 + ", ".join(str(p.relative_to(ROOT)) for p in stale))
 
 
 if __name__ == "__main__":

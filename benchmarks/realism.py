@@ -13,7 +13,6 @@ ideal, over seeds and scenarios (:func:`jaxfrenet.stats.paired_difference`);
 a change whose 95 % interval holds zero is a tie.  Writes
 ``benchmarks/results/realism.json`` and ``realism.md``.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -26,13 +25,8 @@ import numpy as np
 from benchmarks._common import RESULTS
 from jaxfrenet import stats as S
 
-METRICS = (
-    ("speed", "Speed"),
-    ("safety", "Safety"),
-    ("comfort", "Comfort"),
-    ("average", "Average"),
-    ("collision", "Collision %"),
-)
+METRICS = (("speed", "Speed"), ("safety", "Safety"), ("comfort", "Comfort"), ("average", "Average"),
+           ("collision", "Collision %"))
 
 
 def _scores(folder: Path, name: str) -> dict:
@@ -60,22 +54,15 @@ def compare(ideal: dict, realistic: dict, resamples: int = S.NUM_RESAMPLES) -> d
         for i, (key, _) in enumerate(METRICS):
             a, b = ideal[label][key], realistic[label][key]
             if a.shape != b.shape:
-                raise ValueError(
-                    f"{label}/{key}: the two evaluations scored {a.shape} and {b.shape} "
-                    "(seeds, scenarios); run both on the same agents and scenario set"
-                )
+                raise ValueError(f"{label}/{key}: the two evaluations scored {a.shape} and {b.shape} "
+                                 "(seeds, scenarios); run both on the same agents and scenario set")
             iv = lambda x: S.interval(x, num_resamples=resamples, seed=i)
             d = S.paired_difference(b, a, num_resamples=resamples, seed=100 + i)
-            rows[key] = {
-                name: {"mean": v.mean, "ci95": [v.low, v.high]}
-                for name, v in (("ideal", iv(a)), ("realistic", iv(b)), ("change", d))
-            }
+            rows[key] = {name: {"mean": v.mean, "ci95": [v.low, v.high]}
+                         for name, v in (("ideal", iv(a)), ("realistic", iv(b)), ("change", d))}
             rows[key]["change"]["tie"] = bool(d.low <= 0.0 <= d.high)
-        out[label] = {
-            "seeds": int(ideal[label]["safety"].shape[0]),
-            "scenarios": int(ideal[label]["safety"].shape[1]),
-            "metrics": rows,
-        }
+        out[label] = {"seeds": int(ideal[label]["safety"].shape[0]),
+                      "scenarios": int(ideal[label]["safety"].shape[1]), "metrics": rows}
     return out
 
 
@@ -95,9 +82,8 @@ def markdown(result: dict, metrics=("safety", "comfort")) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m benchmarks.realism", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.realism", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ideal", type=Path, default=RESULTS / "evaluation")
     ap.add_argument("--realistic", type=Path, default=RESULTS / "evaluation-realistic")
     ap.add_argument("--set", default="test", help="the scenario set both folders scored")
@@ -114,15 +100,9 @@ def main(argv=None) -> int:
         print(f"error: no agent is in both {args.ideal} and {args.realistic}", file=sys.stderr)
         return 2
     settings = _settings(args.realistic, args.set)
-    result = {
-        "scenario_set": args.set,
-        "ideal": str(args.ideal),
-        "realistic": str(args.realistic),
-        "baseline_perception": settings.get("baseline_perception", {}),
-        "confidence": S.CONFIDENCE,
-        "resamples": args.resamples,
-        "agents": agents,
-    }
+    result = {"scenario_set": args.set, "ideal": str(args.ideal), "realistic": str(args.realistic),
+              "baseline_perception": settings.get("baseline_perception", {}),
+              "confidence": S.CONFIDENCE, "resamples": args.resamples, "agents": agents}
     text = markdown(result, tuple(k for k, _ in METRICS[:4]))
     out = RESULTS / f"{args.out}.json"
     out.write_text(json.dumps(result, indent=1) + "\n")

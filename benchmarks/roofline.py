@@ -16,7 +16,6 @@ ticks run in one), so the counts are scaled by :func:`loop_factors`: the ratio o
 HLO text that multiplies each loop body by its ``known_trip_count`` to the same count taken once.
 Both the raw and the scaled figures are in the results.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -32,63 +31,17 @@ import jax.numpy as jnp
 from benchmarks._common import machine, write
 from jaxfrenet import HighwayEnv
 
-_DTYPE_BYTES = {
-    "pred": 1,
-    "s8": 1,
-    "u8": 1,
-    "s16": 2,
-    "u16": 2,
-    "f16": 2,
-    "bf16": 2,
-    "s32": 4,
-    "u32": 4,
-    "f32": 4,
-    "s64": 8,
-    "u64": 8,
-    "f64": 8,
-    "c64": 8,
-    "c128": 16,
-}
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
+                "s64": 8, "u64": 8, "f64": 8, "c64": 8, "c128": 16}
 _SHAPE = re.compile(r"\b(pred|[suf]\d+|bf16|c64|c128)\[([\d,]*)\]")
 _INST = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ([a-z][\w\-]*)\((.*)$")
-_HEADER = re.compile(r"^(?:ENTRY )?%([\w.\-]+) ")  # a computation's first line (not indented)
+_HEADER = re.compile(r"^(?:ENTRY )?%([\w.\-]+) ")         # a computation's first line (not indented)
 # ops that move or relabel data and do no arithmetic, nor (for the byte count) touch memory of their own
-_FREE = {
-    "parameter",
-    "constant",
-    "tuple",
-    "get-tuple-element",
-    "bitcast",
-    "while",
-    "conditional",
-    "call",
-    "after-all",
-    "partition-id",
-    "replica-id",
-    "iota",
-}
-_NO_FLOPS = _FREE | {
-    "copy",
-    "broadcast",
-    "reshape",
-    "transpose",
-    "slice",
-    "dynamic-slice",
-    "dynamic-update-slice",
-    "concatenate",
-    "pad",
-    "gather",
-    "scatter",
-    "fusion",
-    "convert",
-    "bitcast-convert",
-    "reverse",
-    "custom-call",
-    "rng-bit-generator",
-    "copy-start",
-    "copy-done",
-    "sort",
-}
+_FREE = {"parameter", "constant", "tuple", "get-tuple-element", "bitcast", "while", "conditional", "call",
+         "after-all", "partition-id", "replica-id", "iota"}
+_NO_FLOPS = _FREE | {"copy", "broadcast", "reshape", "transpose", "slice", "dynamic-slice", "dynamic-update-slice",
+                     "concatenate", "pad", "gather", "scatter", "fusion", "convert", "bitcast-convert", "reverse",
+                     "custom-call", "rng-bit-generator", "copy-start", "copy-done", "sort"}
 
 
 def _shapes(text: str) -> list[tuple[int, int]]:
@@ -143,7 +96,7 @@ def loop_factors(hlo: str) -> dict:
         mult = defaultdict(float)
         mult[entry] = 1.0
         order = [entry]
-        for comp in order:  # breadth-first over the call graph
+        for comp in order:                            # breadth-first over the call graph
             for _, op, _, rest in comps.get(comp, []):
                 n = 1.0
                 if op == "while" and trips:
@@ -155,7 +108,7 @@ def loop_factors(hlo: str) -> dict:
                             if key == "calls" and op == "fusion":
                                 fused.add(c)
                             if key == "to_apply" and op != "call":
-                                continue  # a reducer's or comparator's body: counted by its caller
+                                continue                  # a reducer's or comparator's body: counted by its caller
                             if c not in mult:
                                 order.append(c)
                             mult[c] += mult[comp] * n
@@ -167,14 +120,8 @@ def loop_factors(hlo: str) -> dict:
                     nbytes += m * (sum(b for _, b in _shapes(typ)) + sum(b for _, b in _shapes(operands)))
         counts[trips] = (flops, nbytes)
     (f1, b1), (ft, bt) = counts[False], counts[True]
-    return {
-        "flops_once": f1,
-        "flops_with_trips": ft,
-        "bytes_once": b1,
-        "bytes_with_trips": bt,
-        "flops_factor": ft / f1 if f1 else 1.0,
-        "bytes_factor": bt / b1 if b1 else 1.0,
-    }
+    return {"flops_once": f1, "flops_with_trips": ft, "bytes_once": b1, "bytes_with_trips": bt,
+            "flops_factor": ft / f1 if f1 else 1.0, "bytes_factor": bt / b1 if b1 else 1.0}
 
 
 def _best_time(fn, *args, repeats: int) -> tuple[float, float]:
@@ -197,24 +144,17 @@ def peak_flops(n: int, repeats: int) -> dict:
 
     def fma(x):
         def body(_, x):
-            for _ in range(per_iter):  # unrolled: one fused kernel of per_iter FMAs an element
+            for _ in range(per_iter):                   # unrolled: one fused kernel of per_iter FMAs an element
                 x = x * 0.999 + 0.001
             return x
-
         return jax.lax.fori_loop(0, iters, body, x)
-
     x = jnp.ones(size, jnp.float32)
     fm = jax.jit(fma).lower(x).compile()
     fmed, fbest = _best_time(fm, x, repeats=repeats)
     fma_flops = 2.0 * size * iters * per_iter
-    return {
-        "matmul_n": n,
-        "matmul_flops_per_s": 2.0 * n**3 / best,
-        "matmul_flops_per_s_median": 2.0 * n**3 / med,
-        "fma_loop_flops_per_s": fma_flops / fbest,
-        "fma_loop_flops_per_s_median": fma_flops / fmed,
-        "peak_flops_per_s": max(2.0 * n**3 / best, fma_flops / fbest),
-    }
+    return {"matmul_n": n, "matmul_flops_per_s": 2.0 * n ** 3 / best, "matmul_flops_per_s_median": 2.0 * n ** 3 / med,
+            "fma_loop_flops_per_s": fma_flops / fbest, "fma_loop_flops_per_s_median": fma_flops / fmed,
+            "peak_flops_per_s": max(2.0 * n ** 3 / best, fma_flops / fbest)}
 
 
 def bandwidth(mib: int, repeats: int) -> dict:
@@ -234,14 +174,9 @@ def bandwidth(mib: int, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
     cmed, cbest = statistics.median(times), min(times)
     nbytes = x.size * 4
-    return {
-        "array_mib": mib,
-        "sum_bytes_per_s": nbytes / sbest,
-        "copy_bytes_per_s": 2 * nbytes / cbest,
-        "sum_bytes_per_s_median": nbytes / smed,
-        "copy_bytes_per_s_median": 2 * nbytes / cmed,
-        "bandwidth_bytes_per_s": max(nbytes / sbest, 2 * nbytes / cbest),
-    }
+    return {"array_mib": mib, "sum_bytes_per_s": nbytes / sbest, "copy_bytes_per_s": 2 * nbytes / cbest,
+            "sum_bytes_per_s_median": nbytes / smed, "copy_bytes_per_s_median": 2 * nbytes / cmed,
+            "bandwidth_bytes_per_s": max(nbytes / sbest, 2 * nbytes / cbest)}
 
 
 def step_cost(preset: str, num_envs: int, repeats: int, calls: int) -> dict:
@@ -258,29 +193,22 @@ def step_cost(preset: str, num_envs: int, repeats: int, calls: int) -> dict:
     ca = compiled.cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     factors = loop_factors(compiled.as_text())
-    obs, state = jax.block_until_ready(compiled(key, state, action))  # warm-up
+    obs, state = jax.block_until_ready(compiled(key, state, action))        # warm-up
     times = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        for i in range(calls):  # the state carried, as a rollout does
+        for i in range(calls):                          # the state carried, as a rollout does
             obs, state = compiled(jax.random.fold_in(key, r * calls + i), state, action)
         jax.block_until_ready((obs, state))
         times.append((time.perf_counter() - t0) / calls)
-    return {
-        "preset": preset,
-        "num_envs": num_envs,
-        "compile_s": compile_s,
-        "ticks_per_step": env.ticks_per_step,
-        "cost_analysis_flops": float(ca.get("flops", 0.0)),
-        "cost_analysis_bytes": float(ca.get("bytes accessed", 0.0)),
-        "cost_analysis_transcendentals": float(ca.get("transcendentals", 0.0)),
-        **factors,
-        "flops": float(ca.get("flops", 0.0)) * factors["flops_factor"],
-        "bytes": float(ca.get("bytes accessed", 0.0)) * factors["bytes_factor"],
-        "step_s": statistics.median(times),
-        "step_s_best": min(times),
-        "steps_per_s": num_envs / statistics.median(times),
-    }
+    return {"preset": preset, "num_envs": num_envs, "compile_s": compile_s, "ticks_per_step": env.ticks_per_step,
+            "cost_analysis_flops": float(ca.get("flops", 0.0)),
+            "cost_analysis_bytes": float(ca.get("bytes accessed", 0.0)),
+            "cost_analysis_transcendentals": float(ca.get("transcendentals", 0.0)), **factors,
+            "flops": float(ca.get("flops", 0.0)) * factors["flops_factor"],
+            "bytes": float(ca.get("bytes accessed", 0.0)) * factors["bytes_factor"],
+            "step_s": statistics.median(times), "step_s_best": min(times),
+            "steps_per_s": num_envs / statistics.median(times)}
 
 
 def roofline(step: dict, peak: dict, bw: dict) -> dict:
@@ -288,19 +216,13 @@ def roofline(step: dict, peak: dict, bw: dict) -> dict:
     flops_s, bytes_s = step["flops"] / step["step_s"], step["bytes"] / step["step_s"]
     intensity = step["flops"] / step["bytes"] if step["bytes"] else float("inf")
     bound = min(p, intensity * b)
-    return {
-        "achieved_flops_per_s": flops_s,
-        "achieved_bytes_per_s": bytes_s,
-        "fraction_of_peak_flops": flops_s / p,
-        "fraction_of_bandwidth": bytes_s / b,
-        "arithmetic_intensity": intensity,
-        "machine_balance": p / b,
-        "bound": "compute" if intensity * b >= p else "memory",
-        "roofline_flops_per_s": bound,
-        "fraction_of_roofline": flops_s / bound,
-        "flops_per_env_step": step["flops"] / step["num_envs"],
-        "bytes_per_env_step": step["bytes"] / step["num_envs"],
-    }
+    return {"achieved_flops_per_s": flops_s, "achieved_bytes_per_s": bytes_s,
+            "fraction_of_peak_flops": flops_s / p, "fraction_of_bandwidth": bytes_s / b,
+            "arithmetic_intensity": intensity, "machine_balance": p / b,
+            "bound": "compute" if intensity * b >= p else "memory",
+            "roofline_flops_per_s": bound, "fraction_of_roofline": flops_s / bound,
+            "flops_per_env_step": step["flops"] / step["num_envs"],
+            "bytes_per_env_step": step["bytes"] / step["num_envs"]}
 
 
 def main(argv=None):
@@ -320,22 +242,16 @@ def main(argv=None):
     path = write(args.out, {"settings": vars(args), "step": step, "peak": peak, "bandwidth": bw, "roofline": roof})
     m = machine()
     print(f"Machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})")
-    print(
-        f"one step_batch ({args.preset}, {args.envs} envs): {step['flops'] / 1e9:.3f} GFLOP, "
-        f"{step['bytes'] / 1e9:.3f} GB "
-        f"(cost_analysis x loop factors {step['flops_factor']:.2f} / {step['bytes_factor']:.2f}), "
-        f"{step['step_s'] * 1e3:.2f} ms"
-    )
-    print(
-        f"peak {peak['peak_flops_per_s'] / 1e9:.1f} GFLOP/s (matmul {peak['matmul_flops_per_s'] / 1e9:.1f}, "
-        f"FMA loop {peak['fma_loop_flops_per_s'] / 1e9:.1f}); bandwidth {bw['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s"
-    )
-    print(
-        f"achieved {roof['achieved_flops_per_s'] / 1e9:.2f} GFLOP/s = {roof['fraction_of_peak_flops']:.1%} of peak, "
-        f"{roof['achieved_bytes_per_s'] / 1e9:.2f} GB/s = {roof['fraction_of_bandwidth']:.1%} of bandwidth; "
-        f"intensity {roof['arithmetic_intensity']:.2f} flop/B (balance {roof['machine_balance']:.2f}): "
-        f"{roof['bound']}-bound, {roof['fraction_of_roofline']:.1%} of the roofline"
-    )
+    print(f"one step_batch ({args.preset}, {args.envs} envs): {step['flops'] / 1e9:.3f} GFLOP, "
+          f"{step['bytes'] / 1e9:.3f} GB "
+          f"(cost_analysis x loop factors {step['flops_factor']:.2f} / {step['bytes_factor']:.2f}), "
+          f"{step['step_s'] * 1e3:.2f} ms")
+    print(f"peak {peak['peak_flops_per_s'] / 1e9:.1f} GFLOP/s (matmul {peak['matmul_flops_per_s'] / 1e9:.1f}, "
+          f"FMA loop {peak['fma_loop_flops_per_s'] / 1e9:.1f}); bandwidth {bw['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s")
+    print(f"achieved {roof['achieved_flops_per_s'] / 1e9:.2f} GFLOP/s = {roof['fraction_of_peak_flops']:.1%} of peak, "
+          f"{roof['achieved_bytes_per_s'] / 1e9:.2f} GB/s = {roof['fraction_of_bandwidth']:.1%} of bandwidth; "
+          f"intensity {roof['arithmetic_intensity']:.2f} flop/B (balance {roof['machine_balance']:.2f}): "
+          f"{roof['bound']}-bound, {roof['fraction_of_roofline']:.1%} of the roofline")
     print(f"wrote {path}")
     return {"step": step, "peak": peak, "bandwidth": bw, "roofline": roof}
 

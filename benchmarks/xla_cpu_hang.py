@@ -12,7 +12,6 @@ writes ``benchmarks/results/xla_cpu_hang.json`` with the jax and jaxlib versions
 ``XLA_FLAGS`` is replaced by its set's flags (the ``benchmarks`` package's own setting of the scheduler
 flag, made at import, does not reach it).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -38,18 +37,8 @@ FLAG_SETS = {
 }
 
 # The command that hung in its first chunk under the default scheduler, every time.
-TRAIN = [
-    "-m",
-    "jaxfrenet.train",
-    "algo=dqn",
-    "env.preset=reference",
-    "num_seeds=2",
-    "num_envs=128",
-    "eval_scenarios=0",
-    "validation_scenarios=0",
-    "progress=false",
-    "tensorboard=false",
-]
+TRAIN = ["-m", "jaxfrenet.train", "algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128",
+         "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false"]
 
 # The same program without the command: the double-DQN learner's update, vmapped over two seeds and
 # scanned over one chunk of updates, as jaxfrenet.train's chunk is.  argv: updates per chunk, seeds, envs.
@@ -71,7 +60,7 @@ jax.block_until_ready(compiled(state))
 print("chunk done", flush=True)
 """
 
-IDLE_CPU = 0.02  # cores' worth of CPU below which a process counts as idle
+IDLE_CPU = 0.02          # cores' worth of CPU below which a process counts as idle
 POLL_S = 1.0
 
 
@@ -87,9 +76,8 @@ def run_one(argv: list[str], flags: str, timeout_s: float, idle_s: float) -> dic
     with tempfile.TemporaryDirectory() as tmp:
         if argv[:2] == ["-m", "jaxfrenet.train"]:
             argv = [*argv, f"run_dir={tmp}/run"]
-        proc = subprocess.Popen(
-            [sys.executable, *argv], env=env, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
+        proc = subprocess.Popen([sys.executable, *argv], env=env, cwd=tmp,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         verdict, idle_since, last_cpu = None, None, 0.0
         while verdict is None:
             try:
@@ -115,22 +103,14 @@ def run_one(argv: list[str], flags: str, timeout_s: float, idle_s: float) -> dic
         if proc.poll() is None:
             proc.kill()
         out = proc.communicate()[0]
-    return {
-        "verdict": verdict,
-        "wall_s": round(time.monotonic() - t0, 1),
-        "cpu_s": round(last_cpu, 1),
-        "output_tail": out.strip().splitlines()[-3:],
-    }
+    return {"verdict": verdict, "wall_s": round(time.monotonic() - t0, 1), "cpu_s": round(last_cpu, 1),
+            "output_tail": out.strip().splitlines()[-3:]}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--programs",
-        default="train,update",
-        help="comma-separated: train (the command), update "
-        "(its chunk, 2 seeds x 128 envs), update-1seed (1 x 128), update-16envs (2 x 16)",
-    )
+    p.add_argument("--programs", default="train,update", help="comma-separated: train (the command), update "
+                   "(its chunk, 2 seeds x 128 envs), update-1seed (1 x 128), update-16envs (2 x 16)")
     p.add_argument("--sets", default=",".join(FLAG_SETS), help="comma-separated flag sets: " + ", ".join(FLAG_SETS))
     p.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit of one run")
     p.add_argument("--idle-s", type=float, default=60.0, help="seconds at under 2%% of a core that make a hang")
@@ -140,43 +120,26 @@ def main(argv=None) -> int:
     p.add_argument("--append", action="store_true", help="keep the other (program, flag set) results of --out")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "xla_cpu_hang.json"))
     a = p.parse_args(argv)
-    programs = {
-        "train": [*TRAIN, f"total_timesteps={a.total_timesteps}"],
-        "update": ["-c", UPDATE, str(a.chunk_updates), "2", "128"],
-        "update-1seed": ["-c", UPDATE, str(a.chunk_updates), "1", "128"],
-        "update-16envs": ["-c", UPDATE, str(a.chunk_updates), "2", "16"],
-    }
+    programs = {"train": [*TRAIN, f"total_timesteps={a.total_timesteps}"],
+                "update": ["-c", UPDATE, str(a.chunk_updates), "2", "128"],
+                "update-1seed": ["-c", UPDATE, str(a.chunk_updates), "1", "128"],
+                "update-16envs": ["-c", UPDATE, str(a.chunk_updates), "2", "16"]}
     done = json.loads(Path(a.out).read_text())["results"] if a.append and Path(a.out).exists() else []
-    results = [
-        r
-        for r in done
-        if (r["program"], r["flag_set"]) not in {(n, f) for n in a.programs.split(",") for f in a.sets.split(",")}
-    ]
+    results = [r for r in done if (r["program"], r["flag_set"]) not in
+               {(n, f) for n in a.programs.split(",") for f in a.sets.split(",")}]
     for name in a.programs.split(","):
         for flag_set, repeat in ((f, i) for f in a.sets.split(",") for i in range(a.repeats)):
-            r = {
-                "program": name,
-                "flag_set": flag_set,
-                "repeat": repeat,
-                "idle_s": a.idle_s,
-                "xla_flags": FLAG_SETS[flag_set],
-                **run_one(programs[name], FLAG_SETS[flag_set], a.timeout_s, a.idle_s),
-            }
+            r = {"program": name, "flag_set": flag_set, "repeat": repeat, "idle_s": a.idle_s,
+                 "xla_flags": FLAG_SETS[flag_set],
+                 **run_one(programs[name], FLAG_SETS[flag_set], a.timeout_s, a.idle_s)}
             print(json.dumps({k: r[k] for k in ("program", "flag_set", "verdict", "wall_s")}), flush=True)
             results.append(r)
-    record = {
-        "jax": importlib.metadata.version("jax"),
-        "jaxlib": importlib.metadata.version("jaxlib"),
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "cpus": os.cpu_count(),
-        "timeout_s": a.timeout_s,
-        "programs": {
-            "update_source": UPDATE.strip(),
-            **{k: " ".join(v if k == "train" else ["-c UPDATE", *v[2:]]) for k, v in programs.items()},
-        },
-        "results": results,
-    }
+    record = {"jax": importlib.metadata.version("jax"), "jaxlib": importlib.metadata.version("jaxlib"),
+              "python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
+              "timeout_s": a.timeout_s,
+              "programs": {"update_source": UPDATE.strip(), **{k: " ".join(v if k == "train" else ["-c UPDATE", *v[2:]])
+                                                              for k, v in programs.items()}},
+              "results": results}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(record, indent=2) + "\n")
     print(f"wrote {a.out}")

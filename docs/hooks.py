@@ -6,7 +6,6 @@ files under ``docs/``.  This hook adds each results file a page links to, under 
 the site, and rewrites nothing: the link resolves to the added file, and a link to a results
 file that does not exist is reported as broken, as any other link.
 """
-
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 from mkdocs.structure.files import File, InclusionLevel
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
-SUFFIXES = {".png", ".svg", ".gif", ".json", ".csv"}  # not .md: those would become pages
+SUFFIXES = {".png", ".svg", ".gif", ".json", ".csv"}     # not .md: those would become pages
 
 
 def on_files(files, config):

@@ -13,7 +13,6 @@ use of ``jaxfrenet.LEARNERS`` or ``jaxfrenet.get_learner``), nor the front
 ends' omegaconf, matplotlib or tqdm, and sets no XLA flags
 (:mod:`jaxfrenet.xla_flags`, ``docs/known-issues.md``).
 """
-
 import importlib
 
 from jaxfrenet.env import PRESETS, EnvParams, EnvState, HighwayEnv
@@ -24,23 +23,15 @@ from jaxfrenet.evaluation import evaluate_policy
 _REGISTRY_NAMES = ("LEARNERS", "get_learner")
 
 __version__ = "0.1.0"
-__all__ = [
-    "HighwayEnv",
-    "EnvParams",
-    "EnvState",
-    "PRESETS",
-    "LEARNERS",
-    "get_learner",
-    "evaluate_policy",
-    "__version__",
-]
+__all__ = ["HighwayEnv", "EnvParams", "EnvState", "PRESETS", "LEARNERS", "get_learner", "evaluate_policy",
+           "__version__"]
 
 
 def __getattr__(name: str):
     """``jaxfrenet.LEARNERS`` and ``jaxfrenet.get_learner``, importing the registry on first use."""
     if name in _REGISTRY_NAMES:
         value = getattr(importlib.import_module("jaxfrenet.agents.registry"), name)
-        globals()[name] = value  # later look-ups find it without this function
+        globals()[name] = value         # later look-ups find it without this function
         return value
     raise AttributeError(f"module 'jaxfrenet' has no attribute {name!r}")
 

@@ -5,7 +5,6 @@ be used) is a :data:`USER_ERRORS` exception; the command prints it as one line,
 ``error: ...``, and exits 2.  Any other exception is a bug of ours and keeps
 its traceback.
 """
-
 from __future__ import annotations
 
 import sys
@@ -21,9 +20,8 @@ USER_ERRORS = (C.ConfigError, R.CheckpointError)
 HELP_WORDS = ("-h", "--help", "help")
 
 
-def run(
-    argv: list[str] | None, usage: str | Callable[[], str], body: Callable[[list[str]], int], *, needs_args: bool = True
-) -> int:
+def run(argv: list[str] | None, usage: str | Callable[[], str], body: Callable[[list[str]], int],
+        *, needs_args: bool = True) -> int:
     """The exit status of ``body(args)`` for a command's ``main``.
 
     Sets the XLA-CPU scheduler flag before any JAX computation, prints

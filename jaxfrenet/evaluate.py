@@ -9,7 +9,6 @@ each scenario set's table as Markdown, CSV and JSON with a bar chart;
 library's, :mod:`jaxfrenet.evaluation`; their names are importable from here too
 (``from jaxfrenet.evaluate import evaluate_policy, table``).
 """
-
 from __future__ import annotations
 
 import glob
@@ -22,71 +21,26 @@ import jax
 import numpy as np
 from omegaconf import OmegaConf
 
-from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import metrics as M
 from jaxfrenet import runs as R
 from jaxfrenet import stats as S
+from jaxfrenet import commands
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import REALISM, REALISTIC, HighwayEnv
 from jaxfrenet.env.scenarios import scenario_seed
 from jaxfrenet.env.state import EnvParams
-from jaxfrenet.evaluation import (
-    CASES,
-    EVAL_SEED,
-    PAPER_TABLE,
-    RANDOM_SETS,
-    ROWS,
-    TABLE_METRICS,
-    Agent,
-    bar_chart,
-    development_set,
-    evaluate_policy,
-    initial_states,
-    make_evaluator,
-    markdown_table,
-    means,
-    scenario_set,
-    score_matrices,
-    summarise,
-    table,
-    test_set,
-    validation_set,
-    write_csv,
-)
 from jaxfrenet.render import compare_agents
+from jaxfrenet.evaluation import (CASES, EVAL_SEED, PAPER_TABLE, RANDOM_SETS, ROWS, TABLE_METRICS, Agent, bar_chart,
+                                  development_set, evaluate_policy, initial_states, make_evaluator, markdown_table,
+                                  means, scenario_set, score_matrices, summarise, table, test_set, validation_set,
+                                  write_csv)
 
-__all__ = [
-    "compare",
-    "load_agents",
-    "parse_agents",
-    "realism_params",
-    "run",
-    "main",
-    "USAGE",
-    # the library's names (jaxfrenet.evaluation), importable from the command's module too
-    "evaluate_policy",
-    "make_evaluator",
-    "scenario_set",
-    "test_set",
-    "development_set",
-    "validation_set",
-    "summarise",
-    "Agent",
-    "initial_states",
-    "score_matrices",
-    "table",
-    "markdown_table",
-    "write_csv",
-    "bar_chart",
-    "means",
-    "EVAL_SEED",
-    "PAPER_TABLE",
-    "ROWS",
-    "TABLE_METRICS",
-    "CASES",
-    "RANDOM_SETS",
-]
+__all__ = ["compare", "load_agents", "parse_agents", "realism_params", "run", "main", "USAGE",
+           # the library's names (jaxfrenet.evaluation), importable from the command's module too
+           "evaluate_policy", "make_evaluator", "scenario_set", "test_set", "development_set", "validation_set",
+           "summarise", "Agent", "initial_states", "score_matrices", "table", "markdown_table", "write_csv",
+           "bar_chart", "means", "EVAL_SEED", "PAPER_TABLE", "ROWS", "TABLE_METRICS", "CASES", "RANDOM_SETS"]
 
 BASELINES = ("safe", "agile")
 # Uniform random actions in the paper preset: the floor "clearly beats the random policy" is
@@ -140,17 +94,9 @@ def _parse_value(key: str, text: str, default):
 
 
 def _parse(args):
-    allowed = {
-        "agents": "",
-        "scenarios": "development",
-        "num_scenarios": "1000",
-        "out_dir": "eval",
-        "seed": str(EVAL_SEED),
-        "render": "false",
-        "resamples": str(S.NUM_RESAMPLES),
-        "env.realism": "ideal",
-        "baseline_perception": "auto",
-    }
+    allowed = {"agents": "", "scenarios": "development", "num_scenarios": "1000", "out_dir": "eval",
+               "seed": str(EVAL_SEED), "render": "false", "resamples": str(S.NUM_RESAMPLES),
+               "env.realism": "ideal", "baseline_perception": "auto"}
     env_fields = C.env_params_fields()
     values, env_overrides = dict(allowed), {}
     for a in args:
@@ -158,15 +104,14 @@ def _parse(args):
             raise C.ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. agents=safe,agile")
         k, v = a.split("=", 1)
         if k.startswith("env.params."):
-            name = k[len("env.params.") :]
+            name = k[len("env.params."):]
             if name not in env_fields:
                 raise C.ConfigError(f"unknown environment parameter {name!r}" + C.suggest(name, env_fields))
             env_overrides[name] = _parse_value(k, v, env_fields[name])
             continue
         if k not in allowed:
-            raise C.ConfigError(
-                f"unknown key {k!r}: allowed keys are {', '.join(allowed)}, env.params.<name>" + C.suggest(k, allowed)
-            )
+            raise C.ConfigError(f"unknown key {k!r}: allowed keys are {', '.join(allowed)}, env.params.<name>"
+                                + C.suggest(k, allowed))
         values[k] = v
     if not values["agents"]:
         raise C.ConfigError("agents is required, e.g. agents=safe,agile,ddpg:runs/a")
@@ -181,16 +126,12 @@ def _parse(args):
     if values["render"] not in ("true", "false"):
         raise C.ConfigError(f"bad value {values['render']!r} for render: true or false")
     if values["env.realism"] not in REALISM:
-        raise C.ConfigError(
-            f"bad value {values['env.realism']!r} for env.realism: choose one of "
-            f"{', '.join(REALISM)}" + C.suggest(values["env.realism"], REALISM)
-        )
+        raise C.ConfigError(f"bad value {values['env.realism']!r} for env.realism: choose one of "
+                            f"{', '.join(REALISM)}" + C.suggest(values["env.realism"], REALISM))
     perceptions = ("auto",) + BL.PERCEPTION
     if values["baseline_perception"] not in perceptions:
-        raise C.ConfigError(
-            f"bad value {values['baseline_perception']!r} for baseline_perception: choose one of "
-            f"{', '.join(perceptions)}" + C.suggest(values["baseline_perception"], perceptions)
-        )
+        raise C.ConfigError(f"bad value {values['baseline_perception']!r} for baseline_perception: choose one of "
+                            f"{', '.join(perceptions)}" + C.suggest(values["baseline_perception"], perceptions))
     values["env_overrides"] = env_overrides
     agents = []
     for spec in values["agents"].split(","):
@@ -200,10 +141,8 @@ def _parse(args):
             continue
         parts = spec.split(":")
         if len(parts) not in (2, 3) or not parts[0] or not parts[1]:
-            raise C.ConfigError(
-                f"bad agent {spec!r}: use a baseline name ({', '.join(BASELINES + tuple(RANDOM))}) "
-                "or label:run_dir" + C.suggest(spec, BASELINES + tuple(RANDOM))
-            )
+            raise C.ConfigError(f"bad agent {spec!r}: use a baseline name ({', '.join(BASELINES + tuple(RANDOM))}) "
+                                "or label:run_dir" + C.suggest(spec, BASELINES + tuple(RANDOM)))
         which = parts[2] if len(parts) == 3 else "best"
         if which not in ("best", "last"):
             raise C.ConfigError(f"bad agent {spec!r}: the checkpoint is best or last, not {which!r}")
@@ -229,11 +168,8 @@ def _scenario_names(text: str) -> list[str]:
                 except ValueError as e:
                     raise C.ConfigError(str(e)) from None
             else:
-                raise C.ConfigError(
-                    f"bad value {one!r} for scenarios: choose one of {', '.join(SCENARIO_SETS)}"
-                    + C.suggest(one, SCENARIO_SETS)
-                    + " (several: comma-separated)"
-                )
+                raise C.ConfigError(f"bad value {one!r} for scenarios: choose one of {', '.join(SCENARIO_SETS)}"
+                                    + C.suggest(one, SCENARIO_SETS) + " (several: comma-separated)")
             if one not in names:
                 names.append(one)
     return names
@@ -244,7 +180,7 @@ def _run_dirs(text: str) -> tuple[str, ...]:
     dirs = []
     for part in text.split("+"):
         if any(c in part for c in "*?["):
-            found = sorted(d for d in glob.glob(part) if Path(d).is_dir())  # not the runs' log files
+            found = sorted(d for d in glob.glob(part) if Path(d).is_dir())      # not the runs' log files
             if not found:
                 raise C.ConfigError(f"no run directory matches {part!r}")
             dirs.extend(found)
@@ -259,25 +195,18 @@ def _learned(label, run_dirs, which, overrides, metric_params=None, realism=None
     for run_dir in run_dirs:
         st, cfg, built = R.load_run(run_dir, which)
         if C.sweep_grid(cfg):
-            raise C.ConfigError(
-                f"{run_dir} is a sweep of {len(C.sweep_grid(cfg))} configurations, which one agent "
-                "cannot pool; its summary.json ranks them (R.load_agent loads one member)"
-            )
+            raise C.ConfigError(f"{run_dir} is a sweep of {len(C.sweep_grid(cfg))} configurations, which one agent "
+                                "cannot pool; its summary.json ranks them (R.load_agent loads one member)")
         env, params, spec, acfg = built
         if first is None:
             first = (cfg, built)
         else:
             c0 = first[0]
-            same = (
-                cfg.algo_name == c0.algo_name
-                and acfg == first[1][3]
-                and OmegaConf.to_container(cfg.env) == OmegaConf.to_container(c0.env)
-            )
+            same = (cfg.algo_name == c0.algo_name and acfg == first[1][3]
+                    and OmegaConf.to_container(cfg.env) == OmegaConf.to_container(c0.env))
             if not same:
-                raise C.ConfigError(
-                    f"agent {label!r} pools runs of different configurations: {run_dirs[0]} and "
-                    f"{run_dir} differ beyond their seeds"
-                )
+                raise C.ConfigError(f"agent {label!r} pools runs of different configurations: {run_dirs[0]} and "
+                                    f"{run_dir} differ beyond their seeds")
         states += [jax.tree.map(lambda x, i=i: x[i], st) for i in range(int(cfg.num_seeds))]
     cfg, (env, params, spec, acfg) = first
     if realism is not None and realism != cfg.env.get("realism", "ideal"):
@@ -292,16 +221,10 @@ def _learned(label, run_dirs, which, overrides, metric_params=None, realism=None
         return lambda s, obs, key: act(obs, key)
 
     scores = make_evaluator(env, params, make_act, metric_params=metric_params)
-    return Agent(
-        label,
-        "learned",
-        env,
-        params,
-        lambda state, obs, key, p=None: [scores(a, state, obs, key, p) for a in states],
-        runs=tuple(str(d) for d in run_dirs),
-        command=C.command_line(cfg),
-        policy=lambda s, obs, key, act=spec.make_policy(states[0], acfg, env): act(obs, key),
-    )
+    return Agent(label, "learned", env, params,
+                 lambda state, obs, key, p=None: [scores(a, state, obs, key, p) for a in states],
+                 runs=tuple(str(d) for d in run_dirs), command=C.command_line(cfg),
+                 policy=lambda s, obs, key, act=spec.make_policy(states[0], acfg, env): act(obs, key))
 
 
 def realism_params(realism: str) -> dict:
@@ -313,13 +236,8 @@ def realism_params(realism: str) -> dict:
     return {k: getattr(ideal, k) for k in realistic}
 
 
-def load_agents(
-    agents,
-    env_overrides=None,
-    metric_params: M.MetricParams | None = None,
-    realism: str | None = None,
-    baseline_perception: str = "auto",
-) -> list[Agent]:
+def load_agents(agents, env_overrides=None, metric_params: M.MetricParams | None = None, realism: str | None = None,
+                baseline_perception: str = "auto") -> list[Agent]:
     """The :class:`Agent` of each ``(label, run_dirs | None, which)``; baselines drive the paper preset.
 
     ``realism``: drive every agent in that setting (``None``: the baselines in
@@ -346,28 +264,16 @@ def load_agents(
                 act = BL.make_policy(env, params, label, perception)
                 policy = lambda s, o, k, act=act: act(s, k)
             score = lambda state, obs, key, p=None, env=env, params=params, policy=policy: [
-                evaluate_policy(
-                    env, params if p is None else p, policy, state=state, key=key, metric_params=metric_params
-                )
-            ]
-            out.append(
-                Agent(
-                    label,
-                    "random" if label in RANDOM else "baseline",
-                    env,
-                    params,
-                    score,
-                    policy=policy,
-                    perception="" if label in RANDOM else perception,
-                )
-            )
+                evaluate_policy(env, params if p is None else p, policy, state=state, key=key,
+                                metric_params=metric_params)]
+            out.append(Agent(label, "random" if label in RANDOM else "baseline", env, params, score, policy=policy,
+                             perception="" if label in RANDOM else perception))
         else:
             out.append(_learned(label, run_dirs, which, overrides, metric_params, realism))
     presets = {a.env.preset for a in out}
     if len(presets) > 1:
-        raise C.ConfigError(
-            f"agents drive different presets ({', '.join(sorted(presets))}): compare agents of one preset"
-        )
+        raise C.ConfigError(f"agents drive different presets ({', '.join(sorted(presets))}): "
+                            "compare agents of one preset")
     return out
 
 
@@ -379,30 +285,22 @@ def parse_agents(spec: str) -> list:
 def _file_tag(name: str) -> str:
     return name.replace(":", "-")
 
-
 def run(values, agents, out=None) -> dict:
     """The command: tables of every scenario set in ``values``; returns ``{set: table data}``."""
     out = out or print
-    loaded = load_agents(
-        agents,
-        values.get("env_overrides"),
-        realism=values.get("env.realism", "ideal"),
-        baseline_perception=values.get("baseline_perception", "auto"),
-    )
+    loaded = load_agents(agents, values.get("env_overrides"), realism=values.get("env.realism", "ideal"),
+                         baseline_perception=values.get("baseline_perception", "auto"))
     out_dir = Path(values["out_dir"])
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise C.ConfigError(f"cannot write out_dir {out_dir}: {e.strerror}") from None
     kinds = {a.label: a.kind for a in loaded}
-    extra = {
-        "episode_seed": values["seed"],
-        "env_params": values.get("env_overrides", {}),
-        "realism": values.get("env.realism", "ideal"),
-        "baseline_perception": {a.label: a.perception for a in loaded if a.perception},
-        "runs": {a.label: list(a.runs) for a in loaded if a.runs},
-        "commands": {a.label: a.command for a in loaded if a.command},
-    }
+    extra = {"episode_seed": values["seed"], "env_params": values.get("env_overrides", {}),
+             "realism": values.get("env.realism", "ideal"),
+             "baseline_perception": {a.label: a.perception for a in loaded if a.perception},
+             "runs": {a.label: list(a.runs) for a in loaded if a.runs},
+             "commands": {a.label: a.command for a in loaded if a.command}}
     tables = {}
     for name in values["scenario_sets"]:
         mats = score_matrices(loaded, name, values["num_scenarios"], values["seed"])
@@ -415,33 +313,21 @@ def run(values, agents, out=None) -> dict:
         (out_dir / f"table-{tag}.md").write_text(text + "\n")
         write_csv(t, out_dir / f"table-{tag}.csv")
         R.atomic_write(out_dir / f"table-{tag}.json", json.dumps(t, indent=1))
-        np.savez_compressed(
-            out_dir / f"scores-{tag}.npz",
-            **{f"{label}/{k}": m[k].astype(np.float32) for label, m in mats.items() for k in m},
-        )
+        np.savez_compressed(out_dir / f"scores-{tag}.npz",
+                            **{f"{label}/{k}": m[k].astype(np.float32) for label, m in mats.items() for k in m})
         bar_chart(t, out_dir / f"bars-{tag}.png")
     if values["render"] == "true":
-        import matplotlib.pyplot as plt  # pyplot picks a backend when imported: only for a figure
-
-        fig = compare_agents(
-            CASES, {a.label: (a.policy, a.env, a.params) for a in loaded}, path=out_dir / "case_studies.png"
-        )
+        import matplotlib.pyplot as plt        # pyplot picks a backend when imported: only for a figure
+        fig = compare_agents(CASES, {a.label: (a.policy, a.env, a.params) for a in loaded},
+                                    path=out_dir / "case_studies.png")
         plt.close(fig)
     out(f"wrote {out_dir}/ (per scenario set: table-*.md, .csv, .json with intervals; scores-*.npz; bars-*.png)")
     return tables
 
 
-def compare(
-    agents: str,
-    scenarios: str = "development",
-    num_scenarios: int = 1000,
-    out_dir="eval",
-    seed: int = EVAL_SEED,
-    render: bool = False,
-    out=print,
-    env_params: dict | None = None,
-    resamples: int = S.NUM_RESAMPLES,
-) -> dict:
+def compare(agents: str, scenarios: str = "development", num_scenarios: int = 1000, out_dir="eval",
+            seed: int = EVAL_SEED, render: bool = False, out=print, env_params: dict | None = None,
+            resamples: int = S.NUM_RESAMPLES) -> dict:
     """The command's work from Python: ``compare("safe,agile,ddpg:runs/a", "all")``.
 
     Arguments as the command's keys (see ``python -m jaxfrenet.evaluate --help``);
@@ -449,15 +335,8 @@ def compare(
     table as Markdown.  Returns ``{scenario set: table}`` as written to
     ``table-<set>.json`` (:func:`table`; :func:`means` reads the means out).
     """
-    args = [
-        f"agents={agents}",
-        f"scenarios={scenarios}",
-        f"num_scenarios={num_scenarios}",
-        f"out_dir={out_dir}",
-        f"seed={seed}",
-        f"render={str(bool(render)).lower()}",
-        f"resamples={resamples}",
-    ]
+    args = [f"agents={agents}", f"scenarios={scenarios}", f"num_scenarios={num_scenarios}", f"out_dir={out_dir}",
+            f"seed={seed}", f"render={str(bool(render)).lower()}", f"resamples={resamples}"]
     args += [f"env.params.{k}={v}" for k, v in (env_params or {}).items()]
     values, parsed = _parse(args)
     return run(values, parsed, out)

@@ -13,7 +13,6 @@ Loading needs jax, numpy and flatbuffers (jax's serialization format), not jaxfr
     policy = jax.export.deserialize(open("policy.jaxexport", "rb").read())
     action = policy.call(np.zeros((1, 30, 30), np.float32))
 """
-
 from __future__ import annotations
 
 import json
@@ -23,9 +22,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet import commands
 
 __all__ = ["export_policy", "load_exported", "main"]
 
@@ -43,9 +42,8 @@ KEYS = {"which": "best", "seed_index": "0", "out": None, "platforms": "cpu"}
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
 
 
-def export_policy(
-    run_dir, out_dir=None, *, which: str = "best", seed_index: int = 0, platforms: tuple[str, ...] = ("cpu",)
-) -> Path:
+def export_policy(run_dir, out_dir=None, *, which: str = "best", seed_index: int = 0,
+                  platforms: tuple[str, ...] = ("cpu",)) -> Path:
     """Writes the policy artifact and its spec into ``out_dir``; returns the artifact's path."""
     if which not in ("best", "last"):
         raise C.ConfigError(f"bad value {which!r} for which: choose best or last")
@@ -54,7 +52,7 @@ def export_policy(
         raise C.ConfigError(f"bad platforms {','.join(platforms)!r}: choose from {', '.join(PLATFORMS)}")
     run_dir = Path(run_dir)
     policy, env, _, cfg = R.load_agent(run_dir, which, seed_index=seed_index, deterministic=True)
-    key = jax.random.key(0)  # unused by the deterministic policies; fixed so the program is pure
+    key = jax.random.key(0)             # unused by the deterministic policies; fixed so the program is pure
     fn = jax.jit(lambda obs: policy(None, obs, key))
     batch = jax.export.symbolic_shape("b")[0]
     obs_spec = jax.ShapeDtypeStruct((batch, *env.observation_shape), jnp.float32)
@@ -71,19 +69,13 @@ def export_policy(
         action.update(low=float(space.low), high=float(space.high))
     checkpoint = R.chosen_checkpoint(run_dir, which)
     spec = {
-        "format": "jax.export",
-        "call": "policy(obs[b, *observation.shape]) -> action[b, *action.shape]",
+        "format": "jax.export", "call": "policy(obs[b, *observation.shape]) -> action[b, *action.shape]",
         "observation": {"shape": list(env.observation_shape), "dtype": "float32", "low": -1.0, "high": 1.0},
         "action": action,
         "out_avals": [str(a) for a in exported.out_avals],
-        "algo": str(cfg.algo_name),
-        "preset": env.preset,
-        "action_mode": env.action_mode,
-        "run_dir": str(run_dir),
-        "checkpoint": checkpoint.name,
-        "seed_index": int(seed_index),
-        "platforms": list(exported.platforms),
-        "jax": jax.__version__,
+        "algo": str(cfg.algo_name), "preset": env.preset, "action_mode": env.action_mode,
+        "run_dir": str(run_dir), "checkpoint": checkpoint.name, "seed_index": int(seed_index),
+        "platforms": list(exported.platforms), "jax": jax.__version__,
         "command": C.command_line(cfg),
     }
     R.atomic_write(out_dir / "policy.json", json.dumps(spec, indent=1) + "\n")

@@ -39,7 +39,6 @@ The functions are pure and batched (``[B]`` episodes): :func:`init`, then
 (after the auto-reset) are ignored, so a batch of ``B`` scenarios gives ``B``
 scores.
 """
-
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -64,9 +63,8 @@ class MetricParams:
 def stack(readings) -> MetricParams:
     """One :class:`MetricParams` with a leading axis ``[K]`` from ``K`` of them."""
     readings = list(readings)
-    return MetricParams(
-        **{f: jnp.asarray([getattr(r, f) for r in readings]) for f in MetricParams.__dataclass_fields__}
-    )
+    return MetricParams(**{f: jnp.asarray([getattr(r, f) for r in readings])
+                           for f in MetricParams.__dataclass_fields__})
 
 
 def num_readings(params: MetricParams) -> int | None:
@@ -84,9 +82,9 @@ class EpisodeAccumulator:
     sum_yaw_rate: jnp.ndarray
     safety_sum: jnp.ndarray
     closing_ticks: jnp.ndarray
-    inv_ttc_sum: jnp.ndarray  # sum of 1 / TTC over the closing ticks [1/s]
-    min_ttc: jnp.ndarray  # smallest TTC of the closing ticks [s] (inf before the first)
-    done: jnp.ndarray  # bool: the first episode has ended
+    inv_ttc_sum: jnp.ndarray     # sum of 1 / TTC over the closing ticks [1/s]
+    min_ttc: jnp.ndarray         # smallest TTC of the closing ticks [s] (inf before the first)
+    done: jnp.ndarray            # bool: the first episode has ended
     collision: jnp.ndarray
     offroad: jnp.ndarray
     success: jnp.ndarray
@@ -98,30 +96,17 @@ class EpisodeAccumulator:
 def init(num_envs: int) -> EpisodeAccumulator:
     z = jnp.zeros((num_envs,), jnp.float32)
     f = jnp.zeros((num_envs,), bool)
-    return EpisodeAccumulator(
-        ticks=z,
-        sum_speed=z,
-        sum_jerk=z,
-        sum_yaw_rate=z,
-        safety_sum=z,
-        closing_ticks=z,
-        inv_ttc_sum=z,
-        min_ttc=jnp.full((num_envs,), jnp.inf),
-        done=f,
-        collision=f,
-        offroad=f,
-        success=f,
-        episode_return=z,
-        episode_length=z,
-        distance=z,
-    )
+    return EpisodeAccumulator(ticks=z, sum_speed=z, sum_jerk=z, sum_yaw_rate=z, safety_sum=z,
+                              closing_ticks=z, inv_ttc_sum=z, min_ttc=jnp.full((num_envs,), jnp.inf),
+                              done=f, collision=f, offroad=f, success=f,
+                              episode_return=z, episode_length=z, distance=z)
 
 
 def update(acc: EpisodeAccumulator, info, params: MetricParams = MetricParams()) -> EpisodeAccumulator:
     """Adds one environment step (``info`` of ``HighwayEnv.step_batch``) to the sums."""
     ticks = info["ticks"]
     running = ~acc.done
-    w = (ticks["alive"] & running[:, None]).astype(jnp.float32)  # [B, T]
+    w = (ticks["alive"] & running[:, None]).astype(jnp.float32)              # [B, T]
     ttc = ticks["ttc"]
     closing = jnp.isfinite(ttc) & (w > 0)
     safe_ttc = jnp.maximum(ttc, 1e-6)
@@ -143,8 +128,7 @@ def update(acc: EpisodeAccumulator, info, params: MetricParams = MetricParams())
         success=keep(info["success"], acc.success),
         episode_return=keep(info["episode_return"].astype(jnp.float32), acc.episode_return),
         episode_length=keep(info["episode_length"].astype(jnp.float32), acc.episode_length),
-        distance=keep(info["distance"].astype(jnp.float32), acc.distance),
-    )
+        distance=keep(info["distance"].astype(jnp.float32), acc.distance))
 
 
 def scores(acc: EpisodeAccumulator, params: MetricParams = MetricParams()) -> dict:
@@ -153,14 +137,8 @@ def scores(acc: EpisodeAccumulator, params: MetricParams = MetricParams()) -> di
     clip = lambda x: jnp.clip(x, 0.0, 100.0)
     mean_speed = acc.sum_speed / n
     speed = clip(100.0 * (1.0 - jnp.abs(mean_speed - params.target_speed) / params.max_error))
-    comfort = clip(
-        100.0
-        * (
-            1.0
-            - params.w_comfort * (acc.sum_jerk / n) / params.max_jerk
-            - (1.0 - params.w_comfort) * (acc.sum_yaw_rate / n) / params.max_yaw_rate
-        )
-    )
+    comfort = clip(100.0 * (1.0 - params.w_comfort * (acc.sum_jerk / n) / params.max_jerk
+                            - (1.0 - params.w_comfort) * (acc.sum_yaw_rate / n) / params.max_yaw_rate))
     per_tick = jnp.maximum(acc.closing_ticks, 1.0)
     fixed = 100.0 * acc.safety_sum / per_tick
     # with the episode's own minimum m: mean(1 - m / TTC_i) = 1 - m mean(1 / TTC_i), each term >= 0
@@ -168,18 +146,10 @@ def scores(acc: EpisodeAccumulator, params: MetricParams = MetricParams()) -> di
     safety = jnp.where(acc.closing_ticks > 0, jnp.where(params.ttc_min_from_episode, own, fixed), 100.0)
     safety = jnp.where(acc.collision, 0.0, clip(safety))
     return {
-        "speed": speed,
-        "safety": safety,
-        "comfort": comfort,
+        "speed": speed, "safety": safety, "comfort": comfort,
         "average": (speed + safety + comfort) / 3.0,
-        "mean_speed": mean_speed,
-        "mean_jerk": acc.sum_jerk / n,
-        "mean_yaw_rate": acc.sum_yaw_rate / n,
-        "success": acc.success,
-        "collision": acc.collision,
-        "offroad": acc.offroad,
-        "done": acc.done,
-        "episode_return": acc.episode_return,
-        "episode_length": acc.episode_length,
+        "mean_speed": mean_speed, "mean_jerk": acc.sum_jerk / n, "mean_yaw_rate": acc.sum_yaw_rate / n,
+        "success": acc.success, "collision": acc.collision, "offroad": acc.offroad, "done": acc.done,
+        "episode_return": acc.episode_return, "episode_length": acc.episode_length,
         "distance": acc.distance,
     }

@@ -20,7 +20,6 @@ checkpoint is either complete or absent; a truncated or altered file fails
 its checksum and raises :class:`CheckpointError` naming the file, as does a
 file of a newer format version than this jaxfrenet reads.
 """
-
 from __future__ import annotations
 
 import hashlib
@@ -43,18 +42,8 @@ from jaxfrenet.agents import baselines, ddpg
 from jaxfrenet.agents.replay import ReplayBuffer
 from jaxfrenet.env.highway import env_slice
 
-__all__ = [
-    "CheckpointError",
-    "save_checkpoint",
-    "load_checkpoint",
-    "list_checkpoints",
-    "latest_checkpoint",
-    "best_checkpoint",
-    "chosen_checkpoint",
-    "atomic_write",
-    "load_agent",
-    "policy_state",
-]
+__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
+           "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state"]
 
 MAGIC = b"JAXFRENET-CHECKPOINT\n"
 VERSION = 1
@@ -62,16 +51,9 @@ VERSION = 1
 
 def software() -> dict:
     """The versions and platform a run depends on to be bit-identical (recorded in checkpoints)."""
-    return {
-        "jaxfrenet": jaxfrenet.__version__,
-        "jax": jax.__version__,
-        "jaxlib": importlib.metadata.version("jaxlib"),
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "backend": jax.default_backend(),
-        "machine": platform.machine(),
-        "cpu": platform.processor() or _cpu_model(),
-    }
+    return {"jaxfrenet": jaxfrenet.__version__, "jax": jax.__version__, "jaxlib": importlib.metadata.version("jaxlib"),
+            "numpy": np.__version__, "python": platform.python_version(), "backend": jax.default_backend(),
+            "machine": platform.machine(), "cpu": platform.processor() or _cpu_model()}
 
 
 def _cpu_model() -> str:
@@ -136,10 +118,7 @@ def save_checkpoint(path, state, meta: dict) -> Path:
             arrays.append(np.asarray(x))
     payload = serialization.msgpack_serialize({str(i): a for i, a in enumerate(arrays)})
     header = {
-        "version": VERSION,
-        "meta": meta,
-        "written_by": software(),
-        "sha256": hashlib.sha256(payload).hexdigest(),
+        "version": VERSION, "meta": meta, "written_by": software(), "sha256": hashlib.sha256(payload).hexdigest(),
         "leaves": [{"shape": list(a.shape), "dtype": str(a.dtype), "key_impl": k} for a, k in zip(arrays, keys)],
     }
     head = json.dumps(header).encode()
@@ -155,26 +134,22 @@ def _read(path):
         raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror or e}") from e
     if not blob.startswith(MAGIC) or len(blob) < len(MAGIC) + 8:
         raise CheckpointError(f"{path} is not a jaxfrenet checkpoint (bad header)")
-    n = int.from_bytes(blob[len(MAGIC) : len(MAGIC) + 8], "little")
+    n = int.from_bytes(blob[len(MAGIC):len(MAGIC) + 8], "little")
     start = len(MAGIC) + 8
     try:
-        header = json.loads(blob[start : start + n])
+        header = json.loads(blob[start:start + n])
     except (ValueError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint {path} is corrupt: unreadable header") from e
     version = header.get("version") if isinstance(header, dict) else None
     if not isinstance(version, int):
         raise CheckpointError(f"checkpoint {path} is corrupt: its header has no format version")
     if version > VERSION:
-        raise CheckpointError(
-            f"checkpoint {path} has format version {version}; this jaxfrenet "
-            f"({jaxfrenet.__version__}) reads versions up to {VERSION}: upgrade jaxfrenet to load it"
-        )
-    payload = blob[start + n :]
+        raise CheckpointError(f"checkpoint {path} has format version {version}; this jaxfrenet "
+                              f"({jaxfrenet.__version__}) reads versions up to {VERSION}: upgrade jaxfrenet to load it")
+    payload = blob[start + n:]
     if hashlib.sha256(payload).hexdigest() != header.get("sha256"):
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt: its checksum does not match "
-            f"(truncated or altered file; {len(payload)} payload bytes)"
-        )
+        raise CheckpointError(f"checkpoint {path} is corrupt: its checksum does not match "
+                              f"(truncated or altered file; {len(payload)} payload bytes)")
     return header, payload
 
 
@@ -187,10 +162,8 @@ def load_checkpoint(path, template):
     specs = header["leaves"]
     leaves, treedef = jax.tree.flatten(template)
     if len(specs) != len(leaves):
-        raise CheckpointError(
-            f"checkpoint {path} holds {len(specs)} arrays; this configuration's state has "
-            f"{len(leaves)} (was it written by another algorithm or configuration?)"
-        )
+        raise CheckpointError(f"checkpoint {path} holds {len(specs)} arrays; this configuration's state has "
+                              f"{len(leaves)} (was it written by another algorithm or configuration?)")
     data = serialization.msgpack_restore(payload)
     out = []
     for i, (spec, ref) in enumerate(zip(specs, leaves)):
@@ -202,10 +175,8 @@ def load_checkpoint(path, template):
             x = jnp.asarray(a)
             ref_shape = ref.shape
         if tuple(x.shape) != tuple(ref_shape) or (spec["key_impl"] is None and x.dtype != ref.dtype):
-            raise CheckpointError(
-                f"checkpoint {path}: array {i} is {spec['dtype']}{tuple(spec['shape'])}, "
-                f"the configuration expects {ref.dtype}{tuple(ref_shape)}"
-            )
+            raise CheckpointError(f"checkpoint {path}: array {i} is {spec['dtype']}{tuple(spec['shape'])}, "
+                                  f"the configuration expects {ref.dtype}{tuple(ref_shape)}")
         out.append(x)
     return jax.tree.unflatten(treedef, out), {**header["meta"], "written_by": header.get("written_by")}
 
@@ -235,7 +206,6 @@ def policy_state(state, batch_dims: int = 1):
     ``jax.eval_shape``).  ``batch_dims``: the leading axes before a buffer's
     slot axis (1: the seed axis of the trainer's vmapped state).
     """
-
     def slim(x):
         if isinstance(x, ReplayBuffer):
             cut = lambda d: jax.lax.slice_in_dim(d, 0, 0, axis=batch_dims)
@@ -260,7 +230,7 @@ def load_run(run_dir, which: str = "best"):
     (``best.jfc``, falling back to the last checkpoint) or ``"last"``.
     """
     run_dir = Path(run_dir)
-    cfg = C.load_saved(run_dir)  # validated against the schema, as a resume is
+    cfg = C.load_saved(run_dir)               # validated against the schema, as a resume is
     path = chosen_checkpoint(run_dir, which)
     if path is None:
         raise CheckpointError(f"run {run_dir} has no checkpoint in {run_dir / 'checkpoints'}")
@@ -291,10 +261,8 @@ def load_agent(run_dir, which: str = "best", seed_index: int = 0, deterministic:
     """
     states, cfg, (env, params, spec, acfg) = load_run(run_dir, which)
     if not 0 <= seed_index < num_members(cfg):
-        raise CheckpointError(
-            f"run {run_dir} trained {num_members(cfg)} member(s) (seeds, times a sweep's "
-            f"configurations): seed_index {seed_index} is out of range"
-        )
+        raise CheckpointError(f"run {run_dir} trained {num_members(cfg)} member(s) (seeds, times a sweep's "
+                              f"configurations): seed_index {seed_index} is out of range")
     one = jax.tree.map(lambda x: x[seed_index], states)
     act = spec.make_policy(one, acfg, env, deterministic=deterministic)
     return (lambda s, obs, key: act(obs, key)), env, params, cfg

@@ -24,7 +24,6 @@ milliseconds beside the rollouts.  Resamples are drawn from
 ``numpy.random.default_rng(seed)`` as multinomial counts, so a resample costs
 a matrix-vector product, and the same ``seed`` gives the same interval.
 """
-
 from __future__ import annotations
 
 import itertools
@@ -32,15 +31,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = [
-    "Interval",
-    "interval",
-    "paired_difference",
-    "paired_permutation_test",
-    "bootstrap_means",
-    "NUM_RESAMPLES",
-    "CONFIDENCE",
-]
+__all__ = ["Interval", "interval", "paired_difference", "paired_permutation_test", "bootstrap_means",
+           "NUM_RESAMPLES", "CONFIDENCE"]
 
 NUM_RESAMPLES = 4000
 CONFIDENCE = 0.95
@@ -109,9 +101,8 @@ def interval(x, confidence: float = CONFIDENCE, num_resamples: int = NUM_RESAMPL
     return Interval(float(x.mean()), lo, hi, x.shape[0], x.shape[1], tuple(float(v) for v in x.mean(1)))
 
 
-def paired_difference(
-    a, b, confidence: float = CONFIDENCE, num_resamples: int = NUM_RESAMPLES, seed: int = 0
-) -> Interval:
+def paired_difference(a, b, confidence: float = CONFIDENCE, num_resamples: int = NUM_RESAMPLES,
+                      seed: int = 0) -> Interval:
     """``mean(a) - mean(b)`` of two agents scored on the same scenarios, with its paired interval.
 
     ``a [Sa, n]`` and ``b [Sb, n]``: column ``j`` of both is scenario ``j``.
@@ -124,10 +115,9 @@ def paired_difference(
     n = a.shape[1]
     rng = np.random.default_rng(seed)
     cols = _counts(rng, n, num_resamples)
-    seeds = rng.integers(0, 2**31, size=2)
-    diff = bootstrap_means(a, num_resamples, int(seeds[0]), cols) - bootstrap_means(
-        b, num_resamples, int(seeds[1]), cols
-    )
+    seeds = rng.integers(0, 2 ** 31, size=2)
+    diff = (bootstrap_means(a, num_resamples, int(seeds[0]), cols)
+            - bootstrap_means(b, num_resamples, int(seeds[1]), cols))
     lo, hi = _percentiles(diff, confidence)
     return Interval(float(a.mean() - b.mean()), lo, hi, max(a.shape[0], b.shape[0]), n, ())
 

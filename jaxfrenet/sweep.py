@@ -20,7 +20,6 @@ choose code paths and are refused when the command is parsed; a float field
 the learner turns into a Python number (PPO's ``log_std_init`` builds the
 network) is refused when the sweep is traced, with one line naming it.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -39,11 +38,8 @@ __all__ = ["Sweep", "TRACE_ERRORS", "config_column", "member_columns", "markdown
 
 # What tracing raises where a traced value is needed as a Python number: a
 # swept field used in an `if`, as a size, or converted with float()/int().
-TRACE_ERRORS = (
-    jax.errors.ConcretizationTypeError,
-    jax.errors.TracerIntegerConversionError,
-    jax.errors.TracerArrayConversionError,
-)
+TRACE_ERRORS = (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError,
+                jax.errors.TracerArrayConversionError)
 
 
 def config_column(key: str, c: int) -> str:
@@ -69,8 +65,9 @@ def _interval(values) -> dict:
     v = np.asarray(values, np.float64)
     per_seed = [float(x) if math.isfinite(x) else None for x in v]
     if v.size < 2 or not np.isfinite(v).all():
-        return {"mean": nanmean(v) if np.isfinite(v).any() else None, "low": None, "high": None, "per_seed": per_seed}
-    iv = stats.interval(v[:, None])  # [seeds, 1]: resamples seeds
+        return {"mean": nanmean(v) if np.isfinite(v).any() else None, "low": None, "high": None,
+                "per_seed": per_seed}
+    iv = stats.interval(v[:, None])           # [seeds, 1]: resamples seeds
     return {"mean": iv.mean, "low": iv.low, "high": iv.high, "per_seed": per_seed}
 
 
@@ -87,9 +84,8 @@ class Sweep:
         self.keys = R.member_keys(cfg)
         self._build = (spec, acfg, env, env_params)
         # [members] float32 per swept field, configuration-major like the keys.
-        self.hparams = {
-            f: jnp.asarray([g[f] for g in self.grid for _ in range(self.num_seeds)], jnp.float32) for f in self.fields
-        }
+        self.hparams = {f: jnp.asarray([g[f] for g in self.grid for _ in range(self.num_seeds)], jnp.float32)
+                        for f in self.fields}
         self.init, self.update = self._vmapped(self.fields)
 
     def _vmapped(self, traced):
@@ -119,7 +115,7 @@ class Sweep:
 
     def _structure_message(self) -> str:
         culprits = []
-        for f in self.fields:  # trace each field alone to name the one at fault
+        for f in self.fields:                 # trace each field alone to name the one at fault
             init, update = self._vmapped([f])
             try:
                 jax.eval_shape(update, jax.eval_shape(init, self.keys))
@@ -128,10 +124,8 @@ class Sweep:
         names = culprits or self.fields
         keys = ", ".join(C.SWEEP_PREFIX + f for f in names)
         verb = "changes" if len(names) == 1 else "change"
-        return (
-            f"{keys} {verb} the program's shape or structure ({self.algo}'s learner needs it as a Python "
-            "number: a size, a branch or a network setting); sweep it with separate runs"
-        )
+        return (f"{keys} {verb} the program's shape or structure ({self.algo}'s learner needs it as a Python "
+                "number: a size, a branch or a network setting); sweep it with separate runs")
 
     def metric_columns(self, metrics: dict, skip=()) -> dict:
         """``<metric>_cfg<c>``: each configuration's mean over a chunk's updates and its seeds.
@@ -169,42 +163,28 @@ class Sweep:
         validated = [r for r in rows if score_column and math.isfinite(f(r.get(score_column)))]
         table = []
         for c in range(self.num_configs):
-            entry = {
-                "config": c,
-                **self.grid[c],
-                "final_training": {
-                    k: _interval([f(last.get(col)) for col in member_columns(k, c, self.num_seeds)])
-                    for k in ("episode_return", "success_rate")
-                },
-            }
+            entry = {"config": c, **self.grid[c], "final_training": {
+                k: _interval([f(last.get(col)) for col in member_columns(k, c, self.num_seeds)])
+                for k in ("episode_return", "success_rate")}}
             if validated:
-                entry["validation"] = {
-                    "column": score_column,
-                    "chunk": int(f(validated[-1]["chunk"])),
-                    **_interval([f(validated[-1].get(col)) for col in member_columns(score_column, c, self.num_seeds)]),
-                }
+                entry["validation"] = {"column": score_column, "chunk": int(f(validated[-1]["chunk"])),
+                                       **_interval([f(validated[-1].get(col))
+                                                    for col in member_columns(score_column, c, self.num_seeds)])}
             if evaluation is not None:
-                scores = evaluation["per_seed"][c * self.num_seeds : (c + 1) * self.num_seeds]
+                scores = evaluation["per_seed"][c * self.num_seeds:(c + 1) * self.num_seeds]
                 entry["evaluation_average"] = _interval([s["average"] for s in scores])
             table.append(entry)
-        rank_by = (
-            (lambda e: e["validation"]["mean"])
-            if validated
-            else (lambda e: e["final_training"]["episode_return"]["mean"])
-        )
-        order = sorted(
-            table, key=lambda e: -rank_by(e) if rank_by(e) is not None and math.isfinite(rank_by(e)) else math.inf
-        )
+        rank_by = (lambda e: e["validation"]["mean"]) if validated else \
+            (lambda e: e["final_training"]["episode_return"]["mean"])
+        order = sorted(table, key=lambda e: -rank_by(e) if rank_by(e) is not None and math.isfinite(rank_by(e))
+                       else math.inf)
         for rank, e in enumerate(order, 1):
             e["rank"] = rank
         return order
 
     def ranked_by(self, table: list[dict]) -> str:
-        return (
-            f"validation {table[0]['validation']['column']} (last validated chunk)"
-            if table and "validation" in table[0]
-            else "final training episode_return"
-        )
+        return (f"validation {table[0]['validation']['column']} (last validated chunk)"
+                if table and "validation" in table[0] else "final training episode_return")
 
 
 def _cell(iv: dict | None, digits: int) -> str:
@@ -226,13 +206,8 @@ def markdown(table: list[dict], fields: list[str]) -> str:
         head.append("evaluation average")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in table:
-        cells = [
-            str(e["rank"]),
-            f"cfg{e['config']}",
-            *(f"{e[k]:g}" for k in fields),
-            _cell(e["final_training"]["episode_return"], 1),
-            _cell(e["final_training"]["success_rate"], 2),
-        ]
+        cells = [str(e["rank"]), f"cfg{e['config']}", *(f"{e[k]:g}" for k in fields),
+                 _cell(e["final_training"]["episode_return"], 1), _cell(e["final_training"]["success_rate"], 2)]
         if has_val:
             cells.append(_cell(e.get("validation"), 2))
         if has_eval:

@@ -24,7 +24,6 @@ Bad input exits with status 2 and one line on stderr; non-finite parameters stop
 (status 3, one line) without saving them; a chunk that hangs with the process idle ends it
 (status 124, one line naming the resume command; ``hang_after_s``).
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -40,10 +39,10 @@ import numpy as np
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
-from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
+from jaxfrenet import commands
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
 from jaxfrenet.training.summary import finish, one_line
@@ -77,16 +76,15 @@ def resolve(args: list[str]):
         return cfg, False
     bad = [k for k in overrides if k not in RESUMABLE_OVERRIDES]
     if bad:
-        raise C.ConfigError(
-            f"resume continues a run with its own config; {bad[0]!r} cannot change "
-            f"(allowed with resume: {', '.join(k for k in RESUMABLE_OVERRIDES if k != 'resume')})"
-        )
+        raise C.ConfigError(f"resume continues a run with its own config; {bad[0]!r} cannot change "
+                            f"(allowed with resume: {', '.join(k for k in RESUMABLE_OVERRIDES if k != 'resume')})")
     try:
         cfg = C.load_saved(resume, [f"{k}={v}" for k, v in overrides.items() if k != "resume"])
     except C.ConfigError as e:
         raise C.ConfigError(f"cannot resume: {e}") from None
     cfg.run_dir = str(resume)
     return cfg, True
+
 
 
 def run(overrides=(), out=sys.stdout) -> dict:
@@ -116,13 +114,11 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     env, params, spec, acfg, learner = R.build(cfg, mesh)
     num_updates = learner.num_updates
     if num_updates < 1:
-        raise C.ConfigError(
-            f"total_timesteps={acfg.total_timesteps} is less than one update "
-            f"({learner.steps_per_update} environment steps)"
-        )
+        raise C.ConfigError(f"total_timesteps={acfg.total_timesteps} is less than one update "
+                            f"({learner.steps_per_update} environment steps)")
     chunk = int(cfg.chunk_updates) or max(1, round(STEPS_PER_CHUNK / learner.steps_per_update))
     chunk = min(chunk, num_updates)
-    cfg.chunk_updates = chunk  # recorded, so that a resumed run replays the same chunks
+    cfg.chunk_updates = chunk                      # recorded, so that a resumed run replays the same chunks
     num_chunks = math.ceil(num_updates / chunk)
     if C.sweep_grid(cfg):
         # Every configuration x seed in one program; shapes as for that many seeds.
@@ -148,17 +144,12 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         print(f"resuming {run_dir} from {path.name} (chunk {start_chunk}/{num_chunks})", file=out)
         changed = R.software_differences(meta.get("written_by"))
         if changed:
-            print(
-                f"warning: {path.name} was written by other software or hardware ({'; '.join(changed)}): "
-                "the resumed run will not be bit-identical to an uninterrupted one",
-                file=sys.stderr,
-            )
+            print(f"warning: {path.name} was written by other software or hardware ({'; '.join(changed)}): "
+                  "the resumed run will not be bit-identical to an uninterrupted one", file=sys.stderr)
     else:
         if (run_dir / "config.yaml").exists() and R.latest_checkpoint(run_dir) is not None:
-            raise C.ConfigError(
-                f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
-                "or choose another run_dir"
-            )
+            raise C.ConfigError(f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
+                                "or choose another run_dir")
         with guard():
             state = init(keys)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -176,12 +167,8 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
             compiled[n] = jax.jit(run_chunk, static_argnums=1).lower(state, n).compile()
         return compiled[n]
 
-    print(
-        f"compiling {cfg.algo_name} ({num_updates} updates of {learner.steps_per_update} env steps, "
-        f"{num_chunks} chunks) ...",
-        file=out,
-        flush=True,
-    )
+    print(f"compiling {cfg.algo_name} ({num_updates} updates of {learner.steps_per_update} env steps, "
+          f"{num_chunks} chunks) ...", file=out, flush=True)
     with guard():
         chunk_fn(chunk)
     compile_s = time.perf_counter() - t0
@@ -190,34 +177,22 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     steps_total = num_updates * learner.steps_per_update
     bar = None
     if cfg.progress:
-        bar = tqdm(
-            total=steps_total,
-            initial=min(start_chunk * chunk, num_updates) * learner.steps_per_update,
-            unit="step",
-            unit_scale=True,
-            dynamic_ncols=True,
-            file=sys.stderr,
-            desc=f"{cfg.algo_name}/{cfg.env.preset}",
-        )
+        bar = tqdm(total=steps_total, initial=min(start_chunk * chunk, num_updates) * learner.steps_per_update,
+                   unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr,
+                   desc=f"{cfg.algo_name}/{cfg.env.preset}")
 
     evaluator = Evaluator(cfg, env, params, spec, acfg, num_chunks, members)
-    best_agent = None  # the policy state of best.jfc, once this process wrote it
+    best_agent = None                              # the policy state of best.jfc, once this process wrote it
 
     def checkpoint(c, wall):
-        meta = {
-            "chunk": c,
-            "update": min(c * chunk, num_updates),
-            "wall_s": wall,
-            "best": best,
-            "algo": cfg.algo_name,
-            "env_steps": min(c * chunk, num_updates) * learner.steps_per_update,
-        }
+        meta = {"chunk": c, "update": min(c * chunk, num_updates), "wall_s": wall, "best": best,
+                "algo": cfg.algo_name, "env_steps": min(c * chunk, num_updates) * learner.steps_per_update}
         R.save_checkpoint(ckpt_dir / f"ckpt-{c:06d}.jfc", state, meta)
-        for old in R.list_checkpoints(run_dir)[: -cfg.keep_checkpoints]:
+        for old in R.list_checkpoints(run_dir)[:-cfg.keep_checkpoints]:
             old.unlink(missing_ok=True)
 
     wall = saved_at = wall_before
-    validation_s = 0.0  # this process's validation time (compilation included), not in wall
+    validation_s = 0.0                             # this process's validation time (compilation included), not in wall
     interrupted = False
     for c in range(start_chunk, num_chunks):
         n = min(chunk, num_updates - c * chunk)
@@ -228,15 +203,10 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         watchdog.end_chunk()
         dt = time.perf_counter() - t
         wall += dt
-        row = {
-            "chunk": c + 1,
-            "update": c * chunk + n,
-            "wall_s": round(wall, 3),
-            "chunk_s": round(dt, 3),
-            "steps_per_s": round(n * learner.steps_per_update / dt, 1),
-        }
+        row = {"chunk": c + 1, "update": c * chunk + n, "wall_s": round(wall, 3), "chunk_s": round(dt, 3),
+               "steps_per_s": round(n * learner.steps_per_update / dt, 1)}
         row.update(chunk_metrics(metrics))
-        if sweep is not None:  # losses, learning rate ... per configuration too
+        if sweep is not None:                      # losses, learning rate ... per configuration too
             row.update(sweep.metric_columns(metrics, skip=("episodes", "env_steps", *EPISODE_COLUMNS)))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
         finite = np.asarray(finite_fn(state))
@@ -248,20 +218,16 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
                 f"non-finite parameters after chunk {c + 1} (seed index {np.flatnonzero(~finite).tolist()}): "
                 f"the run stopped without saving them; its last good checkpoint is "
                 f"{last.name if last else 'none'} and best.jfc is unchanged. Lower the learning rate or "
-                f"clip gradients, and start a new run"
-            )
+                f"clip gradients, and start a new run")
         if row.get("invalid_actions", 0) > 0:
-            print(
-                f"warning: chunk {c + 1}: {row['invalid_actions']:.0f} NaN actions a seed (mean) were "
-                f"replaced by the hold action (metrics.csv: invalid_actions)",
-                file=out,
-            )
+            print(f"warning: chunk {c + 1}: {row['invalid_actions']:.0f} NaN actions a seed (mean) were "
+                  f"replaced by the hold action (metrics.csv: invalid_actions)", file=out)
         episode_log.add(c + 1, metrics)
         if evaluator.validating:
             t = time.perf_counter()
             row.update(evaluator.validate(state) if c + 1 in evaluator.chunks else evaluator.blank())
             validation_s += time.perf_counter() - t
-            score = (row[evaluator.column],)  # mean over seeds; NaN where this chunk was not validated
+            score = (row[evaluator.column],)       # mean over seeds; NaN where this chunk was not validated
         else:
             score = (row.get("success_rate", float("nan")), row.get("episode_return", float("nan")))
         log.add(row)
@@ -270,20 +236,15 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
             if best is None or score > tuple(best["score"]):
                 best = {"score": list(score), "chunk": c + 1, "by": evaluator.criterion}
                 best_agent = R.policy_state(state)
-                R.save_checkpoint(
-                    ckpt_dir / "best.jfc",
-                    best_agent,
-                    {"chunk": c + 1, "score": list(score), "by": evaluator.criterion, "policy_only": True},
-                )
+                R.save_checkpoint(ckpt_dir / "best.jfc", best_agent,
+                                  {"chunk": c + 1, "score": list(score), "by": evaluator.criterion,
+                                   "policy_only": True})
         if bar is not None:
             bar.update(n * learner.steps_per_update)
-            post = {
-                "sps": f"{row['steps_per_s']:,.0f}",
-                "ret": f"{row.get('episode_return', float('nan')):.1f}",
-                "succ": f"{row.get('success_rate', float('nan')):.2f}",
-            }
+            post = {"sps": f"{row['steps_per_s']:,.0f}", "ret": f"{row.get('episode_return', float('nan')):.1f}",
+                    "succ": f"{row.get('success_rate', float('nan')):.2f}"}
             if best is not None and evaluator.validating:
-                post["best"] = f"{best['score'][0]:.1f}@{best['chunk']}"  # validation score and chunk
+                post["best"] = f"{best['score'][0]:.1f}@{best['chunk']}"     # validation score and chunk
             bar.set_postfix(post)
         last = c + 1 == num_chunks
         if last or stop.requested or wall - saved_at >= cfg.checkpoint_every_s:
@@ -296,40 +257,21 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         bar.close()
     log.close()
     if interrupted:
-        print(
-            f"interrupted: checkpoint written to {ckpt_dir}; continue with python -m jaxfrenet.train resume={run_dir}",
-            file=out,
-        )
+        print(f"interrupted: checkpoint written to {ckpt_dir}; continue with "
+              f"python -m jaxfrenet.train resume={run_dir}", file=out)
         return {"interrupted": True, "signal": stop.signum}
 
-    if best_agent is None and best is not None:  # resumed after best.jfc was written: read it back
+    if best_agent is None and best is not None:    # resumed after best.jfc was written: read it back
         template = R.policy_state(jax.eval_shape(init_all, keys))
         best_agent, _ = R.load_checkpoint(ckpt_dir / "best.jfc", template)
     # The training episodes' order survives an update only where it is one step of every env.
     one_step = learner.steps_per_update == getattr(acfg, "num_envs", None)
     ma = episode_log.moving_average(learner.steps_per_update) if one_step else None
-    summary = finish(
-        cfg,
-        env,
-        acfg,
-        evaluator,
-        state,
-        (best, best_agent),
-        log,
-        wall,
-        compile_s,
-        validation_s,
-        run_dir,
-        num_chunks,
-        ma,
-        sweep,
-    )
+    summary = finish(cfg, env, acfg, evaluator, state, (best, best_agent), log, wall, compile_s, validation_s,
+                      run_dir, num_chunks, ma, sweep)
     if sweep is not None:
-        print(
-            f"sweep: {sweep.num_configs} configurations x {sweep.num_seeds} seed(s), ranked by "
-            f"{summary['sweep']['ranked_by']} (mean [95% interval over seeds]):",
-            file=out,
-        )
+        print(f"sweep: {sweep.num_configs} configurations x {sweep.num_seeds} seed(s), ranked by "
+              f"{summary['sweep']['ranked_by']} (mean [95% interval over seeds]):", file=out)
         print(SW.markdown(summary["sweep"]["table"], sweep.fields), file=out)
     print(one_line(summary), file=out)
     return summary
@@ -353,7 +295,7 @@ def _main(args: list[str]) -> int:
     except Diverged as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
-    if summary.get("interrupted"):  # 128 + the signal, as a shell reports it: 130 SIGINT, 143 SIGTERM
+    if summary.get("interrupted"):          # 128 + the signal, as a shell reports it: 130 SIGINT, 143 SIGTERM
         return 128 + int(summary.get("signal") or signal.SIGINT)
     return 0
 

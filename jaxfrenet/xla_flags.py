@@ -14,7 +14,6 @@ the process), so a library user who wants the same sets the flag in the environm
 (``XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false``) or calls the
 function before any JAX computation.
 """
-
 from __future__ import annotations
 
 import os

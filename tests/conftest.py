@@ -7,7 +7,6 @@ kernels -- one persistent XLA compilation cache serves the whole session, so
 that a program two of them compile (the notebooks train the same smoke runs
 as the end-to-end train tests) is compiled once.
 """
-
 import functools
 import importlib
 import os
@@ -24,7 +23,7 @@ from jaxfrenet import HighwayEnv, xla_flags
 # `python -m jaxfrenet.train` subprocesses and notebook kernels inherit it.
 xla_flags.disable_concurrency_optimized_scheduler()
 
-B = 64  # batch used by the contract tests
+B = 64          # batch used by the contract tests
 
 # CI installs every optional extra and sets this: there a missing extra fails its tests instead of
 # skipping them, so the adapters the README advertises are always checked.
@@ -45,27 +44,26 @@ def optional_extra(module: str, extra: str, *, skip: bool = False):
             pytest.skip(f"needs the {extra!r} extra: pip install 'jaxfrenet[{extra}]'")
         return None
 
-
 # The longest tests, measured (seconds, ``pytest -n 2`` on a quiet machine,
 # with the shared compilation cache below): run first, so that with
 # ``pytest -n 2`` neither worker is left with one of them at the end while the
 # other idles (longest-first scheduling).
 _LONGEST_FIRST = (
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",  # 172
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[03",  # 159
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",  # 64 (01)
-    "tests/test_train.py::test_two_cpu_devices_train_like_one",  # 51
-    "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",  # 45
-    "tests/test_train.py::test_every_algorithm_runs_end_to_end",  # 28-39 each
-    "tests/test_evaluate.py::test_baselines_on_a_small_set_write_every",  # 35
-    "tests/test_env.py::test_single_env_api_jits_vmaps",  # 34
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",     # 172
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[03",     # 159
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 64 (01)
+    "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 51
+    "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",      # 45
+    "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 28-39 each
+    "tests/test_evaluate.py::test_baselines_on_a_small_set_write_every",      # 35
+    "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 34
     "tests/test_env.py::test_vmapped_single_env_calls_run_the_batched_program",  # 2 x 60
-    "tests/test_env.py::test_vmap_with_a_shared_key",  # 100
-    "tests/test_gymnax.py::test_purejaxrl_style_ppo",  # 42
+    "tests/test_env.py::test_vmap_with_a_shared_key",                        # 100
+    "tests/test_gymnax.py::test_purejaxrl_style_ppo",                        # 42
     "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps_with_1024_envs",  # 24 + 21
-    "tests/test_render.py::test_scene_draws_every_visible_vehicle",  # 23
-    "tests/test_render.py::test_case_study_comparison_draws_every_agent",  # 16
-    "tests/test_render.py::test_animation_writes_one_frame_per_step",  # 13
+    "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 23
+    "tests/test_render.py::test_case_study_comparison_draws_every_agent",    # 16
+    "tests/test_render.py::test_animation_writes_one_frame_per_step",        # 13
 )
 
 
@@ -90,10 +88,9 @@ def pytest_unconfigure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    rank = lambda item: next(
-        (i for i, p in enumerate(_LONGEST_FIRST) if item.nodeid.startswith(p)), len(_LONGEST_FIRST)
-    )
-    items.sort(key=rank)  # stable: the rest keep their collection order
+    rank = lambda item: next((i for i, p in enumerate(_LONGEST_FIRST) if item.nodeid.startswith(p)),
+                             len(_LONGEST_FIRST))
+    items.sort(key=rank)      # stable: the rest keep their collection order
 
 
 @functools.cache
@@ -117,15 +114,13 @@ def compiled_single_env(env):
     """The single-env API compiled once per env, for every test that calls it:
     ``reset``/``step`` (one env) and ``vreset``/``vstep`` (vmapped over envs: keys, states and
     actions batched, params shared)."""
-    return types.SimpleNamespace(
-        reset=jax.jit(env.reset),
-        step=jax.jit(env.step),
-        vreset=jax.jit(jax.vmap(env.reset, in_axes=(0, None))),
-        vstep=jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None))),
-    )
+    return types.SimpleNamespace(reset=jax.jit(env.reset), step=jax.jit(env.step),
+                                 vreset=jax.jit(jax.vmap(env.reset, in_axes=(0, None))),
+                                 vstep=jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None))))
 
 
-ENV_CONFIGS = [("paper", "continuous"), ("paper", "discrete"), ("reference", "continuous"), ("reference", "discrete")]
+ENV_CONFIGS = [("paper", "continuous"), ("paper", "discrete"), ("reference", "continuous"),
+               ("reference", "discrete")]
 
 
 @pytest.fixture(scope="session", params=ENV_CONFIGS, ids=lambda c: f"{c[0]}-{c[1]}")
@@ -151,7 +146,6 @@ def folded_rollout(env, params, num_envs, steps, act, fold, init):
     (starting at ``init``) by ``fold(acc, outputs) -> acc``.  One program, compiled once:
     no per-step dispatch, and no per-step outputs kept.
     """
-
     @jax.jit
     def run(key):
         _, state = env.reset_batch(key, params, num_envs)

@@ -26,7 +26,6 @@ TwoPeaks            1 step, reward 1 + max(0.6 - 0.5 (a +      a = 0.7, which th
 :class:`AsTimeSeries` shows any of them as ``[rows, features]`` observations, the
 shape the paper's conv encoder takes.
 """
-
 from __future__ import annotations
 
 import jax
@@ -38,15 +37,15 @@ from jaxfrenet.env.highway import Space
 
 @struct.dataclass
 class ProbeState:
-    obs: jnp.ndarray  # [B, obs_dim]
-    t: jnp.ndarray  # [B] int32, step within the episode
-    ret: jnp.ndarray  # [B] running return
+    obs: jnp.ndarray        # [B, obs_dim]
+    t: jnp.ndarray          # [B] int32, step within the episode
+    ret: jnp.ndarray        # [B] running return
 
 
 class Probe:
     obs_dim = 1
-    horizon = 1  # steps per episode
-    terminates = True  # False: the horizon truncates instead
+    horizon = 1             # steps per episode
+    terminates = True       # False: the horizon truncates instead
     action_mode = "continuous"
     ego_features = 0
     default_params = None
@@ -105,13 +104,8 @@ class Probe:
         next_obs = self.next_obs(k_next, state.obs, t)
         fresh = self.first_obs(k_reset, state.obs.shape[0])
         obs = jnp.where(end[:, None], fresh, next_obs)
-        info = {
-            "episode_done": end,
-            "episode_return": ret,
-            "episode_length": t,
-            "success": end & self.success(ret),
-            "final_obs": next_obs,
-        }
+        info = {"episode_done": end, "episode_return": ret, "episode_length": t,
+                "success": end & self.success(ret), "final_obs": next_obs}
         new = ProbeState(obs, jnp.where(end, 0, t), jnp.where(end, 0.0, ret))
         return obs, new, r, terminated, truncated, info
 
@@ -188,7 +182,7 @@ class HiddenReward(Probe):
 
     state_features_shape = (1,)
 
-    def first_obs(self, key, n):  # the hidden state
+    def first_obs(self, key, n):                    # the hidden state
         return jnp.where(jax.random.bernoulli(key, 0.5, (n, 1)), 1.0, -1.0)
 
     def reward(self, obs, action, t):

@@ -6,7 +6,6 @@ five-value step -- through a flatten-observation wrapper and an episode-statisti
 wrapper of the ``LogWrapper`` kind, so it checks that such a codebase runs on
 :mod:`jaxfrenet.wrappers.gymnax` unchanged.
 """
-
 from __future__ import annotations
 
 import distrax
@@ -44,13 +43,9 @@ class LogWrapper:
     def step(self, key, state, action, params=None):
         obs, env_state, reward, done, info = self._env.step(key, state.env_state, action, params)
         ret, length = state.episode_returns + reward, state.episode_lengths + 1
-        state = LogState(
-            env_state,
-            jnp.where(done, 0.0, ret),
-            jnp.where(done, 0, length),
-            jnp.where(done, ret, state.returned_episode_returns),
-            jnp.where(done, length, state.returned_episode_lengths),
-        )
+        state = LogState(env_state, jnp.where(done, 0.0, ret), jnp.where(done, 0, length),
+                         jnp.where(done, ret, state.returned_episode_returns),
+                         jnp.where(done, length, state.returned_episode_lengths))
         info = {**info, "returned_episode_returns": state.returned_episode_returns, "returned_episode": done}
         return obs, state, reward, done, info
 
@@ -86,21 +81,8 @@ class ActorCritic(nn.Module):
         return distrax.MultivariateNormalDiag(mean, jnp.exp(log_std)), v[..., 0]
 
 
-def make_train(
-    env,
-    env_params,
-    *,
-    num_envs=64,
-    num_steps=32,
-    num_updates=40,
-    epochs=4,
-    minibatches=4,
-    lr=3e-4,
-    gamma=0.99,
-    gae_lambda=0.95,
-    clip=0.2,
-    random_actions=False,
-):
+def make_train(env, env_params, *, num_envs=64, num_steps=32, num_updates=40, epochs=4, minibatches=4,
+               lr=3e-4, gamma=0.99, gae_lambda=0.95, clip=0.2, random_actions=False):
     """``train(key) -> (mean return of the episodes finished in each update [num_updates], count)``.
 
     ``random_actions=True`` runs the same loop with uniform actions and no updates: the reference.
@@ -130,9 +112,8 @@ def make_train(
                 if random_actions:
                     action = jax.random.uniform(k_act, action.shape, minval=space.low, maxval=space.high)
                 log_prob = pi.log_prob(action)
-                obs2, env_state, reward, done, info = v_step(
-                    jax.random.split(k_env, num_envs), env_state, action, env_params
-                )
+                obs2, env_state, reward, done, info = v_step(jax.random.split(k_env, num_envs), env_state,
+                                                             action, env_params)
                 return (env_state, obs2, key), (obs, action, log_prob, value, reward, done, info)
 
             (env_state, obs, key), traj = jax.lax.scan(env_step, (env_state, obs, key), None, num_steps)

@@ -1,11 +1,10 @@
 """The Safe and Agile baselines drive the paper preset: safely, and in their own styles."""
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import make_env
 
+from conftest import make_env
 from jaxfrenet import metrics as M
 from jaxfrenet.agents import baselines as BL
 

@@ -1,5 +1,4 @@
 """The statistics the benchmark scripts compute (no training here)."""
-
 import numpy as np
 import pytest
 
@@ -13,7 +12,7 @@ def test_best_moving_average_matches_a_loop_over_windows():
     want = []
     for _ in range(3):
         order = rng.permutation(returns)[:500]
-        want.append(max(order[i : i + WINDOW].mean() for i in range(500 - WINDOW + 1)))
+        want.append(max(order[i:i + WINDOW].mean() for i in range(500 - WINDOW + 1)))
     np.testing.assert_allclose(got, want, rtol=1e-12)
     # A maximum over windows sits above the mean of the episodes it saw.
     assert (got > returns.mean()).all()
@@ -31,8 +30,7 @@ def _scores(means, n_seeds=1, n=300, seed=0):
 
 def test_a_claim_is_confirmed_contradicted_or_left_open_by_its_intervals():
     from benchmarks.claims import CLAIMS, judge
-
-    t7 = next(c for c in CLAIMS if c[0] == "T7")  # End-to-end RL has the best Average
+    t7 = next(c for c in CLAIMS if c[0] == "T7")              # End-to-end RL has the best Average
     mapping = {"Safe Baseline": "s", "Agile Baseline": "a", "Discrete RL": "d", "End-to-end RL": "e"}
     clear = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 90.0})
     assert judge(t7, clear, mapping, resamples=300)["verdict"] == "confirmed"
@@ -40,31 +38,28 @@ def test_a_claim_is_confirmed_contradicted_or_left_open_by_its_intervals():
     verdict = judge(t7, worse, mapping, resamples=300)
     assert verdict["verdict"] == "contradicted"
     assert {tuple(c["ours"]) for c in verdict["comparisons"]} == {("e", "s"), ("e", "a"), ("e", "d")}
-    tie = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 80.0})  # same noise: e - s is exactly 0
+    tie = _scores({"s": 80.0, "a": 75.0, "d": 78.0, "e": 80.0})     # same noise: e - s is exactly 0
     assert judge(t7, tie, mapping, resamples=300)["verdict"] == "not resolved"
 
 
 def test_generated_blocks_of_the_readme_and_the_docs_are_current():
     """Each block between <!-- name:start/end --> holds what benchmarks.readme_table writes there."""
     from benchmarks import readme_table
-
-    stale = [
-        str(p.relative_to(readme_table.ROOT)) for p in readme_table.TARGETS if readme_table.render(p) != p.read_text()
-    ]
+    stale = [str(p.relative_to(readme_table.ROOT)) for p in readme_table.TARGETS
+             if readme_table.render(p) != p.read_text()]
     assert not stale, f"run python -m benchmarks.readme_table: {stale} out of date"
 
 
 def test_the_realism_comparison_pairs_each_scenario_across_settings(tmp_path):
     """benchmarks.realism: change = realistic - ideal per scenario, a tie where its interval holds zero."""
     from benchmarks import realism
-
     rng = np.random.default_rng(0)
     base = rng.uniform(80, 100, size=(1, 400))
     metrics = ("speed", "safety", "comfort", "average", "collision")
     ideal = {"safe": {m: base.copy() for m in metrics}}
     realistic = {"safe": {m: base.copy() for m in metrics}}
-    realistic["safe"]["safety"] = base - 5.0 + rng.normal(0, 0.1, base.shape)  # worse on every scenario
-    realistic["safe"]["comfort"] = base + rng.normal(0, 3.0, base.shape)  # noise around no change
+    realistic["safe"]["safety"] = base - 5.0 + rng.normal(0, 0.1, base.shape)   # worse on every scenario
+    realistic["safe"]["comfort"] = base + rng.normal(0, 3.0, base.shape)        # noise around no change
     out = realism.compare(ideal, realistic, resamples=500)["safe"]["metrics"]
     assert out["safety"]["change"]["mean"] == pytest.approx(-5.0, abs=0.05)
     assert out["safety"]["change"]["ci95"][1] < 0 and not out["safety"]["change"]["tie"]
@@ -82,18 +77,15 @@ def test_the_peers_benchmark_runs_jaxfrenet_and_reports_a_missing_peer(tmp_path,
     import sys
 
     from benchmarks import _common, peers, readme_table
-
     monkeypatch.setattr(_common, "RESULTS", tmp_path)
     monkeypatch.setattr(readme_table, "RESULTS", tmp_path)
-    monkeypatch.setitem(sys.modules, "highjax", None)  # import highjax now raises ImportError
+    monkeypatch.setitem(sys.modules, "highjax", None)          # import highjax now raises ImportError
     peers.main(["--peers", "jaxfrenet", "highjax", "--envs", "1", "--target-seconds", "1e-4", "--repeats", "1"])
     out = json.loads((tmp_path / "peers.json").read_text())
     assert {"machine", "settings", "versions", "missing", "rows", "best", "comparison"} <= set(out)
     assert "highjax" in out["missing"] and "pip install" in out["missing"]["highjax"]
-    assert {(r["peer"], r["api"], r["num_envs"]) for r in out["rows"]} == {
-        ("jaxfrenet", "batch", 1),
-        ("jaxfrenet", "vmap", 1),
-    }
+    assert {(r["peer"], r["api"], r["num_envs"]) for r in out["rows"]} == {("jaxfrenet", "batch", 1),
+                                                                            ("jaxfrenet", "vmap", 1)}
     for r in out["rows"]:
         assert r["steps_per_s"] > 0 and r["sim_s_per_step"] == 1.0 and r["vehicles"] == 20
         assert r["vehicle_s_per_wall_s"] == pytest.approx(r["steps_per_s"] * 21)
@@ -105,24 +97,12 @@ def test_the_peers_benchmark_runs_jaxfrenet_and_reports_a_missing_peer(tmp_path,
 
 def test_the_peers_comparison_names_who_is_ahead_at_each_batch_size():
     from benchmarks.peers import compare
-
-    row = lambda peer, api, n, sps, threads=None: {
-        "peer": peer,
-        "api": api,
-        "num_envs": n,
-        "threads": threads,
-        "steps_per_s": sps,
-        "vehicle_s_per_wall_s": 21.0 * sps,
-    }
-    rows = [
-        row("jaxfrenet", "batch", 1, 1000.0),
-        row("jaxfrenet", "vmap", 1, 900.0),
-        row("jaxfrenet", "batch", 4, 8000.0),
-        row("jaxfrenet", "vmap", 4, 9000.0),
-        row("envpool", "make_gymnasium", 1, 800.0, 1),
-        row("envpool", "make_gymnasium", 4, 4000.0, 1),
-        row("envpool", "make_gymnasium", 4, 5000.0, 2),
-    ]
+    row = lambda peer, api, n, sps, threads=None: {"peer": peer, "api": api, "num_envs": n, "threads": threads,
+                                                   "steps_per_s": sps, "vehicle_s_per_wall_s": 21.0 * sps}
+    rows = [row("jaxfrenet", "batch", 1, 1000.0), row("jaxfrenet", "vmap", 1, 900.0),
+            row("jaxfrenet", "batch", 4, 8000.0), row("jaxfrenet", "vmap", 4, 9000.0),
+            row("envpool", "make_gymnasium", 1, 800.0, 1), row("envpool", "make_gymnasium", 4, 4000.0, 1),
+            row("envpool", "make_gymnasium", 4, 5000.0, 2)]
     at1, at4 = compare(rows)
     assert at1["jaxfrenet_api"] == "batch" and at1["same_batch"]["envpool"]["ahead"] == "jaxfrenet"
     assert at1["peer_best"]["envpool"]["num_envs"] == 4 and at1["peer_best"]["envpool"]["threads"] == 2
@@ -136,7 +116,6 @@ def test_the_roofline_scales_cost_analysis_by_each_loops_trip_count():
     import jax.numpy as jnp
 
     from benchmarks.roofline import loop_factors
-
     x = jnp.ones((64, 64))
     once = jax.jit(lambda a: jnp.tanh(a @ a)).lower(x).compile()
     looped = jax.jit(lambda a: jax.lax.fori_loop(0, 7, lambda i, y: jnp.tanh(y @ a), a)).lower(x).compile()
@@ -151,7 +130,6 @@ def test_the_roofline_benchmark_runs_at_a_tiny_size(tmp_path, monkeypatch):
     import json
 
     from benchmarks import _common, readme_table, roofline
-
     monkeypatch.setattr(_common, "RESULTS", tmp_path)
     monkeypatch.setattr(readme_table, "RESULTS", tmp_path)
     roofline.main(["--envs", "4", "--repeats", "1", "--calls", "1", "--matmul", "64", "--stream-mib", "1"])
@@ -159,9 +137,7 @@ def test_the_roofline_benchmark_runs_at_a_tiny_size(tmp_path, monkeypatch):
     assert {"machine", "settings", "step", "peak", "bandwidth", "roofline"} <= set(out)
     st, ro = out["step"], out["roofline"]
     assert st["flops"] >= st["cost_analysis_flops"] > 0 and st["bytes"] > 0 and st["step_s"] > 0
-    assert st["flops_factor"] > 1.0  # the env's ticks run in a loop
+    assert st["flops_factor"] > 1.0                 # the env's ticks run in a loop
     assert 0 < ro["fraction_of_peak_flops"] and 0 < ro["fraction_of_bandwidth"] and ro["bound"] in ("compute", "memory")
-    assert (
-        "of the roofline" in readme_table.roofline_summary()
-        and "| fraction of the roofline" in readme_table.roofline_section()
-    )
+    assert "of the roofline" in readme_table.roofline_summary() and "| fraction of the roofline" in \
+        readme_table.roofline_section()

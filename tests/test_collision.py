@@ -1,5 +1,4 @@
 """Box overlap and time-to-collision."""
-
 import numpy as np
 import pytest
 
@@ -8,7 +7,7 @@ from jaxfrenet.sim.collision import box_overlap, pairwise_overlap, time_to_colli
 
 def test_box_overlap_edges():
     assert bool(box_overlap(4.9, 0.0, 5.0, 5.0, 2.0, 2.0))
-    assert not bool(box_overlap(5.0, 0.0, 5.0, 5.0, 2.0, 2.0))  # touching is not overlapping
+    assert not bool(box_overlap(5.0, 0.0, 5.0, 5.0, 2.0, 2.0))       # touching is not overlapping
     assert not bool(box_overlap(0.0, 2.0, 5.0, 5.0, 2.0, 2.0))
     assert bool(box_overlap(-7.4, 1.9, 10.0, 5.0, 2.0, 2.0))
 
@@ -25,8 +24,8 @@ def test_pairwise_overlap_is_symmetric_and_wraps():
 
 def test_time_to_collision_cases():
     assert float(time_to_collision(20.0, 15.0, 10.0)) == pytest.approx(4.0)
-    assert np.isinf(float(time_to_collision(20.0, 10.0, 15.0)))  # opening
+    assert np.isinf(float(time_to_collision(20.0, 10.0, 15.0)))          # opening
     assert np.isinf(float(time_to_collision(20.0, 10.0, 10.0)))
-    assert np.isinf(float(time_to_collision(np.inf, 30.0, 0.0)))  # no leader
-    assert float(time_to_collision(0.0, 10.0, 10.0)) == 0.0  # touching
+    assert np.isinf(float(time_to_collision(np.inf, 30.0, 0.0)))         # no leader
+    assert float(time_to_collision(0.0, 10.0, 10.0)) == 0.0             # touching
     assert float(time_to_collision(-1.0, 5.0, 10.0)) == 0.0

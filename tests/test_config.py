@@ -1,5 +1,4 @@
 """jaxfrenet.config: one-line help per field, the command line's checks, saved configs and preset files."""
-
 import dataclasses
 
 import pytest
@@ -26,7 +25,7 @@ def test_ddpg_demonstrators_the_command_line_refuses():
         C.parse(["algo=ddpg", "algo.demo=custom"])
     with pytest.raises(C.ConfigError, match="env.preset=reference with action mode continuous; choose auto or none"):
         C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=safe"])
-    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "none"  # the default
+    assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference"])).demo == "none"      # the default
     assert C.algo_config(C.parse(["algo=ddpg", "env.preset=reference", "algo.demo=auto"])).demo == "auto"
 
 
@@ -39,10 +38,10 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     cfg = C.parse(["algo=ddpg"])
     assert cfg.algo.critic_layer_norm is True
     saved = OmegaConf.create(OmegaConf.to_container(cfg))
-    assert C.from_saved(saved).algo.critic_layer_norm is True  # saved: kept
-    assert (cfg.algo.critic_input, cfg.algo.demo) == ("observation", "none")  # the paper's agent again
+    assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
+    assert (cfg.algo.critic_input, cfg.algo.demo) == ("observation", "none")   # the paper's agent again
     for key in C.LEGACY_DEFAULTS["ddpg"]:
-        assert cfg.algo[key] in (True, "observation", "none")  # today's default
+        assert cfg.algo[key] in (True, "observation", "none")           # today's default
         del saved.algo[key]
     old = C.from_saved(saved)
     assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
@@ -65,7 +64,7 @@ def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     steps = lambda *args: C.algo_config(C.parse(list(args))).total_timesteps
     assert (C.PRESET_DIR / "ddpg-reference.yaml").exists()
     assert steps("algo=ddpg", "env.preset=reference") == 4_500_000
-    assert steps("algo=ddpg") == 1_000_000  # the main job: the paper preset
+    assert steps("algo=ddpg") == 1_000_000                         # the main job: the paper preset
     assert steps("algo=dqn", "env.preset=reference") == 2_000_000
     assert steps("algo=ddpg", "env.preset=reference", "algo.total_timesteps=1e6") == 10**6
     assert steps("algo=ddpg", "env.preset=reference", "total_timesteps=2e6") == 2 * 10**6
@@ -77,24 +76,10 @@ def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
 
 def test_command_line_names_only_what_differs_from_the_defaults():
     """A saved run's config gives back the training command a table column names."""
-    cfg = C.parse(
-        [
-            "algo=ddpg",
-            "algo.critic_input=state",
-            "algo.demo=safe",
-            "total_timesteps=3e6",
-            "seed=4",
-            "run_dir=/tmp/x",
-            "env.params.max_steps=50",
-            "num_envs=128",
-        ]
-    )
-    assert C.command_line(cfg) == (
-        "python -m jaxfrenet.train algo=ddpg algo.total_timesteps=3000000 "
-        "algo.num_envs=128 algo.critic_input=state algo.demo=safe "
-        "env.params.max_steps=50"
-    )
-    assert (
-        C.command_line(C.parse(["algo=dqn", "env.preset=reference", "seed=2"]))
-        == "python -m jaxfrenet.train algo=dqn env.preset=reference"
-    )
+    cfg = C.parse(["algo=ddpg", "algo.critic_input=state", "algo.demo=safe", "total_timesteps=3e6", "seed=4",
+                   "run_dir=/tmp/x", "env.params.max_steps=50", "num_envs=128"])
+    assert C.command_line(cfg) == ("python -m jaxfrenet.train algo=ddpg algo.total_timesteps=3000000 "
+                                   "algo.num_envs=128 algo.critic_input=state algo.demo=safe "
+                                   "env.params.max_steps=50")
+    assert C.command_line(C.parse(["algo=dqn", "env.preset=reference", "seed=2"])) == \
+        "python -m jaxfrenet.train algo=dqn env.preset=reference"

@@ -1,5 +1,4 @@
 """The counter-based hash generator: determinism, moments, independence."""
-
 import jax
 import numpy as np
 import pytest
@@ -11,7 +10,8 @@ def test_deterministic_by_key_and_distinct_across_keys_streams_offsets():
     s0, s1 = crng.seed_from_key(jax.random.key(0)), crng.seed_from_key(jax.random.key(1))
     a = np.asarray(crng.uniform(s0, (1000,)))
     np.testing.assert_array_equal(a, np.asarray(crng.uniform(s0, (1000,))))
-    for other in (crng.uniform(s1, (1000,)), crng.uniform(s0, (1000,), stream=1), crng.uniform(s0, (1000,), offset=1)):
+    for other in (crng.uniform(s1, (1000,)), crng.uniform(s0, (1000,), stream=1),
+                  crng.uniform(s0, (1000,), offset=1)):
         assert abs(np.corrcoef(a, np.asarray(other))[0, 1]) < 0.1
 
 

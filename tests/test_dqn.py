@@ -1,17 +1,16 @@
 """What is Double DQN's own: the target against a hand computation, every action's Q, the conv
 encoder's float16 replay, epsilon, the target network, its config checks.  What every learner
 must do is tests/test_learners.py's."""
-
 import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import probes
 import pytest
-from test_learners import CONFIGS, changed, trained
 
+import probes
 from jaxfrenet.agents import dqn
+from test_learners import CONFIGS, changed, trained
 
 NAME = "dqn"
 CFG = CONFIGS[NAME]
@@ -27,22 +26,14 @@ def _q(runner_state, config, env, obs):
 
 
 def test_double_q_target_matches_a_hand_computation():
-    next_q_online = jnp.asarray(
-        [
-            [1.0, 5.0, 2.0],  # online picks 1
-            [9.0, 0.0, 3.0],  # online picks 0
-            [0.0, 1.0, 7.0],
-        ]
-    )  # online picks 2, but the episode terminated
-    next_q_target = jnp.asarray(
-        [
-            [4.0, -2.0, 8.0],  # -> evaluates action 1: -2 (max would be 8)
-            [0.5, 6.0, 1.0],  # -> 0.5 (max would be 6)
-            [3.0, 3.0, 3.0],
-        ]
-    )
+    next_q_online = jnp.asarray([[1.0, 5.0, 2.0],     # online picks 1
+                                 [9.0, 0.0, 3.0],     # online picks 0
+                                 [0.0, 1.0, 7.0]])    # online picks 2, but the episode terminated
+    next_q_target = jnp.asarray([[4.0, -2.0, 8.0],    # -> evaluates action 1: -2 (max would be 8)
+                                 [0.5, 6.0, 1.0],     # -> 0.5 (max would be 6)
+                                 [3.0, 3.0, 3.0]])
     reward = jnp.asarray([1.0, -1.0, 10.0])
-    discount = jnp.asarray([0.5, 0.5, 0.0])  # gamma = 0.5; the 3rd terminated
+    discount = jnp.asarray([0.5, 0.5, 0.0])             # gamma = 0.5; the 3rd terminated
     y = dqn.double_q_target(reward, discount, next_q_online, next_q_target)
     np.testing.assert_allclose(np.asarray(y), [1.0 + 0.5 * -2.0, -1.0 + 0.5 * 0.5, 10.0])
     # Plain DQN (next_q_online = next_q_target) takes the target's own max.
@@ -98,22 +89,19 @@ def test_epsilon_greedy_policy(action_reward):
     act = dqn.make_policy(rs, dataclasses.replace(config, end_e=1.0), env, deterministic=False)
     a = np.asarray(act(env.show(jnp.zeros((2000, 1))), jax.random.key(0)))
     assert a.dtype == np.int32 and set(a.tolist()) == {0, 1}
-    assert 0.4 < a.mean() < 0.6  # epsilon 1: uniform over 2 actions
+    assert 0.4 < a.mean() < 0.6                       # epsilon 1: uniform over 2 actions
     with pytest.raises(ValueError, match="key"):
         act(env.show(jnp.zeros((1, 1))))
 
 
-@pytest.mark.parametrize(
-    "field, value, match",
-    [
-        ("loss", "l1", "loss='l1'"),
-        ("tau", 0.0, "tau=0"),
-        ("end_e", 1.5, "end_e=1.5 must be in"),
-        ("target_update_interval", 0, "target_update_interval=0 must be a positive integer"),
-        ("network", "resnet", "network='resnet'"),
-        ("buffer_size", 10**9, "replay memory estimate"),
-    ],
-)
+@pytest.mark.parametrize("field, value, match", [
+    ("loss", "l1", "loss='l1'"),
+    ("tau", 0.0, "tau=0"),
+    ("end_e", 1.5, "end_e=1.5 must be in"),
+    ("target_update_interval", 0, "target_update_interval=0 must be a positive integer"),
+    ("network", "resnet", "network='resnet'"),
+    ("buffer_size", 10**9, "replay memory estimate"),
+])
 def test_bad_config_raises_naming_the_field(field, value, match):
     with pytest.raises(ValueError, match=match):
         dqn.make_learner(changed(CFG, **{field: value}), probes.ConstantReward("discrete"), None)

@@ -1,13 +1,12 @@
 """The HighwayEnv contract: spaces, jit/vmap, determinism, termination, bad actions, retracing."""
-
 import chex
 import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import B, compiled_reset, compiled_single_env, compiled_step, folded_rollout, make_env
 
+from conftest import B, compiled_reset, compiled_single_env, compiled_step, folded_rollout, make_env
 from jaxfrenet.env.highway import env_slice
 from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature
@@ -81,7 +80,7 @@ def _scan_carry_shapes(jaxpr):
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "scan":
             n_consts, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
-            shapes += [v.aval.shape for v in eqn.invars[n_consts : n_consts + n_carry]]
+            shapes += [v.aval.shape for v in eqn.invars[n_consts:n_consts + n_carry]]
         for sub in jax.extend.core.jaxprs_in_params(eqn.params):
             shapes += _scan_carry_shapes(sub)
     return shapes
@@ -92,7 +91,7 @@ def _scan_carry_shapes(jaxpr):
 def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
     """jax.vmap(env.step) equals step_batch with one key per env, and each env stepped alone."""
     env = make_env(preset, mode)
-    p, n = env.default_params, 3  # the other single-env tests' batch: their compiled programs serve
+    p, n = env.default_params, 3         # the other single-env tests' batch: their compiled programs serve
     single = compiled_single_env(env)
     keys = jax.random.split(jax.random.key(11), n)
     obs_v, state_v = single.vreset(keys, p)
@@ -136,8 +135,7 @@ def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
     _leaves_close(one(2, keys[2], p.replace(obs_noise=float(noise[2]))), jax.tree.map(lambda x: x[2], per_params))
     # vmap over seeds of vmap over envs: the inner batch runs batched, the outer one maps it.
     nested = jax.jit(jax.vmap(jax.vmap(env.step, in_axes=(0, 0, 0, None)), in_axes=(0, None, None, None)))(
-        jnp.stack([keys, keys[::-1]]), state, acts, p
-    )
+        jnp.stack([keys, keys[::-1]]), state, acts, p)
     flat = single.vstep(keys[::-1], state, acts, p)
     _leaves_close(jax.tree.map(lambda x: x[1], nested), flat)
 
@@ -145,7 +143,7 @@ def test_vmap_with_a_shared_key_a_batch_of_params_or_nested_over_seeds():
 def test_no_retracing_after_the_first_step(env):
     """The state a step returns has the reset's shapes and dtypes: the step compiles once."""
     p = env.default_params
-    chex.clear_trace_counter()  # chex counts traces per function, across the env configs
+    chex.clear_trace_counter()               # chex counts traces per function, across the env configs
     step = jax.jit(chex.assert_max_traces(env.step_batch, n=1))
     # B envs: the program compiled_step(env) compiles, so the session's compilation cache serves it
     obs, state = compiled_reset(env, B)(jax.random.key(0), p)
@@ -182,7 +180,7 @@ def test_collision_gives_minus_ten_and_terminates():
     env = make_env("paper")
     p = env.default_params
     _, state = _scene(env, [(118.0, 0.0, 0.0)], ego=(100.0, 0.0, 15.0), params=p)  # stopped car 13 m ahead
-    _, outs = _run(env, state, [1.0, 0.0, 0.0], p, 5)  # full speed ahead, keep d ~ road centre... d_f=1.75
+    _, outs = _run(env, state, [1.0, 0.0, 0.0], p, 5)   # full speed ahead, keep d ~ road centre... d_f=1.75
     r, te, tr, info = outs[-1]
     assert r == -10.0 and te and not tr and bool(info["collision"]) and not bool(info["success"])
     assert float(info["reward_terms"]["collision"]) == -10.0
@@ -192,7 +190,7 @@ def test_offroad_gives_minus_ten_and_terminates_in_paper():
     env = make_env("paper")
     p = env.default_params
     _, state = _scene(env, [], ego=(100.0, 7.0, 10.0), params=p)
-    _, outs = _run(env, state, [0.0, 1.0, -1.0], p, 6)  # steer for the left edge in 3 s
+    _, outs = _run(env, state, [0.0, 1.0, -1.0], p, 6)     # steer for the left edge in 3 s
     r, te, tr, info = outs[-1]
     assert r == -10.0 and te and bool(info["offroad"]) and not bool(info["collision"])
 
@@ -201,7 +199,7 @@ def test_reaching_the_episode_distance_terminates_as_success():
     env = make_env("paper")
     p = env.default_params.replace(episode_distance=40.0)
     _, state = _scene(env, [], ego=(100.0, 0.0, 12.0), params=p)
-    _, outs = _run(env, state, [0.0, -0.5, 0.0], p, 10)  # keep ~12.5 m/s in lane 0 (d_f = 0)
+    _, outs = _run(env, state, [0.0, -0.5, 0.0], p, 10)     # keep ~12.5 m/s in lane 0 (d_f = 0)
     r, te, tr, info = outs[-1]
     assert te and not tr and bool(info["success"]) and r > 0
     assert len(outs) == 4 and float(info["distance"]) >= 40.0
@@ -270,7 +268,7 @@ def test_nan_actions_hold_and_are_flagged(preset):
     flags = np.asarray(info["invalid_action"])
     assert flags[::2].all() and not flags[1::2].any()
     assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(r)).all()
-    for leaf in jax.tree.leaves(s):  # (inf is legitimate: "no leader", "no TTC yet")
+    for leaf in jax.tree.leaves(s):            # (inf is legitimate: "no leader", "no TTC yet")
         assert not np.isnan(np.asarray(leaf, np.float64)).any()
     # Hold keeps the lane: the NaN-driven egos are still in their starting lanes.
     lanes0 = np.asarray(env.lanes.index(state.ego.d))
@@ -280,11 +278,8 @@ def test_nan_actions_hold_and_are_flagged(preset):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "preset, options",
-    [("paper", {}), ("reference", {}), ("paper", {"tracking": "controller"})],
-    ids=["paper", "reference", "paper-tracked"],
-)
+@pytest.mark.parametrize("preset, options", [("paper", {}), ("reference", {}), ("paper", {"tracking": "controller"})],
+                         ids=["paper", "reference", "paper-tracked"])
 def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset, options):
     """And no NaN anywhere: not in any output, not in the state (the tracked ego's body included)."""
     env = make_env(preset, **options)
@@ -295,22 +290,15 @@ def test_no_nan_or_inf_over_1000_random_steps_with_1024_envs(preset, options):
         obs, state, r, te, tr, info = out
         finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
         finite &= jnp.all(jnp.isfinite(state.ego.s)) & jnp.all(jnp.isfinite(state.traffic.v))
-        finite &= ~jnp.any(
-            jnp.stack(
-                [
-                    jnp.any(jnp.isnan(x))
-                    for x in jax.tree.leaves((obs, r, info, state))
-                    if jnp.issubdtype(x.dtype, jnp.floating)
-                ]
-            )
-        )
+        finite &= ~jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree.leaves((obs, r, info, state))
+                                      if jnp.issubdtype(x.dtype, jnp.floating)]))
         return bad + (~finite).astype(jnp.int32), dones + (te | tr).sum()
 
     act = lambda k: env.action_space.sample(k, (n,))
     run = folded_rollout(env, env.default_params, n, 1000, act, fold, (jnp.int32(0), jnp.int32(0)))
     bad, dones = run(jax.random.key(11))
     assert int(bad) == 0
-    assert int(dones) > 1000  # episodes really end and restart throughout
+    assert int(dones) > 1000      # episodes really end and restart throughout
 
 
 def test_tick_traces_match_closed_forms_on_the_loop():
@@ -340,24 +328,20 @@ def test_tick_traces_match_closed_forms_on_the_loop():
     gap0 = 80.0 - 0.5 * (5.0 + 4.8)
     t = 0.1 * np.arange(1, 11)
     expected_gap = gap0 - (v - 8.0) * t
-    np.testing.assert_allclose(ticks["lead_gap"], np.broadcast_to(expected_gap, ticks["lead_gap"].shape), atol=0.05)
-    np.testing.assert_allclose(ticks["ttc"], np.broadcast_to(expected_gap / (v - 8.0), ticks["ttc"].shape), rtol=2e-2)
+    np.testing.assert_allclose(ticks["lead_gap"], np.broadcast_to(expected_gap, ticks["lead_gap"].shape),
+                               atol=0.05)
+    np.testing.assert_allclose(ticks["ttc"], np.broadcast_to(expected_gap / (v - 8.0), ticks["ttc"].shape),
+                               rtol=2e-2)
 
 
-@pytest.mark.parametrize(
-    "change, message",
-    [
-        ({"max_steps": -5}, "max_steps: must be >= 1"),
-        ({"dt": 0.0}, "dt: must be > 0"),
-        ({"dt": float("nan")}, "dt: must be finite"),
-        ({"v_target": float("inf")}, "v_target: must be finite"),
-        ({"dt": 2.0}, "dt: a tick is at most 1 s"),
-        ({"obs_noise": -0.1}, "obs_noise: must be >= 0"),
-        ({"density_min": 0.9, "density_max": 0.5}, "density_min: must not exceed density_max"),
-    ],
-)
+@pytest.mark.parametrize("change, message", [
+    ({"max_steps": -5}, "max_steps: must be >= 1"), ({"dt": 0.0}, "dt: must be > 0"),
+    ({"dt": float("nan")}, "dt: must be finite"), ({"v_target": float("inf")}, "v_target: must be finite"),
+    ({"dt": 2.0}, "dt: a tick is at most 1 s"), ({"obs_noise": -0.1}, "obs_noise: must be >= 0"),
+    ({"density_min": 0.9, "density_max": 0.5}, "density_min: must not exceed density_max"),
+])
 def test_params_outside_their_physical_range_are_named(change, message):
     for preset in ("paper", "reference"):
-        check_params(make_env(preset).default_params)  # the presets' defaults are in range
+        check_params(make_env(preset).default_params)             # the presets' defaults are in range
     with pytest.raises(ValueError, match=message):
         check_params(make_env("paper").default_params.replace(**change))

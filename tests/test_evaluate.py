@@ -1,5 +1,4 @@
 """``python -m jaxfrenet.evaluate``: the table, its files, and its errors."""
-
 import json
 import subprocess
 import sys
@@ -7,39 +6,31 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_one_line_error
 
+from conftest import assert_one_line_error
 from jaxfrenet.evaluate import PAPER_TABLE
 
 
 def evaluate(args, **kw):
-    return subprocess.run(
-        [sys.executable, "-m", "jaxfrenet.evaluate", *args], capture_output=True, text=True, timeout=900, **kw
-    )
+    return subprocess.run([sys.executable, "-m", "jaxfrenet.evaluate", *args], capture_output=True, text=True,
+                          timeout=900, **kw)
 
 
-@pytest.mark.parametrize(
-    "args, expected",
-    [
-        (
-            ["agents=safe", "scenarios=tset"],
-            "choose one of test, development, validation, case1, case2, case3, all, seed:<int> (did you mean test?)",
-        ),
-        (["agents=safe", "scenarios=seed:x"], "seed:<int> takes an integer"),
-        (["agents=safe", "scenarios=seed:-1"], "must be in [0, 2**32)"),
-        (["agent=safe"], "unknown key 'agent'"),
-        (["agents=sage"], "bad agent 'sage'"),
-        (["agents=ppo:/no/such/run"], "not a run directory"),
-        (["agents=ppo:/no/such/run-*"], "no run directory matches"),
-        (["agents=safe,safe"], "a label twice: safe"),
-        (["agents=safe", "num_scenarios=0"], "num_scenarios: must be >= 1"),
-        (
-            ["agents=safe", "env.params.densty_max=0.5"],
-            "unknown environment parameter 'densty_max' (did you mean density_max?)",
-        ),
-        (["agents=safe", "env.params.density_max=nan"], "must be finite"),
-    ],
-)
+@pytest.mark.parametrize("args, expected", [
+    (["agents=safe", "scenarios=tset"], "choose one of test, development, validation, case1, case2, case3, all, "
+                                        "seed:<int> (did you mean test?)"),
+    (["agents=safe", "scenarios=seed:x"], "seed:<int> takes an integer"),
+    (["agents=safe", "scenarios=seed:-1"], "must be in [0, 2**32)"),
+    (["agent=safe"], "unknown key 'agent'"),
+    (["agents=sage"], "bad agent 'sage'"),
+    (["agents=ppo:/no/such/run"], "not a run directory"),
+    (["agents=ppo:/no/such/run-*"], "no run directory matches"),
+    (["agents=safe,safe"], "a label twice: safe"),
+    (["agents=safe", "num_scenarios=0"], "num_scenarios: must be >= 1"),
+    (["agents=safe", "env.params.densty_max=0.5"], "unknown environment parameter 'densty_max' (did you mean "
+                                                   "density_max?)"),
+    (["agents=safe", "env.params.density_max=nan"], "must be finite"),
+])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert_one_line_error(evaluate(args), expected)
 
@@ -61,7 +52,7 @@ def test_baselines_on_a_small_set_write_every_output_with_intervals(tmp_path):
             assert row["ci95"][0] <= row["mean"] <= row["ci95"][1]
             assert row["mean"] == pytest.approx(float(scores[f"{label}/{k}"].astype(np.float64).mean()), rel=1e-5)
     m = {a: v["metrics"] for a, v in t["agents"].items()}
-    assert m["random"]["success"]["mean"] < m["safe"]["success"]["mean"]  # uniform actions drive badly
+    assert m["random"]["success"]["mean"] < m["safe"]["success"]["mean"]        # uniform actions drive badly
     # random's Safety is far below both baselines': the paired interval excludes zero
     pair = next(c for c in t["comparisons"]["safety"] if {c["a"], c["b"]} == {"safe", "random"})
     assert pair["ci95"][0] > 0 if pair["a"] == "safe" else pair["ci95"][1] < 0
@@ -71,10 +62,8 @@ def test_baselines_on_a_small_set_write_every_output_with_intervals(tmp_path):
 def test_environment_overrides_reach_every_agent():
     """No traffic (density 0): nobody to close on, so Safety is 100 for every baseline episode."""
     from jaxfrenet.evaluate import load_agents, score_matrices
-
-    agents = load_agents(
-        [("safe", None, None), ("agile", None, None)], {"density_min": 0.0, "density_max": 0.0, "max_steps": 20}
-    )
+    agents = load_agents([("safe", None, None), ("agile", None, None)],
+                         {"density_min": 0.0, "density_max": 0.0, "max_steps": 20})
     mats = score_matrices(agents, "seed:3", 8)
     for label in ("safe", "agile"):
         assert mats[label]["safety"].shape == (1, 8)
@@ -84,7 +73,6 @@ def test_environment_overrides_reach_every_agent():
 def _fake_table(means, n_seeds=1):
     """A table from synthetic score matrices: agent -> per-scenario offset on every metric."""
     from jaxfrenet.evaluate import ROWS, table
-
     rng = np.random.default_rng(0)
     noise = rng.normal(0, 1, size=(n_seeds, 400))
     mats = {a: {k: np.clip(m + noise, 0, 100) for k, _, _ in ROWS} for a, m in means.items()}
@@ -93,7 +81,6 @@ def _fake_table(means, n_seeds=1):
 
 def test_bold_marks_only_a_lead_whose_interval_excludes_zero():
     from jaxfrenet.evaluate import markdown_table
-
     clear = _fake_table({"x": 80.0, "y": 90.0})
     assert clear["best"]["average"] == "y"
     t = markdown_table(clear)
@@ -113,17 +100,16 @@ def test_an_evaluator_built_from_data_scores_as_evaluate_policy_does():
     evaluate_policy's scores for the same policy; the validation set is not the test set."""
     from jaxfrenet.env.highway import HighwayEnv
     from jaxfrenet.evaluate import evaluate_policy, make_evaluator, test_set, validation_set
-
     env = HighwayEnv("paper")
     params = env.default_params.replace(max_steps=12)
-    make_act = lambda agent: lambda s, obs, key: jnp.broadcast_to(agent["action"], (obs.shape[0], 3))
+    make_act = lambda agent: (lambda s, obs, key: jnp.broadcast_to(agent["action"], (obs.shape[0], 3)))
     scores = make_evaluator(env, params, make_act)
     obs, state = test_set(env, params, 4)
-    action = jnp.array([0.1, 0.0, -0.5], jnp.float32)  # ~13.8 m/s, the lane at d = 0 (or across to it)
+    action = jnp.array([0.1, 0.0, -0.5], jnp.float32)      # ~13.8 m/s, the lane at d = 0 (or across to it)
     ours = scores({"action": action}, state, obs)
     ref = evaluate_policy(env, params, make_act({"action": action}), state=state)
     assert set(ours) == set(ref)
-    for k in ref:  # params baked in against traced: XLA may fuse the sums in another order (1 ulp)
+    for k in ref:      # params baked in against traced: XLA may fuse the sums in another order (1 ulp)
         np.testing.assert_allclose(ours[k], ref[k], rtol=1e-6, err_msg=k)
         if ref[k].dtype == bool:
             np.testing.assert_array_equal(ours[k], ref[k], err_msg=k)

@@ -3,7 +3,6 @@
 The end-to-end training tests (``test_train.py``) call :func:`check_export` on the run
 each of them trains; the command line's bad input is checked here.
 """
-
 import json
 import subprocess
 import sys
@@ -40,15 +39,11 @@ def check_export(run_dir, tmp_path):
     assert spec["action"]["shape"] == list(env.action_shape) and spec["checkpoint"] == "best.jfc"
     files = [tmp_path / f for f in ("obs.npy", "actions.npy", "one.npy")]
     np.save(files[0], np.asarray(obs))
-    out = subprocess.run(
-        [sys.executable, "-c", _RUN_WITHOUT_JAXFRENET, str(path), *map(str, files)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    out = subprocess.run([sys.executable, "-c", _RUN_WITHOUT_JAXFRENET, str(path), *map(str, files)],
+                         capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     got, one = np.load(files[1]), np.load(files[2])
-    assert got.shape == want.shape and one.shape == want[:1].shape  # any batch size
+    assert got.shape == want.shape and one.shape == want[:1].shape          # any batch size
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(one, want[:1], rtol=1e-5, atol=1e-6)
 

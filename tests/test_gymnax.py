@@ -1,12 +1,11 @@
 """The gymnax-interface adapter: gymnax's calls and spaces, the fast vmapped path, a PureJaxRL-style loop."""
-
 import jax
 import numpy as np
 import pytest
-from conftest import optional_extra
-from purejaxrl_ppo import make_train
 
 import jaxfrenet.wrappers.gymnax as jfx
+from conftest import optional_extra
+from purejaxrl_ppo import make_train
 
 
 def test_make_returns_env_and_params_with_gymnax_spaces_and_five_values():
@@ -15,7 +14,7 @@ def test_make_returns_env_and_params_with_gymnax_spaces_and_five_values():
     assert env.action_space(params).shape == (3,) and env.observation_space(params).shape == (30, 30)
     assert env.num_actions == 3
     key = jax.random.key(0)
-    obs, state = jax.jit(env.reset)(key, params)  # compiled whole, not dispatched op by op
+    obs, state = jax.jit(env.reset)(key, params)       # compiled whole, not dispatched op by op
     assert obs.shape == (30, 30) and bool(env.observation_space(params).contains(obs))
     action = env.action_space(params).sample(jax.random.key(1))
     out = jax.jit(env.step)(key, state, action, params)
@@ -43,7 +42,7 @@ def test_step_env_does_not_reset_and_matches_step_before_the_reset():
     env, params = jfx.make(preset="paper")
     obs, state = jax.jit(env.reset)(jax.random.key(5), params)
     a = env.action_space(params).sample(jax.random.key(6))
-    k_step = jax.random.split(jax.random.key(7))[0]  # the key ``step`` hands its transition
+    k_step = jax.random.split(jax.random.key(7))[0]          # the key ``step`` hands its transition
     o_env, s_env, r_env, term_env, _ = jax.jit(env.step_env)(k_step, state, a, params)
     o, _, r, _, info = jax.jit(env.step)(jax.random.key(7), state, a, params)
     np.testing.assert_allclose(np.asarray(info["final_observation"]), np.asarray(o_env), atol=1e-6)
@@ -54,7 +53,6 @@ def test_step_env_does_not_reset_and_matches_step_before_the_reset():
 def test_subclasses_gymnax_environment_when_installed():
     gymnax = optional_extra("gymnax", "gymnax", skip=True)
     from gymnax.environments import spaces
-
     env, params = jfx.make()
     assert isinstance(env, gymnax.environments.environment.Environment)
     assert isinstance(env.action_space(params), spaces.Box)

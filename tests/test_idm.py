@@ -1,5 +1,4 @@
 """IDM and the leader search against Treiber's formula and a brute-force NumPy search."""
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,7 +49,6 @@ def test_free_road_converges_to_desired_speed():
     def body(v, _):
         a = idm_acceleration(v, 25.0, jnp.inf, 0.0, P)
         return v + 0.1 * a, v
-
     v_end, trace = jax.lax.scan(body, jnp.float32(0.0), None, length=3000)
     assert float(v_end) == pytest.approx(25.0, abs=0.05)
     assert float(trace.max()) <= 25.0 + 1e-4
@@ -100,7 +98,7 @@ def test_find_leaders_matches_brute_force_with_wrap(L):
 
 
 def test_leader_across_the_loop_seam():
-    s = np.array([399.0, 5.0], np.float32)  # the second is 6 m ahead of the first, across s = 0
+    s = np.array([399.0, 5.0], np.float32)   # the second is 6 m ahead of the first, across s = 0
     idx, gap = find_leaders(s, np.zeros(2), np.full(2, 4.0), np.full(2, 2.0), np.ones(2, bool), 400.0)
     assert int(idx[0]) == 1 and float(gap[0]) == pytest.approx(2.0, abs=1e-3)
     # "Ahead" means within half a loop: the first car is 6 m behind the second, not 394 m ahead.

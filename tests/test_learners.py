@@ -9,17 +9,16 @@ Each (learner, probe) run is compiled once per session at XLA's lowest backend
 optimisation level (the probes' programs are tiny; compiling, not running, dominates
 a CPU test run) and shared with the per-learner files through :func:`trained`.
 """
-
 import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import probes
 import pytest
 from omegaconf import OmegaConf
 
+import probes
 from jaxfrenet import config as C
 from jaxfrenet.agents import LEARNERS, a2c, ddpg, dqn, get_learner, ppo, trpo
 from jaxfrenet.agents.networks import EncoderConfig
@@ -41,80 +40,28 @@ MLP16 = EncoderConfig(network="mlp", mlp_hidden=(16, 16))
 MLP32 = EncoderConfig(network="mlp", mlp_hidden=(32,), mlp_activation="relu")
 CONFIGS = {
     "ppo": ppo.PPOConfig(
-        total_timesteps=32 * 8 * 60,
-        num_envs=32,
-        num_steps=8,
-        num_epochs=4,
-        num_minibatches=4,
-        learning_rate=3e-3,
-        gamma=GAMMA,
-        ent_coef=0.0,
-        reward_scale=1.0,
-        shared_encoder=False,
-        encoder=MLP16,
-    ),
+        total_timesteps=32 * 8 * 60, num_envs=32, num_steps=8, num_epochs=4, num_minibatches=4,
+        learning_rate=3e-3, gamma=GAMMA, ent_coef=0.0, reward_scale=1.0, shared_encoder=False,
+        encoder=MLP16),
     "a2c": a2c.A2CConfig(
-        total_timesteps=32 * 5 * 300,
-        num_envs=32,
-        num_steps=5,
-        learning_rate=5e-3,
-        anneal_lr=True,
-        gamma=GAMMA,
-        ent_coef=0.0,
-        normalize_advantages=True,
-        reward_scale=1.0,
-        encoder=MLP16,
-    ),
+        total_timesteps=32 * 5 * 300, num_envs=32, num_steps=5, learning_rate=5e-3, anneal_lr=True,
+        gamma=GAMMA, ent_coef=0.0, normalize_advantages=True, reward_scale=1.0, encoder=MLP16),
     "trpo": trpo.TRPOConfig(
-        total_timesteps=32 * 8 * 60,
-        num_envs=32,
-        num_steps=8,
-        gamma=GAMMA,
-        max_kl=0.05,
-        vf_lr=1e-2,
-        reward_scale=1.0,
-        encoder=MLP16,
-    ),
+        total_timesteps=32 * 8 * 60, num_envs=32, num_steps=8, gamma=GAMMA, max_kl=0.05,
+        vf_lr=1e-2, reward_scale=1.0, encoder=MLP16),
     "ddpg": ddpg.DDPGConfig(
-        bootstrap_at_goal=False,
-        total_timesteps=16 * 400,
-        num_envs=16,
-        batch_size=64,
-        gradient_steps=2,
-        policy_frequency=1,
-        buffer_size=2048,
-        learning_starts=256,
-        gamma=GAMMA,
-        tau=0.05,
-        actor_lr=3e-3,
-        critic_lr=3e-3,
-        reward_scale=1.0,
-        exploration_noise=0.2,
-        n_step=1,
-        anneal_lr=False,
-        encoder=MLP32,
-        actor_hidden=(32,),
-        critic_hidden=(32, 32),
-    ),
+        bootstrap_at_goal=False, total_timesteps=16 * 400, num_envs=16, batch_size=64, gradient_steps=2,
+        policy_frequency=1, buffer_size=2048, learning_starts=256, gamma=GAMMA, tau=0.05, actor_lr=3e-3,
+        critic_lr=3e-3, reward_scale=1.0, exploration_noise=0.2, n_step=1, anneal_lr=False,
+        encoder=MLP32, actor_hidden=(32,), critic_hidden=(32, 32)),
     "dqn": dqn.DQNConfig(
-        total_timesteps=16 * 600,
-        num_envs=16,
-        batch_size=64,
-        gradient_steps=2,
-        buffer_size=2048,
-        learning_starts=256,
-        learning_rate=1e-2,
-        gamma=GAMMA,
-        target_update_interval=10,
-        reward_scale=1.0,
-        exploration_fraction=0.3,
-        n_step=1,
-        encoder=MLP32,
-        q_hidden=(32,),
-    ),
+        total_timesteps=16 * 600, num_envs=16, batch_size=64, gradient_steps=2, buffer_size=2048,
+        learning_starts=256, learning_rate=1e-2, gamma=GAMMA, target_update_interval=10,
+        reward_scale=1.0, exploration_fraction=0.3, n_step=1, encoder=MLP32, q_hidden=(32,)),
 }
 # The conv encoder on [3, 2] observations (probes.AsTimeSeries).
-CONV = dict(network="auto", conv_kernel=2, conv_stride=1, conv_features=8, ego_conv_features=4, conv_hidden=(32,))
+CONV = dict(network="auto", conv_kernel=2, conv_stride=1, conv_features=8, ego_conv_features=4,
+            conv_hidden=(32,))
 # What each learner's run of a probe changes from its config (and ``rows``: shown as a time series).
 PROBE_CONFIGS = {
     # DDPG: the OU process (the paper's noise) and two critic steps per actor step.
@@ -130,15 +77,8 @@ PROBE_CONFIGS = {
 METRICS = {
     "ppo": ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "learning_rate"),
     "a2c": ("policy_loss", "value_loss", "entropy", "approx_kl", "grad_norm", "learning_rate"),
-    "trpo": (
-        "value_loss",
-        "entropy",
-        "approx_kl",
-        "surrogate_improvement",
-        "expected_improvement",
-        "step_accepted",
-        "line_search_steps",
-    ),
+    "trpo": ("value_loss", "entropy", "approx_kl", "surrogate_improvement", "expected_improvement",
+             "step_accepted", "line_search_steps"),
     "ddpg": ("critic_loss", "actor_loss", "q_mean", "grad_steps"),
     "dqn": ("loss", "q_mean", "epsilon", "grad_steps"),
 }
@@ -237,11 +177,8 @@ def test_action_reward_finds_the_best_action(name):
     """ActionReward pays 1 for action 0.5 (continuous) or 1 (discrete): the deterministic policy takes it."""
     env, config, _, rs, _ = trained(name, "ActionReward")
     obs = jnp.zeros((4, 1))
-    action = np.asarray(
-        get_learner(name).make_policy(rs, config, env)(
-            env.show(obs) if isinstance(env, probes.AsTimeSeries) else obs, None
-        )
-    )
+    action = np.asarray(get_learner(name).make_policy(rs, config, env)(
+        env.show(obs) if isinstance(env, probes.AsTimeSeries) else obs, None))
     if get_learner(name).action_kind == "discrete":
         np.testing.assert_array_equal(action, 1)
     else:
@@ -266,12 +203,13 @@ def test_metrics_are_one_scalar_per_update(name):
         assert m[k].shape == (n,), k
     np.testing.assert_array_equal(m["env_steps"], np.arange(1, n + 1) * per_update)
     assert int(rs.env_steps) == n * per_update
-    np.testing.assert_array_equal(m["episodes"], per_update)  # one-step episodes: every env, every step
+    np.testing.assert_array_equal(m["episodes"], per_update)     # one-step episodes: every env, every step
 
 
 # The probe each learner's vmap check trains on: the on-policy learners normalise their
 # advantages, which on a constant reward are rounding noise that differs between programs.
-VMAP_PROBES = {"ppo": "Target", "a2c": "Target", "trpo": "Target", "ddpg": "ConstantReward", "dqn": "ConstantReward"}
+VMAP_PROBES = {"ppo": "Target", "a2c": "Target", "trpo": "Target", "ddpg": "ConstantReward",
+               "dqn": "ConstantReward"}
 
 
 @learners
@@ -284,9 +222,8 @@ def test_vmap_over_seeds_matches_separate_runs(name):
         for a, b in zip(learned_params(state), learned_params(batched_state)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b[i]), rtol=1e-4, atol=1e-5)
         for k, v in metrics.items():
-            np.testing.assert_allclose(
-                np.asarray(v), np.asarray(batched_metrics[k][i]), rtol=1e-4, atol=1e-5, err_msg=k
-            )
+            np.testing.assert_allclose(np.asarray(v), np.asarray(batched_metrics[k][i]), rtol=1e-4, atol=1e-5,
+                                       err_msg=k)
     # Different seeds train differently (all weights: biases start at zero, some stay there on a probe).
     flat = lambda i: np.concatenate([np.ravel(x[i]) for x in learned_params(batched_state)])
     assert not np.allclose(flat(0), flat(1))
@@ -294,22 +231,19 @@ def test_vmap_over_seeds_matches_separate_runs(name):
 
 # ----------------------------------------------------------------------------- config errors
 @learners
-@pytest.mark.parametrize(
-    "field, bad, match",
-    [
-        ("num_envs", 0, "num_envs=0 must be a positive integer"),
-        ("total_timesteps", 8, "total_timesteps=8 is less than one update's"),
-        ("gamma", 1.5, r"gamma=1.5 must be in \[0, 1\]"),
-        ("network", "cnn", "encoder.network='cnn'; choose one of"),
-    ],
-)
+@pytest.mark.parametrize("field, bad, match", [
+    ("num_envs", 0, "num_envs=0 must be a positive integer"),
+    ("total_timesteps", 8, "total_timesteps=8 is less than one update's"),
+    ("gamma", 1.5, r"gamma=1.5 must be in \[0, 1\]"),
+    ("network", "cnn", "encoder.network='cnn'; choose one of"),
+])
 def test_a_bad_config_names_its_field(name, field, bad, match):
     spec = get_learner(name)
     config = changed(CONFIGS[name], **{field: bad})
     env = make_probe(name, "ConstantReward")
     with pytest.raises(ValueError, match=match):
         spec.validate(config)
-        spec.make_learner(config, env, None)  # the network is checked against the env
+        spec.make_learner(config, env, None)         # the network is checked against the env
 
 
 # ----------------------------------------------------------------------------- saved configs
@@ -319,7 +253,7 @@ def test_a_flat_saved_config_loads_onto_the_nested_encoder(name, tmp_path):
     with those values in ``algo.encoder``, and its command line names the nested keys."""
     cfg = C.parse([f"algo={name}", "algo.encoder.conv_features=8", "algo.encoder.mlp_hidden=[32]"])
     saved = OmegaConf.to_container(cfg)
-    saved["algo"].update(saved["algo"].pop("encoder"))  # the flat layout
+    saved["algo"].update(saved["algo"].pop("encoder"))            # the flat layout
     assert "conv_features" in saved["algo"] and "encoder" not in saved["algo"]
     OmegaConf.save(OmegaConf.create(saved), tmp_path / "config.yaml")
     loaded = C.load_saved(tmp_path)

@@ -1,5 +1,4 @@
 """Metrics against hand-computed episodes."""
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -9,22 +8,12 @@ from jaxfrenet import metrics as M
 
 def _info(speed, jerk=0.0, yaw=0.0, ttc=np.inf, alive=True, done=False, collision=False, T=10, B=1):
     full = lambda x, dt=jnp.float32: jnp.broadcast_to(jnp.asarray(x, dt), (B, T))
-    return {
-        "ticks": {
-            "speed": full(speed),
-            "jerk": full(jerk),
-            "yaw_rate": full(yaw),
-            "ttc": full(ttc),
-            "alive": full(alive, bool),
-        },
-        "episode_done": jnp.full((B,), done),
-        "collision": jnp.full((B,), collision),
-        "offroad": jnp.zeros((B,), bool),
-        "success": jnp.full((B,), done and not collision),
-        "episode_return": jnp.ones((B,)),
-        "episode_length": jnp.ones((B,), jnp.int32),
-        "distance": jnp.ones((B,)),
-    }
+    return {"ticks": {"speed": full(speed), "jerk": full(jerk), "yaw_rate": full(yaw), "ttc": full(ttc),
+                      "alive": full(alive, bool)},
+            "episode_done": jnp.full((B,), done), "collision": jnp.full((B,), collision),
+            "offroad": jnp.zeros((B,), bool), "success": jnp.full((B,), done and not collision),
+            "episode_return": jnp.ones((B,)), "episode_length": jnp.ones((B,), jnp.int32),
+            "distance": jnp.ones((B,))}
 
 
 def test_constant_speed_episode():
@@ -34,7 +23,7 @@ def test_constant_speed_episode():
     s = M.scores(acc)
     assert float(s["speed"][0]) == pytest.approx(100 * (1 - 3.89 / 13.89), rel=1e-5)
     assert float(s["comfort"][0]) == pytest.approx(100.0)
-    assert float(s["safety"][0]) == 100.0  # never closing on a leader
+    assert float(s["safety"][0]) == 100.0            # never closing on a leader
     assert float(s["average"][0]) == pytest.approx((float(s["speed"][0]) + 200) / 3)
 
 
@@ -46,7 +35,7 @@ def test_known_jerk_and_yaw_rate():
 
 
 def test_known_ttc_sequence():
-    ttc = np.array([[np.inf, 4.0, 2.0, 1.0, 0.5, np.inf]], np.float32)  # closing on 4 ticks
+    ttc = np.array([[np.inf, 4.0, 2.0, 1.0, 0.5, np.inf]], np.float32)   # closing on 4 ticks
     info = _info(speed=12.0, T=6, done=True)
     info["ticks"]["ttc"] = jnp.asarray(ttc)
     s = M.scores(M.update(M.init(1), info))
@@ -57,7 +46,7 @@ def test_known_ttc_sequence():
 def test_collision_scores_zero_safety_and_later_episodes_are_ignored():
     acc = M.update(M.init(2), _info(speed=10.0, collision=True, done=True, B=2))
     first = M.scores(acc)
-    acc = M.update(acc, _info(speed=0.0, jerk=100.0, done=True, B=2))  # after the auto-reset
+    acc = M.update(acc, _info(speed=0.0, jerk=100.0, done=True, B=2))      # after the auto-reset
     again = M.scores(acc)
     assert float(first["safety"][0]) == 0.0 and bool(first["collision"][0])
     for k in M.METRICS:
@@ -78,7 +67,7 @@ def test_scores_are_clipped_to_percentages():
 
 
 def test_the_episodes_own_minimum_ttc_reading():
-    """ "min TTC" read as the episode's smallest: (1/n) sum (1 - min / TTC_i) over the closing ticks,
+    """"min TTC" read as the episode's smallest: (1/n) sum (1 - min / TTC_i) over the closing ticks,
     over two steps (the minimum arrives in the second)."""
     first = np.array([[np.inf, 4.0, 2.0]], np.float32)
     second = np.array([[1.0, np.inf, 8.0]], np.float32)
@@ -95,7 +84,6 @@ def test_the_episodes_own_minimum_ttc_reading():
 
 def test_stacked_readings_score_as_each_reading_alone():
     import jax
-
     readings = [M.MetricParams(ttc_min=t, max_jerk=j) for t in (1.0, 3.0) for j in (2.0, 10.0)]
     readings.append(M.MetricParams(ttc_min_from_episode=True))
     stacked = M.stack(readings)

@@ -1,14 +1,13 @@
 """jaxfrenet.agents.networks: the conv encoder's convolution against flax's, and the encoder's window."""
-
 import flax.linen as nn
 import jax
 import numpy as np
-import probes
 import pytest
-from test_learners import CONFIGS, changed
 
+import probes
 from jaxfrenet import HighwayEnv
 from jaxfrenet.agents import a2c, ddpg, dqn, networks, ppo, trpo
+from test_learners import CONFIGS, changed
 
 
 def test_conv1d_matches_flax_conv():
@@ -18,9 +17,10 @@ def test_conv1d_matches_flax_conv():
     @jax.jit
     def both(x):
         out = []
-        for k, s in ((3, 1), (10, 10), (4, 3)):  # overlapping, reshape, strided windows
+        for k, s in ((3, 1), (10, 10), (4, 3)):        # overlapping, reshape, strided windows
             ours = networks.Conv1D(6, k, s)
-            ref = nn.Conv(6, (k,), strides=(s,), padding="VALID", kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)))
+            ref = nn.Conv(6, (k,), strides=(s,), padding="VALID",
+                          kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)))
             params, ref_params = ours.init(jax.random.key(1), x), ref.init(jax.random.key(1), x)
             out.append((params, ref_params, ours.apply(params, x), ref.apply(params, x)))
         return out
@@ -32,9 +32,8 @@ def test_conv1d_matches_flax_conv():
 
 def test_conv_kernel_longer_than_the_history_is_rejected():
     with pytest.raises(ValueError, match="conv_kernel"):
-        ppo.make_learner(
-            changed(CONFIGS["ppo"], network="conv", conv_kernel=5), probes.AsTimeSeries(probes.Target(), rows=4), None
-        )
+        ppo.make_learner(changed(CONFIGS["ppo"], network="conv", conv_kernel=5),
+                         probes.AsTimeSeries(probes.Target(), rows=4), None)
 
 
 def test_auto_conv_window_fits_both_presets():
@@ -43,10 +42,8 @@ def test_auto_conv_window_fits_both_presets():
     learner must build on both)."""
     want = {"paper": (10, 10), "reference": (2, 1)}
     for preset, window in want.items():
-        for mode, configs in (
-            ("continuous", (ppo.PPOConfig(), a2c.A2CConfig(), trpo.TRPOConfig(), ddpg.DDPGConfig())),
-            ("discrete", (dqn.DQNConfig(),)),
-        ):
+        for mode, configs in (("continuous", (ppo.PPOConfig(), a2c.A2CConfig(), trpo.TRPOConfig(), ddpg.DDPGConfig())),
+                              ("discrete", (dqn.DQNConfig(),))):
             env = HighwayEnv(preset, action_mode=mode)
             for config in configs:
                 spec = networks.encoder_spec(config.encoder, env)

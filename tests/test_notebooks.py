@@ -7,7 +7,6 @@ smoke-budget DDPG run instead of reusing notebook 02's, which it does for a
 user who runs them in order.  The committed outputs come from the full
 budget (see notebooks/README.md).
 """
-
 from pathlib import Path
 
 import pytest
@@ -38,10 +37,9 @@ def test_each_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFRENET_NOTEBOOK_BUDGET", "smoke")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     book = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(
-        book, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
-    )
-    client.execute()  # raises CellExecutionError naming the notebook's failing cell
+    client = nbclient.NotebookClient(book, timeout=900, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()              # raises CellExecutionError naming the notebook's failing cell
     assert all(c.get("execution_count") for c in book.cells if c.cell_type == "code"), path.name
     images = [o for o in _outputs(book) if {"image/png", "image/gif"} & set(o.get("data", {}))]
     assert images, f"{path.name} drew no figure"

@@ -1,11 +1,10 @@
 """Observation rows against a plain NumPy re-implementation of the region rules."""
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import B, compiled_reset, compiled_step, make_env
 
+from conftest import B, compiled_reset, compiled_step, make_env
 from jaxfrenet.env import observation as O
 from jaxfrenet.sim.road import Lanes
 
@@ -13,7 +12,7 @@ LANES = Lanes()
 PARAMS = make_env("paper").default_params
 
 
-REL_OF_REGION = [0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2]  # lane of each paper region
+REL_OF_REGION = [0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2]   # lane of each paper region
 
 
 def numpy_nearest(ego_d, ds, dd, hl, active, lane_of=None, extra=None):
@@ -91,7 +90,7 @@ def _random_scene(rng, n=20, num_envs=48, lane_blocks=None):
         d = rng.uniform(-6, 10, (n, num_envs))
         lane = None
     ds = rng.uniform(-120, 120, (n, num_envs))
-    ds[:4] = rng.uniform(-8, 8, (4, num_envs))  # some alongside
+    ds[:4] = rng.uniform(-8, 8, (4, num_envs))        # some alongside
     dd = d - ego_d[None]
     hl = rng.uniform(4.5, 7.5, (n, num_envs))
     active = rng.uniform(size=(n, num_envs)) < 0.8
@@ -108,9 +107,8 @@ def test_paper_rows_match_numpy(blocks):
         rows = np.asarray(O.paper_rows(dist, ego_d, ds, dd, hl, active, PARAMS, LANES, lane_blocks=blocks))
         assert rows.shape == (30, ds.shape[1])
         for e in range(ds.shape[1]):
-            expect = numpy_paper_row(
-                dist[e], ego_d[e], ds[:, e], dd[:, e], hl[:, e], active[:, e], None if lane is None else lane[:, e]
-            )
+            expect = numpy_paper_row(dist[e], ego_d[e], ds[:, e], dd[:, e], hl[:, e], active[:, e],
+                                     None if lane is None else lane[:, e])
             np.testing.assert_allclose(rows[:, e], expect, atol=1e-6, err_msg=f"env {e}")
 
 
@@ -120,20 +118,19 @@ def test_reference_rows_match_numpy():
     ego_v = rng.uniform(0, 20, ego_d.shape).astype(np.float32)
     rows = np.asarray(O.reference_rows(ego_v, ego_d, ds, dd, active, make_env("reference").default_params, LANES))
     for e in range(ds.shape[1]):
-        np.testing.assert_allclose(
-            rows[:, e], numpy_reference_row(ego_v[e], ego_d[e], ds[:, e], dd[:, e], active[:, e]), atol=1e-7
-        )
+        np.testing.assert_allclose(rows[:, e], numpy_reference_row(ego_v[e], ego_d[e], ds[:, e], dd[:, e],
+                                                                   active[:, e]), atol=1e-7)
 
 
 def test_noise_is_added_only_to_occupied_vehicle_features():
     rng = np.random.default_rng(3)
     dist, ego_d, ds, dd, hl, active, lane = _random_scene(rng, lane_blocks=5)
-    ds, dd = np.clip(ds, -95, 95), np.clip(dd, -6.9, 6.9)  # no feature clipped: -1 means empty
+    ds, dd = np.clip(ds, -95, 95), np.clip(dd, -6.9, 6.9)     # no feature clipped: -1 means empty
     clean = np.asarray(O.paper_rows(dist, ego_d, ds, dd, hl, active, PARAMS, LANES, lane_blocks=5))
     noise = jnp.ones((2, 14, ds.shape[1]))
     noisy = np.asarray(O.paper_rows(dist, ego_d, ds, dd, hl, active, PARAMS, LANES, noise, lane_blocks=5))
     empty = clean == -1.0
-    np.testing.assert_array_equal(noisy[:2], clean[:2])  # ego features: no noise
+    np.testing.assert_array_equal(noisy[:2], clean[:2])           # ego features: no noise
     np.testing.assert_array_equal(noisy[empty], -1.0)
     moved = ~empty
     moved[:2] = False
@@ -159,27 +156,19 @@ def test_env_observation_is_built_from_the_state(preset):
     done = np.asarray(te | tr)
     for e in range(B):
         if preset == "paper":
-            expect = numpy_paper_row(
-                float(ego.distance[e]), float(ego.d[e]), ds[:, e], dd[:, e], hl[:, e], np.asarray(tr_.active)[:, e]
-            )
+            expect = numpy_paper_row(float(ego.distance[e]), float(ego.d[e]), ds[:, e], dd[:, e], hl[:, e],
+                                     np.asarray(tr_.active)[:, e])
         else:
-            expect = numpy_reference_row(
-                float(ego.v[e]), float(ego.d[e]), ds[:, e], dd[:, e], np.asarray(tr_.active)[:, e]
-            )
+            expect = numpy_reference_row(float(ego.v[e]), float(ego.d[e]), ds[:, e], dd[:, e],
+                                         np.asarray(tr_.active)[:, e])
         np.testing.assert_allclose(np.asarray(obs[e, -1]), expect, atol=2e-5, err_msg=f"env {e} done={done[e]}")
 
 
 def numpy_state_features(distance, ego_d, ego_v, ego_a, ego_dd, ego_ddd, ds, dd, dv, hl, active):
     """The exact-state features for one environment, by loops (lanes -1..2, LW 3.5)."""
     ego_lane, best = numpy_nearest(ego_d, ds, dd, hl, active, extra=dv)
-    out = [
-        np.clip(distance / 500.0, -1, 1),
-        np.clip((ego_d - 1.75) / 7.0, -1, 1),
-        ego_v / 25.0,
-        ego_a / 3.0,
-        ego_dd / 2.0,
-        ego_ddd / 2.0,
-    ]
+    out = [np.clip(distance / 500.0, -1, 1), np.clip((ego_d - 1.75) / 7.0, -1, 1), ego_v / 25.0, ego_a / 3.0,
+           ego_dd / 2.0, ego_ddd / 2.0]
     for r in range(14):
         exists = -1 <= ego_lane + REL_OF_REGION[r] <= 2
         if r in best and exists:
@@ -197,25 +186,13 @@ def test_state_features_match_numpy():
     f32 = lambda x: np.asarray(x, np.float32)
     ego_v, ego_a = f32(rng.uniform(0, 20, b)), f32(rng.normal(0, 2, b))
     ego_dd, ego_ddd = f32(rng.normal(0, 1, b)), f32(rng.normal(0, 1, b))
-    dv = f32(rng.uniform(-25, 25, (n, b)))  # some beyond the [-2, 2] clip
-    feats = np.asarray(
-        O.state_features(dist, ego_d, ego_v, ego_a, ego_dd, ego_ddd, ds, dd, dv, hl, active, PARAMS, LANES)
-    )
+    dv = f32(rng.uniform(-25, 25, (n, b)))                # some beyond the [-2, 2] clip
+    feats = np.asarray(O.state_features(dist, ego_d, ego_v, ego_a, ego_dd, ego_ddd, ds, dd, dv, hl, active,
+                                        PARAMS, LANES))
     assert feats.shape == (O.STATE_FEATURES, b) == (76, b)
     for e in range(b):
-        expect = numpy_state_features(
-            dist[e],
-            ego_d[e],
-            ego_v[e],
-            ego_a[e],
-            ego_dd[e],
-            ego_ddd[e],
-            ds[:, e],
-            dd[:, e],
-            dv[:, e],
-            hl[:, e],
-            active[:, e],
-        )
+        expect = numpy_state_features(dist[e], ego_d[e], ego_v[e], ego_a[e], ego_dd[e], ego_ddd[e],
+                                      ds[:, e], dd[:, e], dv[:, e], hl[:, e], active[:, e])
         np.testing.assert_allclose(feats[:, e], expect, atol=1e-6, err_msg=f"env {e}")
 
 
@@ -233,11 +210,11 @@ def test_env_state_features_are_the_state_before_any_reset():
         obs, state, r, te, tr, info = step(jax.random.key(10 + t), state, a, p)
         done = np.asarray(info["episode_done"])
         now, final = np.asarray(features(state, p)), np.asarray(info["final_state_features"])
-        np.testing.assert_allclose(final[~done], now[~done], atol=1e-6)  # (fused differently)
+        np.testing.assert_allclose(final[~done], now[~done], atol=1e-6)      # (fused differently)
         if done.any():
             seen_done = True
             assert not np.allclose(final[done], now[done])
-    assert seen_done  # random actions end episodes within 12 steps
+    assert seen_done                                   # random actions end episodes within 12 steps
     ego, tr_ = state.ego, state.traffic
     L = float(env.road.length)
     ds = np.asarray(tr_.s) - np.asarray(ego.s)[None]
@@ -247,17 +224,7 @@ def test_env_state_features_are_the_state_before_any_reset():
     hl = 0.5 * (np.asarray(tr_.length) + env.ego_length)
     g = lambda x: np.asarray(x)
     for e in range(B):
-        expect = numpy_state_features(
-            float(ego.distance[e]),
-            float(ego.d[e]),
-            float(ego.v[e]),
-            float(ego.a[e]),
-            float(ego.d_dot[e]),
-            float(ego.d_ddot[e]),
-            ds[:, e],
-            dd[:, e],
-            dv[:, e],
-            hl[:, e],
-            g(tr_.active)[:, e],
-        )
+        expect = numpy_state_features(float(ego.distance[e]), float(ego.d[e]), float(ego.v[e]), float(ego.a[e]),
+                                      float(ego.d_dot[e]), float(ego.d_ddot[e]), ds[:, e], dd[:, e], dv[:, e],
+                                      hl[:, e], g(tr_.active)[:, e])
         np.testing.assert_allclose(now[e], expect, atol=2e-5, err_msg=f"env {e}")

@@ -1,5 +1,4 @@
 """Quintic / quartic kernels against their boundary conditions and NumPy."""
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -47,10 +46,8 @@ def test_quartic_meets_all_five_boundary_conditions_and_leaves_end_free():
 
 def test_no_nan_for_the_whole_duration_range():
     Ts = np.linspace(0.5, 10.0, 97, dtype=np.float32)
-    for c in (
-        quintic_coefficients(0.0, 25.0, -8.0, 14.0, 0.0, 0.0, Ts),
-        quartic_coefficients(0.0, 25.0, -8.0, 0.0, 0.0, Ts),
-    ):
+    for c in (quintic_coefficients(0.0, 25.0, -8.0, 14.0, 0.0, 0.0, Ts),
+              quartic_coefficients(0.0, 25.0, -8.0, 0.0, 0.0, Ts)):
         vals = [polyval(c[:, None, :], Ts[:, None] * np.linspace(0, 1, 11)[None], o) for o in range(4)]
         assert all(np.isfinite(np.asarray(v)).all() for v in vals)
 
@@ -70,7 +67,7 @@ def test_known_lane_change_numbers():
     """PAPER_CODE.md §4.1: a 3.5 m lane change from rest in 5 s."""
     c = quintic_coefficients(0.0, 0.0, 0.0, 3.5, 0.0, 0.0, 5.0)
     t = np.linspace(0, 5, 5001, dtype=np.float32)
-    assert float(jnp.max(polyval(c, t, 1))) == pytest.approx(1.3125, rel=1e-4)  # 15/8 * 3.5 / 5
+    assert float(jnp.max(polyval(c, t, 1))) == pytest.approx(1.3125, rel=1e-4)    # 15/8 * 3.5 / 5
     assert float(jnp.max(jnp.abs(polyval(c, t, 2)))) == pytest.approx(0.8083, rel=1e-3)
     assert float(jnp.max(jnp.abs(polyval(c, t, 3)))) == pytest.approx(1.68, rel=1e-3)
     assert float(polyval(c, 4.7, 0)) == pytest.approx(3.493, abs=1e-3)
@@ -80,9 +77,8 @@ def test_coefficient_axis_can_lead():
     c_last = quintic_coefficients(X0[:5], V0[:5], A0[:5], X1[:5], V1[:5], A1[:5], T[:5])
     c_first = quintic_coefficients(X0[:5], V0[:5], A0[:5], X1[:5], V1[:5], A1[:5], T[:5], axis=0)
     np.testing.assert_array_equal(np.asarray(c_first), np.asarray(c_last).T)
-    np.testing.assert_allclose(
-        np.asarray(polyval(c_first, T[:5], 1, axis=0)), np.asarray(polyval(c_last, T[:5], 1)), rtol=1e-6
-    )
+    np.testing.assert_allclose(np.asarray(polyval(c_first, T[:5], 1, axis=0)),
+                               np.asarray(polyval(c_last, T[:5], 1)), rtol=1e-6)
 
 
 def test_polyval_rejects_bad_order():

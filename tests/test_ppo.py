@@ -4,12 +4,12 @@ encoder, its config checks.  What every learner must do is tests/test_learners.p
 import jax
 import jax.numpy as jnp
 import numpy as np
-import probes
 import pytest
-from test_learners import CONFIGS, changed, compiled, policy_value, trained
 
+import probes
 from jaxfrenet.agents import ppo
 from jaxfrenet.agents.onpolicy import actor_critic, collect_rollout
+from test_learners import CONFIGS, changed, compiled, policy_value, trained
 
 NAME = "ppo"
 CFG = CONFIGS[NAME]
@@ -32,7 +32,7 @@ def test_rollout_bootstraps_a_goal_only_when_asked():
     for goal in (False, True):
         *_, traj, _ = rollout(net, params, env, None, state, obs, jax.random.key(2), 2, 1.0, goal)
         success = np.asarray(traj.reward) > 0.99
-        assert 0 < success.sum() < success.size  # both kinds occur
+        assert 0 < success.sum() < success.size                 # both kinds occur
         assert np.asarray(traj.done).all()
         np.testing.assert_array_equal(np.asarray(traj.terminated), ~success if goal else True)
 
@@ -43,7 +43,7 @@ def test_target_action_tracks_the_observation(target):
     obs = np.linspace(-0.6, 0.6, 7)
     mean = policy_value(rs, CFG, env, obs)[0][:, 0]
     np.testing.assert_allclose(mean, obs, atol=0.1)
-    assert float(metrics["episode_return"][-1]) > -0.1  # -E[(a - t)^2]; random: ~ -0.55
+    assert float(metrics["episode_return"][-1]) > -0.1    # -E[(a - t)^2]; random: ~ -0.55
 
 
 def test_stochastic_policy_samples_around_the_mean_and_stays_in_the_box(target):
@@ -54,7 +54,7 @@ def test_stochastic_policy_samples_around_the_mean_and_stays_in_the_box(target):
     assert a.shape == (4096, 1) and a.min() >= -1.0 and a.max() <= 1.0
     mean, std, _ = policy_value(rs, CFG, env, [0.3])
     assert 0.0 < a.std() and abs(a.std() - std[0]) < 0.1 * std[0]
-    np.testing.assert_allclose(a.mean(), mean[0, 0], atol=5 * std[0] / 64)  # 5 standard errors
+    np.testing.assert_allclose(a.mean(), mean[0, 0], atol=5 * std[0] / 64)   # 5 standard errors
     with pytest.raises(ValueError, match="key"):
         act(obs, None)
 
@@ -62,9 +62,9 @@ def test_stochastic_policy_samples_around_the_mean_and_stays_in_the_box(target):
 # ----------------------------------------------------------------------------- metrics
 def test_metrics_anneal_the_rate_and_keep_the_steps_small(target):
     *_, m = target
-    np.testing.assert_array_equal(m["episodes"], 256)  # 32 one-step episodes end on every step
+    np.testing.assert_array_equal(m["episodes"], 256)       # 32 one-step episodes end on every step
     assert np.all(np.isfinite(m["value_loss"])) and np.all(m["approx_kl"] < 0.1)
-    assert np.all(np.diff(m["learning_rate"]) < 0)  # annealed
+    assert np.all(np.diff(m["learning_rate"]) < 0)        # annealed
     assert float(m["success_rate"][-1]) > float(m["success_rate"][0])
 
 
@@ -72,16 +72,8 @@ def test_metrics_anneal_the_rate_and_keep_the_steps_small(target):
 def test_conv_encoder_learns_target_from_2d_observations():
     """``network='auto'`` picks the paper's conv encoder for [time, features] observations."""
     env = probes.AsTimeSeries(probes.Target(), rows=4)
-    config = changed(
-        CFG,
-        network="auto",
-        conv_features=8,
-        ego_conv_features=2,
-        conv_kernel=2,
-        conv_stride=2,
-        conv_hidden=(16,),
-        shared_encoder=True,
-    )
+    config = changed(CFG, network="auto", conv_features=8, ego_conv_features=2,
+                   conv_kernel=2, conv_stride=2, conv_hidden=(16,), shared_encoder=True)
     assert actor_critic(config, env).encoder.kind == "conv"
     rs, _ = compiled(ppo.make_train(config, env, None))(jax.random.key(0))
     obs = np.linspace(-0.6, 0.6, 5)
@@ -89,16 +81,13 @@ def test_conv_encoder_learns_target_from_2d_observations():
 
 
 # ----------------------------------------------------------------------------- config errors
-@pytest.mark.parametrize(
-    "change, field",
-    [
-        ({"num_minibatches": 3}, "num_minibatches"),
-        ({"clip_eps": 0.0}, "clip_eps"),
-        ({"learning_rate": -1.0}, "learning_rate"),
-        ({"network": "conv"}, "network='conv'"),
-        ({"mlp_activation": "sigmoid"}, "mlp_activation"),
-    ],
-)
+@pytest.mark.parametrize("change, field", [
+    ({"num_minibatches": 3}, "num_minibatches"),
+    ({"clip_eps": 0.0}, "clip_eps"),
+    ({"learning_rate": -1.0}, "learning_rate"),
+    ({"network": "conv"}, "network='conv'"),
+    ({"mlp_activation": "sigmoid"}, "mlp_activation"),
+])
 def test_bad_config_raises_naming_the_field(change, field):
     with pytest.raises(ValueError, match=field):
         ppo.make_learner(changed(CFG, **change), probes.Target(), None)

@@ -1,25 +1,23 @@
 """The realism options: heterogeneous drivers, cut-ins, the sensor the baselines plan on, and the settings."""
-
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import compiled_reset, make_env
 
 from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import REALISTIC, HighwayEnv
+from conftest import compiled_reset, make_env
 
 
 def _hold_action(params, v, d, n):
     """The continuous action asking for speed ``v`` on offset ``d`` over the longest horizon, [n, 3]."""
     unlerp = lambda x, lo, hi: 2.0 * (x - lo) / (hi - lo) - 1.0
-    return jnp.tile(
-        jnp.asarray([unlerp(v, params.v_f_min, params.v_f_max), unlerp(d, params.d_f_min, params.d_f_max), 1.0]), (n, 1)
-    )
+    return jnp.tile(jnp.asarray([unlerp(v, params.v_f_min, params.v_f_max),
+                                 unlerp(d, params.d_f_min, params.d_f_max), 1.0]), (n, 1))
 
 
 def test_realistic_setting_turns_on_its_options_and_an_explicit_option_wins():
@@ -68,9 +66,8 @@ def _beside_scene(env, params, gap, n=2):
     """The ego at 12 m/s in lane 0 and one car in lane 1 whose bumper gap ahead of the ego is ``gap``."""
     ego = env.ego_from(jnp.full((n,), 100.0), jnp.zeros(n), jnp.full((n,), 12.0))
     car_s = 100.0 + 0.5 * (env.ego_length + 4.8) + gap
-    traffic = env.traffic_from(
-        ego.s, jnp.full((1, n), car_s), jnp.full((1, n), env.lanes.width), jnp.full((1, n), 12.0), params=params
-    )
+    traffic = env.traffic_from(ego.s, jnp.full((1, n), car_s), jnp.full((1, n), env.lanes.width),
+                               jnp.full((1, n), 12.0), params=params)
     return env.state_from(ego, traffic, params)[1]
 
 
@@ -92,7 +89,7 @@ def test_cut_in_starts_at_its_rate_and_gap():
     state = _beside(env, certain, 8.0)
     for i in range(4):
         _, state, *_ = step(jax.random.key(i), state, certain)
-    assert np.allclose(np.asarray(state.traffic.d[0]), 0.0, atol=1e-4)  # in the ego's lane after 3 s
+    assert np.allclose(np.asarray(state.traffic.d[0]), 0.0, atol=1e-4)        # in the ego's lane after 3 s
     still = _beside(env, certain.replace(cut_in_rate=0.0), 8.0)
     _, still, *_ = step(jax.random.key(0), still, certain.replace(cut_in_rate=0.0))
     assert np.allclose(np.asarray(still.traffic.d[0]), env.lanes.width)
@@ -127,9 +124,8 @@ def test_sensor_latency_reports_the_traffic_that_many_ticks_ago():
     live = ~np.asarray(te | tr)
     assert live.sum() > n // 2
     for i, name in enumerate(("s", "d", "v")):
-        np.testing.assert_allclose(
-            np.asarray(after.sensed[i])[:, live], np.asarray(getattr(after_short.traffic, name))[:, live], atol=1e-4
-        )
+        np.testing.assert_allclose(np.asarray(after.sensed[i])[:, live],
+                                   np.asarray(getattr(after_short.traffic, name))[:, live], atol=1e-4)
 
 
 def test_perceive_adds_the_observation_noise_and_range():

@@ -4,7 +4,6 @@ Every figure is rendered on a tiny scenario, checked not to be blank, and its
 drawn artists (boxes, lines, bands, bars) are compared with the states,
 plans and tables they come from.
 """
-
 import functools
 import io
 import json
@@ -19,7 +18,6 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from conftest import make_env
-
 from jaxfrenet import render
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state
@@ -36,11 +34,11 @@ def test_scene_draws_every_visible_vehicle_and_the_candidates():
     obs, state = case_study_state(env, "case1", 1, p)
     ax = render.draw_scene(env, state, 0, candidates=BL.safe(), window=(-30.0, 110.0))
     n_vehicles = len(CASE_STUDIES["case1"].vehicles)
-    assert len(ax.patches) == n_vehicles + 2  # every vehicle in the window, the ego, the road
+    assert len(ax.patches) == n_vehicles + 2                  # every vehicle in the window, the ego, the road
     speeds = sorted(t.get_text() for t in ax.texts)
-    assert "10.0" in speeds and "12.0" in speeds  # labelled in m/s
+    assert "10.0" in speeds and "12.0" in speeds              # labelled in m/s
     grid = BL.safe().grid
-    lanes_on_road = 3  # case1's ego is in lane 0: both neighbours exist
+    lanes_on_road = 3                                         # case1's ego is in lane 0: both neighbours exist
     drawn = [line for line in ax.lines if line.get_linewidth() in (0.6, 2.2)]
     assert len(drawn) == grid.num_speeds * grid.num_times * lanes_on_road
     ax.figure.clf()
@@ -48,7 +46,6 @@ def test_scene_draws_every_visible_vehicle_and_the_candidates():
 
 def test_animation_writes_one_frame_per_step(tmp_path):
     from PIL import Image
-
     env = make_env("paper")
     p = env.default_params
     obs, state = case_study_state(env, "case3", 1, p)
@@ -61,7 +58,6 @@ def test_animation_writes_one_frame_per_step(tmp_path):
 
 
 # ----------------------------------------------------------------------------- helpers
-
 
 @functools.cache
 def _setup():
@@ -80,7 +76,6 @@ def _not_blank(fig):
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=40)
     from PIL import Image
-
     img = np.asarray(Image.open(buf).convert("L"), np.float64)
     assert img.std() > 20 and (img < 200).mean() > 0.05, (img.std(), (img < 200).mean())
 
@@ -101,7 +96,6 @@ def _rel_s(env, s0, s):
 
 
 # ----------------------------------------------------------------------------- Fig. 6
-
 
 @pytest.mark.slow
 def test_case_study_figure_draws_every_episode_where_its_states_are(tmp_path):
@@ -144,13 +138,11 @@ def test_case_study_figure_draws_every_episode_where_its_states_are(tmp_path):
             # below the panel: the episode's scores and the paper's Table I
             text = next(t.get_text() for t in ax.texts if t.get_text().startswith("ours"))
             ours, paper = text.splitlines()[:2]
-            assert [int(v) for v in ours[len("ours") :].split("/")] == [
-                int(f"{ep.scores[k]:.0f}") for k in ("speed", "safety", "comfort")
-            ]
+            assert [int(v) for v in ours[len("ours"):].split("/")] == [
+                int(f"{ep.scores[k]:.0f}") for k in ("speed", "safety", "comfort")]
             column = PAPER_TABLE[case][figures.PAPER_COLUMNS[label]]
-            assert [int(v) for v in paper[len("paper") :].split("/")] == [
-                column[k] for k in ("speed", "safety", "comfort")
-            ]
+            assert [int(v) for v in paper[len("paper"):].split("/")] == [column[k] for k in
+                                                                         ("speed", "safety", "comfort")]
     # the scores are the evaluation's, for the same scenario and key
     policy, env_, p = agents["safe"]
     state = case_study_state(env_, "case1", 1, p)[1]
@@ -164,7 +156,6 @@ def test_case_study_figure_draws_every_episode_where_its_states_are(tmp_path):
 
 
 # ----------------------------------------------------------------------------- Figs. 2 and 3
-
 
 @pytest.mark.slow
 def test_lattice_and_corridor_figures_draw_the_planners_candidates():
@@ -222,30 +213,24 @@ def test_lattice_and_corridor_figures_draw_the_planners_candidates():
         half = 0.5 * (env.ego_length + float(tr.length[j, 0])) + st.margin
         ds = _rel_s(env, state.ego.s[0], tr.s[j, 0])
         assert np.isclose(at0.min(), ds - half, atol=1e-3) and np.isclose(at0.max(), ds + half, atol=1e-3)
-        at_end = xy[np.isclose(xy[:, 0], st.t[-1])][:, 1]  # constant speed along its lane
+        at_end = xy[np.isclose(xy[:, 0], st.t[-1])][:, 1]           # constant speed along its lane
         assert np.isclose(at_end.max(), ds + float(tr.v[j, 0]) * st.t[-1] + half, atol=1e-3)
 
 
 # ----------------------------------------------------------------------------- charts
 
-
 def test_table_chart_bars_are_the_table_and_the_paper_sits_on_its_agents_bar():
     rng = np.random.default_rng(0)
-    mats = {
-        label: {
-            k: np.clip(rng.normal(loc, 5.0, (seeds, 20)), 0, 100)
-            for k in ("speed", "safety", "comfort", "average", "success", "collision", "episode_return")
-        }
-        for label, loc, seeds in (("safe", 70.0, 1), ("ddpg", 80.0, 3))
-    }
+    mats = {label: {k: np.clip(rng.normal(loc, 5.0, (seeds, 20)), 0, 100) for k in
+                    ("speed", "safety", "comfort", "average", "success", "collision", "episode_return")}
+            for label, loc, seeds in (("safe", 70.0, 1), ("ddpg", 80.0, 3))}
     t = table("test", mats, {"safe": "baseline", "ddpg": "learned"}, resamples=200)
     fig = charts.table_chart(t)
     _not_blank(fig)
     ax = fig.axes[0]
     for label in ("safe", "ddpg"):
-        bars = [p for p in ax.patches if p.get_gid() == f"bars-{label}"] or [
-            p for c in ax.containers if c.get_gid() == f"bars-{label}" for p in c
-        ]
+        bars = [p for p in ax.patches if p.get_gid() == f"bars-{label}"] or \
+            [p for c in ax.containers if c.get_gid() == f"bars-{label}" for p in c]
         assert len(bars) == 4
         for bar, k in zip(bars, ("speed", "safety", "comfort", "average")):
             row = t["agents"][label]["metrics"][k]
@@ -253,18 +238,13 @@ def test_table_chart_bars_are_the_table_and_the_paper_sits_on_its_agents_bar():
         marker = _by_gid(ax.lines, f"paper-{label}")
         paper = PAPER_TABLE["test"][figures.PAPER_COLUMNS[label]]
         x_bars = [b.get_x() + 0.5 * b.get_width() for b in bars]
-        assert np.allclose(
-            marker.get_xydata(), np.stack([x_bars, [paper[k] for k in ("speed", "safety", "comfort", "average")]], 1)
-        )
+        assert np.allclose(marker.get_xydata(), np.stack([x_bars, [paper[k] for k in
+                                                                   ("speed", "safety", "comfort", "average")]], 1))
     # the error bars span each 95 % interval
     segments = np.concatenate([c.get_segments() for c in ax.collections if hasattr(c, "get_segments")])
     lows_highs = sorted((round(s[0][1], 6), round(s[1][1], 6)) for s in segments)
-    want = sorted(
-        (round(r["ci95"][0], 6), round(r["ci95"][1], 6))
-        for a in t["agents"].values()
-        for k, r in a["metrics"].items()
-        if k in ("speed", "safety", "comfort", "average")
-    )
+    want = sorted((round(r["ci95"][0], 6), round(r["ci95"][1], 6)) for a in t["agents"].values()
+                  for k, r in a["metrics"].items() if k in ("speed", "safety", "comfort", "average"))
     assert np.allclose(lows_highs, want)
     # the legend is outside the data
     fig.canvas.draw()
@@ -285,11 +265,11 @@ def test_learning_chart_draws_the_mean_over_seeds_and_its_interval(tmp_path):
     runs = [_fake_run(tmp_path / f"r{k}", k, v, [0.5, 0.7, 0.9]) for k, v in enumerate(vals)]
     curves = charts.learning_curves({"ddpg": runs})
     assert curves["ddpg"]["seeds"] == [0, 1, 2] and curves["ddpg"]["env_steps"] == [1000, 2000, 3000]
-    json.dumps(curves)  # the committed file's content
+    json.dumps(curves)                                          # the committed file's content
     fig = charts.learning_chart(curves)
     _not_blank(fig)
     mean = _by_gid(fig.axes[0].lines, "mean-ddpg-val_average")
-    rows = np.array(vals)[:, [0, 2]]  # the chunk without a validation is left out
+    rows = np.array(vals)[:, [0, 2]]                            # the chunk without a validation is left out
     assert np.allclose(mean.get_xydata(), np.stack([[0.001, 0.003], rows.mean(0)], 1))
     band = _by_gid(fig.axes[0].collections, "band-ddpg-val_average").get_paths()[0].vertices
     half = charts.t_quantile(2) * rows.std(0, ddof=1) / math.sqrt(3)
@@ -302,16 +282,14 @@ def test_learning_chart_draws_the_mean_over_seeds_and_its_interval(tmp_path):
 
 # ----------------------------------------------------------------------------- the GIF
 
-
 def test_gif_frames_put_everyone_where_the_states_are(tmp_path):
     from PIL import Image
-
     env, params, agents = _setup()
     policy = agents["safe"][0]
     ep = F.episode(env, params, policy, case_study_state(env, "case3", 1, params)[1], max_steps=2)
     plt = render._plt()
     fig, ax = plt.subplots(figsize=(7, 1.2))
-    drive.draw_frame(ax, env, ep, 1.0)  # a decision: the state itself
+    drive.draw_frame(ax, env, ep, 1.0)                          # a decision: the state itself
     state = ep.states[1]
     s_e = _rel_s(env, ep.s0, state.ego.s[0])
     assert np.allclose(_centre(_by_gid(ax.patches, "ego")), (s_e, float(state.ego.d[0])), atol=1e-3)
@@ -322,7 +300,7 @@ def test_gif_frames_put_everyone_where_the_states_are(tmp_path):
         if lo < s < hi:
             assert np.allclose(_centre(_by_gid(ax.patches, f"vehicle-{j}")), (s, float(tr.d[j, 0])), atol=1e-3)
     ax.clear()
-    drive.draw_frame(ax, env, ep, 0.5)  # between two: the ego on its tick trace
+    drive.draw_frame(ax, env, ep, 0.5)                          # between two: the ego on its tick trace
     k = int(np.argmin(np.abs(ep.t - 0.5)))
     assert np.allclose(_centre(_by_gid(ax.patches, "ego")), (ep.s[k], ep.d[k]), atol=1e-3)
     _not_blank(fig)
@@ -337,30 +315,21 @@ def test_gif_frames_put_everyone_where_the_states_are(tmp_path):
 
 def test_gif_command_refuses_bad_input_in_one_line(tmp_path, capsys):
     from jaxfrenet.render.__main__ import main
-
-    for args, expected in (
-        (["gif"], "needs a run directory"),
-        (["gof", "x"], "unknown command 'gof'"),
-        (["gif", str(tmp_path)], "is not a run directory"),
-        (["gif", str(tmp_path), "baseline=fast"], "bad value 'fast' for baseline"),
-        (["gif", str(tmp_path), "scenario=case9"], "bad value 'case9' for scenario"),
-        (["gif", str(tmp_path), "secnds=3"], "unknown key 'secnds'"),
-    ):
+    for args, expected in ((["gif"], "needs a run directory"), (["gof", "x"], "unknown command 'gof'"),
+                           (["gif", str(tmp_path)], "is not a run directory"),
+                           (["gif", str(tmp_path), "baseline=fast"], "bad value 'fast' for baseline"),
+                           (["gif", str(tmp_path), "scenario=case9"], "bad value 'case9' for scenario"),
+                           (["gif", str(tmp_path), "secnds=3"], "unknown key 'secnds'")):
         assert main(args) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and expected in err, err
-    out = subprocess.run(
-        [sys.executable, "-m", "jaxfrenet.render", "gif", str(tmp_path / "none")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    out = subprocess.run([sys.executable, "-m", "jaxfrenet.render", "gif", str(tmp_path / "none")],
+                         capture_output=True, text=True, timeout=300)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not a run directory" in out.stderr
 
 
 def test_figures_command_names_the_missing_run_in_one_line(capsys):
     from benchmarks import figures as bench
-
     assert bench.main(["ddpg=/no/such/run", "only=gif"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "gif needs a trained run" in err and "ddpg=" in err

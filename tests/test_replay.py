@@ -1,5 +1,4 @@
 """Replay buffer: ring wrap-around against a NumPy reference, sampling only filled slots, memory."""
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,9 +30,8 @@ class NumpyRing:
             self.size = min(self.size + 1, len(self.ids))
 
 
-@pytest.mark.parametrize(
-    "capacity, n", [(8, 4), (6, 4), (12, 3), (7, 7)], ids=["contiguous", "scatter", "contiguous-3", "one-add-fills"]
-)
+@pytest.mark.parametrize("capacity, n", [(8, 4), (6, 4), (12, 3), (7, 7)],
+                         ids=["contiguous", "scatter", "contiguous-3", "one-add-fills"])
 def test_wraps_around_like_a_numpy_ring(capacity, n):
     buf = replay.init(_example(), capacity)
     ref = NumpyRing(capacity)
@@ -51,27 +49,27 @@ def test_explicit_wrap_contents():
     buf = replay.init(_example(), 6)
     buf = replay.add(buf, _batch([1, 2, 3, 4]))
     assert int(buf.size) == 4 and int(buf.position) == 4
-    buf = replay.add(buf, _batch([5, 6, 7, 8]))  # crosses the end: 5, 6 at the tail, 7, 8 at the head
+    buf = replay.add(buf, _batch([5, 6, 7, 8]))        # crosses the end: 5, 6 at the tail, 7, 8 at the head
     np.testing.assert_array_equal(np.asarray(buf.data["id"]), [7, 8, 3, 4, 5, 6])
     assert int(buf.size) == 6 and int(buf.position) == 2
 
 
 def test_samples_only_filled_slots_and_uniformly():
     buf = replay.init(_example(), 64)
-    buf = replay.add(buf, _batch(np.arange(1, 9)))  # 8 of 64 slots filled; the rest hold id 0
+    buf = replay.add(buf, _batch(np.arange(1, 9)))     # 8 of 64 slots filled; the rest hold id 0
     out = jax.jit(replay.sample, static_argnums=2)(buf, jax.random.key(0), 4000)
     ids = np.asarray(out["id"])
     assert ids.min() >= 1 and ids.max() <= 8, "sampled an unfilled slot"
     counts = np.bincount(ids, minlength=9)[1:]
     # 500 expected per id; binomial sd ~21, so +-100 fails only for a biased sampler.
     assert np.all(np.abs(counts - 500) < 100), counts
-    np.testing.assert_array_equal(np.asarray(out["obs"][:, 0]), ids)  # rows stay whole
+    np.testing.assert_array_equal(np.asarray(out["obs"][:, 0]), ids)   # rows stay whole
 
 
 def test_sampling_after_wrap_covers_the_whole_ring():
     buf = replay.init(_example(), 8)
     for k in range(3):
-        buf = replay.add(buf, _batch(np.arange(4 * k, 4 * k + 4) + 1))  # ids 5..12 survive
+        buf = replay.add(buf, _batch(np.arange(4 * k, 4 * k + 4) + 1))   # ids 5..12 survive
     ids = np.asarray(replay.sample(buf, jax.random.key(1), 2000)["id"])
     assert set(ids.tolist()) == set(range(5, 13))
 
@@ -81,14 +79,14 @@ def test_slots_name_the_env_of_contiguous_adds():
     one row of n envs (capacity a multiple of n, after wrapping) slot i holds env i % n."""
     n, capacity = 4, 12
     buf = replay.init(_example(), capacity)
-    for k in range(5):  # wraps once: ids encode (add k, env e)
+    for k in range(5):                                  # wraps once: ids encode (add k, env e)
         buf = replay.add(buf, _batch(10 * np.arange(k, k + 1).repeat(n) + np.arange(n) + 1))
     out, slots = jax.jit(replay.sample_with_slots, static_argnums=2)(buf, jax.random.key(2), 500)
     ids, slots = np.asarray(out["id"]), np.asarray(slots)
     np.testing.assert_array_equal(ids, np.asarray(buf.data["id"])[slots])
     np.testing.assert_array_equal((ids - 1) % 10, slots % n)
     assert set(slots.tolist()) == set(range(capacity))
-    same = replay.sample(buf, jax.random.key(2), 500)  # the same draw as sample's
+    same = replay.sample(buf, jax.random.key(2), 500)   # the same draw as sample's
     np.testing.assert_array_equal(np.asarray(same["id"]), ids)
 
 
@@ -101,7 +99,7 @@ def test_float16_storage_round_trip_and_upcast():
     got = replay.as_float32(jax.tree.map(lambda d: d[:2], buf.data))
     assert got["obs"].dtype == jnp.float32
     # float16 keeps 11 significant bits: error <= 2^-12 for |x| <= 1.
-    assert float(jnp.max(jnp.abs(got["obs"] - x))) <= 2.0**-12
+    assert float(jnp.max(jnp.abs(got["obs"] - x))) <= 2.0 ** -12
     np.testing.assert_array_equal(np.asarray(got["reward"]), [1.5, -2.0])
 
 
@@ -124,7 +122,6 @@ def test_bad_sizes_raise():
 
 def test_scan_carry_and_vmap():
     """The buffer is a pytree: it goes through lax.scan as a carry and vmap over seeds."""
-
     def fill(key):
         buf = replay.init(_example(), 8)
 
@@ -142,7 +139,7 @@ def test_scan_carry_and_vmap():
 
 def test_invalid_add_leaves_the_buffer_unchanged():
     buf = replay.add(replay.init(_example(), 6), _batch([1, 2, 3]))
-    for cap in (6, 5):  # contiguous and scatter paths
+    for cap in (6, 5):                                   # contiguous and scatter paths
         b = replay.add(replay.init(_example(), cap), _batch([1, 2, 3]))
         b2 = replay.add(b, _batch([7, 8, 9]), valid=jnp.asarray(False))
         assert int(b2.position) == 3 and int(b2.size) == 3
@@ -158,7 +155,7 @@ def nstep_reference(rewards, terminated, truncated, n, gamma):
         for t in range(T - n + 1):
             ret, disc = 0.0, 0.0
             for k in range(n):
-                ret += gamma**k * rewards[t + k, b]
+                ret += gamma ** k * rewards[t + k, b]
                 end = terminated[t + k, b] or truncated[t + k, b]
                 if end or k == n - 1:
                     disc = 0.0 if terminated[t + k, b] else gamma ** (k + 1)
@@ -175,8 +172,8 @@ def test_nstep_transitions_match_brute_force(n, paired):
     rewards = rng.normal(size=(T, B)).astype(np.float32)
     terminated = rng.uniform(size=(T, B)) < 0.15
     truncated = (rng.uniform(size=(T, B)) < 0.15) & ~terminated
-    obs = np.arange(T * B, dtype=np.float32).reshape(T, B, 1)  # obs id = 5 t + b
-    final_obs = 1000 + obs  # "final_obs" of step t
+    obs = np.arange(T * B, dtype=np.float32).reshape(T, B, 1)          # obs id = 5 t + b
+    final_obs = 1000 + obs                                              # "final_obs" of step t
     example = replay.transition_example((1,), jnp.float32, (), jnp.int32)
     pair = lambda o: (o, jnp.concatenate([o, -o], axis=-1)) if paired else o
     if paired:
@@ -186,16 +183,9 @@ def test_nstep_transitions_match_brute_force(n, paired):
     push = jax.jit(replay.nstep_push, static_argnums=7)
     ref = nstep_reference(rewards, terminated, truncated, n, gamma)
     for t in range(T):
-        window, tr, valid = push(
-            window,
-            pair(jnp.asarray(obs[t])),
-            jnp.full((B,), t, jnp.int32),
-            jnp.asarray(rewards[t]),
-            pair(jnp.asarray(final_obs[t])),
-            jnp.asarray(terminated[t]),
-            jnp.asarray(terminated[t] | truncated[t]),
-            gamma,
-        )
+        window, tr, valid = push(window, pair(jnp.asarray(obs[t])), jnp.full((B,), t, jnp.int32),
+                                 jnp.asarray(rewards[t]), pair(jnp.asarray(final_obs[t])),
+                                 jnp.asarray(terminated[t]), jnp.asarray(terminated[t] | truncated[t]), gamma)
         assert bool(valid) == (t >= n - 1)
         if t < n - 1:
             continue

@@ -1,5 +1,4 @@
 """Track geometry: unit speed, curvature, continuity, closure and the Frenet round trip."""
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -63,7 +62,7 @@ def test_frenet_round_trip_within_a_centimetre_on_bends():
     kappa = np.asarray(LOOP.seg_kappa)
     starts, lens = np.asarray(LOOP.seg_s0), np.asarray(LOOP.seg_len)
     s_list = []
-    for i in np.nonzero(kappa != 0)[0]:  # every bend, the 75 m ones included
+    for i in np.nonzero(kappa != 0)[0]:          # every bend, the 75 m ones included
         s_list.append(starts[i] + rng.uniform(0.5, lens[i] - 0.5, 400))
     s = np.concatenate(s_list).astype(np.float32)
     d = rng.uniform(-5.25, 8.75, s.shape).astype(np.float32)

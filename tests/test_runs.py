@@ -1,5 +1,4 @@
 """Run-directory files: checkpoint format versions, the software record, concurrent writers, killed writers."""
-
 import dataclasses
 import json
 import random
@@ -27,10 +26,10 @@ def _with_header(path, **changes):
     """Rewrites a checkpoint's JSON header with ``changes`` (the payload and its checksum untouched)."""
     blob = path.read_bytes()
     start = len(R.MAGIC) + 8
-    n = int.from_bytes(blob[len(R.MAGIC) : start], "little")
-    header = {**json.loads(blob[start : start + n]), **changes}
+    n = int.from_bytes(blob[len(R.MAGIC):start], "little")
+    header = {**json.loads(blob[start:start + n]), **changes}
     head = json.dumps(header).encode()
-    path.write_bytes(R.MAGIC + len(head).to_bytes(8, "little") + head + blob[start + n :])
+    path.write_bytes(R.MAGIC + len(head).to_bytes(8, "little") + head + blob[start + n:])
 
 
 def test_checkpoint_round_trip_records_the_software_that_wrote_it(tmp_path):
@@ -61,7 +60,7 @@ def test_two_writers_of_one_file_never_fail_and_leave_a_complete_file(tmp_path):
         for i in range(100):
             try:
                 R.atomic_write(path, json.dumps({"tag": tag, "i": i, "pad": "x" * 4096}))
-            except Exception as e:  # any failure is the finding
+            except Exception as e:        # any failure is the finding
                 errors.append(e)
 
     threads = [threading.Thread(target=write, args=(t,)) for t in ("a", "b")]
@@ -74,16 +73,12 @@ def test_two_writers_of_one_file_never_fail_and_leave_a_complete_file(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
-@pytest.mark.parametrize(
-    "text, message",
-    [
-        (None, "is not a run directory"),
-        ("", "an empty or foreign file"),
-        ("42\n", "not valid YAML: Invalid loaded object type: int"),
-        ("algo_name: ppo\nenv: {preset: paper}\nnot_a_key: 1\n", "does not fit this version's schema"),
-        ("algo_name: [unclosed\n", "is not valid YAML"),
-    ],
-)
+@pytest.mark.parametrize("text, message", [
+    (None, "is not a run directory"), ("", "an empty or foreign file"),
+    ("42\n", "not valid YAML: Invalid loaded object type: int"),
+    ("algo_name: ppo\nenv: {preset: paper}\nnot_a_key: 1\n", "does not fit this version's schema"),
+    ("algo_name: [unclosed\n", "is not valid YAML"),
+])
 def test_a_bad_saved_config_is_named_when_an_agent_is_loaded(tmp_path, text, message):
     if text is not None:
         (tmp_path / "config.yaml").write_text(text)
@@ -127,15 +122,9 @@ _WRITER = textwrap.dedent("""
 
 def _state(k: int):
     """Checkpoint k of the fault-injection test: a runner-state-like pytree of about 4 MB, a function of k."""
-    return {
-        "params": {
-            "w": np.arange(1 << 20, dtype=np.float32) * np.float32(1e-3) + np.float32(k),
-            "b": np.full((64,), k, np.int32),
-        },
-        "key": jax.random.split(jax.random.key(k), 4),
-        "step": np.int32(k),
-        "done": np.arange(8) < k % 8,
-    }
+    return {"params": {"w": np.arange(1 << 20, dtype=np.float32) * np.float32(1e-3) + np.float32(k),
+                       "b": np.full((64,), k, np.int32)},
+            "key": jax.random.split(jax.random.key(k), 4), "step": np.int32(k), "done": np.arange(8) < k % 8}
 
 
 def _assert_is_state(state, k: int):
@@ -151,15 +140,11 @@ def _assert_is_state(state, k: int):
 
 @pytest.mark.parametrize("tries", [3, pytest.param(20, marks=pytest.mark.slow)])
 def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_last_checkpoint(tmp_path, tries):
-    rng = random.Random(27)  # the kill delays are reproducible
+    rng = random.Random(27)                        # the kill delays are reproducible
     run_dir, last_saved, stale = tmp_path / "run", -1, 0
     for t in range(tries):
-        proc = subprocess.Popen(
-            [sys.executable, "-c", _WRITER, str(run_dir), str(Path(__file__).parent)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(run_dir), str(Path(__file__).parent)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         ready = proc.stdout.readline().split()
         assert ready[:1] == ["ready"], (ready, proc.stderr.read() if proc.poll() is not None else "")
         # The writer resumed from the last complete checkpoint and the killed writer's temporaries are gone.
@@ -168,7 +153,7 @@ def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_la
         lines = []
         reader = threading.Thread(target=lambda: lines.extend(proc.stdout))
         reader.start()
-        time.sleep(rng.uniform(0.0, 0.8))  # seconds: several ~4 MB writes, so kills land in every phase
+        time.sleep(rng.uniform(0.0, 0.8))          # seconds: several ~4 MB writes, so kills land in every phase
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         reader.join()
@@ -187,7 +172,7 @@ def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_la
         best = run_dir / "checkpoints" / "best.jfc"
         if best.exists():
             state, meta = R.load_checkpoint(best, _state(0))
-            assert meta["chunk"] <= last_saved  # a separate file: it may lag when kills land between the two
+            assert meta["chunk"] <= last_saved     # a separate file: it may lag when kills land between the two
             _assert_is_state(state, meta["chunk"])
     print(f"{tries} kills, {stale} temporaries left by them, {last_saved + 1} checkpoints written")
 
@@ -204,23 +189,15 @@ PREDATED_WITH_TODAYS_DEFAULT = {
     "425d4b9": set(),
     "8216f6c": {
         # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
-        "env.realism",
-        "env.tracking",
-        "env.params.driver_spread",
-        "env.params.cut_in_rate",
-        "env.params.cut_in_gap_min",
-        "env.params.cut_in_gap_max",
+        "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
+        "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
         # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
-        "select_by",
-        "validations",
-        "hang_after_s",
+        "select_by", "validations", "hang_after_s",
         # PPO's option defaults to off, the old rollout.
         "algo.bootstrap_at_goal",
         # DDPG's: read only with a demonstrator or the state critic, which the legacy demo=none and
         # critic_input=observation turn off.
-        "algo.bc_weight",
-        "algo.demo_fraction",
-        "algo.state_critic_hidden",
+        "algo.bc_weight", "algo.demo_fraction", "algo.state_critic_hidden",
     },
 }
 
@@ -229,7 +206,7 @@ def _flat(tree, prefix="") -> dict:
     """A nested config container as ``{"a.b.c": leaf}``."""
     if isinstance(tree, dict):
         return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
-    return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}  # a YAML list is a tuple field
+    return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}     # a YAML list is a tuple field
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in FIXTURES.iterdir() if p.is_dir()))
@@ -241,9 +218,8 @@ def test_a_run_dir_of_an_earlier_format_loads_with_its_config_and_acts_as_it_did
     algo = saved["algo_name"]
     # An earlier version's flat algo.<encoder field> is algo.encoder.<field> today.
     encoder = {f.name for f in dataclasses.fields(EncoderConfig)}
-    saved = {
-        (f"algo.encoder.{k[5:]}" if k[5:] in encoder and k.startswith("algo.") else k): v for k, v in saved.items()
-    }
+    saved = {(f"algo.encoder.{k[5:]}" if k[5:] in encoder and k.startswith("algo.") else k): v
+             for k, v in saved.items()}
     policy, env, params, cfg = R.load_agent(run_dir)
     now = _flat(OmegaConf.to_container(cfg))
     assert {k: now.get(k, "(missing)") for k in saved if now.get(k, "(missing)") != saved[k]} == {}
@@ -251,12 +227,10 @@ def test_a_run_dir_of_an_earlier_format_loads_with_its_config_and_acts_as_it_did
     predated = set(now) - set(saved)
     assert {k: now[k] for k in predated & set(legacy) if now[k] != legacy[k]} == {}
     unreviewed = predated - set(legacy) - PREDATED_WITH_TODAYS_DEFAULT[name.rsplit("-", 1)[1]]
-    assert not unreviewed, (
-        f"{name}'s config.yaml predates {sorted(unreviewed)}: give each a LEGACY_DEFAULTS "
-        "entry, or list it in PREDATED_WITH_TODAYS_DEFAULT if today's default does what "
-        "the old version did"
-    )
+    assert not unreviewed, (f"{name}'s config.yaml predates {sorted(unreviewed)}: give each a LEGACY_DEFAULTS "
+                            "entry, or list it in PREDATED_WITH_TODAYS_DEFAULT if today's default does what "
+                            "the old version did")
     obs, want = np.load(run_dir / "obs.npy"), np.load(run_dir / "actions.npy")
     got = np.asarray(policy(None, jnp.asarray(obs), jax.random.key(0)))
     assert got.dtype == want.dtype and got.shape == want.shape
-    np.testing.assert_array_equal(got, want)  # bit-identical: the same parameters, the same network
+    np.testing.assert_array_equal(got, want)          # bit-identical: the same parameters, the same network

@@ -1,5 +1,4 @@
 """jaxfrenet.env.scenarios: the seeded and the named scenario sets."""
-
 import jax
 import numpy as np
 
@@ -7,7 +6,6 @@ import numpy as np
 def test_a_seeded_scenario_set_is_the_same_for_the_same_seed_only():
     from jaxfrenet.env.highway import HighwayEnv
     from jaxfrenet.evaluate import scenario_set
-
     env = HighwayEnv("paper")
     params = env.default_params
     s7a, s7b, s8 = (scenario_set(env, params, n, 16)[1] for n in ("seed:7", "seed:7", "seed:8"))

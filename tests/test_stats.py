@@ -1,5 +1,4 @@
 """jaxfrenet.stats against closed forms, exhaustive enumeration and invariants."""
-
 import itertools
 
 import numpy as np
@@ -56,14 +55,9 @@ def test_paired_interval_matches_the_enumerated_bootstrap_on_a_tiny_set():
 def test_stratified_interval_matches_the_enumerated_two_level_bootstrap():
     """2 seeds x 4 scenarios: every (seed draw, scenario draw) pair, 2**2 * 4**4 of them, enumerated."""
     rng = np.random.default_rng(2)
-    x = rng.normal(60, 10, size=(2, 4)) + np.array([[0.0], [6.0]])  # a seed effect
-    every = np.array(
-        [
-            x[list(r)][:, list(c)].mean()
-            for r in itertools.product(range(2), repeat=2)
-            for c in itertools.product(range(4), repeat=4)
-        ]
-    )
+    x = rng.normal(60, 10, size=(2, 4)) + np.array([[0.0], [6.0]])       # a seed effect
+    every = np.array([x[list(r)][:, list(c)].mean() for r in itertools.product(range(2), repeat=2)
+                      for c in itertools.product(range(4), repeat=4)])
     lo_exact, hi_exact = _exact_quantiles(every, (0.025, 0.975))
     iv = S.interval(x, num_resamples=200_000)
     assert iv.low == pytest.approx(lo_exact, abs=0.03 * every.std())
@@ -95,7 +89,7 @@ def test_permutation_test_matches_every_sign_pattern():
     d = a - b
     signs = np.array(list(itertools.product((1.0, -1.0), repeat=12)))
     exact = np.mean(np.abs(signs @ d) >= abs(d.sum()) - 1e-9)
-    assert S.paired_permutation_test(a, b) == pytest.approx(exact)  # enumerated (n <= 16)
+    assert S.paired_permutation_test(a, b) == pytest.approx(exact)          # enumerated (n <= 16)
     mc = S.paired_permutation_test(a, b, num_permutations=100_000, exact_below=0)
     assert mc == pytest.approx(exact, abs=0.006)
 

@@ -4,7 +4,6 @@ The sweep's members must be the runs the same hyper-parameters and seeds
 train alone, its run directory must rank the configurations, and bad sweeps
 must exit 2 with one line.
 """
-
 import csv
 import io
 import json
@@ -13,30 +12,20 @@ import types
 import jax
 import numpy as np
 import pytest
-from conftest import assert_one_line_error
 from omegaconf import OmegaConf
-from test_train import train
 
 from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet import runs as R
 from jaxfrenet import train as T
 from jaxfrenet.training.safety import Watchdog
+from conftest import assert_one_line_error
+from test_train import train
 
 # 6 updates of 16 envs x 8 steps in 2 chunks; no validation or evaluation: the sweep's own paths only.
-TINY = [
-    "algo=ppo",
-    "num_envs=16",
-    "algo.num_steps=8",
-    "algo.num_minibatches=2",
-    "total_timesteps=768",
-    "chunk_updates=3",
-    "eval_scenarios=0",
-    "validation_scenarios=0",
-    "progress=false",
-    "tensorboard=false",
-    "checkpoint_every_s=0",
-]
+TINY = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=768",
+        "chunk_updates=3", "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false",
+        "checkpoint_every_s=0"]
 SWEEP = ["sweep.algo.learning_rate=[3e-4,1e-3]", "num_seeds=2"]
 
 
@@ -74,14 +63,8 @@ def test_a_sweep_writes_one_run_with_a_ranked_table_per_configuration(swept):
     assert "| rank | config | learning_rate | return | success |" in stdout
     assert sum(line.startswith("| ") and "cfg" in line for line in stdout.splitlines()) == 2
     rows = list(csv.DictReader(io.StringIO((run_dir / "metrics.csv").read_text())))
-    for col in (
-        "episode_return",
-        "episode_return_cfg0",
-        "episode_return_cfg1",
-        "episode_return_cfg1_seed1",
-        "success_rate_cfg0_seed0",
-        "value_loss_cfg1",
-    ):
+    for col in ("episode_return", "episode_return_cfg0", "episode_return_cfg1", "episode_return_cfg1_seed1",
+                "success_rate_cfg0_seed0", "value_loss_cfg1"):
         assert col in rows[0], list(rows[0])
     # Each configuration's optimiser ran at its own (annealed) learning rate.
     for r in rows:
@@ -97,7 +80,7 @@ def test_each_member_is_the_run_its_hyper_parameters_and_seed_train_alone(swept,
     single = tmp_path / "single"
     T.run([*TINY, "algo.learning_rate=1e-3", "seed=1", f"run_dir={single}"], out=io.StringIO())
     sweep, alone = _params(run_dir), _params(single)
-    member = 1 * 2 + 1  # configuration 1 (1e-3), seed 1: configuration-major
+    member = 1 * 2 + 1                        # configuration 1 (1e-3), seed 1: configuration-major
     for a, b in zip(jax.tree.leaves(sweep), jax.tree.leaves(alone)):
         np.testing.assert_allclose(np.asarray(a[member]), np.asarray(b[0]), rtol=2e-4, atol=2e-6)
     # ... and the members differ: other seed, other learning rate.
@@ -108,7 +91,7 @@ def test_each_member_is_the_run_its_hyper_parameters_and_seed_train_alone(swept,
 @pytest.mark.slow
 def test_one_member_loads_as_an_agent_but_evaluate_does_not_pool_the_configurations(swept):
     run_dir, _ = swept
-    policy, env, params, cfg = R.load_agent(run_dir, which="last", seed_index=3)  # configuration 1, seed 1
+    policy, env, params, cfg = R.load_agent(run_dir, which="last", seed_index=3)     # configuration 1, seed 1
     assert callable(policy)
     with pytest.raises(R.CheckpointError, match="trained 4 member"):
         R.load_agent(run_dir, which="last", seed_index=4)
@@ -131,30 +114,24 @@ def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize(
-    "args, expected",
-    [
-        (["sweep.algo.num_minibatches=[2,4]"], "sweep.algo.num_minibatches changes the program's shape or structure"),
-        (["sweep.algo.lerning_rate=[1e-3]"], "did you mean sweep.algo.learning_rate?"),
-        # Known only once traced: PPO builds its network from log_std_init as a Python float.
-        (["sweep.algo.log_std_init=[0,-0.5]"], "sweep.algo.log_std_init changes the program's shape or structure"),
-    ],
-)
+@pytest.mark.parametrize("args, expected", [
+    (["sweep.algo.num_minibatches=[2,4]"], "sweep.algo.num_minibatches changes the program's shape or structure"),
+    (["sweep.algo.lerning_rate=[1e-3]"], "did you mean sweep.algo.learning_rate?"),
+    # Known only once traced: PPO builds its network from log_std_init as a Python float.
+    (["sweep.algo.log_std_init=[0,-0.5]"], "sweep.algo.log_std_init changes the program's shape or structure"),
+])
 def test_a_sweep_the_program_cannot_vary_exits_2_with_one_line(args, expected, tmp_path):
     assert_one_line_error(train([*TINY, *args, f"run_dir={tmp_path / 'run'}"]), expected)
 
 
-@pytest.mark.parametrize(
-    "args, expected",
-    [
-        (["sweep.algo.learning_rate=[]"], "empty list for sweep.algo.learning_rate"),
-        (["sweep.algo.learning_rate=3e-4"], "a sweep takes a list of values"),
-        (["sweep.algo.learning_rate=[fast]"], "expected numbers"),
-        (["sweep.learning_rate=[1e-3]"], "did you mean sweep.algo.learning_rate?"),
-        (["sweep.algo.anneal_lr=[true,false]"], "(a bool field); sweep it with separate runs"),
-        (["sweep.algo.learning_rate=[1e-3,-1]"], "configuration learning_rate=-1): learning_rate=-1.0 must be > 0"),
-    ],
-)
+@pytest.mark.parametrize("args, expected", [
+    (["sweep.algo.learning_rate=[]"], "empty list for sweep.algo.learning_rate"),
+    (["sweep.algo.learning_rate=3e-4"], "a sweep takes a list of values"),
+    (["sweep.algo.learning_rate=[fast]"], "expected numbers"),
+    (["sweep.learning_rate=[1e-3]"], "did you mean sweep.algo.learning_rate?"),
+    (["sweep.algo.anneal_lr=[true,false]"], "(a bool field); sweep it with separate runs"),
+    (["sweep.algo.learning_rate=[1e-3,-1]"], "configuration learning_rate=-1): learning_rate=-1.0 must be > 0"),
+])
 def test_bad_sweeps_are_named_before_anything_is_traced(args, expected):
     with pytest.raises(C.ConfigError) as e:
         C.parse(["algo=ppo", *args])
@@ -174,20 +151,11 @@ def test_a_validated_sweep_ranks_by_validation_and_scores_every_member(tmp_path)
     run_dir = tmp_path / "run"
     args = [a for a in TINY if not a.startswith(("eval_scenarios", "validation_scenarios"))]
     # Validation and development sets of one size: one compiled evaluator serves both.
-    out = train(
-        [
-            *args,
-            "eval_scenarios=8",
-            "validation_scenarios=8",
-            "validations=2",
-            "sweep.algo.ent_coef=[0,0.01]",
-            "num_seeds=2",
-            f"run_dir={run_dir}",
-        ]
-    )
+    out = train([*args, "eval_scenarios=8", "validation_scenarios=8", "validations=2",
+                 "sweep.algo.ent_coef=[0,0.01]", "num_seeds=2", f"run_dir={run_dir}"])
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert len(summary["evaluation"]["per_seed"]) == 4  # every member scored
+    assert len(summary["evaluation"]["per_seed"]) == 4              # every member scored
     sweep = summary["sweep"]
     assert sweep["ranked_by"] == "validation val_average (last validated chunk)"
     table = sweep["table"]

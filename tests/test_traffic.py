@@ -1,10 +1,9 @@
 """Traffic sanity: IDM traffic alone never collides and stays within [0, v0]."""
-
 import jax
 import jax.numpy as jnp
 import pytest
-from conftest import folded_rollout, make_env
 
+from conftest import folded_rollout, make_env
 from jaxfrenet.sim.collision import pairwise_overlap
 
 
@@ -19,17 +18,12 @@ def test_idm_traffic_never_collides_over_1000_ticks_in_1024_scenarios():
     def fold(worst, out):
         obs, state, r, te, tr, info = out
         t = state.traffic
-        overlap = jax.vmap(lambda s, d, ln, w, a: pairwise_overlap(s, d, ln, w, a, env.road.length), in_axes=-1)(
-            t.s, t.d, t.length, t.width, t.active
-        )
+        overlap = jax.vmap(lambda s, d, ln, w, a: pairwise_overlap(s, d, ln, w, a, env.road.length),
+                           in_axes=-1)(t.s, t.d, t.length, t.width, t.active)
         too_fast = jnp.where(t.active, t.v - t.v0, -jnp.inf).max()
         too_slow = jnp.where(t.active, -t.v, -jnp.inf).max()
-        return (
-            worst[0] + overlap.any(axis=(1, 2)).sum(),
-            jnp.maximum(worst[1], too_fast),
-            jnp.maximum(worst[2], too_slow),
-            worst[3] + info["collision"].sum(),
-        )
+        return (worst[0] + overlap.any(axis=(1, 2)).sum(), jnp.maximum(worst[1], too_fast),
+                jnp.maximum(worst[2], too_slow), worst[3] + info["collision"].sum())
 
     init = (jnp.int32(0), -jnp.inf, -jnp.inf, jnp.int32(0))
     run = folded_rollout(env, p, n, 1000, lambda k: jnp.zeros(n, jnp.int32), fold, init)

@@ -3,13 +3,12 @@
 Every run shares the session's persistent XLA compilation cache (conftest.py),
 so the repeated runs of the resume tests compile once.
 """
-
 import csv
 import json
 import os
 import signal
-import struct
 import subprocess
+import struct
 import sys
 import time
 
@@ -17,11 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, optional_extra
-from test_export import check_export
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from conftest import assert_one_line_error, optional_extra
+from test_export import check_export
 from jaxfrenet import xla_flags
 from jaxfrenet.training.runlog import episode_moving_average
 from jaxfrenet.training.safety import HANG_STATUS, RunDirLock, Watchdog
@@ -42,35 +41,23 @@ TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 def _env():
     """The subprocess's environment: the session's compilation cache (inherited), every program cached."""
     env = dict(os.environ)
-    env.update(
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-        PYTHONUNBUFFERED="1",
-    )
+    env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
     return env
 
 
 def train(args, **kw):
-    return subprocess.run(
-        [sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True, env=_env(), timeout=900, **kw
-    )
+    return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
+                          env=_env(), timeout=900, **kw)
 
 
 def test_help_lists_every_key_with_its_default():
     out = train(["--help"])
     assert out.returncode == 0
     text = out.stdout
-    for key in (
-        "num_envs=",
-        "total_timesteps=",
-        "num_seeds=",
-        "resume=",
-        "env.preset='paper'",
-        "env.params.max_steps=100",
-        "algo.learning_rate=",
-        "algo.gamma=",
-        "ddpg-reference       algo.total_timesteps=4500000",
-    ):
+    for key in ("num_envs=", "total_timesteps=", "num_seeds=", "resume=", "env.preset='paper'",
+                "env.params.max_steps=100", "algo.learning_rate=", "algo.gamma=",
+                "ddpg-reference       algo.total_timesteps=4500000"):
         assert key in text, key
     # Every listed key has a meaning, not just a default.
     listed = [ln for ln in text.splitlines() if ln.startswith("  ") and "=" in ln.split()[0]]
@@ -78,24 +65,21 @@ def test_help_lists_every_key_with_its_default():
     assert all(len(ln.split(None, 1)) == 2 for ln in listed), [ln for ln in listed if len(ln.split(None, 1)) < 2]
 
 
-@pytest.mark.parametrize(
-    "args, expected",
-    [
-        (["algo=ppo", "algo.lerning_rate=1e-3"], "did you mean algo.learning_rate"),
-        (["num_env=64"], "did you mean num_envs"),
-        (["algo=pp0"], "unknown algorithm 'pp0': choose one of ppo, a2c, trpo, ddpg, dqn (did you mean ppo?)"),
-        (["num_envs=many"], "bad value 'many' for num_envs: expected int"),
-        (["num_seeds=0"], "num_seeds: must be >= 1"),
-        (["env.preset=paperr"], "choose one of paper, reference (did you mean paper?)"),
-        (["algo=dqn", "env.action_mode=continuous"], "dqn drives the discrete action mode"),
-        (["algo=ppo", "algo.num_minibatches=7"], "num_minibatches"),
-        (["resume=/nonexistent/run"], "does not exist"),
-        (["select_by=averge"], "choose one of auto, average, return, success (did you mean average?)"),
-        (["env.params.max_steps=-5"], "bad env.params.max_steps: must be >= 1, got -5"),
-        (["seed=4294967301"], "must lie in [0, 2**32)"),
-        (["total_timesteps=3000000000"], "overflow the learners' int32 step counters"),
-    ],
-)
+@pytest.mark.parametrize("args, expected", [
+    (["algo=ppo", "algo.lerning_rate=1e-3"], "did you mean algo.learning_rate"),
+    (["num_env=64"], "did you mean num_envs"),
+    (["algo=pp0"], "unknown algorithm 'pp0': choose one of ppo, a2c, trpo, ddpg, dqn (did you mean ppo?)"),
+    (["num_envs=many"], "bad value 'many' for num_envs: expected int"),
+    (["num_seeds=0"], "num_seeds: must be >= 1"),
+    (["env.preset=paperr"], "choose one of paper, reference (did you mean paper?)"),
+    (["algo=dqn", "env.action_mode=continuous"], "dqn drives the discrete action mode"),
+    (["algo=ppo", "algo.num_minibatches=7"], "num_minibatches"),
+    (["resume=/nonexistent/run"], "does not exist"),
+    (["select_by=averge"], "choose one of auto, average, return, success (did you mean average?)"),
+    (["env.params.max_steps=-5"], "bad env.params.max_steps: must be >= 1, got -5"),
+    (["seed=4294967301"], "must lie in [0, 2**32)"),
+    (["total_timesteps=3000000000"], "overflow the learners' int32 step counters"),
+])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert_one_line_error(train(args), expected)
 
@@ -117,10 +101,10 @@ def test_episode_moving_average_matches_the_episodes_in_order():
         if end < 100:
             assert np.isnan(got[t])
             continue
-        first = end - 100  # the window's oldest episode
-        j = int(np.argmax(ended > first))  # the update it ended in
+        first = end - 100                                  # the window's oldest episode
+        j = int(np.argmax(ended > first))                  # the update it ended in
         in_j = ended[j] - first
-        want = (flat[ended[j] : end].sum() + in_j * per_episode[j].mean()) / 100
+        want = (flat[ended[j]:end].sum() + in_j * per_episode[j].mean()) / 100
         np.testing.assert_allclose(got[t], want, rtol=1e-12)
 
 
@@ -156,15 +140,11 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
             val = [float(r["val_average"]) for r in csv.DictReader(f)]
         assert np.isfinite(val[-1]) and np.isfinite(val).sum() == min(15, len(val))
         chunk = int(np.nanargmax(val)) + 1
-        assert summary["best"] == {
-            "chunk": chunk,
-            "of_chunks": len(val),
-            "by": "validation average",
-            "score": [max(v for v in val if np.isfinite(v))],
-        }
+        assert summary["best"] == {"chunk": chunk, "of_chunks": len(val), "by": "validation average",
+                                   "score": [max(v for v in val if np.isfinite(v))]}
         assert ev["chunk"] == chunk
         assert ("evaluation_last" in summary) == (chunk != len(val))
-        check_export(run, tmp_path)  # the deterministic policy, as a jax.export artifact
+        check_export(run, tmp_path)          # the deterministic policy, as a jax.export artifact
     else:
         assert "evaluation" not in summary
         assert summary["best"]["by"] == "training success, then return"
@@ -209,7 +189,7 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
         explore, *_ = R.load_agent(run, "best", deterministic=False)
         noisy = explore(state, obs, jax.random.key(1))
         assert noisy.shape == greedy.shape
-        if algo == "ddpg":  # Gaussian action noise moves every continuous action
+        if algo == "ddpg":        # Gaussian action noise moves every continuous action
             assert not np.allclose(np.asarray(noisy), np.asarray(greedy))
             # A config.yaml without critic_layer_norm is a run from before it existed
             # (no LayerNorm): this run's LayerNorm checkpoint no longer fits it.
@@ -225,7 +205,6 @@ def _state(run):
     path = R.latest_checkpoint(run)
     header, payload = R._read(path)
     from flax import serialization
-
     data = serialization.msgpack_restore(payload)
     return [np.asarray(data[str(i)]) for i in range(len(header["leaves"]))]
 
@@ -238,20 +217,9 @@ def _metrics(run):
 
 
 # Validation at every 2nd of 12 chunks: a resumed run must reproduce those columns and best.jfc too.
-RESUME_ARGS = [
-    "algo=ppo",
-    "num_envs=16",
-    "algo.num_steps=8",
-    "algo.num_minibatches=2",
-    "total_timesteps=1536",
-    "chunk_updates=1",
-    "checkpoint_every_s=0",
-    "eval_scenarios=0",
-    "validation_scenarios=4",
-    "validations=6",
-    "progress=false",
-    "tensorboard=false",
-]
+RESUME_ARGS = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2",
+               "total_timesteps=1536", "chunk_updates=1", "checkpoint_every_s=0", "eval_scenarios=0",
+               "validation_scenarios=4", "validations=6", "progress=false", "tensorboard=false"]
 
 
 @pytest.fixture(scope="module")
@@ -263,13 +231,8 @@ def uninterrupted(tmp_path_factory):
 
 
 def _start(run, *extra):
-    return subprocess.Popen(
-        [sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, *extra, f"run_dir={run}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=_env(),
-    )
+    return subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, *extra, f"run_dir={run}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
 
 
 def _assert_same_run(a, b):
@@ -278,7 +241,7 @@ def _assert_same_run(a, b):
     for x, y in zip(sa, sb):
         np.testing.assert_array_equal(x, y)
     assert _metrics(a) == _metrics(b)
-    with np.load(a / "episodes.npz") as za, np.load(b / "episodes.npz") as zb:  # rewound, then extended
+    with np.load(a / "episodes.npz") as za, np.load(b / "episodes.npz") as zb:   # rewound, then extended
         for k in ("chunk", "episodes", "return_sum"):
             np.testing.assert_array_equal(za[k], zb[k])
     assert "val_average" in (a / "metrics.csv").read_text().splitlines()[0]
@@ -291,8 +254,8 @@ def _assert_same_run(a, b):
 def test_resume_after_ctrl_c_or_sigterm_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, signum, status):
     run = tmp_path / "interrupted"
     p = _start(run)
-    assert p.stdout.readline().startswith("compiling")  # the signal during compilation:
-    p.send_signal(signum)  # the first chunk runs, then a checkpoint
+    assert p.stdout.readline().startswith("compiling")      # the signal during compilation:
+    p.send_signal(signum)                                     # the first chunk runs, then a checkpoint
     out, err = p.communicate(timeout=600)
     assert p.returncode == status, err[-2000:]
     assert "interrupted: checkpoint written" in out and "Traceback" not in err
@@ -309,14 +272,13 @@ def _tensorboard_scalars(run):
     A file that opens with a SessionLog START at step ``s`` purges the steps ``>= s`` read before it.
     """
     from tensorboardX.proto import event_pb2
-
     scalars: dict = {}
     for path in sorted(run.glob("events.out.tfevents.*"), key=lambda p: (p.stat().st_mtime_ns, p.name)):
         data, pos = path.read_bytes(), 0
         while pos + 12 <= len(data):
-            (n,) = struct.unpack("<Q", data[pos : pos + 8])
-            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + n])
-            pos += 12 + n + 4  # length, its CRC, the record, its CRC
+            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            pos += 12 + n + 4                                # length, its CRC, the record, its CRC
             if event.HasField("session_log") and event.session_log.status == event_pb2.SessionLog.START:
                 for steps in scalars.values():
                     for step in [s for s in steps if s >= event.step]:
@@ -345,7 +307,7 @@ def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupt
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     _assert_same_run(uninterrupted, run)
     if tensorboard:
-        assert len(list(run.glob("events.out.tfevents.*"))) == 2  # one per process
+        assert len(list(run.glob("events.out.tfevents.*"))) == 2        # one per process
         lines = (run / "metrics.csv").read_text().splitlines()
         head, rows = lines[0].split(","), [ln.split(",") for ln in lines[1:]]
         steps = [int(float(r[head.index("env_steps")])) for r in rows]
@@ -361,20 +323,15 @@ def test_a_second_run_into_a_live_run_dir_exits_2_at_once(tmp_path):
     """The run dir is locked for the first run's life, its compilation included."""
     run = tmp_path / "live"
     long_run = [a for a in RESUME_ARGS if not a.startswith("total_timesteps=")] + ["total_timesteps=100000000"]
-    first = subprocess.Popen(
-        [sys.executable, "-m", "jaxfrenet.train", *long_run, f"run_dir={run}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=_env(),
-    )
+    first = subprocess.Popen([sys.executable, "-m", "jaxfrenet.train", *long_run, f"run_dir={run}"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
-        assert first.stdout.readline().startswith("compiling")  # the first run holds the lock
+        assert first.stdout.readline().startswith("compiling")       # the first run holds the lock
         for args in ([*RESUME_ARGS, f"run_dir={run}"], [f"resume={run}"]):
             second = train(args)
             assert second.returncode == 2 and "is in use by a live run (pid" in second.stderr, second.stderr
             assert len(second.stderr.strip().splitlines()) == 1
-        t = time.perf_counter()  # the refusal itself, without the interpreter's start
+        t = time.perf_counter()                  # the refusal itself, without the interpreter's start
         with pytest.raises(C.ConfigError, match="is in use by a live run"), RunDirLock(run):
             pass
         assert time.perf_counter() - t < 1.0
@@ -400,13 +357,12 @@ def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     assert len(err.splitlines()) == 1 and "non-finite parameters after chunk 1 (seed index [0])" in err, err
     assert "last good checkpoint is none" in err
     assert R.latest_checkpoint(run) is None and R.best_checkpoint(run) is None
-    assert len((run / "metrics.csv").read_text().splitlines()) == 2  # the chunk that diverged is logged
+    assert len((run / "metrics.csv").read_text().splitlines()) == 2        # the chunk that diverged is logged
 
 
 @pytest.mark.slow
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):
     import shutil
-
     run = tmp_path / "corrupt"
     shutil.copytree(uninterrupted, run)
     last = R.latest_checkpoint(run)
@@ -417,7 +373,7 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
     out = train([f"resume={run}", "progress=false"])
     assert out.returncode == 2
     assert str(last) in out.stderr and "corrupt" in out.stderr and "Traceback" not in out.stderr
-    assert (run / "metrics.csv").read_text() == before  # nothing was overwritten
+    assert (run / "metrics.csv").read_text() == before        # nothing was overwritten
     # The same file through the library: a clear error too.
     with pytest.raises(R.CheckpointError, match="checksum"):
         R.load_checkpoint(last, None)
@@ -432,30 +388,15 @@ def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted):
 @pytest.mark.slow
 def test_two_cpu_devices_train_like_one(tmp_path):
     """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
-    args = [
-        "algo=ppo",
-        "num_envs=16",
-        "algo.num_steps=8",
-        "algo.num_minibatches=2",
-        "total_timesteps=512",
-        "chunk_updates=2",
-        "eval_scenarios=0",
-        "validation_scenarios=0",
-        "progress=false",
-        "tensorboard=false",
-    ]
+    args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
+            "chunk_updates=2", "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false"]
     env = _env()
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     runs = {}
     for n in (1, 2):
         run = tmp_path / f"dev{n}"
-        out = subprocess.run(
-            [sys.executable, "-m", "jaxfrenet.train", *args, f"num_devices={n}", f"run_dir={run}"],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=900,
-        )
+        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args, f"num_devices={n}", f"run_dir={run}"],
+                             capture_output=True, text=True, env=env, timeout=900)
         assert out.returncode == 0, out.stderr[-3000:]
         runs[n] = run
     a, b = _metrics(runs[1]), _metrics(runs[2])
@@ -487,26 +428,12 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
     """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
     every time (all threads parked, 0 % CPU); ``python -m jaxfrenet.train`` switches it off itself,
     so the subprocess gets no flag from the tests."""
-    args = [
-        "algo=dqn",
-        "env.preset=reference",
-        "num_seeds=2",
-        "num_envs=128",
-        "total_timesteps=1280",
-        "eval_scenarios=0",
-        "validation_scenarios=4",
-        "progress=false",
-        "tensorboard=false",
-        f"run_dir={tmp_path / 'run'}",
-    ]
+    args = ["algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128", "total_timesteps=1280",
+            "eval_scenarios=0", "validation_scenarios=4", "progress=false", "tensorboard=false",
+            f"run_dir={tmp_path / 'run'}"]
     try:
-        out = subprocess.run(
-            [sys.executable, "-m", "jaxfrenet.train", *args],
-            capture_output=True,
-            text=True,
-            env=_without_the_scheduler_flag(),
-            timeout=300,
-        )
+        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
+                             env=_without_the_scheduler_flag(), timeout=300)
     except subprocess.TimeoutExpired:
         pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
     assert out.returncode == 0, out.stderr[-3000:]
@@ -524,27 +451,20 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
 def test_the_train_command_sets_the_scheduler_flag_before_jax_starts_and_keeps_the_users_flags():
     """Importing ``jaxfrenet.train`` sets no flag and starts no JAX backend; its ``main`` (run as
     ``python -m`` runs it) then adds the flag first thing, so XLA's CPU backend starts with it."""
-    code = (
-        "import os, runpy, sys\n"
-        "import jaxfrenet.train\n"
-        "from jax._src import xla_bridge\n"
-        "print('@import', xla_bridge.backends_are_initialized(), os.environ.get('XLA_FLAGS', ''))\n"
-        "sys.argv = ['jaxfrenet.train', '--help']\n"
-        "try:\n"
-        "    runpy.run_module('jaxfrenet.train', run_name='__main__', alter_sys=True)\n"
-        "except SystemExit as e:\n"
-        "    print('@status', e.code)\n"
-        "print('@main', os.environ['XLA_FLAGS'])\n"
-    )
+    code = ("import os, runpy, sys\n"
+            "import jaxfrenet.train\n"
+            "from jax._src import xla_bridge\n"
+            "print('@import', xla_bridge.backends_are_initialized(), os.environ.get('XLA_FLAGS', ''))\n"
+            "sys.argv = ['jaxfrenet.train', '--help']\n"
+            "try:\n"
+            "    runpy.run_module('jaxfrenet.train', run_name='__main__', alter_sys=True)\n"
+            "except SystemExit as e:\n"
+            "    print('@status', e.code)\n"
+            "print('@main', os.environ['XLA_FLAGS'])\n")
 
     def run(flags):
-        out = subprocess.run(
-            [sys.executable, "-W", "ignore::RuntimeWarning", "-c", code],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            env={**_env(), "XLA_FLAGS": flags},
-        )
+        out = subprocess.run([sys.executable, "-W", "ignore::RuntimeWarning", "-c", code], capture_output=True,
+                             text=True, timeout=300, env={**_env(), "XLA_FLAGS": flags})
         lines = {ln.split()[0]: ln.split()[1:] for ln in out.stdout.splitlines() if ln.startswith("@")}
         assert lines["@status"] == ["0"], out.stderr[-2000:]
         return lines["@import"], lines["@main"]
@@ -552,8 +472,7 @@ def test_the_train_command_sets_the_scheduler_flag_before_jax_starts_and_keeps_t
     flag = xla_flags.SCHEDULER_FLAG
     assert run("--xla_force_host_platform_device_count=2") == (
         ["False", "--xla_force_host_platform_device_count=2"],
-        ["--xla_force_host_platform_device_count=2", f"{flag}=false"],
-    )
+        ["--xla_force_host_platform_device_count=2", f"{flag}=false"])
     assert run(f"{flag}=true") == (["False", f"{flag}=true"], [f"{flag}=true"])
 
 
@@ -579,17 +498,15 @@ def test_watchdog_names_a_stalled_chunk_and_not_a_busy_one():
     calls = []
     with Watchdog(lambda elapsed, median: calls.append(elapsed), after_s=0.5, factor=5.0, poll_s=0.1) as wd:
         _chunks(wd, [quick, quick, busy])
-        assert not calls  # 1.5 s is > 0.5 s and > 5x the median, but the CPU was busy
+        assert not calls                       # 1.5 s is > 0.5 s and > 5x the median, but the CPU was busy
         t = time.perf_counter()
         _chunks(wd, [lambda: jax.block_until_ready(stalled(jnp.float32(1.0)))])
     assert len(calls) == 1 and 0.5 < calls[0] < time.perf_counter() - t
 
 
 def test_a_hung_run_ends_with_one_line_and_the_resume_command(tmp_path):
-    code = (
-        f"from jaxfrenet.training import safety; "
-        f"safety.end_hung_run(__import__('pathlib').Path({str(tmp_path)!r}), 900, 2.0)"
-    )
+    code = (f"from jaxfrenet.training import safety; "
+            f"safety.end_hung_run(__import__('pathlib').Path({str(tmp_path)!r}), 900, 2.0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == HANG_STATUS == 124
     err = out.stderr.strip()

@@ -1,5 +1,4 @@
 """The tracked vehicle (``jaxfrenet.sim.vehicle``) against closed forms and a float64 NumPy integration."""
-
 import functools
 
 import jax
@@ -28,11 +27,8 @@ def numpy_tick(d, s_dot, d_dot, body, kappa, ref, cmd, car, gains, dt=DT):
     chi_rate = (want - acc * np.sin(chi)) / (vf * np.cos(chi))
     beta_goal = np.arcsin(np.clip(lr * (chi_rate + kappa * s_dot) / vf, -0.95, 0.95))
     goal = np.arctan(L / lr * np.tan(beta_goal))
-    steer = np.clip(
-        steer + np.clip(goal - steer, -car["max_steer_rate"] * dt, car["max_steer_rate"] * dt),
-        -car["max_steer"],
-        car["max_steer"],
-    )
+    steer = np.clip(steer + np.clip(goal - steer, -car["max_steer_rate"] * dt, car["max_steer_rate"] * dt),
+                    -car["max_steer"], car["max_steer"])
     beta = np.arctan(lr / L * np.tan(steer))
 
     def rates(d, psi, v):
@@ -56,7 +52,6 @@ def _jax_tick():
     @jax.jit
     def tick(d, s_dot, d_dot, body, kappa, ref, cmd, car, gains):
         return track_tick(d, s_dot, d_dot, body, kappa, ref, cmd, car, gains, A_MAX, B_MAX, DT)
-
     return tick
 
 
@@ -75,9 +70,8 @@ def _simulate(tick, steps, d0, v0, ref_fn, kappa=0.0, car=CAR, gains=GAINS, cmd=
     out_j, out_n = [], []
     for k in range(steps):
         ref = ref_fn(k * DT)
-        _, d, body, sd, dd, _ = tick(
-            d, sd, dd, body, jnp.float32(kappa), Reference(**ref), jnp.float32(cmd), car_j, gains_j
-        )
+        _, d, body, sd, dd, _ = tick(d, sd, dd, body, jnp.float32(kappa), Reference(**ref), jnp.float32(cmd),
+                                     car_j, gains_j)
         _, nd, nb, nsd, ndd = numpy_tick(nd, nsd, ndd, nb, kappa, ref, cmd, car, gains)
         out_j.append((float(d), float(sd), float(body.steer), float(body.speed)))
         out_n.append((nd, nsd, nb[1], nb[2]))
@@ -87,9 +81,8 @@ def _simulate(tick, steps, d0, v0, ref_fn, kappa=0.0, car=CAR, gains=GAINS, cmd=
 def test_speed_step_matches_the_discrete_closed_form(tick):
     """No lag, no feed-forward: e_k = e_0 (1 - k_v dt)^k exactly for a constant reference speed."""
     car = dict(CAR, accel_lag=1e-9)
-    js, ns = _simulate(
-        tick, 30, 0.0, 10.0, lambda t: dict(s_dot=11.0, s_ddot=0.0, d=0.0, d_dot=0.0, d_ddot=0.0), car=car
-    )
+    js, ns = _simulate(tick, 30, 0.0, 10.0, lambda t: dict(s_dot=11.0, s_ddot=0.0, d=0.0, d_dot=0.0, d_ddot=0.0),
+                       car=car)
     k = np.arange(1, 31)
     closed = 11.0 - 1.0 * (1 - GAINS["speed_gain"] * DT) ** k
     np.testing.assert_allclose(js[:, 3], closed, atol=2e-5)
@@ -111,7 +104,7 @@ def test_speed_ramp_is_tracked_with_lag(tick):
 def test_lateral_step_is_the_critically_damped_closed_form(tick):
     """Straight road, constant speed, a 0.2 m step: e(t) = e_0 (1 + w t) exp(-w t)."""
     gains = dict(GAINS, lateral_bandwidth=1.0)
-    car = dict(CAR, max_steer_rate=10.0)  # no rate limit: the linear law alone
+    car = dict(CAR, max_steer_rate=10.0)        # no rate limit: the linear law alone
     hold = lambda t: dict(s_dot=12.0, s_ddot=0.0, d=0.2, d_dot=0.0, d_ddot=0.0)
     js, ns = _simulate(tick, 80, 0.0, 12.0, hold, car=car, gains=gains)
     np.testing.assert_allclose(js[:, 0], ns[:, 0], atol=1e-5)
@@ -126,9 +119,9 @@ def test_lane_change_ramp_against_numpy_with_rate_limits(tick):
 
     def quintic(t):
         tau = min(t / T, 1.0)
-        d = 3.5 * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)
-        dd = 3.5 * (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T if t < T else 0.0
-        ddd = 3.5 * (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2 if t < T else 0.0
+        d = 3.5 * (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)
+        dd = 3.5 * (30 * tau ** 2 - 60 * tau ** 3 + 30 * tau ** 4) / T if t < T else 0.0
+        ddd = 3.5 * (60 * tau - 180 * tau ** 2 + 120 * tau ** 3) / T ** 2 if t < T else 0.0
         return dict(s_dot=13.0, s_ddot=0.0, d=d, d_dot=dd, d_ddot=ddd)
 
     js, ns = _simulate(tick, 80, 0.0, 13.0, quintic)
@@ -137,8 +130,8 @@ def test_lane_change_ramp_against_numpy_with_rate_limits(tick):
     assert np.all(np.abs(np.diff(steer)) <= CAR["max_steer_rate"] * DT + 1e-6)
     assert np.all(np.abs(steer) <= CAR["max_steer"] + 1e-6)
     want = np.asarray([quintic(DT * k)["d"] for k in range(1, 81)])
-    assert np.max(np.abs(js[:, 0] - want)) < 0.15  # tracking error of the lane change
-    assert abs(js[-1, 0] - 3.5) < 0.01  # settled on the new lane
+    assert np.max(np.abs(js[:, 0] - want)) < 0.15          # tracking error of the lane change
+    assert abs(js[-1, 0] - 3.5) < 0.01                       # settled on the new lane
 
 
 def test_steady_arc_keeps_its_offset(tick):
@@ -152,26 +145,12 @@ def test_steady_arc_keeps_its_offset(tick):
 
 def test_speed_stops_at_zero(tick):
     body = BodyState(psi=jnp.float32(0.0), steer=jnp.float32(0.0), speed=jnp.float32(0.3), accel=jnp.float32(-8.0))
-    ref = Reference(
-        s_dot=jnp.float32(0.0),
-        s_ddot=jnp.float32(-8.0),
-        d=jnp.float32(0.0),
-        d_dot=jnp.float32(0.0),
-        d_ddot=jnp.float32(0.0),
-    )
-    ds, _, new, s_dot, _, _ = tick(
-        jnp.float32(0.0),
-        jnp.float32(0.3),
-        jnp.float32(0.0),
-        body,
-        jnp.float32(0.0),
-        ref,
-        jnp.float32(0.0),
-        VehicleParams(),
-        TrackerParams(),
-    )
+    ref = Reference(s_dot=jnp.float32(0.0), s_ddot=jnp.float32(-8.0), d=jnp.float32(0.0), d_dot=jnp.float32(0.0),
+                    d_ddot=jnp.float32(0.0))
+    ds, _, new, s_dot, _, _ = tick(jnp.float32(0.0), jnp.float32(0.3), jnp.float32(0.0), body, jnp.float32(0.0),
+                                   ref, jnp.float32(0.0), VehicleParams(), TrackerParams())
     assert float(new.speed) == 0.0 and float(s_dot) == 0.0
-    np.testing.assert_allclose(float(ds), 0.5 * 0.3**2 / 8.0, rtol=1e-5)  # the stopping distance v^2 / 2b
+    np.testing.assert_allclose(float(ds), 0.5 * 0.3 ** 2 / 8.0, rtol=1e-5)   # the stopping distance v^2 / 2b
 
 
 # --------------------------------------------------------------------------- in the environment
@@ -189,20 +168,13 @@ def _lane_keeping_error(env, s0, steps, num_envs=4):
     """Max |d| of egos keeping lane 0 at 14 m/s from arc length s0, the traffic parked far away."""
     params = env.default_params.replace(obs_noise=0.0)
     ego = env.ego_from(jnp.full((num_envs,), s0), jnp.zeros(num_envs), jnp.full((num_envs,), 14.0))
-    traffic = env.traffic_from(
-        ego.s,
-        jnp.full((1, num_envs), s0 + 1500.0),
-        jnp.zeros((1, num_envs)),
-        jnp.full((1, num_envs), 14.0),
-        params=params,
-    )
+    traffic = env.traffic_from(ego.s, jnp.full((1, num_envs), s0 + 1500.0), jnp.zeros((1, num_envs)),
+                               jnp.full((1, num_envs), 14.0), params=params)
     _, state = env.state_from(ego, traffic, params)
     # The action that asks for 14 m/s on lane 0's centre over the longest horizon.
     unlerp = lambda x, lo, hi: 2.0 * (x - lo) / (hi - lo) - 1.0
-    keep = jnp.tile(
-        jnp.asarray([unlerp(14.0, params.v_f_min, params.v_f_max), unlerp(0.0, params.d_f_min, params.d_f_max), 1.0]),
-        (num_envs, 1),
-    )
+    keep = jnp.tile(jnp.asarray([unlerp(14.0, params.v_f_min, params.v_f_max),
+                                 unlerp(0.0, params.d_f_min, params.d_f_max), 1.0]), (num_envs, 1))
     worst = 0.0
     for i in range(steps):
         _, state, _, te, tr, info = _compiled_step(env)(jax.random.key(i), state, keep, params)

@@ -1,12 +1,11 @@
 """Gymnasium and Stable-Baselines3 adapters."""
-
 import numpy as np
 import pytest
+
 from conftest import optional_extra
 
-gym = pytest.importorskip(
-    "gymnasium", reason="the Gymnasium adapters need the 'gym' extra: pip install 'jaxfrenet[gym]'"
-)
+gym = pytest.importorskip("gymnasium", reason="the Gymnasium adapters need the 'gym' extra: "
+                                              "pip install 'jaxfrenet[gym]'")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 from gymnasium.wrappers.vector import ClipAction, NormalizeObservation, RecordEpisodeStatistics  # noqa: E402
@@ -50,7 +49,7 @@ def test_seeding_follows_gymnasium():
     env = W.HighwayGymEnv("reference")
     a, _ = env.reset(seed=7)
     b, _ = env.reset(seed=7)
-    c, _ = env.reset()  # no seed: the stream continues
+    c, _ = env.reset()                    # no seed: the stream continues
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     env.reset(seed=7)
@@ -72,7 +71,7 @@ def test_vector_env_spaces_and_same_step_autoreset():
         done = te | tr
         np.testing.assert_array_equal(info["_final_obs"], done)
         np.testing.assert_array_equal(info["_final_info"], done)
-        assert "episode" not in info and "_episode" not in info  # only RecordEpisodeStatistics adds them
+        assert "episode" not in info and "_episode" not in info     # only RecordEpisodeStatistics adds them
         if done.any():
             ended += done.sum()
             # the returned observation is the new episode's first: its 30 rows repeat
@@ -86,9 +85,8 @@ def test_make_vec_builds_the_vector_env(venv):
     assert venv.spec.id == W.ENV_ID and venv.spec.kwargs["vectorization_mode"] == "vector_entry_point"
     assert venv.env.preset == "reference" and venv.params.max_steps == 3 and venv.render_mode == "rgb_array"
     assert venv.action_space.shape == (4, 1)
-    explicit = gym.make_vec(
-        W.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", preset="paper", action_mode="discrete"
-    )
+    explicit = gym.make_vec(W.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                            preset="paper", action_mode="discrete")
     assert isinstance(explicit, W.HighwayVectorEnv) and explicit.num_envs == 2
     assert explicit.single_action_space == gym.spaces.Discrete(3)
     assert explicit.action_space == gym.spaces.MultiDiscrete([3, 3])
@@ -121,22 +119,16 @@ def test_same_step_final_obs_and_final_info(venv):
             assert first_obs_of_an_episode(obs[done])
             assert not np.array_equal(info["final_obs"][done], obs[done])
             assert venv.single_observation_space.contains(info["final_obs"][done][0])
-            assert not info["final_obs"][~done].any()  # zero outside the mask
+            assert not info["final_obs"][~done].any()                 # zero outside the mask
             np.testing.assert_array_equal(lengths[tr & ~te], 3)
         returns[done], lengths[done] = 0.0, 0
-    assert ends >= 8  # two rounds of 3-step episodes
+    assert ends >= 8                                                  # two rounds of 3-step episodes
 
 
 def test_info_layout_matches_sync_vector_env(venv):
     """Gymnasium 1.4 has no vector env checker: compare with SyncVectorEnv over the single env."""
-    sync = gym.make_vec(
-        W.ENV_ID,
-        num_envs=1,
-        vectorization_mode="sync",
-        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
-        preset="reference",
-        params=SHORT,
-    )
+    sync = gym.make_vec(W.ENV_ID, num_envs=1, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}, preset="reference", params=SHORT)
     assert sync.single_observation_space == venv.single_observation_space
     assert sync.single_action_space == venv.single_action_space
 
@@ -145,13 +137,13 @@ def test_info_layout_matches_sync_vector_env(venv):
             assert key in ours, key
             if isinstance(value, dict):
                 check(ours[key], value)
-            elif key != "final_obs":  # SyncVectorEnv: an object array; here one float array
+            elif key != "final_obs":                # SyncVectorEnv: an object array; here one float array
                 assert ours[key].dtype == value.dtype and ours[key].shape[1:] == value.shape[1:], key
 
     venv.reset(seed=0)
     sync.reset(seed=0)
     seen = set()
-    for _ in range(4):  # the episodes end at step 3
+    for _ in range(4):                              # the episodes end at step 3
         action = venv.action_space.sample()
         info = venv.step(action)[-1]
         sync_info = sync.step(action[:1])[-1]
@@ -220,7 +212,7 @@ def test_next_step_autoreset_normalize_observation_and_statistics(venv):
         obs, r, te, tr, info = env.step(env.action_space.sample())
         assert "final_obs" not in info and "final_info" not in info
         np.testing.assert_array_equal(info["_episode_length"], ~resetting)
-        if resetting.any():  # the step after an end resets: first observation, reward 0, no end
+        if resetting.any():       # the step after an end resets: first observation, reward 0, no end
             assert first_obs_of_an_episode(obs[resetting])
             assert not r[resetting].any() and not (te | tr)[resetting].any()
         length = np.where(resetting, 0, length + 1)
@@ -229,7 +221,7 @@ def test_next_step_autoreset_normalize_observation_and_statistics(venv):
         if done.any():
             ends += done.sum()
             np.testing.assert_array_equal(info["episode"]["l"][done], length[done])
-            assert not first_obs_of_an_episode(obs[done])  # the episode's last observation
+            assert not first_obs_of_an_episode(obs[done])            # the episode's last observation
         resetting = done
     assert ends >= 4
 
@@ -247,15 +239,9 @@ def test_next_step_autoreset_normalize_observation_and_statistics(venv):
 def test_invalid_discrete_actions_are_refused():
     env = W.HighwayVectorEnv(num_envs=3, preset="reference", action_mode="discrete")
     env.reset(seed=0)
-    for actions, why in [
-        ([0.0, np.nan, 1.0], r"not finite"),
-        ([0, 1, 3], r"outside \[0, 3\)"),
-        ([-1, 0, 0], "outside"),
-        ([0.0, 1.5, 2.0], "not an integer"),
-        ([np.inf, 0.0, 0.0], "not finite"),
-        ([0, 1], "expected 3"),
-        (["a", "b", "c"], "dtype"),
-    ]:
+    for actions, why in [([0.0, np.nan, 1.0], r"not finite"), ([0, 1, 3], r"outside \[0, 3\)"),
+                         ([-1, 0, 0], "outside"), ([0.0, 1.5, 2.0], "not an integer"),
+                         ([np.inf, 0.0, 0.0], "not finite"), ([0, 1], "expected 3"), (["a", "b", "c"], "dtype")]:
         with pytest.raises(ValueError, match=why):
             env.step(np.array(actions))
     with pytest.raises(ValueError, match=r"sub-env\(s\) \[1\]"):
@@ -272,7 +258,6 @@ def test_stable_baselines3_ppo_trains_on_the_vector_adapter():
     from stable_baselines3.common.evaluation import evaluate_policy
 
     from jaxfrenet.wrappers.sb3 import HighwaySB3VecEnv
-
     venv = HighwaySB3VecEnv(num_envs=16, preset="reference", seed=0)
     model = PPO("MlpPolicy", venv, n_steps=64, batch_size=256, n_epochs=2, seed=0, verbose=0)
     model.learn(total_timesteps=4096)

@@ -14,7 +14,6 @@ step on the whole batch), ``make_train`` and ``make_policy``.  Everything in
     runner_state, metrics = train(jax.random.key(0))
     act = make_policy(runner_state, A2CConfig(), env)       # act(obs [B, 30, 30], key) -> [B, 3]
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -82,12 +81,8 @@ class A2CConfig:
 
 def validate(config: A2CConfig) -> None:
     """Raises ``ValueError`` naming the first field of ``config`` out of range."""
-    onpolicy.validate(
-        config,
-        positive=("learning_rate", "rmsprop_eps", "max_grad_norm"),
-        unit=("rmsprop_alpha",),
-        nonnegative=("ent_coef", "vf_coef"),
-    )
+    onpolicy.validate(config, positive=("learning_rate", "rmsprop_eps", "max_grad_norm"),
+                      unit=("rmsprop_alpha",), nonnegative=("ent_coef", "vf_coef"))
 
 
 def make_learner(config: A2CConfig, env, env_params) -> Learner:
@@ -102,8 +97,7 @@ def make_learner(config: A2CConfig, env, env_params) -> Learner:
     lr = linear_schedule(config.learning_rate, 0.0, num_updates) if config.anneal_lr else config.learning_rate
     tx = optax.chain(
         optax.clip_by_global_norm(config.max_grad_norm),
-        optax.rmsprop(lr, decay=config.rmsprop_alpha, eps=config.rmsprop_eps, eps_in_sqrt=False),
-    )
+        optax.rmsprop(lr, decay=config.rmsprop_alpha, eps=config.rmsprop_eps, eps_in_sqrt=False))
 
     init = onpolicy.make_init(network, env, env_params, num_envs, tx.init)
 
@@ -115,7 +109,7 @@ def make_learner(config: A2CConfig, env, env_params) -> Learner:
         if config.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         pg_loss = -(adv * dist.log_prob(action)).mean()
-        v_loss = ((ret - value) ** 2).mean()  # SB3: F.mse_loss, no 1/2
+        v_loss = ((ret - value) ** 2).mean()      # SB3: F.mse_loss, no 1/2
         entropy = dist.entropy().mean()
         loss = pg_loss + config.vf_coef * v_loss - config.ent_coef * entropy
         return loss, {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy}
@@ -136,15 +130,11 @@ def make_learner(config: A2CConfig, env, env_params) -> Learner:
         old = networks.gaussian(flatten_time(traj.mean, batch_size), runner.params["params"]["log_std"])
         kl = old.kl_divergence(networks.gaussian(new_mean, new_log_std)).mean()
         env_steps = runner.env_steps + batch_size
-        metrics = {
-            **finish_episode_metrics(episodes),
-            **stats,
-            "approx_kl": kl,
-            "grad_norm": optax.tree.norm(grads),
-            "value_mean": traj.value.mean(),
-            "learning_rate": jnp.asarray(lr(runner.update) if callable(lr) else lr, jnp.float32),
-            "env_steps": env_steps,
-        }
+        metrics = {**finish_episode_metrics(episodes), **stats,
+                   "approx_kl": kl, "grad_norm": optax.tree.norm(grads),
+                   "value_mean": traj.value.mean(),
+                   "learning_rate": jnp.asarray(lr(runner.update) if callable(lr) else lr, jnp.float32),
+                   "env_steps": env_steps}
         return RunnerState(params, opt_state, env_state, obs, rng, runner.update + 1, env_steps), metrics
 
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=batch_size)

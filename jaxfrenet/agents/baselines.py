@@ -39,8 +39,8 @@ i.e. the safe driver keeps long gaps, changes lanes only for a clear gain
 without bothering anyone, and prefers gentle trajectories; the agile driver
 tailgates, changes lanes for any gain, and prefers reaching its speed.
 """
-
 from __future__ import annotations
+
 
 import jax.numpy as jnp
 from flax import struct
@@ -57,8 +57,8 @@ __all__ = ["BaselineParams", "safe", "agile", "STYLES", "PERCEPTION", "behaviour
 class BaselineParams:
     """One driving style.  ``grid`` is static (the lattice's sizes)."""
 
-    v0: float = 13.89  # m/s desired speed (the env's target speed)
-    lookahead: float = 1.0  # s, IDM speed target horizon
+    v0: float = 13.89                       # m/s desired speed (the env's target speed)
+    lookahead: float = 1.0                  # s, IDM speed target horizon
     idm: IDMParams = struct.field(default_factory=IDMParams)
     mobil: MOBILParams = struct.field(default_factory=MOBILParams)
     lattice: LatticeParams = struct.field(default_factory=LatticeParams)
@@ -69,16 +69,16 @@ def safe() -> BaselineParams:
     return BaselineParams(
         idm=IDMParams(a_max=1.0, b=1.5, time_headway=2.0, min_gap=4.0),
         mobil=MOBILParams(politeness=0.5, threshold=0.3, b_safe=1.5),
-        lattice=LatticeParams(safety_margin=1.0, w_offset=1.0, w_speed=0.5, w_accel=0.5, w_jerk=0.5, w_yaw_rate=3.0),
-    )
+        lattice=LatticeParams(safety_margin=1.0, w_offset=1.0, w_speed=0.5, w_accel=0.5, w_jerk=0.5,
+                              w_yaw_rate=3.0))
 
 
 def agile() -> BaselineParams:
     return BaselineParams(
         idm=IDMParams(a_max=2.5, b=3.0, time_headway=0.8, min_gap=2.0),
         mobil=MOBILParams(politeness=0.0, threshold=0.05, b_safe=4.0),
-        lattice=LatticeParams(safety_margin=0.3, w_offset=1.0, w_speed=2.0, w_accel=0.05, w_jerk=0.05, w_yaw_rate=0.3),
-    )
+        lattice=LatticeParams(safety_margin=0.3, w_offset=1.0, w_speed=2.0, w_accel=0.05, w_jerk=0.05,
+                              w_yaw_rate=0.3))
 
 
 STYLES = {"safe": safe, "agile": agile}
@@ -89,7 +89,7 @@ def behaviour(env, state, params: BaselineParams):
     """The behaviour planner: ``(v_target [B], target_lane [B] int32)`` for a batched env state."""
     ego, tr = state.ego, state.traffic
     lanes = env.lanes
-    ds = road_lib.delta_s(env.road, ego.s, tr.s)  # [N, B]
+    ds = road_lib.delta_s(env.road, ego.s, tr.s)                       # [N, B]
     dd = tr.d - ego.d
     hl = 0.5 * (tr.length + env.ego_length)
     hw = 0.5 * (tr.width + env.ego_width)
@@ -103,30 +103,18 @@ def behaviour(env, state, params: BaselineParams):
     lane = jnp.clip(lanes.index(ego.d), lanes.min_index, lanes.max_index)
     # MOBIL works on [..., N] arrays: environments first, the other vehicles last.
     T = lambda x: jnp.swapaxes(x, 0, 1)
-    traffic_idm = IDMParams(a_max=T(tr.a_max), b=T(tr.b), time_headway=T(tr.time_headway), min_gap=T(tr.min_gap))
+    traffic_idm = IDMParams(a_max=T(tr.a_max), b=T(tr.b), time_headway=T(tr.time_headway),
+                            min_gap=T(tr.min_gap))
     best_gain = jnp.full(ego.s.shape, -jnp.inf)
     target = lane
     for direction in (1, -1):
         t_lane = lane + direction
         exists = (t_lane >= lanes.min_index) & (t_lane <= lanes.max_index)
         change, gain, _ = evaluate_lane_change(
-            T(ds),
-            T(tr.d),
-            ego.d,
-            t_lane.astype(jnp.float32) * lanes.width,
-            ego.v,
-            T(tr.v),
-            jnp.full_like(ego.s, env.ego_length),
-            T(tr.length),
-            jnp.full_like(ego.s, env.ego_width),
-            T(tr.width),
-            T(tr.active),
-            jnp.full_like(ego.s, params.v0),
-            T(tr.v0),
-            params.idm,
-            traffic_idm,
-            params.mobil,
-        )
+            T(ds), T(tr.d), ego.d, t_lane.astype(jnp.float32) * lanes.width, ego.v, T(tr.v),
+            jnp.full_like(ego.s, env.ego_length), T(tr.length), jnp.full_like(ego.s, env.ego_width),
+            T(tr.width), T(tr.active), jnp.full_like(ego.s, params.v0), T(tr.v0), params.idm,
+            traffic_idm, params.mobil)
         take = change & exists & (gain > best_gain)
         best_gain = jnp.where(take, gain, best_gain)
         target = jnp.where(take, t_lane, target)
@@ -138,34 +126,16 @@ def plan_for(env, state, params: BaselineParams, v_target, target_lane) -> Plan:
     ego, tr = state.ego, state.traffic
     ds = road_lib.delta_s(env.road, ego.s, tr.s)
     others = (ds, tr.d, tr.v, tr.length, tr.width, tr.active)
-    return plan(
-        ego.v,
-        ego.a,
-        ego.d,
-        ego.d_dot,
-        ego.d_ddot,
-        v_target,
-        target_lane,
-        others,
-        env.ego_length,
-        env.ego_width,
-        env.lanes,
-        params.lattice,
-        params.grid,
-    )
+    return plan(ego.v, ego.a, ego.d, ego.d_dot, ego.d_ddot, v_target, target_lane, others,
+                env.ego_length, env.ego_width, env.lanes, params.lattice, params.grid)
 
 
 def to_action(env_params, chosen: Plan):
     """The paper preset's continuous action [B, 3] for a plan's end state."""
     unlerp = lambda x, lo, hi: jnp.clip(2.0 * (x - lo) / (hi - lo) - 1.0, -1.0, 1.0)
-    return jnp.stack(
-        [
-            unlerp(chosen.v_f, env_params.v_f_min, env_params.v_f_max),
-            unlerp(chosen.d_f, env_params.d_f_min, env_params.d_f_max),
-            unlerp(chosen.t_f, env_params.t_f_min, env_params.t_f_max),
-        ],
-        axis=-1,
-    )
+    return jnp.stack([unlerp(chosen.v_f, env_params.v_f_min, env_params.v_f_max),
+                      unlerp(chosen.d_f, env_params.d_f_min, env_params.d_f_max),
+                      unlerp(chosen.t_f, env_params.t_f_min, env_params.t_f_max)], axis=-1)
 
 
 def make_policy(env, env_params, params: BaselineParams | str, perception: str = "exact"):
@@ -182,10 +152,8 @@ def make_policy(env, env_params, params: BaselineParams | str, perception: str =
             raise ValueError(f"unknown baseline style {params!r}; choose one of {sorted(STYLES)}")
         params = STYLES[params]()
     if not env.action_is_trajectory:
-        raise ValueError(
-            "the baselines drive trajectory actions (v_f, d_f, t_f), the paper preset's continuous "
-            f"mode; got preset={env.preset!r}, action_mode={env.action_mode!r}"
-        )
+        raise ValueError("the baselines drive trajectory actions (v_f, d_f, t_f), the paper preset's continuous "
+                         f"mode; got preset={env.preset!r}, action_mode={env.action_mode!r}")
     if params.v0 != float(env_params.v_target):
         params = params.replace(v0=float(env_params.v_target))
 

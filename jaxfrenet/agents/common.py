@@ -19,7 +19,6 @@ trains several seeds at once.
 any environment with that API -- the highway and the probe environments of
 the tests alike.
 """
-
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -29,17 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = [
-    "Learner",
-    "train_from",
-    "trainer",
-    "gae",
-    "no_bootstrap",
-    "polyak",
-    "linear_schedule",
-    "episode_metrics",
-    "EPISODE_KEYS",
-]
+__all__ = ["Learner", "train_from", "trainer", "gae", "no_bootstrap", "polyak", "linear_schedule", "episode_metrics",
+           "EPISODE_KEYS"]
 
 
 class Learner(NamedTuple):
@@ -48,7 +38,7 @@ class Learner(NamedTuple):
     init: Callable[[Any], Any]
     update: Callable[[Any], tuple[Any, dict]]
     num_updates: int
-    steps_per_update: int  # environment steps (all envs) per update
+    steps_per_update: int          # environment steps (all envs) per update
 
 
 def train_from(learner: Learner) -> Callable:
@@ -56,21 +46,17 @@ def train_from(learner: Learner) -> Callable:
 
     ``metrics`` holds one entry per update (leading axis ``num_updates``).
     """
-
     def train(key):
         state = learner.init(key)
         return jax.lax.scan(lambda s, _: learner.update(s), state, None, length=learner.num_updates)
-
     return train
 
 
 def trainer(make_learner) -> Callable:
     """``make_train(config, env, env_params, *args) -> train(key) -> (runner_state, metrics)``:
     :func:`train_from` a ``make_learner``; metrics have a leading ``num_updates`` axis."""
-
     def make_train(config, env, env_params, *args, **kwargs):
         return train_from(make_learner(config, env, env_params, *args, **kwargs))
-
     make_train.__doc__ = trainer.__doc__
     return make_train
 
@@ -199,7 +185,7 @@ def check_config(config, *, positive_ints=(), positive=(), unit=(), nonnegative=
             raise ValueError(f"{name}={getattr(config, name)!r} must be >= 0")
 
 
-OBS_KEY, STATE_KEY = "obs", "state"  # the keys of a PrivilegedObservation's observations
+OBS_KEY, STATE_KEY = "obs", "state"     # the keys of a PrivilegedObservation's observations
 __all__ += ["PrivilegedObservation", "OBS_KEY", "STATE_KEY"]
 
 
@@ -215,10 +201,8 @@ class PrivilegedObservation:
 
     def __init__(self, env):
         if not hasattr(env, "state_features"):
-            raise ValueError(
-                f"{getattr(env, 'name', type(env).__name__)} has no state_features(state, params) "
-                f"to make privileged observations of"
-            )
+            raise ValueError(f"{getattr(env, 'name', type(env).__name__)} has no state_features(state, params) "
+                             f"to make privileged observations of")
         self.env = env
 
     def __getattr__(self, name):

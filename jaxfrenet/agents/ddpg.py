@@ -63,7 +63,6 @@ ends (the paper's run, ``noise="ou"``), clipped to the action box.
 The replay sizing, warm-up gate, pushing and shared checks are
 :mod:`jaxfrenet.agents.offpolicy`'s, as DQN's.
 """
-
 from __future__ import annotations
 
 from typing import Any, NamedTuple
@@ -74,40 +73,17 @@ import numpy as np
 import optax
 
 from jaxfrenet.agents import common, networks, offpolicy, replay
-from jaxfrenet.agents.common import (
-    OBS_KEY,
-    STATE_KEY,
-    Learner,
-    PrivilegedObservation,
-    episode_metrics,
-    finish_episode_metrics,
-    polyak,
-    trainer,
-)
+from jaxfrenet.agents.common import (OBS_KEY, STATE_KEY, Learner, PrivilegedObservation, episode_metrics,
+                                     finish_episode_metrics, polyak, trainer)
 from jaxfrenet.agents.ddpg_config import CRITIC_INPUTS, DEMOS, NOISES, DDPGConfig, demo_envs, validate
 
-__all__ = [
-    "DDPGConfig",
-    "RunnerState",
-    "make_learner",
-    "make_train",
-    "make_policy",
-    "validate",
-    "demo_envs",
-    "td_target",
-    "smoothed_action",
-    "NETWORKS",
-    "NOISES",
-    "CRITIC_INPUTS",
-    "DEMOS",
-]
+__all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy", "validate", "demo_envs",
+           "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS", "DEMOS"]
 
 NETWORKS = networks.NETWORKS
 # The losses an update reports, without and with a demonstrator (NaN before learning starts).
-LOSS_KEYS = {
-    False: ("critic_loss", "actor_loss", "q_mean"),
-    True: ("critic_loss", "actor_loss", "q_mean", "bc_fraction"),
-}
+LOSS_KEYS = {False: ("critic_loss", "actor_loss", "q_mean"),
+             True: ("critic_loss", "actor_loss", "q_mean", "bc_fraction")}
 
 
 class RunnerState(NamedTuple):
@@ -122,23 +98,21 @@ class RunnerState(NamedTuple):
     buffer: replay.ReplayBuffer
     window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
     env_state: Any
-    obs: Any  # [num_envs, *obs_shape] observations to act on next; with
-    # critic_input="state" {"obs": those, "state": state features [num_envs, P]}
-    noise: jnp.ndarray  # [num_envs, A] OU state (zeros for Gaussian noise)
-    rng: jnp.ndarray  # PRNG key
-    env_steps: jnp.ndarray  # int32, env steps done (all envs)
-    grad_steps: jnp.ndarray  # int32, critic gradient steps done
+    obs: Any                  # [num_envs, *obs_shape] observations to act on next; with
+                              # critic_input="state" {"obs": those, "state": state features [num_envs, P]}
+    noise: jnp.ndarray        # [num_envs, A] OU state (zeros for Gaussian noise)
+    rng: jnp.ndarray          # PRNG key
+    env_steps: jnp.ndarray    # int32, env steps done (all envs)
+    grad_steps: jnp.ndarray   # int32, critic gradient steps done
 
 
 # ----------------------------------------------------------------------------- helpers
 def _networks(config: DDPGConfig, env):
     space = env.action_space
     if space.n is not None or len(env.action_shape) != 1:
-        raise ValueError(
-            f"DDPG needs a continuous action space of shape (A,); "
-            f"{getattr(env, 'name', type(env).__name__)} has action_shape="
-            f"{env.action_shape}, num_actions={env.num_actions}"
-        )
+        raise ValueError(f"DDPG needs a continuous action space of shape (A,); "
+                         f"{getattr(env, 'name', type(env).__name__)} has action_shape="
+                         f"{env.action_shape}, num_actions={env.num_actions}")
     if space.low is None or space.high is None:
         raise ValueError("DDPG needs a bounded action box (action_space.low / high)")
     spec = networks.encoder_spec(config.encoder, env)
@@ -155,10 +129,8 @@ def _asymmetric(config: DDPGConfig, env) -> bool:
     """Whether the critic learns from ``env.state_features`` (see ``DDPGConfig.critic_input``)."""
     has = hasattr(env, "state_features")
     if config.critic_input == "state" and not has:
-        raise ValueError(
-            f"critic_input='state' needs an env with state_features(state, params); "
-            f"{getattr(env, 'name', type(env).__name__)} has none (use critic_input='observation')"
-        )
+        raise ValueError(f"critic_input='state' needs an env with state_features(state, params); "
+                         f"{getattr(env, 'name', type(env).__name__)} has none (use critic_input='observation')")
     return has and config.critic_input != "observation"
 
 
@@ -172,22 +144,20 @@ def _check_demonstrator(config: DDPGConfig, env, env_params, demonstrator) -> in
     """The envs ``demonstrator`` drives (0 without one); refuses one that ``demo`` does not take."""
     if demonstrator is None:
         if config.demo in ("safe", "agile", "custom"):
-            raise ValueError(
-                f"demo={config.demo!r} needs make_learner(..., demonstrator=act), act(env_state) "
-                f"-> [demo_envs, *action_shape] (for the baselines, runs.demonstrator builds it)"
-            )
+            raise ValueError(f"demo={config.demo!r} needs make_learner(..., demonstrator=act), act(env_state) "
+                             f"-> [demo_envs, *action_shape] (for the baselines, runs.demonstrator builds it)")
         return 0
     if config.demo == "none":
-        raise ValueError("demo='none' takes no demonstrator; pass demo='custom' (or a baseline's name) to use yours")
+        raise ValueError("demo='none' takes no demonstrator; pass demo='custom' (or a baseline's name) "
+                         "to use yours")
     num_demo = demo_envs(config)
-    state_shape = jax.eval_shape(lambda k: env.reset_batch(k, env_params, config.num_envs)[1], jax.random.key(0))
+    state_shape = jax.eval_shape(lambda k: env.reset_batch(k, env_params, config.num_envs)[1],
+                                 jax.random.key(0))
     got = jax.eval_shape(demonstrator, state_shape)
     if getattr(got, "shape", None) != (num_demo, *env.action_shape):
-        raise ValueError(
-            f"the demonstrator returned {getattr(got, 'shape', type(got).__name__)} for "
-            f"num_envs={config.num_envs}; it acts for envs [0, demo_envs): shape "
-            f"({num_demo}, {', '.join(map(str, env.action_shape))}) (ddpg.demo_envs)"
-        )
+        raise ValueError(f"the demonstrator returned {getattr(got, 'shape', type(got).__name__)} for "
+                         f"num_envs={config.num_envs}; it acts for envs [0, demo_envs): shape "
+                         f"({num_demo}, {', '.join(map(str, env.action_shape))}) (ddpg.demo_envs)")
     return num_demo
 
 
@@ -220,13 +190,14 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     # -- derived sizes, once ---------------------------------------------------
     num_envs = config.num_envs
     num_updates = config.total_timesteps // num_envs
-    inner_steps = config.gradient_steps // config.policy_frequency  # actor updates per update
+    inner_steps = config.gradient_steps // config.policy_frequency   # actor updates per update
     actor, critic = _networks(config, env)
     action_dim = env.action_shape[0]
     obs_dtype = replay.OBS_DTYPES[config.obs_dtype]
     example = replay.transition_example(tuple(env.observation_shape), obs_dtype, (action_dim,), jnp.float32)
-    if _asymmetric(config, env):  # observations are {"obs": the actor's, "state": the critic's}
-        pair = {OBS_KEY: example.obs, STATE_KEY: jax.ShapeDtypeStruct(tuple(env.state_features_shape), obs_dtype)}
+    if _asymmetric(config, env):    # observations are {"obs": the actor's, "state": the critic's}
+        pair = {OBS_KEY: example.obs,
+                STATE_KEY: jax.ShapeDtypeStruct(tuple(env.state_features_shape), obs_dtype)}
         example = example._replace(obs=pair, next_obs=pair)
         env = PrivilegedObservation(env)
         actor_in, critic_in = (lambda o: o[OBS_KEY]), (lambda o: o[STATE_KEY])
@@ -236,13 +207,13 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     capacity = offpolicy.replay_capacity(config, example)
     learning_updates = offpolicy.learning_updates(config, num_updates)
     anneal = config.anneal_lr
-    actor_tx = offpolicy.adam(config.actor_lr, config.max_grad_norm, learning_updates * inner_steps if anneal else None)
-    critic_tx = offpolicy.adam(
-        config.critic_lr, config.max_grad_norm, learning_updates * config.gradient_steps if anneal else None
-    )
+    actor_tx = offpolicy.adam(config.actor_lr, config.max_grad_norm,
+                              learning_updates * inner_steps if anneal else None)
+    critic_tx = offpolicy.adam(config.critic_lr, config.max_grad_norm,
+                               learning_updates * config.gradient_steps if anneal else None)
     ou = config.noise == "ou"
     num_critics = 2 if config.twin_critics else 1
-    demo = num_demo > 0  # a demonstrator drives envs [0, num_demo)
+    demo = num_demo > 0             # a demonstrator drives envs [0, num_demo)
     if demo:
         # Slot i of the buffer holds env i % num_envs (contiguous adds of one row).
         is_demo = lambda slots: (slots % num_envs) < num_demo
@@ -275,20 +246,11 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         actor_params = actor.init(k_actor, actor_in(first))
         critic_params = init_critic(k_critic, critic_in(first), jnp.zeros((1, action_dim)))
         return RunnerState(
-            actor_params,
-            critic_params,
-            actor_params,
-            critic_params,
-            actor_tx.init(actor_params),
-            critic_tx.init(critic_params),
+            actor_params, critic_params, actor_params, critic_params,
+            actor_tx.init(actor_params), critic_tx.init(critic_params),
             *offpolicy.init_replay(config, example, capacity),
-            env_state,
-            obs,
-            jnp.zeros((num_envs, action_dim)),
-            rng,
-            jnp.int32(0),
-            jnp.int32(0),
-        )
+            env_state, obs,
+            jnp.zeros((num_envs, action_dim)), rng, jnp.int32(0), jnp.int32(0))
 
     # -- losses ------------------------------------------------------------------
     def critic_loss(critic_params, actor_target, critic_target, batch, key):
@@ -301,12 +263,8 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         next_action = actor.apply(actor_target, actor_in(batch.next_obs))
         if config.target_noise > 0:
             next_action = smoothed_action(next_action, key, config.target_noise, config.target_noise_clip)
-        y = td_target(
-            batch.reward,
-            batch.discount,
-            q_values(critic_target, critic_in(batch.next_obs), next_action),
-            config.reward_scale,
-        )
+        y = td_target(batch.reward, batch.discount,
+                      q_values(critic_target, critic_in(batch.next_obs), next_action), config.reward_scale)
         q = q_values(critic_params, critic_in(batch.obs), batch.action)
         return jnp.mean((q - jax.lax.stop_gradient(y)) ** 2) * num_critics, q.mean()
 
@@ -332,7 +290,6 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
 
     def learn(nets, buffer, key):
         """``gradient_steps`` critic steps, an actor + target update after every ``policy_frequency``."""
-
         def critic_step(carry, key):
             ap, cp, at, ct, ao, co = carry
             # (no split without smoothing: plain DDPG keeps its sampling stream)
@@ -346,10 +303,9 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
 
         def block(carry, key):
             carry, (batches, slots, c_loss, q) = jax.lax.scan(
-                critic_step, carry, jax.random.split(key, config.policy_frequency)
-            )
+                critic_step, carry, jax.random.split(key, config.policy_frequency))
             ap, cp, at, ct, ao, co = carry
-            batch = jax.tree.map(lambda x: x[-1], batches)  # CleanRL: the last critic batch
+            batch = jax.tree.map(lambda x: x[-1], batches)    # CleanRL: the last critic batch
             demonstrated = is_demo(slots[-1]) if demo else None
             (a_loss, cloned), grads = jax.value_and_grad(actor_loss, has_aux=True)(ap, cp, batch, demonstrated)
             updates, ao = actor_tx.update(grads, ao, ap)
@@ -371,7 +327,8 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         eps = jax.random.normal(k_noise, mu.shape)
         if ou:
             # dx = theta (0 - x) dt + sigma sqrt(dt) dW  (the paper's SB2 process)
-            noise = rs.noise - config.ou_theta * rs.noise * config.ou_dt + config.ou_sigma * np.sqrt(config.ou_dt) * eps
+            noise = rs.noise - config.ou_theta * rs.noise * config.ou_dt \
+                + config.ou_sigma * np.sqrt(config.ou_dt) * eps
         else:
             noise = config.exploration_noise * eps
         explore = jnp.clip(mu + noise, -1.0, 1.0)
@@ -380,37 +337,30 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         if demo:
             action = action.at[:num_demo].set(demonstrator(rs.env_state).astype(action.dtype))
         obs, env_state, reward, terminated, truncated, info = env.step_batch(
-            k_env, rs.env_state, _to_env(action, env), env_params
-        )
+            k_env, rs.env_state, _to_env(action, env), env_params)
         done = info["episode_done"]
         if ou:
-            noise = jnp.where(done[:, None], 0.0, noise)  # a fresh process per episode
+            noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
         terminated = common.no_bootstrap(terminated, info, config.bootstrap_at_goal)
-        buffer, window = offpolicy.push(
-            rs.buffer, rs.window, rs.obs, action, reward, as_float(info["final_obs"]), terminated, done, config.gamma
-        )
+        buffer, window = offpolicy.push(rs.buffer, rs.window, rs.obs, action, reward, as_float(info["final_obs"]),
+                                        terminated, done, config.gamma)
         env_steps = rs.env_steps + num_envs
-        nets = (rs.actor_params, rs.critic_params, rs.actor_target, rs.critic_target, rs.actor_opt, rs.critic_opt)
-        nets, losses, grad_steps = offpolicy.gated(
-            config, env_steps, rs.grad_steps, learn, LOSS_KEYS[demo], nets, buffer, k_learn
-        )
+        nets = (rs.actor_params, rs.critic_params, rs.actor_target, rs.critic_target,
+                rs.actor_opt, rs.critic_opt)
+        nets, losses, grad_steps = offpolicy.gated(config, env_steps, rs.grad_steps, learn, LOSS_KEYS[demo],
+                                                   nets, buffer, k_learn)
         obs = as_float(obs)
         new = RunnerState(*nets, buffer, window, env_state, obs, noise, rng, env_steps, grad_steps)
-        if demo:  # training metrics are the actor's episodes
+        if demo:        # training metrics are the actor's episodes
             info = {**info, "episode_done": info["episode_done"] & learner_env}
-        metrics = {
-            **finish_episode_metrics(episode_metrics(info)),
-            **losses,
-            "env_steps": env_steps,
-            "grad_steps": grad_steps,
-        }
+        metrics = {**finish_episode_metrics(episode_metrics(info)), **losses,
+                   "env_steps": env_steps, "grad_steps": grad_steps}
         return new, metrics
 
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
 
 
 make_train = trainer(make_learner)
-
 
 def make_policy(runner_state: RunnerState, config: DDPGConfig, env, deterministic: bool = True):
     """``act(obs [..., *obs_shape], key=None) -> action [..., A]`` in the env's action box.

@@ -2,7 +2,6 @@
 
 :mod:`jaxfrenet.agents.ddpg` is the learner; it re-exports everything here.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -113,7 +112,6 @@ class DDPGConfig:
     bc_weight: float = 0.4
     """Q-filtered cloning weight on |mu(o) - a|^2 (TD3+BC's 1 / 2.5)."""
 
-
 def demo_envs(config: DDPGConfig) -> int:
     """How many envs a demonstrator drives (envs ``[0, demo_envs)``): ``round(demo_fraction *
     num_envs)``, at least 1, the actor at least one; 0 for ``demo="none"`` or a single env."""
@@ -125,39 +123,21 @@ def demo_envs(config: DDPGConfig) -> int:
 
 def validate(config: DDPGConfig) -> None:
     """Raises ``ValueError`` naming the first field of ``config`` out of range."""
-    offpolicy.validate(
-        config,
-        positive_ints=("policy_frequency",),
-        positive=("actor_lr", "critic_lr"),
-        nonnegative=(
-            "exploration_noise",
-            "ou_sigma",
-            "ou_theta",
-            "ou_dt",
-            "target_noise",
-            "target_noise_clip",
-            "bc_weight",
-        ),
-    )
+    offpolicy.validate(config, positive_ints=("policy_frequency",), positive=("actor_lr", "critic_lr"),
+                       nonnegative=("exploration_noise", "ou_sigma", "ou_theta", "ou_dt", "target_noise",
+                                    "target_noise_clip", "bc_weight"))
     for name, allowed in (("noise", NOISES), ("critic_input", CRITIC_INPUTS), ("demo", DEMOS)):
         if getattr(config, name) not in allowed:
             raise ValueError(f"{name}={getattr(config, name)!r}; choose one of {allowed}")
     if len(config.state_critic_hidden) < 2 or min(config.state_critic_hidden) < 1:
-        raise ValueError(
-            f"state_critic_hidden={tuple(config.state_critic_hidden)} needs at least two "
-            f"positive layer sizes (the state layer, then the layers the action joins)"
-        )
+        raise ValueError(f"state_critic_hidden={tuple(config.state_critic_hidden)} needs at least two "
+                         f"positive layer sizes (the state layer, then the layers the action joins)")
     if config.demo in ("safe", "agile", "custom") and config.num_envs < 2:
-        raise ValueError(
-            f"demo={config.demo!r} needs num_envs >= 2 (one for the demonstrator, one "
-            f"for the actor); num_envs={config.num_envs}"
-        )
+        raise ValueError(f"demo={config.demo!r} needs num_envs >= 2 (one for the demonstrator, one "
+                         f"for the actor); num_envs={config.num_envs}")
     if not 0.0 < config.demo_fraction < 1.0:
-        raise ValueError(
-            f"demo_fraction={config.demo_fraction} must be in (0, 1): the demonstrator "
-            f"drives that share of the envs, the actor the others"
-        )
+        raise ValueError(f"demo_fraction={config.demo_fraction} must be in (0, 1): the demonstrator "
+                         f"drives that share of the envs, the actor the others")
     if config.gradient_steps % config.policy_frequency:
-        raise ValueError(
-            f"policy_frequency={config.policy_frequency} must divide gradient_steps={config.gradient_steps}"
-        )
+        raise ValueError(f"policy_frequency={config.policy_frequency} must divide "
+                         f"gradient_steps={config.gradient_steps}")

@@ -33,7 +33,6 @@ base used) by default: a TD error beyond delta gets a constant-size gradient,
 so the rare large errors of a collision (-10) or of a stale target do not
 dominate a batch.  ``loss="mse"`` is CleanRL's choice.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -44,18 +43,11 @@ import jax.numpy as jnp
 import optax
 
 from jaxfrenet.agents import networks, offpolicy, replay
-from jaxfrenet.agents.common import Learner, episode_metrics, finish_episode_metrics, linear_schedule, polyak, trainer
+from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
+                                     polyak, trainer)
 
-__all__ = [
-    "DQNConfig",
-    "RunnerState",
-    "make_learner",
-    "make_train",
-    "make_policy",
-    "double_q_target",
-    "validate",
-    "LOSSES",
-]
+__all__ = ["DQNConfig", "RunnerState", "make_learner", "make_train", "make_policy", "double_q_target",
+           "validate", "LOSSES"]
 
 LOSSES = ("huber", "mse")
 
@@ -125,20 +117,19 @@ class DQNConfig:
     q_hidden: tuple[int, ...] = (64,)
     """Hidden layers of the Q head after the encoder."""
 
-
 class RunnerState(NamedTuple):
     """Everything ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
 
-    params: Any  # online QNetwork variables
+    params: Any               # online QNetwork variables
     target_params: Any
     opt_state: Any
     buffer: replay.ReplayBuffer
     window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
     env_state: Any
-    obs: jnp.ndarray  # [num_envs, *obs_shape] observations to act on next
+    obs: jnp.ndarray          # [num_envs, *obs_shape] observations to act on next
     rng: jnp.ndarray
-    env_steps: jnp.ndarray  # int32, env steps done (all envs)
-    grad_steps: jnp.ndarray  # int32, gradient steps done
+    env_steps: jnp.ndarray    # int32, env steps done (all envs)
+    grad_steps: jnp.ndarray   # int32, gradient steps done
 
 
 def double_q_target(reward, discount, next_q_online, next_q_target):
@@ -160,22 +151,16 @@ def double_q_target(reward, discount, next_q_online, next_q_target):
 def _network(config: DQNConfig, env) -> networks.QNetwork:
     space = env.action_space
     if space.n is None or tuple(env.action_shape) != ():
-        raise ValueError(
-            f"DQN needs a discrete action space (action_mode='discrete'); "
-            f"{getattr(env, 'name', type(env).__name__)} has action_shape="
-            f"{env.action_shape}, num_actions={env.num_actions}"
-        )
+        raise ValueError(f"DQN needs a discrete action space (action_mode='discrete'); "
+                         f"{getattr(env, 'name', type(env).__name__)} has action_shape="
+                         f"{env.action_shape}, num_actions={env.num_actions}")
     return networks.QNetwork(int(space.n), networks.encoder_spec(config.encoder, env), tuple(config.q_hidden))
 
 
 def validate(config: DQNConfig) -> None:
     """Raises ``ValueError`` naming the first field of ``config`` out of range."""
-    offpolicy.validate(
-        config,
-        positive_ints=("target_update_interval",),
-        positive=("learning_rate", "huber_delta"),
-        unit=("start_e", "end_e", "exploration_fraction"),
-    )
+    offpolicy.validate(config, positive_ints=("target_update_interval",), positive=("learning_rate", "huber_delta"),
+                       unit=("start_e", "end_e", "exploration_fraction"))
     if config.loss not in LOSSES:
         raise ValueError(f"loss={config.loss!r}; choose one of {LOSSES}")
     if config.tau == 0:
@@ -194,7 +179,8 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
     obs_dtype = replay.OBS_DTYPES[config.obs_dtype]
     example = replay.transition_example(obs_shape, obs_dtype, (), jnp.int32)
     capacity = offpolicy.replay_capacity(config, example)
-    epsilon = linear_schedule(config.start_e, config.end_e, config.exploration_fraction * config.total_timesteps)
+    epsilon = linear_schedule(config.start_e, config.end_e,
+                              config.exploration_fraction * config.total_timesteps)
     tx = offpolicy.adam(config.learning_rate, config.max_grad_norm)
 
     def init(key) -> RunnerState:
@@ -202,17 +188,8 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
         obs = obs.astype(jnp.float32)
         params = network.init(k_net, obs[:1])
-        return RunnerState(
-            params,
-            params,
-            tx.init(params),
-            *offpolicy.init_replay(config, example, capacity),
-            env_state,
-            obs,
-            rng,
-            jnp.int32(0),
-            jnp.int32(0),
-        )
+        return RunnerState(params, params, tx.init(params), *offpolicy.init_replay(config, example, capacity),
+                           env_state, obs, rng, jnp.int32(0), jnp.int32(0))
 
     def loss_fn(params, target_params, batch):
         """TD loss on a batch; returns ``(loss, mean Q(s, a))``."""
@@ -220,19 +197,19 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         if config.double_q:
             next_q_online = network.apply(params, batch.next_obs)
         else:
-            next_q_online = next_q_target  # argmax of the target itself: max
-        y = double_q_target(batch.reward * config.reward_scale, batch.discount, next_q_online, next_q_target)
+            next_q_online = next_q_target                  # argmax of the target itself: max
+        y = double_q_target(batch.reward * config.reward_scale, batch.discount, next_q_online,
+                            next_q_target)
         q = jnp.take_along_axis(network.apply(params, batch.obs), batch.action[:, None], axis=-1)[:, 0]
         td = q - jax.lax.stop_gradient(y)
         if config.loss == "huber":
             loss = optax.huber_loss(td, delta=config.huber_delta).mean()
         else:
-            loss = 0.5 * jnp.mean(td**2)
+            loss = 0.5 * jnp.mean(td ** 2)
         return loss, q.mean()
 
     def learn(nets, buffer, grad_steps, key):
         """``gradient_steps`` steps; the target follows every ``target_update_interval``-th."""
-
         def step(carry, key):
             params, target_params, opt_state, count = carry
             batch = replay.as_float32(replay.sample(buffer, key, config.batch_size))
@@ -242,14 +219,11 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
             count = count + 1
             target_params = jax.tree.map(
                 lambda new, old: jnp.where(count % config.target_update_interval == 0, new, old),
-                polyak(target_params, params, config.tau),
-                target_params,
-            )
+                polyak(target_params, params, config.tau), target_params)
             return (params, target_params, opt_state, count), (loss, q)
 
         (params, target_params, opt_state, _), (loss, q) = jax.lax.scan(
-            step, (*nets, grad_steps), jax.random.split(key, config.gradient_steps)
-        )
+            step, (*nets, grad_steps), jax.random.split(key, config.gradient_steps))
         return (params, target_params, opt_state), {"loss": loss.mean(), "q_mean": q.mean()}
 
     # -- one update: one epsilon-greedy step of all envs, then the gradient steps --
@@ -259,56 +233,25 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         greedy = jnp.argmax(network.apply(rs.params, rs.obs), axis=-1).astype(jnp.int32)
         random = jax.random.randint(k_random, (num_envs,), 0, num_actions, jnp.int32)
         action = jnp.where(jax.random.uniform(k_explore, (num_envs,)) < eps, random, greedy)
-        obs, env_state, reward, terminated, truncated, info = env.step_batch(k_env, rs.env_state, action, env_params)
-        buffer, window = offpolicy.push(
-            rs.buffer,
-            rs.window,
-            rs.obs,
-            action,
-            reward,
-            info["final_obs"],
-            terminated,
-            info["episode_done"],
-            config.gamma,
-        )
+        obs, env_state, reward, terminated, truncated, info = env.step_batch(
+            k_env, rs.env_state, action, env_params)
+        buffer, window = offpolicy.push(rs.buffer, rs.window, rs.obs, action, reward, info["final_obs"],
+                                        terminated, info["episode_done"], config.gamma)
         env_steps = rs.env_steps + num_envs
         (params, target_params, opt_state), losses, grad_steps = offpolicy.gated(
-            config,
-            env_steps,
-            rs.grad_steps,
-            learn,
-            ("loss", "q_mean"),
-            (rs.params, rs.target_params, rs.opt_state),
-            buffer,
-            rs.grad_steps,
-            k_learn,
-        )
-        new = RunnerState(
-            params,
-            target_params,
-            opt_state,
-            buffer,
-            window,
-            env_state,
-            obs.astype(jnp.float32),
-            rng,
-            env_steps,
-            grad_steps,
-        )
-        metrics = {
-            **finish_episode_metrics(episode_metrics(info)),
-            **losses,
-            "epsilon": eps,
-            "env_steps": env_steps,
-            "grad_steps": grad_steps,
-        }
+            config, env_steps, rs.grad_steps, learn, ("loss", "q_mean"),
+            (rs.params, rs.target_params, rs.opt_state), buffer, rs.grad_steps, k_learn)
+        new = RunnerState(params, target_params, opt_state, buffer, window, env_state,
+                          obs.astype(jnp.float32),
+                          rng, env_steps, grad_steps)
+        metrics = {**finish_episode_metrics(episode_metrics(info)), **losses, "epsilon": eps,
+                   "env_steps": env_steps, "grad_steps": grad_steps}
         return new, metrics
 
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=num_envs)
 
 
 make_train = trainer(make_learner)
-
 
 def make_policy(runner_state: RunnerState, config: DQNConfig, env, deterministic: bool = True):
     """``act(obs [..., *obs_shape], key=None) -> action [...]`` int32.

@@ -17,7 +17,6 @@ Heads: :class:`ActorCritic` (Gaussian policy + value, for PPO / A2C / TRPO),
 (DQN, one Q per discrete action).  :func:`gaussian` builds the policy
 distribution; distrax is imported here and nowhere else.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -29,22 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = [
-    "EncoderConfig",
-    "EncoderSpec",
-    "Conv1D",
-    "ConvEncoder",
-    "MLPEncoder",
-    "ActorCritic",
-    "DeterministicActor",
-    "QCritic",
-    "QNetwork",
-    "gaussian",
-    "encoder_spec",
-    "NETWORKS",
-]
+__all__ = ["EncoderConfig", "EncoderSpec", "Conv1D", "ConvEncoder", "MLPEncoder", "ActorCritic", "DeterministicActor",
+           "QCritic", "QNetwork", "gaussian", "encoder_spec", "NETWORKS"]
 
-NETWORKS = ("auto", "conv", "mlp")  # EncoderConfig.network
+NETWORKS = ("auto", "conv", "mlp")     # EncoderConfig.network
 
 _ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
 
@@ -80,15 +67,14 @@ def encoder_field(**defaults):
 
 def _symmetric_uniform(limit: float):
     """Initialiser uniform on [-limit, limit] (flax's ``uniform`` draws on [0, scale))."""
-
     def init(key, shape, dtype=jnp.float32):
         return jax.random.uniform(key, shape, dtype, -limit, limit)
-
     return init
 
 
 def _dense(features, scale=np.sqrt(2.0), name=None):
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale), bias_init=nn.initializers.zeros, name=name)
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale),
+                    bias_init=nn.initializers.zeros, name=name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,9 +134,9 @@ class Conv1D(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         p = (t - k) // s + 1
         if k == s:
-            windows = x[:, : p * k].reshape(n, p, k * c)
+            windows = x[:, :p * k].reshape(n, p, k * c)
         else:
-            windows = jnp.concatenate([x[:, j : j + s * (p - 1) + 1 : s] for j in range(k)], axis=-1)
+            windows = jnp.concatenate([x[:, j:j + s * (p - 1) + 1:s] for j in range(k)], axis=-1)
         return windows @ kernel.reshape(k * c, self.features) + bias
 
 
@@ -167,7 +153,7 @@ class ConvEncoder(nn.Module):
         act = _ACTIVATIONS[spec.activation]
         batch = obs.shape[:-2]
         flat = obs.reshape((-1,) + obs.shape[-2:])
-        ego, others = flat[..., : spec.ego_features], flat[..., spec.ego_features :]
+        ego, others = flat[..., :spec.ego_features], flat[..., spec.ego_features:]
         conv = lambda f, name: Conv1D(f, spec.kernel, spec.stride, name=name)
         parts = []
         if spec.ego_features:
@@ -188,7 +174,7 @@ class MLPEncoder(nn.Module):
     def __call__(self, obs):
         spec = self.spec
         act = _ACTIVATIONS[spec.activation]
-        x = obs.reshape(obs.shape[: obs.ndim - spec.obs_ndim] + (-1,))
+        x = obs.reshape(obs.shape[:obs.ndim - spec.obs_ndim] + (-1,))
         for i, h in enumerate(spec.hidden):
             x = act(_dense(h, name=f"dense_{i}")(x))
         return x
@@ -238,9 +224,8 @@ class DeterministicActor(nn.Module):
         x = self.encoder.build(name="encoder")(obs)
         for i, h in enumerate(self.hidden):
             x = nn.relu(_dense(h, name=f"dense_{i}")(x))
-        out = nn.Dense(
-            self.action_dim, kernel_init=_symmetric_uniform(3e-3), bias_init=nn.initializers.zeros, name="out"
-        )(x)
+        out = nn.Dense(self.action_dim, kernel_init=_symmetric_uniform(3e-3),
+                       bias_init=nn.initializers.zeros, name="out")(x)
         return jnp.tanh(out)
 
 
@@ -319,34 +304,24 @@ def encoder_spec(config: EncoderConfig, env) -> EncoderSpec:
         field = "encoder.conv_activation" if kind == "conv" else "encoder.mlp_activation"
         raise ValueError(f"{field}={activation!r}; choose one of {tuple(_ACTIVATIONS)}")
     if kind == "mlp":
-        return EncoderSpec(kind="mlp", obs_ndim=len(obs_shape), hidden=tuple(config.mlp_hidden), activation=activation)
+        return EncoderSpec(kind="mlp", obs_ndim=len(obs_shape),
+                                    hidden=tuple(config.mlp_hidden), activation=activation)
     if len(obs_shape) != 2:
-        raise ValueError(
-            f"encoder.network='conv' needs [time, features] observations; this env's are "
-            f"{obs_shape} (use encoder.network='mlp')"
-        )
+        raise ValueError(f"encoder.network='conv' needs [time, features] observations; this env's are "
+                         f"{obs_shape} (use encoder.network='mlp')")
     kernel, stride = config.conv_kernel, config.conv_stride
     if kernel == 0 or stride == 0:
         auto_kernel, auto_stride = _auto_window(obs_shape[0], getattr(env, "ticks_per_step", None))
         kernel, stride = kernel or auto_kernel, stride or auto_stride
     if not 1 <= kernel <= obs_shape[0]:
-        raise ValueError(
-            f"encoder.conv_kernel={kernel} must be in [1, {obs_shape[0]}] (the "
-            f"observation has {obs_shape[0]} time rows; 0 picks one)"
-        )
+        raise ValueError(f"encoder.conv_kernel={kernel} must be in [1, {obs_shape[0]}] (the "
+                         f"observation has {obs_shape[0]} time rows; 0 picks one)")
     if stride < 1:
         raise ValueError(f"encoder.conv_stride={stride} must be >= 1 (0 picks one)")
     ego = int(env.ego_features)
     if not 0 <= ego < obs_shape[1]:
         raise ValueError(f"env.ego_features={ego} leaves no vehicle columns in {obs_shape}")
     return EncoderSpec(
-        kind="conv",
-        obs_ndim=2,
-        ego_features=ego,
-        conv_features=config.conv_features,
-        ego_conv_features=config.ego_conv_features,
-        kernel=kernel,
-        stride=stride,
-        hidden=tuple(config.conv_hidden),
-        activation=activation,
-    )
+        kind="conv", obs_ndim=2, ego_features=ego, conv_features=config.conv_features,
+        ego_conv_features=config.ego_conv_features, kernel=kernel,
+        stride=stride, hidden=tuple(config.conv_hidden), activation=activation)

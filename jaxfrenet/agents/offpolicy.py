@@ -16,7 +16,6 @@ learner's networks live here once (as SB3's ``OffPolicyAlgorithm``):
   warm-up is over (NaN losses before), and counts the gradient steps;
 * :func:`adam` is the optimiser both use (optionally clipped and annealed).
 """
-
 from __future__ import annotations
 
 import jax
@@ -26,7 +25,8 @@ import optax
 from jaxfrenet.agents import common, replay
 from jaxfrenet.agents.common import linear_schedule
 
-__all__ = ["validate", "check_config", "replay_capacity", "init_replay", "push", "gated", "adam", "learning_updates"]
+__all__ = ["validate", "check_config", "replay_capacity", "init_replay", "push", "gated", "adam",
+           "learning_updates"]
 
 
 def check_config(config, **ranges) -> None:
@@ -41,26 +41,15 @@ def validate(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) 
 
     Raises ``ValueError`` naming the first field out of range.
     """
-    check_config(
-        config,
-        positive_ints=(
-            "total_timesteps",
-            "num_envs",
-            "gradient_steps",
-            "batch_size",
-            "buffer_size",
-            "num_seeds",
-            "n_step",
-        )
-        + tuple(positive_ints),
-        positive=("max_replay_gib", "reward_scale") + tuple(positive),
-        unit=("gamma", "tau") + tuple(unit),
-        nonnegative=("learning_starts", "max_grad_norm") + tuple(nonnegative),
-    )
+    check_config(config,
+                 positive_ints=("total_timesteps", "num_envs", "gradient_steps", "batch_size", "buffer_size",
+                                "num_seeds", "n_step") + tuple(positive_ints),
+                 positive=("max_replay_gib", "reward_scale") + tuple(positive),
+                 unit=("gamma", "tau") + tuple(unit),
+                 nonnegative=("learning_starts", "max_grad_norm") + tuple(nonnegative))
     if config.total_timesteps < config.num_envs:
-        raise ValueError(
-            f"total_timesteps={config.total_timesteps} is less than one update's num_envs={config.num_envs} env steps"
-        )
+        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
+                         f"num_envs={config.num_envs} env steps")
 
 
 def replay_capacity(config, example) -> int:
@@ -85,7 +74,8 @@ def push(buffer, window, obs, action, reward, final_obs, terminated, done, gamma
     ``final_obs`` is the true next observation (``info["final_obs"]``), so a
     truncated episode is bootstrapped; ``terminated`` marks those that are not.
     """
-    window, transition, valid = replay.nstep_push(window, obs, action, reward, final_obs, terminated, done, gamma)
+    window, transition, valid = replay.nstep_push(window, obs, action, reward, final_obs, terminated,
+                                                  done, gamma)
     return replay.add(buffer, transition, valid), window
 
 

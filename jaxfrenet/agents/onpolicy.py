@@ -21,7 +21,6 @@ The learner configs share their field names (``encoder``, ``shared_encoder``,
 ``log_std_init``, ``num_steps``, ``gamma`` ...); the functions here read them by
 name, so each learner keeps one flat, CleanRL-style dataclass.
 """
-
 from __future__ import annotations
 
 from typing import Any, NamedTuple
@@ -32,20 +31,8 @@ import jax.numpy as jnp
 from jaxfrenet.agents import networks
 from jaxfrenet.agents.common import check_config, episode_metrics, gae, no_bootstrap
 
-__all__ = [
-    "NETWORKS",
-    "actor_critic",
-    "action_bounds",
-    "Rollout",
-    "collect_rollout",
-    "rollout",
-    "gaussian_policy",
-    "make_policy",
-    "flatten_time",
-    "RunnerState",
-    "make_init",
-    "validate",
-]
+__all__ = ["NETWORKS", "actor_critic", "action_bounds", "Rollout", "collect_rollout", "rollout",
+           "gaussian_policy", "make_policy", "flatten_time", "RunnerState", "make_init", "validate"]
 
 NETWORKS = networks.NETWORKS
 
@@ -58,18 +45,13 @@ def actor_critic(config, env) -> networks.ActorCritic:
     encoder.  Raises ``ValueError`` naming the field at fault.
     """
     if env.num_actions is not None or len(env.action_shape) != 1:
-        raise ValueError(
-            f"{type(config).__name__} needs a continuous action space of shape (A,); "
-            f"{getattr(env, 'name', type(env).__name__)} has action_shape="
-            f"{env.action_shape}, num_actions={env.num_actions}"
-        )
+        raise ValueError(f"{type(config).__name__} needs a continuous action space of shape (A,); "
+                         f"{getattr(env, 'name', type(env).__name__)} has action_shape="
+                         f"{env.action_shape}, num_actions={env.num_actions}")
     spec = networks.encoder_spec(config.encoder, env)
-    return networks.ActorCritic(
-        action_dim=env.action_shape[0],
-        encoder=spec,
-        shared=bool(config.shared_encoder),
-        log_std_init=float(config.log_std_init),
-    )
+    return networks.ActorCritic(action_dim=env.action_shape[0], encoder=spec,
+                                shared=bool(config.shared_encoder),
+                                log_std_init=float(config.log_std_init))
 
 
 def action_bounds(env):
@@ -84,29 +66,19 @@ def action_bounds(env):
 class Rollout(NamedTuple):
     """A rollout, time-major: every field is ``[T, B, ...]`` (T steps of B envs)."""
 
-    obs: jnp.ndarray  # [T, B, *obs_shape] the observation acted on
-    action: jnp.ndarray  # [T, B, A] the raw Gaussian sample (before clipping)
-    log_prob: jnp.ndarray  # [T, B] log pi_old(action | obs) of the raw sample
-    mean: jnp.ndarray  # [T, B, A] the policy mean (TRPO's KL needs pi_old)
-    value: jnp.ndarray  # [T, B] V(obs)
-    next_value: jnp.ndarray  # [T, B] V(final_obs): V(next obs), or V(last obs) where it ended
-    reward: jnp.ndarray  # [T, B] reward x reward_scale
-    terminated: jnp.ndarray  # [T, B] bool, ended in a terminal state (no bootstrap)
-    done: jnp.ndarray  # [T, B] bool, terminated or truncated
+    obs: jnp.ndarray          # [T, B, *obs_shape] the observation acted on
+    action: jnp.ndarray       # [T, B, A] the raw Gaussian sample (before clipping)
+    log_prob: jnp.ndarray     # [T, B] log pi_old(action | obs) of the raw sample
+    mean: jnp.ndarray         # [T, B, A] the policy mean (TRPO's KL needs pi_old)
+    value: jnp.ndarray        # [T, B] V(obs)
+    next_value: jnp.ndarray   # [T, B] V(final_obs): V(next obs), or V(last obs) where it ended
+    reward: jnp.ndarray       # [T, B] reward x reward_scale
+    terminated: jnp.ndarray   # [T, B] bool, ended in a terminal state (no bootstrap)
+    done: jnp.ndarray         # [T, B] bool, terminated or truncated
 
 
-def collect_rollout(
-    network,
-    params,
-    env,
-    env_params,
-    env_state,
-    obs,
-    key,
-    num_steps: int,
-    reward_scale: float = 1.0,
-    bootstrap_at_goal: bool = False,
-):
+def collect_rollout(network, params, env, env_params, env_state, obs, key, num_steps: int,
+                    reward_scale: float = 1.0, bootstrap_at_goal: bool = False):
     """``num_steps`` steps of all envs under the Gaussian policy, in one ``lax.scan``.
 
     Args:
@@ -136,20 +108,19 @@ def collect_rollout(
         mean, log_std, value = network.apply(params, obs)
         action, log_prob = networks.gaussian(mean, log_std).sample_and_log_prob(seed=k_act)
         next_obs, env_state, reward, terminated, truncated, info = env.step_batch(
-            k_env, env_state, jnp.clip(action, low, high), env_params
-        )
+            k_env, env_state, jnp.clip(action, low, high), env_params)
         # V(final_obs) equals V(next_obs) wherever the episode goes on, so one
         # critic pass on final_obs gives every transition its bootstrap value;
         # XLA drops the actor half of this call (its outputs are unused).
         next_value = network.apply(params, info["final_obs"])[2]
         done = terminated | truncated
         terminated = no_bootstrap(terminated, info, bootstrap_at_goal)
-        out = Rollout(
-            obs, action, log_prob, mean, value, next_value, reward.astype(jnp.float32) * reward_scale, terminated, done
-        )
+        out = Rollout(obs, action, log_prob, mean, value, next_value,
+                      reward.astype(jnp.float32) * reward_scale, terminated, done)
         return (env_state, next_obs), (out, episode_metrics(info))
 
-    (env_state, obs), (rollout, episodes) = jax.lax.scan(step, (env_state, obs), jax.random.split(key, num_steps))
+    (env_state, obs), (rollout, episodes) = jax.lax.scan(
+        step, (env_state, obs), jax.random.split(key, num_steps))
     return env_state, obs, rollout, jax.tree.map(lambda x: x.sum(0), episodes)
 
 
@@ -183,24 +154,22 @@ def gaussian_policy(network, params, env, deterministic: bool = True):
 class RunnerState(NamedTuple):
     """Everything an on-policy ``update`` carries (a pytree; checkpoint it to resume bit for bit)."""
 
-    params: Any  # ActorCritic variables
-    opt_state: Any  # optax state (TRPO: of the value function's parameters only)
-    env_state: Any  # batched env state
-    obs: jnp.ndarray  # [num_envs, *obs_shape] observations to act on next
-    rng: jnp.ndarray  # PRNG key
-    update: jnp.ndarray  # int32, updates done
+    params: Any             # ActorCritic variables
+    opt_state: Any          # optax state (TRPO: of the value function's parameters only)
+    env_state: Any          # batched env state
+    obs: jnp.ndarray        # [num_envs, *obs_shape] observations to act on next
+    rng: jnp.ndarray        # PRNG key
+    update: jnp.ndarray     # int32, updates done
     env_steps: jnp.ndarray  # int32, env steps done (all envs)
 
 
 def make_init(network, env, env_params, num_envs: int, opt_init):
     """``init(key) -> RunnerState``: reset ``num_envs`` envs, init ``network``, ``opt_init(params)``."""
-
     def init(key) -> RunnerState:
         k_net, k_env, rng = jax.random.split(key, 3)
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
         params = network.init(k_net, obs[:1])
         return RunnerState(params, opt_init(params), env_state, obs, rng, jnp.int32(0), jnp.int32(0))
-
     return init
 
 
@@ -212,20 +181,10 @@ def rollout(network, config, env, env_params, runner: RunnerState, key):
     :func:`~jaxfrenet.agents.common.gae` with ``config.gamma`` / ``gae_lambda``.
     """
     env_state, obs, traj, episodes = collect_rollout(
-        network,
-        runner.params,
-        env,
-        env_params,
-        runner.env_state,
-        runner.obs,
-        key,
-        config.num_steps,
-        config.reward_scale,
-        config.bootstrap_at_goal,
-    )
-    adv, ret = gae(
-        traj.reward, traj.value, traj.next_value, traj.terminated, traj.done, config.gamma, config.gae_lambda
-    )
+        network, runner.params, env, env_params, runner.env_state, runner.obs, key,
+        config.num_steps, config.reward_scale, config.bootstrap_at_goal)
+    adv, ret = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
+                   config.gamma, config.gae_lambda)
     return env_state, obs, traj, episodes, adv, ret
 
 
@@ -235,18 +194,13 @@ def validate(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) 
     Raises ``ValueError`` naming the first field out of range, or a
     ``total_timesteps`` below one update's ``num_envs * num_steps``.
     """
-    check_config(
-        config,
-        positive_ints=("total_timesteps", "num_envs", "num_steps") + tuple(positive_ints),
-        positive=("reward_scale",) + tuple(positive),
-        unit=("gamma", "gae_lambda") + tuple(unit),
-        nonnegative=tuple(nonnegative),
-    )
+    check_config(config, positive_ints=("total_timesteps", "num_envs", "num_steps") + tuple(positive_ints),
+                 positive=("reward_scale",) + tuple(positive), unit=("gamma", "gae_lambda") + tuple(unit),
+                 nonnegative=tuple(nonnegative))
     batch = config.num_envs * config.num_steps
     if config.total_timesteps < batch:
-        raise ValueError(
-            f"total_timesteps={config.total_timesteps} is less than one update's num_envs * num_steps = {batch}"
-        )
+        raise ValueError(f"total_timesteps={config.total_timesteps} is less than one update's "
+                         f"num_envs * num_steps = {batch}")
 
 
 def make_policy(runner_state: RunnerState, config, env, deterministic: bool = True):

@@ -14,7 +14,6 @@ trains several seeds at once.
     runner_state, metrics = train(jax.random.key(0))
     act = make_policy(runner_state, PPOConfig(), env)       # act(obs [B, 30, 30], key) -> [B, 3]
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -88,17 +87,13 @@ class PPOConfig:
 
 def validate(config: PPOConfig) -> None:
     """Raises ``ValueError`` naming the first field of ``config`` out of range."""
-    onpolicy.validate(
-        config,
-        positive_ints=("num_epochs", "num_minibatches"),
-        positive=("learning_rate", "adam_eps", "clip_eps", "max_grad_norm"),
-        nonnegative=("ent_coef", "vf_coef"),
-    )
+    onpolicy.validate(config, positive_ints=("num_epochs", "num_minibatches"),
+                      positive=("learning_rate", "adam_eps", "clip_eps", "max_grad_norm"),
+                      nonnegative=("ent_coef", "vf_coef"))
     batch = config.num_envs * config.num_steps
     if batch % config.num_minibatches:
-        raise ValueError(
-            f"num_minibatches={config.num_minibatches} must divide the batch num_envs * num_steps = {batch}"
-        )
+        raise ValueError(f"num_minibatches={config.num_minibatches} must divide the batch "
+                         f"num_envs * num_steps = {batch}")
 
 
 def make_learner(config: PPOConfig, env, env_params) -> Learner:
@@ -113,7 +108,8 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
 
     network = actor_critic(config, env)
     lr = linear_schedule(config.learning_rate, 0.0, grad_steps) if config.anneal_lr else config.learning_rate
-    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=config.adam_eps))
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                     optax.adam(lr, eps=config.adam_eps))
 
     init = onpolicy.make_init(network, env, env_params, num_envs, tx.init)
 
@@ -126,7 +122,8 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
         ratio = jnp.exp(log_ratio)
         if config.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg_loss = jnp.maximum(-adv * ratio, -adv * jnp.clip(ratio, 1.0 - config.clip_eps, 1.0 + config.clip_eps)).mean()
+        pg_loss = jnp.maximum(-adv * ratio,
+                              -adv * jnp.clip(ratio, 1.0 - config.clip_eps, 1.0 + config.clip_eps)).mean()
         if config.clip_value:
             clipped = old_value + jnp.clip(value - old_value, -config.clip_eps, config.clip_eps)
             v_loss = 0.5 * jnp.maximum((value - ret) ** 2, (clipped - ret) ** 2).mean()
@@ -135,14 +132,10 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
         # State-independent log-std: the entropy is the same for every sample.
         entropy = dist.entropy().mean()
         loss = pg_loss + config.vf_coef * v_loss - config.ent_coef * entropy
-        stats = {
-            "policy_loss": pg_loss,
-            "value_loss": v_loss,
-            "entropy": entropy,
-            # CleanRL's low-variance estimator of KL(old || new).
-            "approx_kl": ((ratio - 1.0) - log_ratio).mean(),
-            "clip_fraction": (jnp.abs(ratio - 1.0) > config.clip_eps).mean(),
-        }
+        stats = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
+                 # CleanRL's low-variance estimator of KL(old || new).
+                 "approx_kl": ((ratio - 1.0) - log_ratio).mean(),
+                 "clip_fraction": (jnp.abs(ratio - 1.0) > config.clip_eps).mean()}
         return loss, stats
 
     grad_fn = jax.grad(loss_fn, has_aux=True)
@@ -169,18 +162,14 @@ def make_learner(config: PPOConfig, env, env_params) -> Learner:
             return jax.lax.scan(functools.partial(minibatch_step, batch=batch), carry, perm)
 
         (params, opt_state), stats = jax.lax.scan(
-            epoch, (runner.params, runner.opt_state), jax.random.split(k_epochs, config.num_epochs)
-        )
+            epoch, (runner.params, runner.opt_state), jax.random.split(k_epochs, config.num_epochs))
         env_steps = runner.env_steps + batch_size
-        metrics = {
-            **finish_episode_metrics(episodes),
-            **jax.tree.map(jnp.mean, stats),
-            "value_mean": traj.value.mean(),
-            "learning_rate": jnp.asarray(
-                lr(runner.update * config.num_epochs * config.num_minibatches) if callable(lr) else lr, jnp.float32
-            ),
-            "env_steps": env_steps,
-        }
+        metrics = {**finish_episode_metrics(episodes),
+                   **jax.tree.map(jnp.mean, stats),
+                   "value_mean": traj.value.mean(),
+                   "learning_rate": jnp.asarray(lr(runner.update * config.num_epochs * config.num_minibatches)
+                                                if callable(lr) else lr, jnp.float32),
+                   "env_steps": env_steps}
         return RunnerState(params, opt_state, env_state, obs, rng, runner.update + 1, env_steps), metrics
 
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=batch_size)

@@ -11,7 +11,6 @@
 ``action_kind`` says which action space the learner drives (``"continuous"``
 boxes of shape ``(A,)``, or ``"discrete"`` actions ``0 .. n-1``).
 """
-
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -27,17 +26,16 @@ class LearnerSpec(NamedTuple):
 
     name: str
     config: type
-    make_learner: Callable  # (config, env, env_params[, demonstrator]) -> Learner
-    make_train: Callable  # (config, env, env_params) -> train(key) -> (runner_state, metrics)
-    make_policy: Callable  # (runner_state, config, env, deterministic=True) -> act(obs, key)
-    validate: Callable  # (config) -> None, or ValueError naming the field at fault
-    action_kind: str  # "continuous" or "discrete"
+    make_learner: Callable      # (config, env, env_params[, demonstrator]) -> Learner
+    make_train: Callable        # (config, env, env_params) -> train(key) -> (runner_state, metrics)
+    make_policy: Callable       # (runner_state, config, env, deterministic=True) -> act(obs, key)
+    validate: Callable          # (config) -> None, or ValueError naming the field at fault
+    action_kind: str            # "continuous" or "discrete"
 
 
 def _spec(name, module, config, action_kind) -> LearnerSpec:
-    return LearnerSpec(
-        name, config, module.make_learner, module.make_train, module.make_policy, module.validate, action_kind
-    )
+    return LearnerSpec(name, config, module.make_learner, module.make_train, module.make_policy,
+                       module.validate, action_kind)
 
 
 LEARNERS: dict[str, LearnerSpec] = {

@@ -53,7 +53,6 @@ the ``n - 1`` intermediate actions are the behaviour policy's.
 :func:`check_memory` refuses a configuration whose estimate (seeds x
 capacity x transition size) exceeds a limit, with the estimate in the message.
 """
-
 from __future__ import annotations
 
 from typing import Any, NamedTuple
@@ -62,25 +61,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = [
-    "ReplayBuffer",
-    "Transition",
-    "NStepWindow",
-    "init",
-    "add",
-    "sample",
-    "nstep_init",
-    "nstep_push",
-    "sample_with_slots",
-    "transition_example",
-    "nbytes",
-    "transition_nbytes",
-    "check_memory",
-    "round_capacity",
-    "as_float32",
-    "DEFAULT_OBS_DTYPE",
-    "OBS_DTYPES",
-]
+__all__ = ["ReplayBuffer", "Transition", "NStepWindow", "init", "add", "sample", "nstep_init",
+           "nstep_push", "sample_with_slots", "transition_example", "nbytes", "transition_nbytes", "check_memory",
+           "round_capacity", "as_float32", "DEFAULT_OBS_DTYPE", "OBS_DTYPES"]
 
 DEFAULT_OBS_DTYPE = "float16"
 OBS_DTYPES = {"float32": jnp.float32, "float16": jnp.float16, "bfloat16": jnp.bfloat16}
@@ -92,23 +75,19 @@ class Transition(NamedTuple):
     The learners' targets are ``reward + discount * V(next_obs)``.
     """
 
-    obs: jnp.ndarray  # [*obs_shape] observation acted on (storage dtype; may be a pytree)
-    action: jnp.ndarray  # [*action_shape] the action taken, in the learner's space
-    reward: jnp.ndarray  # [] float32, the (n-step discounted) reward
-    next_obs: jnp.ndarray  # [*obs_shape] the true observation the bootstrap starts from
-    discount: jnp.ndarray  # [] float32, gamma^m, or 0 where the episode terminated
+    obs: jnp.ndarray          # [*obs_shape] observation acted on (storage dtype; may be a pytree)
+    action: jnp.ndarray       # [*action_shape] the action taken, in the learner's space
+    reward: jnp.ndarray       # [] float32, the (n-step discounted) reward
+    next_obs: jnp.ndarray     # [*obs_shape] the true observation the bootstrap starts from
+    discount: jnp.ndarray     # [] float32, gamma^m, or 0 where the episode terminated
 
 
 def transition_example(obs_shape, obs_dtype, action_shape, action_dtype) -> Transition:
     """A :class:`Transition` of ``jax.ShapeDtypeStruct`` leaves (for :func:`init`, :func:`nbytes`)."""
     obs = jax.ShapeDtypeStruct(tuple(obs_shape), obs_dtype)
-    return Transition(
-        obs=obs,
-        action=jax.ShapeDtypeStruct(tuple(action_shape), action_dtype),
-        reward=jax.ShapeDtypeStruct((), jnp.float32),
-        next_obs=obs,
-        discount=jax.ShapeDtypeStruct((), jnp.float32),
-    )
+    return Transition(obs=obs, action=jax.ShapeDtypeStruct(tuple(action_shape), action_dtype),
+                      reward=jax.ShapeDtypeStruct((), jnp.float32), next_obs=obs,
+                      discount=jax.ShapeDtypeStruct((), jnp.float32))
 
 
 class ReplayBuffer(NamedTuple):
@@ -136,12 +115,8 @@ def _leaf_struct(x) -> jax.ShapeDtypeStruct:
 
 def transition_nbytes(example) -> int:
     """Bytes one transition takes in storage (the example's shapes and dtypes)."""
-    return int(
-        sum(
-            np.prod(s.shape, dtype=np.int64) * np.dtype(s.dtype).itemsize
-            for s in jax.tree.leaves(jax.tree.map(_leaf_struct, example))
-        )
-    )
+    return int(sum(np.prod(s.shape, dtype=np.int64) * np.dtype(s.dtype).itemsize
+                   for s in jax.tree.leaves(jax.tree.map(_leaf_struct, example))))
 
 
 def nbytes(example, capacity: int) -> int:
@@ -149,7 +124,8 @@ def nbytes(example, capacity: int) -> int:
     return transition_nbytes(example) * int(capacity)
 
 
-def check_memory(example, capacity: int, limit_gib: float, *, seeds: int = 1, field: str = "buffer_size") -> int:
+def check_memory(example, capacity: int, limit_gib: float, *, seeds: int = 1,
+                 field: str = "buffer_size") -> int:
     """Raises ``ValueError`` when ``seeds`` buffers would exceed ``limit_gib``; returns the bytes.
 
     Args:
@@ -165,8 +141,7 @@ def check_memory(example, capacity: int, limit_gib: float, *, seeds: int = 1, fi
         raise ValueError(
             f"replay memory estimate {total / 2**30:.2f} GiB = {seeds} seed(s) x {capacity} "
             f"transitions x {per} bytes exceeds the limit of {limit_gib:g} GiB; lower {field} or "
-            f"num_seeds, store observations in float16 (obs_dtype), or raise max_replay_gib"
-        )
+            f"num_seeds, store observations in float16 (obs_dtype), or raise max_replay_gib")
     return total
 
 
@@ -189,7 +164,8 @@ def init(example, capacity: int) -> ReplayBuffer:
     capacity = int(capacity)
     if capacity < 1:
         raise ValueError(f"capacity must be a positive integer, got {capacity}")
-    data = jax.tree.map(lambda s: jnp.zeros((capacity,) + tuple(s.shape), s.dtype), jax.tree.map(_leaf_struct, example))
+    data = jax.tree.map(lambda s: jnp.zeros((capacity,) + tuple(s.shape), s.dtype),
+                        jax.tree.map(_leaf_struct, example))
     return ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
 
@@ -207,26 +183,26 @@ def add(buffer: ReplayBuffer, batch, valid=True) -> ReplayBuffer:
     if n > capacity:
         raise ValueError(f"cannot add {n} transitions to a buffer of capacity {capacity}")
     if any(x.shape[0] != n for x in leaves):
-        raise ValueError(f"all leaves of a batch need the same leading size, got {[x.shape[0] for x in leaves]}")
+        raise ValueError(f"all leaves of a batch need the same leading size, got "
+                         f"{[x.shape[0] for x in leaves]}")
     pos = buffer.position
     valid = jnp.asarray(valid, bool)
     if capacity % n == 0:
         # pos is a multiple of n: the n rows [pos, pos + n) never cross the end.
         def write(d, x):
             old = jax.lax.dynamic_slice_in_dim(d, pos, n, axis=0)
-            return jax.lax.dynamic_update_slice_in_dim(d, jnp.where(valid, x.astype(d.dtype), old), pos, axis=0)
+            return jax.lax.dynamic_update_slice_in_dim(d, jnp.where(valid, x.astype(d.dtype), old),
+                                                       pos, axis=0)
     else:
         idx = (pos + jnp.arange(n, dtype=jnp.int32)) % capacity
 
         def write(d, x):
             old = d.at[idx].get(mode="promise_in_bounds")
             return d.at[idx].set(jnp.where(valid, x.astype(d.dtype), old), mode="promise_in_bounds")
-
     data = jax.tree.map(write, buffer.data, batch)
     step = jnp.where(valid, n, 0)
-    return ReplayBuffer(
-        data, ((pos + step) % capacity).astype(jnp.int32), jnp.minimum(buffer.size + step, capacity).astype(jnp.int32)
-    )
+    return ReplayBuffer(data, ((pos + step) % capacity).astype(jnp.int32),
+                        jnp.minimum(buffer.size + step, capacity).astype(jnp.int32))
 
 
 def sample(buffer: ReplayBuffer, key, batch_size: int):
@@ -252,7 +228,8 @@ def sample_with_slots(buffer: ReplayBuffer, key, batch_size: int):
 
 def as_float32(batch):
     """Upcasts the floating leaves of a sampled batch (float16 observations) to float32."""
-    return jax.tree.map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, batch)
+    return jax.tree.map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                        batch)
 
 
 # ----------------------------------------------------------------------------- n-step
@@ -262,13 +239,13 @@ class NStepWindow(NamedTuple):
     Leaves are ``[n, B, ...]``; slot ``count % n`` is written next.
     """
 
-    obs: jax.Array  # [n, B, *obs_shape] observation acted on (storage dtype)
-    action: jax.Array  # [n, B, *action_shape]
-    reward: jax.Array  # [n, B]
-    next_obs: jax.Array  # [n, B, *obs_shape] the true next observation (final_obs)
-    terminated: jax.Array  # [n, B] bool
-    done: jax.Array  # [n, B] bool, terminated or truncated
-    count: jax.Array  # int32 [], steps pushed so far
+    obs: jax.Array          # [n, B, *obs_shape] observation acted on (storage dtype)
+    action: jax.Array       # [n, B, *action_shape]
+    reward: jax.Array       # [n, B]
+    next_obs: jax.Array     # [n, B, *obs_shape] the true next observation (final_obs)
+    terminated: jax.Array   # [n, B] bool
+    done: jax.Array         # [n, B] bool, terminated or truncated
+    count: jax.Array        # int32 [], steps pushed so far
 
 
 def nstep_init(example: Transition, n: int, num_envs: int) -> NStepWindow:
@@ -279,15 +256,8 @@ def nstep_init(example: Transition, n: int, num_envs: int) -> NStepWindow:
     ex = jax.tree.map(_leaf_struct, example)
     zeros = lambda s, dtype=None: jnp.zeros((n, b) + tuple(s.shape), dtype or s.dtype)
     obs = jax.tree.map(zeros, ex.obs)
-    return NStepWindow(
-        obs,
-        zeros(ex.action),
-        zeros(ex.reward, jnp.float32),
-        obs,
-        zeros(ex.reward, jnp.bool_),
-        zeros(ex.reward, jnp.bool_),
-        jnp.zeros((), jnp.int32),
-    )
+    return NStepWindow(obs, zeros(ex.action), zeros(ex.reward, jnp.float32), obs,
+                       zeros(ex.reward, jnp.bool_), zeros(ex.reward, jnp.bool_), jnp.zeros((), jnp.int32))
 
 
 def nstep_push(window: NStepWindow, obs, action, reward, next_obs, terminated, done, gamma):
@@ -309,34 +279,27 @@ def nstep_push(window: NStepWindow, obs, action, reward, next_obs, terminated, d
     terminated = terminated.astype(bool)
     if n == 1:
         discount = gamma * (1.0 - terminated.astype(jnp.float32))
-        return window, Transition(obs, action, reward.astype(jnp.float32), next_obs, discount), jnp.asarray(True)
+        return window, Transition(obs, action, reward.astype(jnp.float32), next_obs, discount), \
+            jnp.asarray(True)
     slot = window.count % n
     # Observations may be pytrees (e.g. an asymmetric critic's (observation, state) pair).
     put = lambda w, x: jax.tree.map(
-        lambda wl, xl: jax.lax.dynamic_update_index_in_dim(wl, xl.astype(wl.dtype), slot, axis=0), w, x
-    )
+        lambda wl, xl: jax.lax.dynamic_update_index_in_dim(wl, xl.astype(wl.dtype), slot, axis=0), w, x)
     count = window.count + 1
-    window = NStepWindow(
-        put(window.obs, obs),
-        put(window.action, action),
-        put(window.reward, reward),
-        put(window.next_obs, next_obs),
-        put(window.terminated, terminated),
-        put(window.done, done),
-        count,
-    )
-    oldest = count % n  # once full, the slot after the newest holds the oldest step
+    window = NStepWindow(put(window.obs, obs), put(window.action, action), put(window.reward, reward),
+                         put(window.next_obs, next_obs), put(window.terminated, terminated),
+                         put(window.done, done), count)
+    oldest = count % n                  # once full, the slot after the newest holds the oldest step
     at = lambda w, k: jax.tree.map(
-        lambda wl: jax.lax.dynamic_index_in_dim(wl, (oldest + k) % n, axis=0, keepdims=False), w
-    )
+        lambda wl: jax.lax.dynamic_index_in_dim(wl, (oldest + k) % n, axis=0, keepdims=False), w)
     ret = jnp.zeros_like(window.reward[0])
-    alive = jnp.ones_like(window.done[0])  # still inside the oldest step's episode
+    alive = jnp.ones_like(window.done[0])        # still inside the oldest step's episode
     boot_obs = at(window.next_obs, n - 1)
     discount = jnp.zeros_like(ret)
-    for k in range(n):  # n is small and static
+    for k in range(n):                  # n is small and static
         r, d, t = at(window.reward, k), at(window.done, k), at(window.terminated, k)
-        ret = ret + jnp.where(alive, gamma**k * r, 0.0)
-        ends = alive & (d | (k == n - 1))  # the n-step segment stops at this step
+        ret = ret + jnp.where(alive, gamma ** k * r, 0.0)
+        ends = alive & (d | (k == n - 1))         # the n-step segment stops at this step
         pick = lambda new, old: jnp.where(ends.reshape(ends.shape + (1,) * (old.ndim - 1)), new, old)
         boot_obs = jax.tree.map(pick, at(window.next_obs, k), boot_obs)
         discount = jnp.where(ends, gamma ** (k + 1) * (1.0 - t.astype(jnp.float32)), discount)

@@ -24,7 +24,6 @@ so ``jax.jit(jax.vmap(train))(keys)`` trains several seeds at once.
     runner_state, metrics = train(jax.random.key(0))
     act = make_policy(runner_state, TRPOConfig(), env)      # act(obs [B, 30, 30], key) -> [B, 3]
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -39,17 +38,8 @@ from jaxfrenet.agents import networks, onpolicy
 from jaxfrenet.agents.common import Learner, finish_episode_metrics, trainer
 from jaxfrenet.agents.onpolicy import RunnerState, actor_critic, flatten_time
 
-__all__ = [
-    "TRPOConfig",
-    "RunnerState",
-    "conjugate_gradient",
-    "gaussian_fisher_vector_product",
-    "backtracking_line_search",
-    "validate",
-    "make_learner",
-    "make_train",
-    "make_policy",
-]
+__all__ = ["TRPOConfig", "RunnerState", "conjugate_gradient", "gaussian_fisher_vector_product",
+           "backtracking_line_search", "validate", "make_learner", "make_train", "make_policy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +107,8 @@ _POLICY_KEYS = ("actor_encoder", "mean", "log_std")
 def _split(params):
     """``(policy, value)`` parameter dicts of an ``ActorCritic`` (``shared=False``)."""
     p = params["params"]
-    return ({k: v for k, v in p.items() if k in _POLICY_KEYS}, {k: v for k, v in p.items() if k not in _POLICY_KEYS})
+    return ({k: v for k, v in p.items() if k in _POLICY_KEYS},
+            {k: v for k, v in p.items() if k not in _POLICY_KEYS})
 
 
 def _merge(policy, value):
@@ -136,7 +127,6 @@ def conjugate_gradient(matvec, b, iters: int, residual_tol: float = 1e-10):
     Returns:
       ``(x [n], residual)`` with ``residual = |b - A x|^2`` as the recursion tracks it.
     """
-
     def body(_, carry):
         x, r, p, rr = carry
         ap = matvec(p)
@@ -186,9 +176,8 @@ def gaussian_fisher_vector_product(dist_params, flat, damping: float = 0.0):
     return fvp
 
 
-def backtracking_line_search(
-    surrogate_and_kl, x0, full_step, surrogate0, max_kl: float, steps: int, shrink: float = 0.5
-):
+def backtracking_line_search(surrogate_and_kl, x0, full_step, surrogate0, max_kl: float,
+                             steps: int, shrink: float = 0.5):
     """The first of ``x0 + shrink^i full_step``, i = 0 .. steps-1, inside the trust region that improves.
 
     Args:
@@ -202,7 +191,6 @@ def backtracking_line_search(
       none was), whether one was, how many tries ran, and the surrogate and KL
       of the last try.
     """
-
     def cond(carry):
         i, accepted = carry[0], carry[1]
         return (i < steps) & ~accepted
@@ -211,34 +199,33 @@ def backtracking_line_search(
         i = carry[0]
         x = x0 + shrink ** i.astype(jnp.float32) * full_step
         surrogate, (kl, _) = surrogate_and_kl(x)
-        ok = jnp.isfinite(surrogate) & jnp.isfinite(kl) & (kl <= max_kl) & (surrogate > surrogate0)
+        ok = (jnp.isfinite(surrogate) & jnp.isfinite(kl) & (kl <= max_kl)
+              & (surrogate > surrogate0))
         return i + 1, ok, x, surrogate, kl
 
-    init = (jnp.int32(0), jnp.bool_(False), x0, jnp.asarray(surrogate0, jnp.float32), jnp.zeros((), jnp.float32))
+    init = (jnp.int32(0), jnp.bool_(False), x0, jnp.asarray(surrogate0, jnp.float32),
+            jnp.zeros((), jnp.float32))
     tries, accepted, x, surrogate, kl = jax.lax.while_loop(cond, body, init)
     return jnp.where(accepted, x, x0), accepted, tries, surrogate, kl
 
 
 def validate(config: TRPOConfig) -> None:
     """Raises ``ValueError`` naming the first field of ``config`` out of range."""
-    onpolicy.validate(
-        config,
-        positive_ints=("cg_iters", "line_search_steps", "fvp_subsample", "vf_iters", "vf_minibatches"),
-        positive=("max_kl", "vf_lr"),
-        nonnegative=("cg_damping", "cg_residual_tol", "ent_coef"),
-    )
+    onpolicy.validate(config, positive_ints=("cg_iters", "line_search_steps", "fvp_subsample", "vf_iters",
+                                             "vf_minibatches"),
+                      positive=("max_kl", "vf_lr"), nonnegative=("cg_damping", "cg_residual_tol", "ent_coef"))
     if not 0.0 < config.line_search_shrink < 1.0:
         raise ValueError(f"line_search_shrink={config.line_search_shrink!r} must be in (0, 1)")
     if config.shared_encoder:
-        raise ValueError(
-            "shared_encoder=True: TRPO steps the policy alone and fits the value "
-            "function apart, so they need separate encoders"
-        )
+        raise ValueError("shared_encoder=True: TRPO steps the policy alone and fits the value "
+                         "function apart, so they need separate encoders")
     batch = config.num_envs * config.num_steps
     if batch % config.vf_minibatches:
-        raise ValueError(f"vf_minibatches={config.vf_minibatches} must divide the batch num_envs * num_steps = {batch}")
+        raise ValueError(f"vf_minibatches={config.vf_minibatches} must divide the batch "
+                         f"num_envs * num_steps = {batch}")
     if config.fvp_subsample > batch:
-        raise ValueError(f"fvp_subsample={config.fvp_subsample} exceeds the batch num_envs * num_steps = {batch}")
+        raise ValueError(f"fvp_subsample={config.fvp_subsample} exceeds the batch "
+                         f"num_envs * num_steps = {batch}")
 
 
 def make_learner(config: TRPOConfig, env, env_params) -> Learner:
@@ -275,35 +262,29 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
         (surr0, (_, entropy)), g = jax.value_and_grad(surrogate_and_kl, has_aux=True)(flat0)
 
         # Fisher-vector products on every fvp_subsample-th sample (baselines' choice).
-        sub_obs = obs[:: config.fvp_subsample]
-        fisher_vector = gaussian_fisher_vector_product(lambda f: dist_params(f, sub_obs), flat0, config.cg_damping)
+        sub_obs = obs[::config.fvp_subsample]
+        fisher_vector = gaussian_fisher_vector_product(lambda f: dist_params(f, sub_obs), flat0,
+                                                       config.cg_damping)
 
-        step_dir, cg_residual = conjugate_gradient(fisher_vector, g, config.cg_iters, config.cg_residual_tol)
+        step_dir, cg_residual = conjugate_gradient(fisher_vector, g, config.cg_iters,
+                                                   config.cg_residual_tol)
         # Largest step along step_dir whose quadratic KL model equals max_kl.
         shs = 0.5 * jnp.vdot(step_dir, fisher_vector(step_dir))
         full_step = step_dir * jnp.sqrt(config.max_kl / jnp.maximum(shs, 1e-12))
         expected = jnp.vdot(g, full_step)
 
         flat, accepted, steps, surr, kl = backtracking_line_search(
-            surrogate_and_kl,
-            flat0,
-            full_step,
-            surr0,
-            config.max_kl,
-            config.line_search_steps,
-            config.line_search_shrink,
-        )
-        stats = {
-            "surrogate_improvement": jnp.where(accepted, surr - surr0, 0.0),
-            "expected_improvement": expected,
-            "approx_kl": jnp.where(accepted, kl, 0.0),
-            "step_accepted": accepted.astype(jnp.float32),
-            "line_search_steps": steps.astype(jnp.float32),
-            "step_size": jnp.where(accepted, config.line_search_shrink ** (steps - 1.0), 0.0),
-            "cg_residual": cg_residual,
-            "grad_norm": jnp.linalg.norm(g),
-            "entropy": entropy,
-        }
+            surrogate_and_kl, flat0, full_step, surr0, config.max_kl, config.line_search_steps,
+            config.line_search_shrink)
+        stats = {"surrogate_improvement": jnp.where(accepted, surr - surr0, 0.0),
+                 "expected_improvement": expected,
+                 "approx_kl": jnp.where(accepted, kl, 0.0),
+                 "step_accepted": accepted.astype(jnp.float32),
+                 "line_search_steps": steps.astype(jnp.float32),
+                 "step_size": jnp.where(accepted, config.line_search_shrink ** (steps - 1.0), 0.0),
+                 "cg_residual": cg_residual,
+                 "grad_norm": jnp.linalg.norm(g),
+                 "entropy": entropy}
         return unravel(flat), stats
 
     def value_loss(value_params, policy, obs, ret):
@@ -320,8 +301,7 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
         rng, k_roll, k_vf = jax.random.split(runner.rng, 3)
         env_state, obs, traj, episodes, adv, ret = onpolicy.rollout(network, config, env, env_params, runner, k_roll)
         b_obs, b_action, b_log_prob, b_mean, b_adv, b_ret = flatten_time(
-            (traj.obs, traj.action, traj.log_prob, traj.mean, adv, ret), batch_size
-        )
+            (traj.obs, traj.action, traj.log_prob, traj.mean, adv, ret), batch_size)
         if config.normalize_advantages:
             b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)
 
@@ -330,25 +310,20 @@ def make_learner(config: TRPOConfig, env, env_params) -> Learner:
 
         # Value function: Adam over vf_iters x vf_minibatches on the lambda-returns.
         def epoch(carry, key):
-            perm = jax.random.permutation(key, batch_size).reshape(config.vf_minibatches, vf_minibatch_size)
+            perm = jax.random.permutation(key, batch_size).reshape(config.vf_minibatches,
+                                                                   vf_minibatch_size)
             step = functools.partial(vf_minibatch_step, policy=policy, obs=b_obs, ret=b_ret)
             return jax.lax.scan(step, carry, perm)
 
         (value_params, vf_opt_state), vf_losses = jax.lax.scan(
-            epoch, (value_params, runner.opt_state), jax.random.split(k_vf, config.vf_iters)
-        )
+            epoch, (value_params, runner.opt_state), jax.random.split(k_vf, config.vf_iters))
         env_steps = runner.env_steps + batch_size
-        metrics = {
-            **finish_episode_metrics(episodes),
-            **stats,
-            "value_loss": vf_losses.mean(),
-            "value_mean": traj.value.mean(),
-            "env_steps": env_steps,
-        }
-        return (
-            RunnerState(_merge(policy, value_params), vf_opt_state, env_state, obs, rng, runner.update + 1, env_steps),
-            metrics,
-        )
+        metrics = {**finish_episode_metrics(episodes), **stats,
+                   "value_loss": vf_losses.mean(),
+                   "value_mean": traj.value.mean(),
+                   "env_steps": env_steps}
+        return (RunnerState(_merge(policy, value_params), vf_opt_state, env_state, obs, rng,
+                            runner.update + 1, env_steps), metrics)
 
     return Learner(init=init, update=update, num_updates=num_updates, steps_per_update=batch_size)
 

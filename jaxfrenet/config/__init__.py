@@ -26,70 +26,16 @@ turn it into exit status 2.
   (:func:`load_saved`, :func:`from_saved`), and :func:`command_line`, which retrains it;
 * :mod:`.usage` -- the ``--help`` text.
 """
-
 from jaxfrenet.config.cli import SWEEP_PREFIX, key_values, parse, split_overrides, sweep_fields, sweep_grid
-from jaxfrenet.config.saved import (
-    LEGACY_DEFAULTS,
-    LEGACY_TRAIN_DEFAULTS,
-    command_line,
-    from_saved,
-    load_saved,
-    upgrade_saved,
-)
-from jaxfrenet.config.tree import (
-    ENCODER_FIELDS,
-    PRESET_DIR,
-    SELECT_BY,
-    ConfigError,
-    EnvConfig,
-    TrainConfig,
-    algo_config,
-    all_keys,
-    check_ranges,
-    checked_params,
-    env_params,
-    env_params_fields,
-    learner,
-    make_env,
-    make_mesh,
-    schema,
-    select_column,
-    suggest,
-)
+from jaxfrenet.config.saved import (LEGACY_DEFAULTS, LEGACY_TRAIN_DEFAULTS, command_line, from_saved, load_saved,
+                                    upgrade_saved)
+from jaxfrenet.config.tree import (ENCODER_FIELDS, PRESET_DIR, SELECT_BY, ConfigError, EnvConfig, TrainConfig,
+                                   algo_config, all_keys, check_ranges, checked_params, env_params, env_params_fields,
+                                   learner, make_env, make_mesh, schema, select_column, suggest)
 from jaxfrenet.config.usage import HELP_WIDTH, field_help, help_text
 
-__all__ = [
-    "learner",
-    "ConfigError",
-    "TrainConfig",
-    "EnvConfig",
-    "schema",
-    "parse",
-    "from_saved",
-    "upgrade_saved",
-    "load_saved",
-    "LEGACY_DEFAULTS",
-    "LEGACY_TRAIN_DEFAULTS",
-    "SELECT_BY",
-    "select_column",
-    "help_text",
-    "algo_config",
-    "make_env",
-    "make_mesh",
-    "env_params",
-    "checked_params",
-    "key_values",
-    "PRESET_DIR",
-    "command_line",
-    "sweep_grid",
-    "sweep_fields",
-    "SWEEP_PREFIX",
-    "ENCODER_FIELDS",
-    "HELP_WIDTH",
-    "field_help",
-    "suggest",
-    "env_params_fields",
-    "all_keys",
-    "check_ranges",
-    "split_overrides",
-]
+__all__ = ["learner", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",
+           "upgrade_saved", "load_saved", "LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "SELECT_BY", "select_column",
+           "help_text", "algo_config", "make_env", "make_mesh", "env_params", "checked_params", "key_values",
+           "PRESET_DIR", "command_line", "sweep_grid", "sweep_fields", "SWEEP_PREFIX", "ENCODER_FIELDS",
+           "HELP_WIDTH", "field_help", "suggest", "env_params_fields", "all_keys", "check_ranges", "split_overrides"]

@@ -5,7 +5,6 @@ and the pairing's preset file; :func:`key_values` reads the smaller commands'
 flat keys.  A sweep (``sweep.algo.<float field>=[v1,v2,...]``) becomes
 ``cfg.sweep`` and :func:`sweep_grid` lists its configurations.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -33,7 +32,8 @@ def key_values(args, defaults: dict, example: str) -> dict:
         if not sep:
             raise ConfigError(f"bad argument {a!r}: arguments are key=value, e.g. {example}")
         if key not in defaults:
-            raise ConfigError(f"unknown key {key!r}: allowed keys are {', '.join(defaults)}" + suggest(key, defaults))
+            raise ConfigError(f"unknown key {key!r}: allowed keys are {', '.join(defaults)}"
+                              + suggest(key, defaults))
         values[key] = value
     return values
 
@@ -85,30 +85,25 @@ def parse(args: list[str]) -> DictConfig:
     preset = dict(rest).get("env.preset", "paper")
     realism = dict(rest).get("env.realism", "ideal")
     if preset not in PRESETS:
-        raise ConfigError(
-            f"bad value {preset!r} for env.preset: choose one of {', '.join(PRESETS)}" + suggest(preset, PRESETS)
-        )
+        raise ConfigError(f"bad value {preset!r} for env.preset: choose one of {', '.join(PRESETS)}"
+                          + suggest(preset, PRESETS))
     if realism not in REALISM:
-        raise ConfigError(
-            f"bad value {realism!r} for env.realism: choose one of {', '.join(REALISM)}" + suggest(realism, REALISM)
-        )
+        raise ConfigError(f"bad value {realism!r} for env.realism: choose one of {', '.join(REALISM)}"
+                          + suggest(realism, REALISM))
     cfg = schema(algo, preset, realism)
     preset_file = PRESET_DIR / f"{algo}-{preset}.yaml"
     if preset_file.exists():
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.load(preset_file))
-        except OmegaConfBaseException as e:  # a broken preset is our bug, say where
+        except OmegaConfBaseException as e:                    # a broken preset is our bug, say where
             raise ConfigError(f"preset file {preset_file} does not match the schema: {e}") from e
     valid = all_keys(cfg)
     for k, v in rest:
         if k not in valid:
             prefix_hint = [x for x in valid if x.startswith(k + ".")]
             allowed = ("; it is a group, set one of its keys: " + ", ".join(prefix_hint[:8])) if prefix_hint else ""
-            raise ConfigError(
-                f"unknown key {k!r}{allowed}"
-                + (suggest(k, valid) if not prefix_hint else "")
-                + ("" if prefix_hint else f" (see --help for all {len(valid)} keys)")
-            )
+            raise ConfigError(f"unknown key {k!r}{allowed}" + (suggest(k, valid) if not prefix_hint else "")
+                              + ("" if prefix_hint else f" (see --help for all {len(valid)} keys)"))
         v = _coerce_integral(cfg, k, v)
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}"]))
@@ -159,28 +154,22 @@ def _parse_sweep(cfg: DictConfig, pairs) -> dict:
     floats = [f for f in fields if type(getattr(base, f)) is float]
     grid = {}
     for k, v in pairs:
-        name = k[len(SWEEP_PREFIX) :] if k.startswith(SWEEP_PREFIX) else None
+        name = k[len(SWEEP_PREFIX):] if k.startswith(SWEEP_PREFIX) else None
         if name is None or not name or "." in name:
             tail = k.split(".")[-1]
             hint = f" (did you mean {SWEEP_PREFIX}{tail}?)" if tail in fields else ""
-            raise ConfigError(
-                f"bad sweep key {k!r}: a sweep is {SWEEP_PREFIX}<field>=[v1,v2,...], "
-                f"e.g. {SWEEP_PREFIX}learning_rate=[1e-4,3e-4]{hint}"
-            )
+            raise ConfigError(f"bad sweep key {k!r}: a sweep is {SWEEP_PREFIX}<field>=[v1,v2,...], "
+                              f"e.g. {SWEEP_PREFIX}learning_rate=[1e-4,3e-4]{hint}")
         if name not in fields:
-            raise ConfigError(
-                f"unknown key {k!r}: {cfg.algo_name} has no field {name!r}"
-                + suggest(k, [SWEEP_PREFIX + f for f in fields])
-            )
+            raise ConfigError(f"unknown key {k!r}: {cfg.algo_name} has no field {name!r}"
+                              + suggest(k, [SWEEP_PREFIX + f for f in fields]))
         if name in grid:
             raise ConfigError(f"{k} is given twice: give all its values in one list")
         if name not in floats:
             kind = type(getattr(base, name)).__name__
-            raise ConfigError(
-                f"{k} changes the program's shape or structure ({'an' if kind[0] in 'aeiou' else 'a'} "
-                f"{kind} field); sweep it with separate runs (sweepable: {cfg.algo_name}'s float fields, "
-                f"e.g. {', '.join(floats[:4])})"
-            )
+            raise ConfigError(f"{k} changes the program's shape or structure ({'an' if kind[0] in 'aeiou' else 'a'} "
+                              f"{kind} field); sweep it with separate runs (sweepable: {cfg.algo_name}'s float fields, "
+                              f"e.g. {', '.join(floats[:4])})")
         grid[name] = _sweep_values(k, v)
     return {"algo": grid}
 

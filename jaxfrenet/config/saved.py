@@ -5,7 +5,6 @@ then (:data:`LEGACY_DEFAULTS`, :data:`LEGACY_TRAIN_DEFAULTS`), and one saved
 with the encoder's fields flat at ``algo.<field>`` has them moved into
 ``algo.encoder``, so that old runs load, evaluate and resume as trained.
 """
-
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,7 +13,8 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from jaxfrenet.config.cli import SWEEP_PREFIX, parse, split_overrides, sweep_fields
-from jaxfrenet.config.tree import ENCODER_FIELDS, ConfigError, algo_config, all_keys, check_ranges, flat_fields, schema
+from jaxfrenet.config.tree import (ENCODER_FIELDS, ConfigError, algo_config, all_keys, check_ranges, flat_fields,
+                                   schema)
 
 __all__ = ["LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "upgrade_saved", "load_saved", "from_saved", "command_line"]
 
@@ -23,18 +23,16 @@ __all__ = ["LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "upgrade_saved", "load_sa
 # before them were trained with: a saved config.yaml without the field means
 # this value, so that those runs still load, evaluate and resume as trained.
 LEGACY_DEFAULTS = {
-    "ddpg": {
-        "critic_layer_norm": False,  # runs saved before the LayerNorm critic
-        "bootstrap_at_goal": False,  # ... before the goal was bootstrapped
-        "critic_input": "observation",  # ... before the critic_input option
-        "demo": "none",
-    },  # ... before the demo option
+    "ddpg": {"critic_layer_norm": False,      # runs saved before the LayerNorm critic
+             "bootstrap_at_goal": False,      # ... before the goal was bootstrapped
+             "critic_input": "observation",   # ... before the critic_input option
+             "demo": "none"},                 # ... before the demo option
 }
 
 
 # The same for the run's own keys (TrainConfig): a run saved before
 # validation picked best.jfc by training success, and resumes doing so.
-LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}  # runs saved before the validation set
+LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # runs saved before the validation set
 
 
 def upgrade_saved(saved: DictConfig) -> DictConfig:
@@ -74,12 +72,11 @@ def load_saved(run_dir, overrides: list[str] = ()) -> DictConfig:
         raise ConfigError(f"{str(run_dir)!r} is not a run directory: {path} does not exist")
     try:
         saved = OmegaConf.load(path)
-    except Exception as e:  # the YAML parser's errors have no common base class
+    except Exception as e:                   # the YAML parser's errors have no common base class
         raise ConfigError(f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
     if not isinstance(saved, DictConfig) or "algo_name" not in saved or "env" not in saved:
-        raise ConfigError(
-            f"{path} is not a jaxfrenet run's config (it has no algo_name and env): an empty or foreign file"
-        )
+        raise ConfigError(f"{path} is not a jaxfrenet run's config (it has no algo_name and env): "
+                          "an empty or foreign file")
     return from_saved(saved, overrides)
 
 
@@ -101,20 +98,8 @@ def from_saved(saved: DictConfig, overrides: list[str] = ()) -> DictConfig:
 
 
 # Keys that say where and how a run is kept, not what it learns.
-_BOOKKEEPING = (
-    "seed",
-    "num_seeds",
-    "run_dir",
-    "resume",
-    "progress",
-    "tensorboard",
-    "checkpoint_every_s",
-    "keep_checkpoints",
-    "num_devices",
-    "distributed",
-    "chunk_updates",
-    "hang_after_s",
-)
+_BOOKKEEPING = ("seed", "num_seeds", "run_dir", "resume", "progress", "tensorboard", "checkpoint_every_s",
+                "keep_checkpoints", "num_devices", "distributed", "chunk_updates", "hang_after_s")
 
 
 def command_line(cfg: DictConfig) -> str:
@@ -128,13 +113,8 @@ def command_line(cfg: DictConfig) -> str:
     """
     algo, preset = cfg.algo_name, cfg.env.preset
     default = parse([f"algo={algo}", f"env.preset={preset}"])
-    fmt = lambda v: (
-        f"[{','.join(str(x) for x in v)}]"
-        if isinstance(v, (list, tuple))
-        else str(v).lower()
-        if isinstance(v, bool)
-        else str(v)
-    )
+    fmt = lambda v: (f"[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
+                     else str(v).lower() if isinstance(v, bool) else str(v))
     args = [f"algo={algo}"] + ([f"env.preset={preset}"] if preset != "paper" else [])
     ours, base = flat_fields(algo_config(cfg)), flat_fields(algo_config(default))
     args += [f"algo.{k}={fmt(v)}" for k, v in ours.items() if v != base[k]]

@@ -6,7 +6,6 @@ parsed or loaded config passes; :func:`algo_config`, :func:`make_env`,
 :func:`env_params` and :func:`make_mesh` build the learner config, env, env
 params and device mesh the tree describes.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -23,27 +22,9 @@ from jaxfrenet.agents.networks import EncoderConfig
 from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, PRESETS, REALISM, TRACKING, HighwayEnv
 from jaxfrenet.env.state import EnvParams, check_params
 
-__all__ = [
-    "PRESET_DIR",
-    "ENCODER_FIELDS",
-    "ConfigError",
-    "EnvConfig",
-    "TrainConfig",
-    "SELECT_BY",
-    "learner",
-    "suggest",
-    "env_params_fields",
-    "schema",
-    "all_keys",
-    "select_column",
-    "check_ranges",
-    "flat_fields",
-    "algo_config",
-    "make_mesh",
-    "make_env",
-    "env_params",
-    "checked_params",
-]
+__all__ = ["PRESET_DIR", "ENCODER_FIELDS", "ConfigError", "EnvConfig", "TrainConfig", "SELECT_BY", "learner",
+           "suggest", "env_params_fields", "schema", "all_keys", "select_column", "check_ranges", "flat_fields",
+           "algo_config", "make_mesh", "make_env", "env_params", "checked_params"]
 
 # The tuned settings per (learner, env preset), jaxfrenet/presets/<algo>-<preset>.yaml (package data).
 PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
@@ -139,7 +120,8 @@ class TrainConfig:
 def learner(algo: str) -> LearnerSpec:
     """The registered learner ``algo`` (:data:`jaxfrenet.agents.LEARNERS`), or a :class:`ConfigError`."""
     if algo not in LEARNERS:
-        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(LEARNERS)}" + suggest(algo, LEARNERS))
+        raise ConfigError(f"unknown algorithm {algo!r}: choose one of {', '.join(LEARNERS)}"
+                          + suggest(algo, LEARNERS))
     return LEARNERS[algo]
 
 
@@ -168,14 +150,13 @@ def schema(algo: str, env_preset: str = "paper", realism: str = "ideal") -> Dict
     cls = learner(algo).config
     algo_node = OmegaConf.structured(cls)
     for node in [algo_node] + [algo_node[f.name] for f in dataclasses.fields(cls) if _nested(f)]:
-        OmegaConf.set_readonly(node, False)  # frozen dataclasses, nested ones (the encoder) too
+        OmegaConf.set_readonly(node, False)     # frozen dataclasses, nested ones (the encoder) too
     root = OmegaConf.structured(TrainConfig)
     env_node = OmegaConf.structured(EnvConfig)
     # env.params: the scalar EnvParams fields, typed by their defaults.
     overrides = dataclasses.make_dataclass(
         "EnvParamsOverrides",
-        [(k, type(v), dataclasses.field(default=v)) for k, v in env_params_fields(env_preset, realism).items()],
-    )
+        [(k, type(v), dataclasses.field(default=v)) for k, v in env_params_fields(env_preset, realism).items()])
     OmegaConf.set_struct(env_node, False)
     env_node.params = OmegaConf.structured(overrides)
     OmegaConf.set_struct(root, False)
@@ -183,7 +164,7 @@ def schema(algo: str, env_preset: str = "paper", realism: str = "ideal") -> Dict
     root.algo = algo_node
     root.algo_name = algo
     OmegaConf.set_struct(root, True)
-    OmegaConf.set_struct(root.sweep, False)  # {"algo": {field: [values]}}: keys of the learner's choosing
+    OmegaConf.set_struct(root.sweep, False)      # {"algo": {field: [values]}}: keys of the learner's choosing
     return root
 
 
@@ -213,15 +194,11 @@ def check_ranges(cfg: DictConfig):
     def need(cond, key, what):
         if not cond:
             raise ConfigError(f"bad value {OmegaConf.select(cfg, key)!r} for {key}: {what}")
-
     need(cfg.num_envs >= 0, "num_envs", "must be >= 1 (0 means the algorithm's default)")
     need(cfg.total_timesteps >= 0, "total_timesteps", "must be > 0 (0 means the algorithm's default)")
     need(cfg.num_seeds >= 1, "num_seeds", "must be >= 1")
-    need(
-        0 <= cfg.seed and cfg.seed + cfg.num_seeds <= 2**32,
-        "seed",
-        "seeds seed .. seed + num_seeds - 1 must lie in [0, 2**32) (a jax.random key takes a uint32)",
-    )
+    need(0 <= cfg.seed and cfg.seed + cfg.num_seeds <= 2 ** 32, "seed",
+         "seeds seed .. seed + num_seeds - 1 must lie in [0, 2**32) (a jax.random key takes a uint32)")
     need(cfg.num_devices >= 0, "num_devices", "must be >= 1 (0 means every device)")
     need(cfg.chunk_updates >= 0, "chunk_updates", "must be >= 1 (0 means automatic)")
     need(cfg.checkpoint_every_s >= 0, "checkpoint_every_s", "must be >= 0 (0 means after every chunk)")
@@ -230,33 +207,18 @@ def check_ranges(cfg: DictConfig):
     need(cfg.eval_scenarios >= 0, "eval_scenarios", "must be >= 0")
     need(cfg.validation_scenarios >= 0, "validation_scenarios", "must be >= 0 (0 picks best.jfc by training success)")
     need(cfg.validations >= 1, "validations", "must be >= 1")
-    need(
-        cfg.select_by in SELECT_BY,
-        "select_by",
-        f"choose one of {', '.join(SELECT_BY)}" + suggest(cfg.select_by, SELECT_BY),
-    )
-    need(
-        cfg.env.preset in PRESETS,
-        "env.preset",
-        f"choose one of {', '.join(PRESETS)}" + suggest(cfg.env.preset, PRESETS),
-    )
-    need(
-        cfg.env.action_mode in ACTION_MODES + ("auto",),
-        "env.action_mode",
-        f"choose one of auto, {', '.join(ACTION_MODES)}",
-    )
+    need(cfg.select_by in SELECT_BY, "select_by", f"choose one of {', '.join(SELECT_BY)}"
+         + suggest(cfg.select_by, SELECT_BY))
+    need(cfg.env.preset in PRESETS, "env.preset", f"choose one of {', '.join(PRESETS)}"
+         + suggest(cfg.env.preset, PRESETS))
+    need(cfg.env.action_mode in ACTION_MODES + ("auto",), "env.action_mode",
+         f"choose one of auto, {', '.join(ACTION_MODES)}")
     need(cfg.env.lane_planner in LANE_PLANNERS, "env.lane_planner", f"choose one of {', '.join(LANE_PLANNERS)}")
     need(cfg.env.observation_noise in ("auto", "on", "off"), "env.observation_noise", "choose auto, on or off")
-    need(
-        cfg.env.realism in REALISM,
-        "env.realism",
-        f"choose one of {', '.join(REALISM)}" + suggest(cfg.env.realism, REALISM),
-    )
-    need(
-        cfg.env.tracking in ("auto",) + TRACKING,
-        "env.tracking",
-        f"choose one of auto, {', '.join(TRACKING)}" + suggest(cfg.env.tracking, ("auto",) + TRACKING),
-    )
+    need(cfg.env.realism in REALISM, "env.realism", f"choose one of {', '.join(REALISM)}"
+         + suggest(cfg.env.realism, REALISM))
+    need(cfg.env.tracking in ("auto",) + TRACKING, "env.tracking", f"choose one of auto, {', '.join(TRACKING)}"
+         + suggest(cfg.env.tracking, ("auto",) + TRACKING))
     need(cfg.env.max_vehicles >= 0, "env.max_vehicles", "must be >= 1 (0 means the preset's)")
     need(cfg.env.ticks_per_step >= 0, "env.ticks_per_step", "must be >= 1 (0 means the preset's)")
     mode = _action_mode(cfg)
@@ -268,26 +230,17 @@ def check_ranges(cfg: DictConfig):
     except (ValueError, TypeError) as e:
         raise ConfigError(f"bad algo setting: {e}") from e
     # The learners count env steps and updates in int32 (JAX's default integer): past 2**31 they would wrap.
-    need(
-        acfg.total_timesteps < 2**31,
-        "total_timesteps",
-        f"{acfg.total_timesteps} env steps a seed overflow the learners' int32 step counters; "
-        f"train at most {2**31 - 1} a seed",
-    )
-    demo = getattr(acfg, "demo", "none")  # DDPG's demonstrator (the env decides what auto is)
-    need(
-        demo != "custom",
-        "algo.demo",
-        "custom takes a demonstrator passed to make_learner from Python; choose auto, none, safe or agile",
-    )
+    need(acfg.total_timesteps < 2 ** 31, "total_timesteps",
+         f"{acfg.total_timesteps} env steps a seed overflow the learners' int32 step counters; "
+         f"train at most {2 ** 31 - 1} a seed")
+    demo = getattr(acfg, "demo", "none")       # DDPG's demonstrator (the env decides what auto is)
+    need(demo != "custom", "algo.demo", "custom takes a demonstrator passed to make_learner from Python; "
+         "choose auto, none, safe or agile")
     env = make_env(cfg)
-    need(
-        demo in ("auto", "none") or env.action_is_trajectory,
-        "algo.demo",
-        f"the baselines demonstrate trajectory actions (the paper preset's continuous mode), not "
-        f"env.preset={cfg.env.preset} with action mode {mode}; choose auto or none",
-    )
-    env_params(cfg, env)  # every env.params value in its physical range
+    need(demo in ("auto", "none") or env.action_is_trajectory, "algo.demo",
+         f"the baselines demonstrate trajectory actions (the paper preset's continuous mode), not "
+         f"env.preset={cfg.env.preset} with action mode {mode}; choose auto or none")
+    env_params(cfg, env)                       # every env.params value in its physical range
 
 
 def _action_mode(cfg) -> str:
@@ -296,9 +249,8 @@ def _action_mode(cfg) -> str:
 
 def _nested(field) -> bool:
     """Whether a config field is itself a dataclass (the learners' ``encoder``)."""
-    return dataclasses.is_dataclass(field.type) or (
-        field.default_factory is not dataclasses.MISSING and dataclasses.is_dataclass(field.default_factory())
-    )
+    return dataclasses.is_dataclass(field.type) or (field.default_factory is not dataclasses.MISSING
+                                                    and dataclasses.is_dataclass(field.default_factory()))
 
 
 def _frozen(cls, values: dict):
@@ -349,11 +301,8 @@ def make_mesh(cfg: DictConfig):
     devices = jax.devices()
     n = int(cfg.num_devices) or len(devices)
     if n > len(devices):
-        hint = (
-            f" (on CPU, export XLA_FLAGS=--xla_force_host_platform_device_count={n} before starting)"
-            if jax.default_backend() == "cpu"
-            else ""
-        )
+        hint = (" (on CPU, export XLA_FLAGS=--xla_force_host_platform_device_count="
+                f"{n} before starting)" if jax.default_backend() == "cpu" else "")
         raise ConfigError(f"bad value {n} for num_devices: only {len(devices)} device(s) available{hint}")
     if n == 1:
         return None
@@ -364,13 +313,9 @@ def make_env(cfg: DictConfig, mesh=None):
     """The :class:`~jaxfrenet.env.highway.HighwayEnv` a config describes (split over ``mesh`` if given)."""
     e = cfg.env
     # traffic_lane_changes=false leaves them to the realism setting (realistic turns them on).
-    kwargs = dict(
-        action_mode=_action_mode(cfg),
-        lane_planner=e.lane_planner,
-        traffic_lane_changes=True if e.traffic_lane_changes else None,
-        realism=e.get("realism", "ideal"),
-        mesh=mesh,
-    )
+    kwargs = dict(action_mode=_action_mode(cfg), lane_planner=e.lane_planner,
+                  traffic_lane_changes=True if e.traffic_lane_changes else None,
+                  realism=e.get("realism", "ideal"), mesh=mesh)
     if e.get("tracking", "auto") != "auto":
         kwargs["tracking"] = e.tracking
     if e.max_vehicles:

@@ -3,7 +3,6 @@
 A field's help is its attribute docstring (the string literal right below its
 declaration, PEP 257), which the API reference shows too.
 """
-
 from __future__ import annotations
 
 import ast
@@ -35,18 +34,13 @@ def field_help(cls) -> dict[str, str]:
     out = {}
     for node, after in zip(body, body[1:] + [None]):
         if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            doc = (
-                after.value.value
-                if isinstance(after, ast.Expr)
-                and isinstance(after.value, ast.Constant)
-                and isinstance(after.value.value, str)
-                else ""
-            )
+            doc = (after.value.value if isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                   and isinstance(after.value.value, str) else "")
             out[node.target.id] = doc.strip()
     return out
 
 
-HELP_WIDTH = 120  # no line of --help is wider
+HELP_WIDTH = 120     # no line of --help is wider
 
 _KEY_WIDTH = 40
 
@@ -57,24 +51,16 @@ def _help_line(key: str, meaning: str) -> str:
 
 def help_text() -> str:
     """Every key with its default and its one-line help (the field's docstring), for ``--help``."""
-    lines = [
-        "usage: python -m jaxfrenet.train [key=value ...]",
-        "",
-        _help_line("algo=<name>", "the learner: " + ", ".join(LEARNERS) + " (default ddpg)"),
-        "",
-    ]
+    lines = ["usage: python -m jaxfrenet.train [key=value ...]", "",
+             _help_line("algo=<name>", "the learner: " + ", ".join(LEARNERS) + " (default ddpg)"), ""]
 
     def fields(cls, prefix, defaults=None):
         helps = field_help(cls)
         for f in dataclasses.fields(cls):
-            default = (
-                getattr(defaults, f.name)
-                if defaults is not None
-                else f.default
-                if f.default is not dataclasses.MISSING
-                else (f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
-            )
-            if dataclasses.is_dataclass(default):  # a nested config: its fields, with this default
+            default = (getattr(defaults, f.name) if defaults is not None else
+                       f.default if f.default is not dataclasses.MISSING else
+                       (f.default_factory() if f.default_factory is not dataclasses.MISSING else None))
+            if dataclasses.is_dataclass(default):      # a nested config: its fields, with this default
                 fields(type(default), f"{prefix}{f.name}.", default)
             else:
                 lines.append(_help_line(f"{prefix}{f.name}={default!r}", helps.get(f.name, "")))
@@ -96,10 +82,8 @@ def help_text() -> str:
         section(f"algo={name} ({spec.action_kind} actions): algo.<key>", spec.config, "algo.")
     files = sorted(PRESET_DIR.glob("*.yaml"))
     if files:
-        lines.append(
-            "tuned settings of one pairing (jaxfrenet/presets/<algo>-<env preset>.yaml; "
-            "the command line overrides them):"
-        )
+        lines.append("tuned settings of one pairing (jaxfrenet/presets/<algo>-<env preset>.yaml; "
+                     "the command line overrides them):")
         for f in files:
             tree = OmegaConf.load(f)
             lines.append(f"  {f.stem:<20} " + " ".join(f"{k}={OmegaConf.select(tree, k)!r}" for k in all_keys(tree)))

@@ -1,5 +1,4 @@
 """The highway environment: state, scenarios, observation, reward and ``HighwayEnv``."""
-
 from jaxfrenet.env.highway import PRESETS, HighwayEnv, Space
 from jaxfrenet.env.state import EnvParams, EnvState
 

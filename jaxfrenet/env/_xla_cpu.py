@@ -13,7 +13,6 @@ import (default ``1``, on).  With ``0`` every helper is the plain ``jnp`` op,
 which other backends may prefer, or which makes a lowered program easier to
 read.  The workarounds are on by default on every backend.
 """
-
 from __future__ import annotations
 
 import os
@@ -58,9 +57,8 @@ def batch_first(gate, rows):
     if not ENABLED:
         return jnp.transpose(rows, (2, 0, 1))
     eye = jnp.eye(rows.shape[1], dtype=rows.dtype)
-    swapped = materialise(
-        gate, lambda: jax.lax.dot_general(rows, eye, (((1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST)
-    )  # [t, B, F]
+    swapped = materialise(gate, lambda: jax.lax.dot_general(
+        rows, eye, (((1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST))   # [t, B, F]
     return jnp.swapaxes(swapped, 0, 1)
 
 
@@ -93,5 +91,5 @@ def take_static(x, indices: tuple[int, ...]):
         return x[jnp.asarray(indices)]
     lo = indices[0]
     if tuple(indices) == tuple(range(lo, lo + len(indices))):
-        return x[lo : lo + len(indices)]
+        return x[lo:lo + len(indices)]
     return jnp.stack([x[i] for i in indices])

@@ -7,7 +7,6 @@ right or from one thresholded lateral value (the reference's continuous
 action); and, for a lane request, a lateral quintic at IDM speed or a lattice
 plan (``lane_planner``).  Arrays keep the environment axis last.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -92,9 +91,7 @@ def _plan_trajectory(opts: Options, ego: EgoState, action, params):
     ego = ego.replace(
         lon_coeffs=quartic_coefficients(0.0, ego.v, ego.a, v_f, 0.0, t_f, axis=0),
         lat_coeffs=quintic_coefficients(ego.d, ego.d_dot, ego.d_ddot, d_f, 0.0, 0.0, t_f, axis=0),
-        plan_t=jnp.zeros_like(ego.plan_t),
-        plan_T=t_f,
-    )
+        plan_t=jnp.zeros_like(ego.plan_t), plan_T=t_f)
     zeros = jnp.zeros((n_env,), jnp.int32)
     return ego, zeros, jnp.zeros((n_env,), bool), invalid
 
@@ -115,9 +112,8 @@ def _lane_request(opts: Options, n_env: int, action, params):
         a = a.astype(jnp.float32).reshape(n_env)
         invalid = jnp.isnan(a)
         a = jnp.where(invalid, 0.0, a)
-        request = jnp.where(a > params.lane_threshold, 1, jnp.where(a < -params.lane_threshold, -1, 0)).astype(
-            jnp.int32
-        )
+        request = jnp.where(a > params.lane_threshold, 1,
+                            jnp.where(a < -params.lane_threshold, -1, 0)).astype(jnp.int32)
     return request, invalid
 
 
@@ -129,28 +125,10 @@ def _plan_lattice(opts: Options, ego: EgoState, traffic: TrafficState, target, p
     a_idm = idm_acceleration(ego.v, params.v_target, gap, v_lead, params.ego_idm)
     v_goal = jnp.clip(ego.v + a_idm * params.lattice_lookahead, 0.0, params.v_target)
     others = (ds, traffic.d, traffic.v, traffic.length, traffic.width, traffic.active)
-    chosen = lattice_plan(
-        ego.v,
-        ego.a,
-        ego.d,
-        ego.d_dot,
-        ego.d_ddot,
-        v_goal,
-        target,
-        others,
-        opts.ego_length,
-        opts.ego_width,
-        opts.lanes,
-        params.lattice,
-        opts.lattice_grid,
-    )
-    return ego.replace(
-        lon_coeffs=chosen.lon_coeffs,
-        lat_coeffs=chosen.lat_coeffs,
-        plan_t=jnp.zeros_like(ego.plan_t),
-        plan_T=chosen.t_f,
-        target_lane=target,
-    )
+    chosen = lattice_plan(ego.v, ego.a, ego.d, ego.d_dot, ego.d_ddot, v_goal, target, others,
+                          opts.ego_length, opts.ego_width, opts.lanes, params.lattice, opts.lattice_grid)
+    return ego.replace(lon_coeffs=chosen.lon_coeffs, lat_coeffs=chosen.lat_coeffs,
+                       plan_t=jnp.zeros_like(ego.plan_t), plan_T=chosen.t_f, target_lane=target)
 
 
 def _plan_lane_quintic(opts: Options, ego: EgoState, target, params) -> EgoState:
@@ -158,10 +136,10 @@ def _plan_lane_quintic(opts: Options, ego: EgoState, target, params) -> EgoState
     n_env = ego.s.shape[-1]
     replan = jnp.ones((n_env,), bool) if opts.preset.replan_every_step else target != ego.target_lane
     T = jnp.broadcast_to(jnp.asarray(params.lane_change_duration, jnp.float32), (n_env,))
-    new_lat = quintic_coefficients(ego.d, ego.d_dot, ego.d_ddot, opts.lane_centre(target), 0.0, 0.0, T, axis=0)
+    new_lat = quintic_coefficients(ego.d, ego.d_dot, ego.d_ddot, opts.lane_centre(target),
+                                   0.0, 0.0, T, axis=0)
     return ego.replace(
         lat_coeffs=jnp.where(replan, new_lat, ego.lat_coeffs),
         plan_t=jnp.where(replan, 0.0, ego.plan_t),
         plan_T=jnp.where(replan, T, ego.plan_T),
-        target_lane=target,
-    )
+        target_lane=target)

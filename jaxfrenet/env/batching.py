@@ -4,7 +4,6 @@ A batched :class:`~jaxfrenet.env.state.EnvState` keeps the environment axis
 *last* on every leaf but the history, which keeps it first; ``jax.vmap`` sees
 states stacked batch-first.
 """
-
 from __future__ import annotations
 
 import functools
@@ -15,16 +14,8 @@ import jax.numpy as jnp
 from jaxfrenet.env.state import EnvParams, EnvState
 from jaxfrenet.sim import counter_rng as crng
 
-__all__ = [
-    "env_slice",
-    "as_batch_of_one",
-    "env_last",
-    "batch_leading",
-    "broadcast_unbatched",
-    "split_key",
-    "select_env",
-    "SingleEnvCalls",
-]
+__all__ = ["env_slice", "as_batch_of_one", "env_last", "batch_leading", "broadcast_unbatched", "split_key",
+           "select_env", "SingleEnvCalls"]
 
 
 def env_slice(state: EnvState, index) -> EnvState:
@@ -67,11 +58,9 @@ def select_env(done, fresh: EnvState, current: EnvState) -> EnvState:
         ego=jax.tree.map(sel, fresh.ego, current.ego),
         traffic=jax.tree.map(sel, fresh.traffic, current.traffic),
         history=jnp.where(done[:, None, None], fresh.history, current.history),
-        step=sel(fresh.step, current.step),
-        episode_return=sel(fresh.episode_return, current.episode_return),
+        step=sel(fresh.step, current.step), episode_return=sel(fresh.episode_return, current.episode_return),
         lane=sel(fresh.lane, current.lane),
-        sensed=None if current.sensed is None else sel(fresh.sensed, current.sensed),
-    )
+        sensed=None if current.sensed is None else sel(fresh.sensed, current.sensed))
 
 
 class SingleEnvCalls:
@@ -114,12 +103,13 @@ class SingleEnvCalls:
         out = self.step_batch(key, as_batch_of_one(state), action[None], params)
         obs, next_state, reward, terminated, truncated, info = out
         first = lambda x: x[0]
-        return (obs[0], env_slice(next_state, 0), reward[0], terminated[0], truncated[0], jax.tree.map(first, info))
+        return (obs[0], env_slice(next_state, 0), reward[0], terminated[0], truncated[0],
+                jax.tree.map(first, info))
 
     def _reset_vmapped(self, axis_size, in_batched, key, params):
         """``vmap`` rule of :meth:`reset`: one ``reset_batch`` with a key per environment."""
         in_batched = tuple(in_batched)
-        if any(jax.tree.leaves(in_batched[1])):  # a batch of params: no shared program
+        if any(jax.tree.leaves(in_batched[1])):            # a batch of params: no shared program
             out = jax.vmap(self._reset_one)(*broadcast_unbatched((key, params), in_batched, axis_size))
         else:
             obs, state = self.reset_batch(broadcast_unbatched(key, in_batched[0], axis_size), params, axis_size)
@@ -129,11 +119,12 @@ class SingleEnvCalls:
     def _step_vmapped(self, axis_size, in_batched, key, state, action, params):
         """``vmap`` rule of :meth:`step`: one ``step_batch`` with a key per environment."""
         in_batched = tuple(in_batched)
-        if any(jax.tree.leaves(in_batched[3])):  # a batch of params: no shared program
+        if any(jax.tree.leaves(in_batched[3])):            # a batch of params: no shared program
             args = broadcast_unbatched((key, state, action, params), in_batched, axis_size)
             out = jax.vmap(self._step_one)(*args)
         else:
             key, state, action = broadcast_unbatched((key, state, action), in_batched[:3], axis_size)
-            obs, next_state, reward, terminated, truncated, info = self.step_batch(key, env_last(state), action, params)
+            obs, next_state, reward, terminated, truncated, info = self.step_batch(
+                key, env_last(state), action, params)
             out = obs, batch_leading(next_state), reward, terminated, truncated, info
         return out, jax.tree.map(lambda _: True, out)

@@ -10,7 +10,6 @@ ends the episode.  Every function takes the environment's static
 :class:`~jaxfrenet.env.presets.Options` first; arrays keep the environment
 axis last (the history's first).
 """
-
 from __future__ import annotations
 
 import functools
@@ -43,16 +42,16 @@ class Carry(NamedTuple):
 
     ego: EgoState
     traffic: TrafficState
-    ds: jnp.ndarray  # [N, B] traffic s - ego s, wrapped
-    dd: jnp.ndarray  # [N, B] traffic d - ego d
-    lead_gap: jnp.ndarray  # [B] ego's leader gap, m (inf if none)
-    lead_v: jnp.ndarray  # [B] ego's leader speed
-    alive: jnp.ndarray  # [B] bool, episode still running
+    ds: jnp.ndarray          # [N, B] traffic s - ego s, wrapped
+    dd: jnp.ndarray          # [N, B] traffic d - ego d
+    lead_gap: jnp.ndarray    # [B] ego's leader gap, m (inf if none)
+    lead_v: jnp.ndarray      # [B] ego's leader speed
+    alive: jnp.ndarray       # [B] bool, episode still running
     collided: jnp.ndarray
     offroad: jnp.ndarray
     finished: jnp.ndarray
-    ticks: jnp.ndarray  # int32 scalar, ticks run (never batched: the gate of materialise)
-    sensed: Any = None  # sensor_latency > 0: [3, N, B] traffic (s, d, v) sensor_latency ticks before the end
+    ticks: jnp.ndarray       # int32 scalar, ticks run (never batched: the gate of materialise)
+    sensed: Any = None       # sensor_latency > 0: [3, N, B] traffic (s, d, v) sensor_latency ticks before the end
 
 
 def step(opts: Options, key, state: EnvState, action, params):
@@ -75,32 +74,23 @@ def step(opts: Options, key, state: EnvState, action, params):
     sensed = jnp.stack([traffic.s, traffic.d, traffic.v]) if opts.sensor_latency else None
     carry = Carry(ego, traffic, ds, dd, lead_gap, lead_v, ~false, false, false, false, jnp.int32(0), sensed)
     carry, (seen, ticks) = jax.lax.scan(
-        functools.partial(tick, opts, params=params), carry, None, length=opts.ticks_per_step
-    )
+        functools.partial(tick, opts, params=params), carry, None, length=opts.ticks_per_step)
     ego, traffic = carry.ego, carry.traffic
     gate = carry.ticks > 0
 
     seen = jax.tree.map(lambda x: take_static(x, opts.row_ticks), seen)
     rows = materialise(gate, lambda: opts.preset.rows(opts, seen, traffic, params, seed, gate))
-    rows = batch_first(gate, rows)  # [B, t, F]
+    rows = batch_first(gate, rows)                                        # [B, t, F]
     history = _push_history(opts, state.history, rows)
     lane = opts.lanes.index(ego.d)
-    reward, terms, lane_changed = opts.preset.reward(
-        ego0.v, ego.v, lane, state.lane, request, illegal, carry.collided, carry.offroad, params
-    )
+    reward, terms, lane_changed = opts.preset.reward(ego0.v, ego.v, lane, state.lane, request, illegal,
+                                                     carry.collided, carry.offroad, params)
     terminated = carry.collided | carry.offroad | carry.finished
     n_steps = state.step + 1
     truncated = (n_steps >= params.max_steps) & ~terminated
     episode_return = state.episode_return + reward
-    next_state = EnvState(
-        ego=ego,
-        traffic=traffic,
-        history=history,
-        step=n_steps,
-        episode_return=episode_return,
-        lane=lane,
-        sensed=carry.sensed,
-    )
+    next_state = EnvState(ego=ego, traffic=traffic, history=history, step=n_steps,
+                          episode_return=episode_return, lane=lane, sensed=carry.sensed)
     info = {
         "episode_done": terminated | truncated,
         "episode_return": episode_return,
@@ -146,24 +136,18 @@ def tick(opts: Options, carry: Carry, _, *, params):
     alive = carry.alive
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(alive, n, o), new, old)
     nxt = Carry(
-        ego=keep(new_ego, ego),
-        traffic=keep(new_traffic, traffic),
-        ds=keep(ds, carry.ds),
-        dd=keep(dd, carry.dd),
-        lead_gap=keep(lead_gap, carry.lead_gap),
-        lead_v=keep(lead_v, carry.lead_v),
+        ego=keep(new_ego, ego), traffic=keep(new_traffic, traffic),
+        ds=keep(ds, carry.ds), dd=keep(dd, carry.dd),
+        lead_gap=keep(lead_gap, carry.lead_gap), lead_v=keep(lead_v, carry.lead_v),
         alive=alive & ~(hit | off | arrived),
         collided=carry.collided | (alive & hit),
         offroad=carry.offroad | (alive & off & ~hit),
         finished=carry.finished | (alive & arrived & ~hit & ~off),
-        ticks=carry.ticks + 1,
-        sensed=carry.sensed,
-    )
+        ticks=carry.ticks + 1, sensed=carry.sensed)
     if opts.sensor_latency and opts.sensor_latency < opts.ticks_per_step:
         now = jnp.stack([nxt.traffic.s, nxt.traffic.d, nxt.traffic.v])
-        nxt = nxt._replace(
-            sensed=jnp.where(carry.ticks == opts.ticks_per_step - opts.sensor_latency - 1, now, carry.sensed)
-        )
+        nxt = nxt._replace(sensed=jnp.where(carry.ticks == opts.ticks_per_step - opts.sensor_latency - 1,
+                                            now, carry.sensed))
     seen = (nxt.ds, nxt.dd, nxt.ego.d, nxt.ego.v, nxt.ego.distance)
     ticks = {
         "alive": alive,
@@ -190,19 +174,17 @@ def _move(opts: Options, carry: Carry, params):
     gap, v_lead = traffic_lib.traffic_leaders(opts, ego, traffic, carry.ds, carry.dd, params)
     a_tr = idm_acceleration(traffic.v, traffic.v0, gap, v_lead, traffic_lib.traffic_idm(traffic, params))
     v_t, ds_t, _ = _ballistic(traffic.v, a_tr, dt)
-    traffic_fields = dict(s=road_lib.wrap_s(opts.road, traffic.s + ds_t), v=v_t, a=jnp.where(v_t > 0.0, a_tr, 0.0))
+    traffic_fields = dict(s=road_lib.wrap_s(opts.road, traffic.s + ds_t), v=v_t,
+                          a=jnp.where(v_t > 0.0, a_tr, 0.0))
     if opts.tracking == "controller":
         return _move_tracked(opts, carry, params) + (traffic_fields,)
     t1 = ego.plan_t + dt
     if opts.plans_speed:
         a1 = jnp.clip(polyval(ego.lon_coeffs, t1, 2, axis=0), -params.ego_b_max, params.ego_a_max)
-        a_mean = 0.5 * (ego.a + a1)  # trapezoid: exact for a linear a(t)
+        a_mean = 0.5 * (ego.a + a1)       # trapezoid: exact for a linear a(t)
     else:
-        a1 = jnp.clip(
-            idm_acceleration(ego.v, params.v_target, carry.lead_gap, carry.lead_v, params.ego_idm),
-            -params.ego_b_max,
-            params.ego_a_max,
-        )
+        a1 = jnp.clip(idm_acceleration(ego.v, params.v_target, carry.lead_gap, carry.lead_v,
+                                       params.ego_idm), -params.ego_b_max, params.ego_a_max)
         a_mean = a1
     # Ballistic integration, stopping exactly at v = 0.
     v_e, ds_e, stopped = _ballistic(ego.v, a_mean, dt)
@@ -216,9 +198,8 @@ def _move(opts: Options, carry: Carry, params):
     yaw = theta_r + jnp.arctan2(d_dot, jnp.maximum(v_e * (1.0 - kappa * d_e), _YAW_SPEED_FLOOR))
     yaw_rate = (jnp.mod(yaw - ego.yaw + jnp.pi, 2 * jnp.pi) - jnp.pi) / dt
     jerk = jnp.hypot((a1 - ego.a) / dt, (d_ddot - ego.d_ddot) / dt)
-    ego_fields = dict(
-        s=s_e, d=d_e, v=v_e, a=a1, d_dot=d_dot, d_ddot=d_ddot, yaw=yaw, plan_t=t1, distance=ego.distance + ds_e
-    )
+    ego_fields = dict(s=s_e, d=d_e, v=v_e, a=a1, d_dot=d_dot, d_ddot=d_ddot, yaw=yaw, plan_t=t1,
+                      distance=ego.distance + ds_e)
     return ego_fields, v_e, yaw_rate, jerk, traffic_fields
 
 
@@ -238,43 +219,22 @@ def _move_tracked(opts: Options, carry: Carry, params):
         ref_v = polyval(ego.lon_coeffs, tl, 1, axis=0)
         ref_a = jnp.where(within, polyval(ego.lon_coeffs, tl, 2, axis=0), 0.0)
         tracker, command = params.tracker, 0.0
-    else:  # the lane-level modes' speed comes from the IDM cruise control, as a command
+    else:       # the lane-level modes' speed comes from the IDM cruise control, as a command
         ref_v, ref_a = ego.v, jnp.zeros_like(ego.v)
         tracker = params.tracker
         command = idm_acceleration(ego.v, params.v_target, carry.lead_gap, carry.lead_v, params.ego_idm)
     ref = Reference(s_dot=ref_v, s_ddot=ref_a, d=d_ref[0], d_dot=d_ref[1], d_ddot=d_ref[2])
     kappa = road_lib.curvature(opts.road, ego.s)
     ds_e, d_e, body, s_dot, d_dot, yaw_rate = track_tick(
-        ego.d,
-        ego.v,
-        ego.d_dot,
-        ego.body,
-        kappa,
-        ref,
-        command,
-        params.vehicle,
-        tracker,
-        params.ego_a_max,
-        params.ego_b_max,
-        dt,
-    )
+        ego.d, ego.v, ego.d_dot, ego.body, kappa, ref, command, params.vehicle, tracker,
+        params.ego_a_max, params.ego_b_max, dt)
     a1 = (s_dot - ego.v) / dt
     d_ddot = (d_dot - ego.d_dot) / dt
     s_e = road_lib.wrap_s(opts.road, ego.s + ds_e)
     _, _, theta_r, _ = road_lib.pose(opts.road, s_e)
     jerk = jnp.hypot((a1 - ego.a) / dt, (d_ddot - ego.d_ddot) / dt)
-    ego_fields = dict(
-        s=s_e,
-        d=d_e,
-        v=s_dot,
-        a=a1,
-        d_dot=d_dot,
-        d_ddot=d_ddot,
-        yaw=theta_r + body.psi,
-        plan_t=t0 + dt,
-        distance=ego.distance + ds_e,
-        body=body,
-    )
+    ego_fields = dict(s=s_e, d=d_e, v=s_dot, a=a1, d_dot=d_dot, d_ddot=d_ddot, yaw=theta_r + body.psi,
+                      plan_t=t0 + dt, distance=ego.distance + ds_e, body=body)
     return ego_fields, body.speed, yaw_rate, jerk
 
 
@@ -294,9 +254,8 @@ def _ballistic(v, a, dt):
 def fresh_episodes(opts: Options, key, params, num_envs: int):
     """New scenarios ``(ego, traffic, seed)`` for ``num_envs`` environments."""
     seed = crng.seed_from_key(key)
-    ego, traffic = opts.preset.scenario(
-        seed, num_envs, params, opts.road, opts.lanes, opts.max_vehicles, opts.ego_length
-    )
+    ego, traffic = opts.preset.scenario(seed, num_envs, params, opts.road, opts.lanes, opts.max_vehicles,
+                                        opts.ego_length)
     return ego, traffic, seed
 
 
@@ -313,22 +272,17 @@ def new_state(opts: Options, fresh, params, gate=None) -> EnvState:
     row = batch_first(gate, materialise(gate, lambda: opts.preset.rows(opts, seen, traffic, params, seed, gate)))
     history = jnp.broadcast_to(row, (num_envs, opts.stored_rows, opts.preset.num_features))
     sensed = jnp.stack([traffic.s, traffic.d, traffic.v]) if opts.sensor_latency else None
-    return EnvState(
-        ego=ego,
-        traffic=traffic,
-        history=history,
-        step=jnp.zeros((num_envs,), jnp.int32),
-        episode_return=jnp.zeros((num_envs,), jnp.float32),
-        lane=opts.lanes.index(ego.d),
-        sensed=sensed,
-    )
+    return EnvState(ego=ego, traffic=traffic, history=history,
+                    step=jnp.zeros((num_envs,), jnp.int32),
+                    episode_return=jnp.zeros((num_envs,), jnp.float32), lane=opts.lanes.index(ego.d),
+                    sensed=sensed)
 
 
 def _push_history(opts: Options, history, rows):
     """Appends rows [B, t, F] to the history [B, stored, F] (oldest first)."""
     t = rows.shape[1]
     if t >= opts.stored_rows:
-        return rows[:, -opts.stored_rows :]
+        return rows[:, -opts.stored_rows:]
     return jnp.concatenate([history[:, t:], rows], axis=1)
 
 

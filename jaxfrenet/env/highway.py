@@ -94,15 +94,14 @@ decoding; :mod:`~jaxfrenet.env.traffic` leaders, MOBIL and cut-ins;
 :mod:`~jaxfrenet.env.batching` the layout changes; and
 :mod:`~jaxfrenet.env._xla_cpu` the XLA-CPU fusion helpers, behind one switch.
 """
-
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
 from jaxfrenet.env import actions, dynamics
-from jaxfrenet.env import observation as obs_lib
 from jaxfrenet.env import traffic as traffic_lib
+from jaxfrenet.env import observation as obs_lib
 from jaxfrenet.env.actions import Space
 from jaxfrenet.env.batching import SingleEnvCalls, env_slice, select_env, split_key
 from jaxfrenet.env.presets import PRESETS, Options, Preset, get_preset
@@ -167,28 +166,14 @@ class HighwayEnv(SingleEnvCalls):
         stays the one a single device runs.
     """
 
-    def __init__(
-        self,
-        preset: str | Preset = "paper",
-        *,
-        action_mode: str = "continuous",
-        max_vehicles: int | None = None,
-        ticks_per_step: int | None = None,
-        road: road_lib.Road | None = None,
-        lanes: road_lib.Lanes = road_lib.Lanes(),
-        ego_length: float = 5.0,
-        ego_width: float = 2.0,
-        traffic_lane_changes: bool | None = None,
-        observation_noise: bool | None = None,
-        lane_planner: str = "quintic",
-        lattice_grid: LatticeGrid | None = None,
-        tracking: str | None = None,
-        cut_ins: bool | None = None,
-        sensor_latency: int | None = None,
-        realism: str = "ideal",
-        mesh: jax.sharding.Mesh | None = None,
-        mesh_axis: str = "data",
-    ):
+    def __init__(self, preset: str | Preset = "paper", *, action_mode: str = "continuous",
+                 max_vehicles: int | None = None, ticks_per_step: int | None = None,
+                 road: road_lib.Road | None = None, lanes: road_lib.Lanes = road_lib.Lanes(),
+                 ego_length: float = 5.0, ego_width: float = 2.0,
+                 traffic_lane_changes: bool | None = None, observation_noise: bool | None = None,
+                 lane_planner: str = "quintic", lattice_grid: LatticeGrid | None = None,
+                 tracking: str | None = None, cut_ins: bool | None = None, sensor_latency: int | None = None,
+                 realism: str = "ideal", mesh: jax.sharding.Mesh | None = None, mesh_axis: str = "data"):
         spec = get_preset(preset)
         if action_mode not in ACTION_MODES:
             raise ValueError(f"unknown action_mode {action_mode!r}; choose one of {ACTION_MODES}")
@@ -204,10 +189,8 @@ class HighwayEnv(SingleEnvCalls):
         if tracking not in TRACKING:
             raise ValueError(f"unknown tracking {tracking!r}; choose one of {TRACKING}")
         if lane_planner == "lattice" and spec.trajectory_actions and action_mode == "continuous":
-            raise ValueError(
-                f"lane_planner='lattice' plans lane-level commands; the {spec.name} preset's "
-                "continuous actions are trajectories already"
-            )
+            raise ValueError(f"lane_planner='lattice' plans lane-level commands; the {spec.name} preset's "
+                             "continuous actions are trajectories already")
         max_vehicles = int(max_vehicles if max_vehicles is not None else spec.max_vehicles)
         ticks_per_step = int(ticks_per_step if ticks_per_step is not None else spec.ticks_per_step)
         if max_vehicles < 1:
@@ -215,26 +198,16 @@ class HighwayEnv(SingleEnvCalls):
         if ticks_per_step < 1:
             raise ValueError(f"ticks_per_step must be a positive integer, got {ticks_per_step!r}")
         if not 0 <= int(sensor_latency) <= ticks_per_step:
-            raise ValueError(
-                f"sensor_latency must lie in 0..ticks_per_step={ticks_per_step} ticks, got {sensor_latency!r}"
-            )
+            raise ValueError(f"sensor_latency must lie in 0..ticks_per_step={ticks_per_step} ticks, "
+                             f"got {sensor_latency!r}")
         self.options = Options(
-            preset=spec,
-            action_mode=action_mode,
-            road=road if road is not None else road_lib.closed_loop(),
-            lanes=lanes,
-            ego_length=float(ego_length),
-            ego_width=float(ego_width),
-            max_vehicles=max_vehicles,
-            ticks_per_step=ticks_per_step,
-            traffic_lane_changes=bool(traffic_lane_changes),
-            cut_ins=bool(cut_ins),
-            tracking=tracking,
-            sensor_latency=int(sensor_latency),
+            preset=spec, action_mode=action_mode, road=road if road is not None else road_lib.closed_loop(),
+            lanes=lanes, ego_length=float(ego_length), ego_width=float(ego_width), max_vehicles=max_vehicles,
+            ticks_per_step=ticks_per_step, traffic_lane_changes=bool(traffic_lane_changes), cut_ins=bool(cut_ins),
+            tracking=tracking, sensor_latency=int(sensor_latency),
             observation_noise=spec.observation_noise if observation_noise is None else bool(observation_noise),
             lane_planner=lane_planner,
-            lattice_grid=lattice_grid if lattice_grid is not None else LatticeGrid(lanes_around=0),
-        )
+            lattice_grid=lattice_grid if lattice_grid is not None else LatticeGrid(lanes_around=0))
         """The static :class:`~jaxfrenet.env.presets.Options` the env's functions take."""
         opts = self.options
         self.preset = spec.name
@@ -244,19 +217,15 @@ class HighwayEnv(SingleEnvCalls):
         self.traffic_lane_changes, self.cut_ins = opts.traffic_lane_changes, opts.cut_ins
         self.tracking, self.sensor_latency = tracking, opts.sensor_latency
         self.observation_noise, self.lane_planner, self.lattice_grid = (
-            opts.observation_noise,
-            lane_planner,
-            opts.lattice_grid,
-        )
+            opts.observation_noise, lane_planner, opts.lattice_grid)
         # The paper preset's continuous actions are trajectory end states; the
         # lane-level commands become a lane quintic at IDM speed, or a lattice plan.
         self.action_is_trajectory = opts.action_is_trajectory
         self.plans_speed = opts.plans_speed
         self.replan_every_step = spec.replan_every_step
         self.mesh, self.mesh_axis = mesh, mesh_axis
-        self._jit_new_state = jax.jit(
-            lambda ego, traffic, seed, params: dynamics.new_state(opts, (ego, traffic, seed), params)
-        )
+        self._jit_new_state = jax.jit(lambda ego, traffic, seed, params: dynamics.new_state(
+            opts, (ego, traffic, seed), params))
 
     # ------------------------------------------------------------------ spaces
     @property
@@ -303,10 +272,8 @@ class HighwayEnv(SingleEnvCalls):
         if crng.is_key_batch(key) and key.shape[0] != num_envs:
             raise ValueError(f"reset_batch got {key.shape[0]} keys for num_envs={num_envs}")
         if self.mesh is not None and num_envs % self.mesh.shape[self.mesh_axis]:
-            raise ValueError(
-                f"num_envs={num_envs} must be a multiple of the {self.mesh.shape[self.mesh_axis]} "
-                f"devices of mesh axis {self.mesh_axis!r}"
-            )
+            raise ValueError(f"num_envs={num_envs} must be a multiple of the {self.mesh.shape[self.mesh_axis]} "
+                             f"devices of mesh axis {self.mesh_axis!r}")
         fresh = dynamics.fresh_episodes(self.options, key, params, int(num_envs))
         state = shard_state(dynamics.new_state(self.options, fresh, params), self.mesh, self.mesh_axis)
         return dynamics.observe(self.options, state.history), state
@@ -368,21 +335,8 @@ class HighwayEnv(SingleEnvCalls):
         ego, traffic = state.ego, state.traffic
         ds, dd = self.options.offsets(ego, traffic)
         hl, _ = self.options.half_sums(traffic)
-        f = obs_lib.state_features(
-            ego.distance,
-            ego.d,
-            ego.v,
-            ego.a,
-            ego.d_dot,
-            ego.d_ddot,
-            ds,
-            dd,
-            traffic.v - ego.v,
-            hl,
-            traffic.active,
-            params,
-            self.lanes,
-        )
+        f = obs_lib.state_features(ego.distance, ego.d, ego.v, ego.a, ego.d_dot, ego.d_ddot, ds, dd,
+                                   traffic.v - ego.v, hl, traffic.active, params, self.lanes)
         return f.T
 
     def perceive(self, state: EnvState, key, params: EnvParams | None = None) -> TrafficState:
@@ -409,9 +363,8 @@ class HighwayEnv(SingleEnvCalls):
         lane = self.lanes.index(d) if lane is None else jnp.atleast_1d(jnp.asarray(lane, jnp.int32))
         return make_ego(self.road, s, d, v, lane)
 
-    def traffic_from(
-        self, ego_s, s, d, v, *, v0=None, kind=None, active=None, params: EnvParams | None = None
-    ) -> TrafficState:
+    def traffic_from(self, ego_s, s, d, v, *, v0=None, kind=None, active=None,
+                     params: EnvParams | None = None) -> TrafficState:
         """Hand-built traffic in this environment's slot layout.
 
         Args:
@@ -423,24 +376,11 @@ class HighwayEnv(SingleEnvCalls):
           A :class:`TrafficState` with ``max_vehicles`` slots.
         """
         params = self.default_params if params is None else params
-        return padded_traffic(
-            self.road,
-            self.lanes,
-            params.pool,
-            self.max_vehicles,
-            self.options.lane_blocks,
-            ego_s,
-            s,
-            d,
-            v,
-            v0=v0,
-            kind=kind,
-            active=active,
-        )
+        return padded_traffic(self.road, self.lanes, params.pool, self.max_vehicles, self.options.lane_blocks,
+                              ego_s, s, d, v, v0=v0, kind=kind, active=active)
 
-    def state_from(
-        self, ego: EgoState, traffic: TrafficState, params: EnvParams | None = None, key=None
-    ) -> tuple[jnp.ndarray, EnvState]:
+    def state_from(self, ego: EgoState, traffic: TrafficState, params: EnvParams | None = None,
+                   key=None) -> tuple[jnp.ndarray, EnvState]:
         """``(obs, state)`` of new episodes from hand-built egos and traffic.
 
         Build them with :func:`~jaxfrenet.env.scenarios.make_ego` and
@@ -450,6 +390,7 @@ class HighwayEnv(SingleEnvCalls):
         params = self.default_params if params is None else params
         key = jax.random.key(0) if key is None else key
         if traffic.s.shape[0] != self.max_vehicles:
-            raise ValueError(f"traffic has {traffic.s.shape[0]} slots; this env has max_vehicles={self.max_vehicles}")
+            raise ValueError(f"traffic has {traffic.s.shape[0]} slots; this env has max_vehicles="
+                             f"{self.max_vehicles}")
         state = self._jit_new_state(ego, traffic, crng.seed_from_key(key), params)
         return self.observe(state), state

@@ -33,49 +33,27 @@ take the environment axis **last** and the vehicle axis second to last:
 (the paper regions' nearest vehicles without noise, with relative speeds),
 which DDPG's asymmetric critic learns from while its actor sees the rows above.
 """
-
 from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = [
-    "HISTORY",
-    "PAPER_FEATURES",
-    "REFERENCE_FEATURES",
-    "PAPER_ROWS",
-    "REFERENCE_ROWS",
-    "PAPER_REGIONS",
-    "REFERENCE_REGIONS",
-    "STATE_FEATURES",
-    "nearest_in_regions",
-    "paper_rows",
-    "reference_rows",
-    "state_features",
-]
+__all__ = ["HISTORY", "PAPER_FEATURES", "REFERENCE_FEATURES", "PAPER_ROWS", "REFERENCE_ROWS",
+           "PAPER_REGIONS", "REFERENCE_REGIONS", "STATE_FEATURES", "nearest_in_regions", "paper_rows",
+           "reference_rows", "state_features"]
 
 HISTORY = 30
-PAPER_REGIONS = (
-    "front",
-    "back",
-    "left_alongside",
-    "left_up",
-    "left_down",
-    "leftleft_alongside",
-    "leftleft_up",
-    "leftleft_down",
-    "right_alongside",
-    "right_up",
-    "right_down",
-    "rightright_alongside",
-    "rightright_up",
-    "rightright_down",
-)
-REFERENCE_REGIONS = ("leading", "following", "left", "left_up", "left_down", "right", "right_up", "right_down")
+PAPER_REGIONS = ("front", "back",
+                 "left_alongside", "left_up", "left_down",
+                 "leftleft_alongside", "leftleft_up", "leftleft_down",
+                 "right_alongside", "right_up", "right_down",
+                 "rightright_alongside", "rightright_up", "rightright_down")
+REFERENCE_REGIONS = ("leading", "following", "left", "left_up", "left_down",
+                     "right", "right_up", "right_down")
 PAPER_FEATURES = 2 + 2 * len(PAPER_REGIONS)
 REFERENCE_FEATURES = 1 + len(REFERENCE_REGIONS)
 PAPER_ROWS = tuple(range(HISTORY))
-REFERENCE_ROWS = (0, 8, 16, 24, 29)  # ticks -30, -22, -14, -6, -1 of the 30-tick window
+REFERENCE_ROWS = (0, 8, 16, 24, 29)   # ticks -30, -22, -14, -6, -1 of the 30-tick window
 # Lane of each paper region relative to the ego's (+ = left).
 _PAPER_REGION_LANE = np.asarray([0, 0, 1, 1, 1, 2, 2, 2, -1, -1, -1, -2, -2, -2], np.float32)
 
@@ -109,7 +87,8 @@ def nearest_in_regions(region, ds, dd, num_regions: int):
     return jnp.isfinite(best), best_s, best_d
 
 
-def _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes, per_lane: int, materialise=None):
+def _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes, per_lane: int,
+                           materialise=None):
     """The 14 paper regions when slot ``j`` always holds a vehicle of lane ``j // per_lane``.
 
     Searches each lane's ``per_lane`` slots for its nearest vehicle in five
@@ -124,11 +103,8 @@ def _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes, per
     per_block = search() if materialise is None else materialise(search)
     region_cat = [0, 1] + [2, 3, 4] * 4
     e = ego_lane - lanes.min_index
-    out = [
-        jnp.full(ego_lane.shape, jnp.inf, jnp.float32),
-        jnp.zeros(ego_lane.shape, jnp.float32),
-        jnp.zeros(ego_lane.shape, jnp.float32),
-    ]
+    out = [jnp.full(ego_lane.shape, jnp.inf, jnp.float32), jnp.zeros(ego_lane.shape, jnp.float32),
+           jnp.zeros(ego_lane.shape, jnp.float32)]
     results = [[], [], []]
     for r, rel in enumerate(_PAPER_REGION_LANE.astype(int)):
         vals = list(out)
@@ -146,11 +122,11 @@ def _search_lane_blocks(ds, dd, half_length_sum, active, lanes, per_lane: int):
     per_block = []
     for a in range(lanes.num):
         lo = a * per_lane
-        sl = lambda x: x[..., lo : lo + per_lane, :]
+        sl = lambda x: x[..., lo:lo + per_lane, :]
         bds, bdd, bhl, bact = sl(ds), sl(dd), sl(half_length_sum), sl(active)
         ahead = bds > 0.0
         along = jnp.abs(bds) < bhl
-        member = jnp.stack([ahead, ~ahead, along, ahead & ~along, ~ahead & ~along]) & bact  # [5, ..., k, B]
+        member = jnp.stack([ahead, ~ahead, along, ahead & ~along, ~ahead & ~along]) & bact   # [5, ..., k, B]
         best = jnp.full(member.shape[:-2] + member.shape[-1:], jnp.inf, jnp.float32)
         best_s, best_d = jnp.zeros_like(best), jnp.zeros_like(best)
         for j in range(per_lane):
@@ -183,19 +159,8 @@ def _region_lane_exists(ego_lane, lanes):
     return (region_lane >= lanes.min_index) & (region_lane <= lanes.max_index)
 
 
-def paper_rows(
-    distance,
-    ego_d,
-    ds,
-    dd,
-    half_length_sum,
-    active,
-    params,
-    lanes,
-    noise=None,
-    lane_blocks: int | None = None,
-    materialise=None,
-):
+def paper_rows(distance, ego_d, ds, dd, half_length_sum, active, params, lanes, noise=None,
+               lane_blocks: int | None = None, materialise=None):
     """``paper``-layout rows.
 
     Args:
@@ -217,9 +182,8 @@ def paper_rows(
     lw = lanes.width
     ego_lane = _ego_lane(ego_d, lanes)
     if lane_blocks:
-        occ, s_sel, d_sel = _nearest_by_lane_block(
-            ds, dd, half_length_sum, active, ego_lane, lanes, lane_blocks, materialise
-        )
+        occ, s_sel, d_sel = _nearest_by_lane_block(ds, dd, half_length_sum, active, ego_lane, lanes,
+                                                   lane_blocks, materialise)
     else:
         region = _paper_region(ego_d, ego_lane, ds, dd, half_length_sum, active, lanes)
         occ, s_sel, d_sel = nearest_in_regions(region, ds, dd, len(PAPER_REGIONS))
@@ -253,19 +217,10 @@ def reference_rows(ego_v, ego_d, ds, dd, active, params, lanes, noise=None):
     up = ds > 5.0
     down = ds < -5.0
     region = jnp.select(
-        [
-            same & (ds > 0),
-            same & (ds < 0),
-            left & along,
-            left & up,
-            left & down,
-            right & along,
-            right & up,
-            right & down,
-        ],
-        [0, 1, 2, 3, 4, 5, 6, 7],
-        -1,
-    )
+        [same & (ds > 0), same & (ds < 0),
+         left & along, left & up, left & down,
+         right & along, right & up, right & down],
+        [0, 1, 2, 3, 4, 5, 6, 7], -1)
     region = jnp.where(active, region, -1).astype(jnp.int32)
     occ, s_sel, _ = nearest_in_regions(region, ds, dd, len(REFERENCE_REGIONS))
     # The code's fill constants: "lane exists but region empty" / "no such lane".
@@ -273,10 +228,12 @@ def reference_rows(ego_v, ego_d, ds, dd, active, params, lanes, noise=None):
     left_exists = ego_d <= lanes.max_centre - half
     right_exists = ego_d >= lanes.min_centre + half
     true = jnp.ones_like(left_exists)
-    exists = jnp.stack([true, true, left_exists, left_exists, left_exists, right_exists, right_exists, right_exists])
+    exists = jnp.stack([true, true, left_exists, left_exists, left_exists,
+                        right_exists, right_exists, right_exists])
     shape = (-1,) + (1,) * ego_d.ndim
     empty = jnp.asarray([0.03, -0.03, -0.03, 0.03, -0.03, -0.03, 0.03, -0.03], jnp.float32).reshape(shape)
-    missing = jnp.asarray([0.03, -0.03, 0.001, 0.004, -0.03, 0.001, 0.004, -0.03], jnp.float32).reshape(shape)
+    missing = jnp.asarray([0.03, -0.03, 0.001, 0.004, -0.03, 0.001, 0.004, -0.03],
+                          jnp.float32).reshape(shape)
     offset = s_sel / params.ref_s_scale
     if noise is not None:
         offset = offset + params.obs_noise * noise
@@ -286,17 +243,16 @@ def reference_rows(ego_v, ego_d, ds, dd, active, params, lanes, noise=None):
 
 
 # Scales of the exact-state features (state_features); each feature is O(1).
-STATE_ACCEL_SCALE = 3.0  # m/s^2
-STATE_LATERAL_SCALE = 2.0  # m/s (d_dot) and m/s^2 (d_ddot)
-STATE_SPEED_DIFF_SCALE = 10.0  # m/s, relative speeds, then clipped to [-2, 2]
+STATE_ACCEL_SCALE = 3.0     # m/s^2
+STATE_LATERAL_SCALE = 2.0   # m/s (d_dot) and m/s^2 (d_ddot)
+STATE_SPEED_DIFF_SCALE = 10.0   # m/s, relative speeds, then clipped to [-2, 2]
 STATE_EGO_FEATURES = 6
 STATE_REGION_FEATURES = 5
 STATE_FEATURES = STATE_EGO_FEATURES + STATE_REGION_FEATURES * len(PAPER_REGIONS)
 
 
-def state_features(
-    distance, ego_d, ego_v, ego_a, ego_d_dot, ego_d_ddot, ds, dd, dv, half_length_sum, active, params, lanes
-):
+def state_features(distance, ego_d, ego_v, ego_a, ego_d_dot, ego_d_ddot, ds, dd, dv, half_length_sum,
+                   active, params, lanes):
     """The exact state an asymmetric critic learns from, [..., STATE_FEATURES, B].
 
     Not an observation: no perception noise, no history, and the relative speeds
@@ -319,25 +275,13 @@ def state_features(
     exists = _region_lane_exists(ego_lane, lanes)
     occ = occ & exists
     on = occ.astype(jnp.float32)
-    regions = jnp.stack(
-        [
-            exists.astype(jnp.float32),
-            on,
-            on * jnp.clip(s_sel / params.sensing_range, -1.0, 1.0),
-            on * jnp.clip(d_sel / (2.0 * lw), -1.0, 1.0),
-            on * jnp.clip(v_sel / STATE_SPEED_DIFF_SCALE, -2.0, 2.0),
-        ],
-        axis=1,
-    )  # [R, 5, ..., B]
+    regions = jnp.stack([exists.astype(jnp.float32), on,
+                         on * jnp.clip(s_sel / params.sensing_range, -1.0, 1.0),
+                         on * jnp.clip(d_sel / (2.0 * lw), -1.0, 1.0),
+                         on * jnp.clip(v_sel / STATE_SPEED_DIFF_SCALE, -2.0, 2.0)], axis=1)   # [R, 5, ..., B]
     regions = regions.reshape((-1,) + regions.shape[2:])
-    ego = jnp.stack(
-        [
-            jnp.clip(distance / params.episode_distance, -1.0, 1.0),
-            jnp.clip((ego_d - lanes.road_centre) / (2.0 * lw), -1.0, 1.0),
-            ego_v / params.v_max,
-            ego_a / STATE_ACCEL_SCALE,
-            ego_d_dot / STATE_LATERAL_SCALE,
-            ego_d_ddot / STATE_LATERAL_SCALE,
-        ]
-    )
+    ego = jnp.stack([jnp.clip(distance / params.episode_distance, -1.0, 1.0),
+                     jnp.clip((ego_d - lanes.road_centre) / (2.0 * lw), -1.0, 1.0),
+                     ego_v / params.v_max, ego_a / STATE_ACCEL_SCALE,
+                     ego_d_dot / STATE_LATERAL_SCALE, ego_d_ddot / STATE_LATERAL_SCALE])
     return jnp.moveaxis(jnp.concatenate([ego, regions], axis=0), 0, -2)

@@ -21,7 +21,6 @@ any other name as ``reference``.
 road, sizes and options, resolved in the constructor).  The module-level
 functions of ``env/`` take it as their first argument.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -39,18 +38,8 @@ from jaxfrenet.sim import counter_rng as crng
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.planner import LatticeGrid
 
-__all__ = [
-    "Preset",
-    "PAPER",
-    "REFERENCE",
-    "PRESETS",
-    "get_preset",
-    "Options",
-    "paper_rows",
-    "reference_rows",
-    "paper_reward_step",
-    "reference_reward_step",
-]
+__all__ = ["Preset", "PAPER", "REFERENCE", "PRESETS", "get_preset", "Options", "paper_rows", "reference_rows",
+           "paper_reward_step", "reference_reward_step"]
 
 _NOISE_STREAM = 101
 
@@ -172,19 +161,9 @@ def paper_rows(opts: Options, seen, traffic, params, seed, gate=None):
     if opts.observation_noise:
         noise = crng.normal(seed, (2, len(obs_lib.PAPER_REGIONS)) + ego_d.shape, _NOISE_STREAM)
     hl, _ = opts.half_sums(traffic)
-    return obs_lib.paper_rows(
-        distance,
-        ego_d,
-        ds,
-        dd,
-        hl,
-        traffic.active,
-        params,
-        opts.lanes,
-        noise,
-        lane_blocks=opts.lane_blocks,
-        materialise=functools.partial(_xla_cpu.materialise, gate),
-    )
+    return obs_lib.paper_rows(distance, ego_d, ds, dd, hl, traffic.active, params, opts.lanes, noise,
+                              lane_blocks=opts.lane_blocks,
+                              materialise=functools.partial(_xla_cpu.materialise, gate))
 
 
 def reference_rows(opts: Options, seen, traffic, params, seed, gate=None):
@@ -212,58 +191,24 @@ def reference_reward_step(v_start, v_end, lane, prev_lane, request, illegal, col
 
 def _reference_params() -> EnvParams:
     return EnvParams(
-        episode_distance=750.0,
-        max_steps=50,
-        w_speed_width=5.0,
-        w_lc_plus=1.0,
-        w_lc_minus=0.2,
-        lc_gain_threshold=0.07,
-        ego_v_init_min=0.0,
-        ego_v_init_max=0.0,
-        lane_change_duration=5.0,
-        obs_noise=0.0,
-        pool=VehiclePool.reference(),
-    )
+        episode_distance=750.0, max_steps=50, w_speed_width=5.0, w_lc_plus=1.0,
+        w_lc_minus=0.2, lc_gain_threshold=0.07, ego_v_init_min=0.0, ego_v_init_max=0.0,
+        lane_change_duration=5.0, obs_noise=0.0, pool=VehiclePool.reference())
 
 
 PAPER = Preset(
-    name="paper",
-    params=EnvParams,
-    max_vehicles=20,
-    ticks_per_step=10,
-    continuous_action_shape=(3,),
-    trajectory_actions=True,
-    replan_every_step=False,
-    observation_noise=True,
-    lane_blocks=True,
-    offroad_terminates=True,
-    ego_features=2,
-    obs_rows=obs_lib.PAPER_ROWS,
-    num_features=obs_lib.PAPER_FEATURES,
-    scenario=paper_scenario,
-    rows=paper_rows,
-    reward=paper_reward_step,
-)
+    name="paper", params=EnvParams, max_vehicles=20, ticks_per_step=10, continuous_action_shape=(3,),
+    trajectory_actions=True, replan_every_step=False, observation_noise=True, lane_blocks=True,
+    offroad_terminates=True, ego_features=2, obs_rows=obs_lib.PAPER_ROWS, num_features=obs_lib.PAPER_FEATURES,
+    scenario=paper_scenario, rows=paper_rows, reward=paper_reward_step)
 """The paper's spaces, reward, termination and scenarios."""
 
 REFERENCE = Preset(
-    name="reference",
-    params=_reference_params,
-    max_vehicles=12,
-    ticks_per_step=47,
-    continuous_action_shape=(1,),
-    trajectory_actions=False,
-    replan_every_step=True,
-    observation_noise=False,
-    lane_blocks=False,
-    offroad_terminates=False,
-    ego_features=1,
-    obs_rows=obs_lib.REFERENCE_ROWS,
-    num_features=obs_lib.REFERENCE_FEATURES,
-    scenario=reference_scenario,
-    rows=reference_rows,
-    reward=reference_reward_step,
-)
+    name="reference", params=_reference_params, max_vehicles=12, ticks_per_step=47,
+    continuous_action_shape=(1,), trajectory_actions=False, replan_every_step=True, observation_noise=False,
+    lane_blocks=False, offroad_terminates=False, ego_features=1, obs_rows=obs_lib.REFERENCE_ROWS,
+    num_features=obs_lib.REFERENCE_FEATURES, scenario=reference_scenario, rows=reference_rows,
+    reward=reference_reward_step)
 """What the released code did; comparable to its logs."""
 
 _BUILT_IN = {p.name: p for p in (PAPER, REFERENCE)}
@@ -277,3 +222,5 @@ def get_preset(preset: str | Preset) -> Preset:
     if preset not in _BUILT_IN:
         raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
     return _BUILT_IN[preset]
+
+

@@ -5,7 +5,6 @@ contributions (highway-env's ``info["rewards"]`` convention) that sum to the
 reward when no terminal penalty applies; a collision or off-road penalty
 *replaces* the shaped reward, as in the paper and the code.
 """
-
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -33,10 +32,12 @@ def paper_reward(v_start, v_end, lane_changed, collided, offroad, params):
     lane_changed, collided, offroad = (jnp.asarray(x, bool) for x in (lane_changed, collided, offroad))
     r_v = speed_reward(v_end, params, params.w_speed_width * params.v_max)
     gain = (v_end - v_start) / jnp.maximum(v_start, 1e-3)
-    r_lc = jnp.where(gain > params.lc_gain_threshold, r_v * (1.0 + params.w_lc_plus), -params.w_lc_minus * r_v)
+    r_lc = jnp.where(gain > params.lc_gain_threshold, r_v * (1.0 + params.w_lc_plus),
+                     -params.w_lc_minus * r_v)
     r_lc = jnp.where(lane_changed, r_lc, 0.0)
     crash = collided | offroad
-    reward = jnp.where(collided, params.collision_reward, jnp.where(offroad, params.offroad_reward, r_v + r_lc))
+    reward = jnp.where(collided, params.collision_reward,
+                       jnp.where(offroad, params.offroad_reward, r_v + r_lc))
     terms = {
         "speed": jnp.where(crash, 0.0, r_v),
         "lane_change": jnp.where(crash, 0.0, r_lc),
@@ -56,13 +57,13 @@ def reference_reward(v_start, v_end, lane_change_request, collided, offroad_requ
     leftmost lane, right of the rightmost) gives -10 without ending the episode.
     """
     lane_change_request, collided, offroad_request = (
-        jnp.asarray(x, bool) for x in (lane_change_request, collided, offroad_request)
-    )
+        jnp.asarray(x, bool) for x in (lane_change_request, collided, offroad_request))
     r_v = speed_reward(v_end, params, params.w_speed_width)
     gain = jnp.where(v_start > 0.0, (v_end - v_start) / jnp.maximum(v_start, 1e-6), -1.0)
     factor = jnp.where(gain < params.lc_gain_threshold, 1.0 - params.w_lc_minus, 1.0 + params.w_lc_plus)
     shaped = jnp.where(lane_change_request, factor * r_v, r_v)
-    reward = jnp.where(collided, params.collision_reward, jnp.where(offroad_request, params.offroad_reward, shaped))
+    reward = jnp.where(collided, params.collision_reward,
+                       jnp.where(offroad_request, params.offroad_reward, shaped))
     terms = {
         "speed": jnp.where(collided | offroad_request, 0.0, r_v),
         "lane_change": jnp.where(collided | offroad_request, 0.0, shaped - r_v),

@@ -34,7 +34,6 @@ rest in a random lane; ``max_vehicles`` (12) vehicles at rest on a uniformly
 random subset of the 44 cells 20, 30, ..., 120 m ahead x 4 lanes, desired
 speeds ``U(8.33, 11.11)``, one vehicle type.
 """
-
 from __future__ import annotations
 
 import jax
@@ -46,29 +45,12 @@ from jaxfrenet.sim import counter_rng as crng
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.polynomials import quartic_coefficients, quintic_coefficients
 
-__all__ = [
-    "paper_scenario",
-    "reference_scenario",
-    "make_ego",
-    "make_traffic",
-    "padded_traffic",
-    "REFERENCE_COLUMNS",
-    "TEST_SET_SEED",
-    "TEST_SET_SIZE",
-    "test_set_key",
-    "VALIDATION_SET_SEED",
-    "validation_set_key",
-    "DEVELOPMENT_SET_SEED",
-    "development_set_key",
-    "SCENARIO_SEEDS",
-    "scenario_seed",
-    "scenario_set_key",
-    "CaseStudy",
-    "CASE_STUDIES",
-    "case_study_state",
-]
+__all__ = ["paper_scenario", "reference_scenario", "make_ego", "make_traffic", "padded_traffic", "REFERENCE_COLUMNS",
+           "TEST_SET_SEED", "TEST_SET_SIZE", "test_set_key", "VALIDATION_SET_SEED",
+           "validation_set_key", "DEVELOPMENT_SET_SEED", "development_set_key", "SCENARIO_SEEDS",
+           "scenario_seed", "scenario_set_key", "CaseStudy", "CASE_STUDIES", "case_study_state"]
 
-REFERENCE_COLUMNS = 11  # the code's cells idx 16..59: columns 4..14, 20..120 m ahead
+REFERENCE_COLUMNS = 11   # the code's cells idx 16..59: columns 4..14, 20..120 m ahead
 
 
 def make_ego(road, s, d, v, lane) -> EgoState:
@@ -80,20 +62,11 @@ def make_ego(road, s, d, v, lane) -> EgoState:
     one = jnp.ones_like(s)
     _, _, theta, _ = road_lib.pose(road, s)
     return EgoState(
-        s=s,
-        d=d,
-        v=v,
-        a=zero,
-        d_dot=zero,
-        d_ddot=zero,
-        yaw=theta,
+        s=s, d=d, v=v, a=zero, d_dot=zero, d_ddot=zero, yaw=theta,
         lon_coeffs=quartic_coefficients(0.0, v, 0.0, v, 0.0, one, axis=0),
         lat_coeffs=quintic_coefficients(d, 0.0, 0.0, d, 0.0, 0.0, one, axis=0),
-        plan_t=zero,
-        plan_T=one,
-        target_lane=jnp.broadcast_to(jnp.asarray(lane, jnp.int32), s.shape),
-        distance=zero,
-    )
+        plan_t=zero, plan_T=one, target_lane=jnp.broadcast_to(jnp.asarray(lane, jnp.int32), s.shape),
+        distance=zero)
 
 
 def _lane_block_order(lane, rel, active, lanes, per_lane: int, num_slots: int):
@@ -109,41 +82,22 @@ def _lane_block_order(lane, rel, active, lanes, per_lane: int, num_slots: int):
     for e in range(num_envs):
         spare = [i for i in range(n) if not active[i, e]] or [0]
         for a, ln in enumerate(range(lanes.min_index, lanes.max_index + 1)):
-            members = sorted((i for i in range(n) if active[i, e] and lane[i, e] == ln), key=lambda i: rel[i, e])
+            members = sorted((i for i in range(n) if active[i, e] and lane[i, e] == ln),
+                             key=lambda i: rel[i, e])
             if len(members) > per_lane:
-                raise ValueError(
-                    f"lane {ln} holds {len(members)} vehicles in environment {e}; this "
-                    f"layout has room for {per_lane} per lane (raise max_vehicles)"
-                )
+                raise ValueError(f"lane {ln} holds {len(members)} vehicles in environment {e}; this "
+                                 f"layout has room for {per_lane} per lane (raise max_vehicles)")
             for k in range(per_lane):
                 slot = a * per_lane + k
                 filled[slot, e] = k < len(members)
                 order[slot, e] = members[k] if k < len(members) else spare[0]
-        order[lanes.num * per_lane :, e] = spare[0]
+        order[lanes.num * per_lane:, e] = spare[0]
     return order, filled
 
 
-def make_traffic(
-    road,
-    lanes,
-    ego_s,
-    s,
-    d,
-    v,
-    v0,
-    length,
-    width,
-    a_max,
-    b,
-    time_headway,
-    min_gap,
-    kind,
-    active,
-    *,
-    presorted: bool = False,
-    lane_blocks: int | None = None,
-    num_slots: int | None = None,
-) -> TrafficState:
+def make_traffic(road, lanes, ego_s, s, d, v, v0, length, width, a_max, b, time_headway,
+                 min_gap, kind, active, *, presorted: bool = False,
+                 lane_blocks: int | None = None, num_slots: int | None = None) -> TrafficState:
     """Traffic from per-vehicle arrays [n, B] (broadcast), in the environment's layout.
 
     * ``presorted=True``: the arrays already follow the layout (generators).
@@ -156,25 +110,15 @@ def make_traffic(
     f = lambda x: jnp.asarray(x, jnp.float32)
     s = road_lib.wrap_s(road, f(s))
     shape = s.shape
-    arrays = dict(
-        s=s,
-        d=f(d),
-        v=f(v),
-        v0=f(v0),
-        length=f(length),
-        width=f(width),
-        a_max=f(a_max),
-        b=f(b),
-        time_headway=f(time_headway),
-        min_gap=f(min_gap),
-        kind=jnp.asarray(kind, jnp.int32),
-        active=jnp.asarray(active, bool),
-    )
+    arrays = dict(s=s, d=f(d), v=f(v), v0=f(v0), length=f(length), width=f(width), a_max=f(a_max),
+                  b=f(b), time_headway=f(time_headway), min_gap=f(min_gap),
+                  kind=jnp.asarray(kind, jnp.int32), active=jnp.asarray(active, bool))
     arrays = {k: jnp.broadcast_to(x, shape) for k, x in arrays.items()}
     lane = lanes.index(arrays["d"])
     if lane_blocks is not None:
         rel = road_lib.delta_s(road, jnp.asarray(ego_s, jnp.float32), arrays["s"])
-        order, filled = _lane_block_order(lane, rel, arrays["active"], lanes, lane_blocks, num_slots or shape[0])
+        order, filled = _lane_block_order(lane, rel, arrays["active"], lanes, lane_blocks,
+                                          num_slots or shape[0])
         order = jnp.asarray(order)
         arrays = {k: jnp.take_along_axis(x, order, axis=0) for k, x in arrays.items()}
         arrays["active"] = jnp.asarray(filled)
@@ -186,7 +130,8 @@ def make_traffic(
         shape = arrays["s"].shape
     elif not presorted:
         rel = road_lib.delta_s(road, jnp.asarray(ego_s, jnp.float32), arrays["s"])
-        key = jnp.where(arrays["active"], 0.0, 1e7) + (lane - lanes.min_index) * 1e4 + jnp.clip(rel, -4e3, 4e3)
+        key = (jnp.where(arrays["active"], 0.0, 1e7) + (lane - lanes.min_index) * 1e4
+               + jnp.clip(rel, -4e3, 4e3))
         order = jnp.argsort(key, axis=0)
         arrays = {k: jnp.take_along_axis(x, order, axis=0) for k, x in arrays.items()}
         lane = jnp.take_along_axis(lane, order, axis=0)
@@ -194,19 +139,12 @@ def make_traffic(
     nxt = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)
     has_leader = act & nxt(act) & (nxt(lane) == lane)
     has_leader = has_leader.at[-1].set(False)
-    return TrafficState(
-        **arrays,
-        a=jnp.zeros(shape, jnp.float32),
-        has_leader=has_leader,
-        lc_d0=arrays["d"],
-        lc_d1=arrays["d"],
-        lc_t=jnp.full(shape, 1e3, jnp.float32),
-    )
+    return TrafficState(**arrays, a=jnp.zeros(shape, jnp.float32), has_leader=has_leader,
+                        lc_d0=arrays["d"], lc_d1=arrays["d"], lc_t=jnp.full(shape, 1e3, jnp.float32))
 
 
-def padded_traffic(
-    road, lanes, pool, max_vehicles: int, lane_blocks: int | None, ego_s, s, d, v, *, v0=None, kind=None, active=None
-) -> TrafficState:
+def padded_traffic(road, lanes, pool, max_vehicles: int, lane_blocks: int | None, ego_s, s, d, v, *,
+                   v0=None, kind=None, active=None) -> TrafficState:
     """Hand-built traffic padded to ``max_vehicles`` slots in an environment's layout.
 
     ``s, d, v``: [n, B] (or [n] for one environment); ``v0`` defaults to ``v``,
@@ -223,33 +161,20 @@ def padded_traffic(
     if n > max_vehicles:
         raise ValueError(f"{n} vehicles given; this env has max_vehicles={max_vehicles}")
     pad = max_vehicles - n
-    grow = lambda x, fill: jnp.concatenate(
-        [jnp.broadcast_to(x, (n, num_envs)), jnp.full((pad, num_envs), fill, jnp.asarray(x).dtype)]
-    )
+    grow = lambda x, fill: jnp.concatenate([jnp.broadcast_to(x, (n, num_envs)),
+                                            jnp.full((pad, num_envs), fill, jnp.asarray(x).dtype)])
     kind = jnp.zeros((n, num_envs), jnp.int32) if kind is None else jnp.broadcast_to(kind, (n, num_envs))
     active = jnp.ones((n, num_envs), bool) if active is None else active
     v0 = v if v0 is None else v0
     k = grow(kind, 0)
     pick = lambda table: jnp.asarray(table)[k]
     return make_traffic(
-        road,
-        lanes,
-        jnp.atleast_1d(jnp.asarray(ego_s, jnp.float32)),
-        grow(s, 0.0),
-        grow(jnp.asarray(d, jnp.float32), 0.0),
-        grow(jnp.asarray(v, jnp.float32), 0.0),
-        grow(jnp.asarray(v0, jnp.float32), 1.0),
-        pick(pool.length),
-        pick(pool.width),
-        pick(pool.a_max),
-        pick(pool.b),
-        pick(pool.time_headway),
-        pick(pool.min_gap),
-        k,
-        grow(jnp.asarray(active, bool), False),
-        lane_blocks=lane_blocks,
-        num_slots=max_vehicles,
-    )
+        road, lanes, jnp.atleast_1d(jnp.asarray(ego_s, jnp.float32)), grow(s, 0.0),
+        grow(jnp.asarray(d, jnp.float32), 0.0), grow(jnp.asarray(v, jnp.float32), 0.0),
+        grow(jnp.asarray(v0, jnp.float32), 1.0), pick(pool.length), pick(pool.width),
+        pick(pool.a_max), pick(pool.b), pick(pool.time_headway), pick(pool.min_gap), k,
+        grow(jnp.asarray(active, bool), False), lane_blocks=lane_blocks,
+        num_slots=max_vehicles)
 
 
 def _pick(table, kind):
@@ -272,11 +197,11 @@ def paper_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: int, 
     ego = make_ego(road, s_e, lane_e * lanes.width, v_e, lane_e)
 
     density = lerp(params.density_min, params.density_max, u(3, (B,)))
-    count = jnp.sum(u(4, (nl, per_lane, B)) < density, axis=1)  # [nl, B]
+    count = jnp.sum(u(4, (nl, per_lane, B)) < density, axis=1)                    # [nl, B]
     lane_ids = jnp.arange(lanes.min_index, lanes.max_index + 1, dtype=jnp.int32)[:, None]
     own = lane_ids == lane_e
     side_clear = ego_length + 5.0
-    z0 = jnp.where(own, -params.spawn_clear_behind, -side_clear)  # clear zone (z0, z1)
+    z0 = jnp.where(own, -params.spawn_clear_behind, -side_clear)                 # clear zone (z0, z1)
     z1 = jnp.where(own, params.spawn_clear_ahead, side_clear)
     free = params.spawn_ahead + params.spawn_behind - (z1 - z0)
     k = jnp.arange(per_lane, dtype=jnp.float32)[None, :, None]
@@ -310,26 +235,13 @@ def paper_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: int, 
         return x if pad == 0 else jnp.concatenate([x, jnp.zeros((pad, B), x.dtype)], axis=0)
 
     s_flat = flat(s)
-    if max_vehicles > nl * per_lane:  # spare slots: parked and inactive
-        s_flat = s_flat.at[nl * per_lane :].set(s_e + 0.5 * road.length)
+    if max_vehicles > nl * per_lane:     # spare slots: parked and inactive
+        s_flat = s_flat.at[nl * per_lane:].set(s_e + 0.5 * road.length)
     traffic = make_traffic(
-        road,
-        lanes,
-        s_e,
-        s_flat,
-        flat(d),
-        flat(jnp.where(active, v0, 0.0)),
-        flat(v0),
-        flat(_pick(pool.length, kind)),
-        flat(_pick(pool.width, kind)),
-        flat(_pick(pool.a_max, kind) * bold),
-        flat(_pick(pool.b, kind) * bold),
-        flat(_pick(pool.time_headway, kind) / bold),
-        flat(_pick(pool.min_gap, kind) / bold),
-        flat(kind),
-        flat(active),
-        presorted=True,
-    )
+        road, lanes, s_e, s_flat, flat(d), flat(jnp.where(active, v0, 0.0)), flat(v0),
+        flat(_pick(pool.length, kind)), flat(_pick(pool.width, kind)), flat(_pick(pool.a_max, kind) * bold),
+        flat(_pick(pool.b, kind) * bold), flat(_pick(pool.time_headway, kind) / bold),
+        flat(_pick(pool.min_gap, kind) / bold), flat(kind), flat(active), presorted=True)
     return ego, traffic
 
 
@@ -353,10 +265,10 @@ def reference_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: i
         take = draw[c] * (cells - c) < need
         need = need - take
         picked.append(take)
-    picked = jnp.stack(picked)  # [cells, B]
+    picked = jnp.stack(picked)                                                    # [cells, B]
     rank = jnp.cumsum(picked, axis=0) - 1
     slot = jnp.arange(max_vehicles)[:, None, None]
-    onehot = picked[None] & (rank[None] == slot)  # [N, cells, B]
+    onehot = picked[None] & (rank[None] == slot)                                  # [N, cells, B]
     cell = jnp.sum(jnp.where(onehot, jnp.arange(cells)[None, :, None], 0), axis=1)
     col = 4 + cell % REFERENCE_COLUMNS
     lane = lanes.min_index + cell // REFERENCE_COLUMNS
@@ -364,23 +276,9 @@ def reference_scenario(seed, num_envs: int, params, road, lanes, max_vehicles: i
     v0 = params.ref_v0_min + (params.ref_v0_max - params.ref_v0_min) * u(3, (max_vehicles, B))
     kind = jnp.zeros((max_vehicles, B), jnp.int32)
     traffic = make_traffic(
-        road,
-        lanes,
-        s_e,
-        s_e + 10.0 * col - 20.0,
-        lane * lanes.width,
-        0.0,
-        v0,
-        pool.length[0],
-        pool.width[0],
-        pool.a_max[0],
-        pool.b[0],
-        pool.time_headway[0],
-        pool.min_gap[0],
-        kind,
-        True,
-        presorted=True,
-    )
+        road, lanes, s_e, s_e + 10.0 * col - 20.0, lane * lanes.width, 0.0, v0,
+        pool.length[0], pool.width[0], pool.a_max[0], pool.b[0], pool.time_headway[0],
+        pool.min_gap[0], kind, True, presorted=True)
     return ego, traffic
 
 
@@ -407,10 +305,10 @@ def scenario_seed(name: str) -> int:
         return SCENARIO_SEEDS[name]
     if name.startswith("seed:"):
         try:
-            seed = int(name[len("seed:") :])
+            seed = int(name[len("seed:"):])
         except ValueError:
             raise ValueError(f"bad scenario set {name!r}: seed:<int> takes an integer, e.g. seed:7") from None
-        if not 0 <= seed < 2**32:
+        if not 0 <= seed < 2 ** 32:
             raise ValueError(f"bad scenario set {name!r}: the seed must be in [0, 2**32)")
         return seed
     raise ValueError(f"unknown scenario set {name!r}: choose one of {', '.join(SCENARIO_SEEDS)} or seed:<int>")
@@ -450,48 +348,27 @@ class CaseStudy:
 # or speeds, so these are ours.  Lanes: d = -3.5 (rightmost), 0, 3.5, 7 (leftmost).
 CASE_STUDIES = {
     "case1": CaseStudy(
-        "case1",
-        "Intelligence: ego in a middle lane; the left lane is slower than the ego, "
+        "case1", "Intelligence: ego in a middle lane; the left lane is slower than the ego, "
         "the right lane faster, the far-left lane empty",
         ego=(0.0, 10.0),
-        vehicles=[
-            (25.0, 0.0, 10.0, 0),  # ego lane: leader at 10 m/s
-            (12.0, 3.5, 7.0, 0),
-            (40.0, 3.5, 7.0, 2),
-            (70.0, 3.5, 7.0, 0),  # left: slow
-            (30.0, -3.5, 12.0, 0),
-            (60.0, -3.5, 12.0, 1),
-            (-25.0, -3.5, 12.0, 0),
-        ],
-    ),  # right: faster
+        vehicles=[(25.0, 0.0, 10.0, 0),                                   # ego lane: leader at 10 m/s
+                  (12.0, 3.5, 7.0, 0), (40.0, 3.5, 7.0, 2), (70.0, 3.5, 7.0, 0),   # left: slow
+                  (30.0, -3.5, 12.0, 0), (60.0, -3.5, 12.0, 1), (-25.0, -3.5, 12.0, 0)]),  # right: faster
     "case2": CaseStudy(
-        "case2",
-        "Maneuverability: ego tailgates one of two slow vehicles that drive off their "
+        "case2", "Maneuverability: ego tailgates one of two slow vehicles that drive off their "
         "lane centres, which leaves a gap between them; all neighbours are slow",
-        ego=(0.0, 8.0),  # behind the one at d = -1.3
-        vehicles=[
-            (16.0, -1.3, 7.0, 0),
-            (16.0, 4.8, 7.0, 0),  # off-centre pair ahead
-            (2.0, -3.5, 7.0, 0),
-            (30.0, -3.5, 7.0, 0),  # right lane, slow
-            (-4.0, 7.0, 7.0, 0),
-            (24.0, 7.0, 7.0, 0),
-        ],
-    ),  # far left, slow
+        ego=(0.0, 8.0),                                                   # behind the one at d = -1.3
+        vehicles=[(16.0, -1.3, 7.0, 0), (16.0, 4.8, 7.0, 0),              # off-centre pair ahead
+                  (2.0, -3.5, 7.0, 0), (30.0, -3.5, 7.0, 0),              # right lane, slow
+                  (-4.0, 7.0, 7.0, 0), (24.0, 7.0, 7.0, 0)]),             # far left, slow
     "case3": CaseStudy(
-        "case3",
-        "Manipulation: ego in a slow lane beside a faster lane, with a follower close behind in the faster lane",
-        ego=(-3.5, 9.0),  # the rightmost lane
-        vehicles=[
-            (20.0, -3.5, 9.0, 0),
-            (50.0, -3.5, 9.0, 1),  # slow lane ahead
-            (-9.0, 0.0, 13.0, 0),
-            (45.0, 0.0, 13.0, 0),  # fast lane: close follower
-            (-40.0, -3.5, 9.0, 0),
-            (10.0, 3.5, 13.0, 0),
-            (-30.0, 3.5, 13.0, 0),
-        ],
-    ),  # beyond: fast too
+        "case3", "Manipulation: ego in a slow lane beside a faster lane, with a follower close "
+        "behind in the faster lane",
+        ego=(-3.5, 9.0),                                                  # the rightmost lane
+        vehicles=[(20.0, -3.5, 9.0, 0), (50.0, -3.5, 9.0, 1),             # slow lane ahead
+                  (-9.0, 0.0, 13.0, 0), (45.0, 0.0, 13.0, 0),             # fast lane: close follower
+                  (-40.0, -3.5, 9.0, 0),
+                  (10.0, 3.5, 13.0, 0), (-30.0, 3.5, 13.0, 0)]),          # beyond: fast too
 }
 
 
@@ -507,12 +384,6 @@ def case_study_state(env, name: str, num_envs: int = 1, params=None, key=None):
         ds, d, v, kind = (np.asarray(x) for x in zip(*case.vehicles))
     else:
         ds = d = v = kind = np.zeros(0)
-    traffic = env.traffic_from(
-        ego.s,
-        rep(case.s_start + ds),
-        rep(d),
-        rep(v),
-        kind=np.repeat(kind.astype(np.int32)[:, None], num_envs, -1),
-        params=params,
-    )
+    traffic = env.traffic_from(ego.s, rep(case.s_start + ds), rep(d), rep(v),
+                               kind=np.repeat(kind.astype(np.int32)[:, None], num_envs, -1), params=params)
     return env.state_from(ego, traffic, params, key)

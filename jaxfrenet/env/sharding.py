@@ -7,7 +7,6 @@ learner's rollout, losses and gradients, with the gradient sums
 all-reduced), while the program, its random numbers included, stays the one a
 single device runs.  Every helper is the identity without a mesh.
 """
-
 from __future__ import annotations
 
 import jax
@@ -31,8 +30,7 @@ def shard_state(state: EnvState, mesh: jax.sharding.Mesh | None, mesh_axis: str)
         return state
     last = lambda x: jax.lax.with_sharding_constraint(x, spec(mesh, mesh_axis, x.ndim, x.ndim - 1))
     return jax.tree.map(last, state).replace(
-        history=jax.lax.with_sharding_constraint(state.history, spec(mesh, mesh_axis, state.history.ndim, 0))
-    )
+        history=jax.lax.with_sharding_constraint(state.history, spec(mesh, mesh_axis, state.history.ndim, 0)))
 
 
 def shard_batch_first(tree, mesh: jax.sharding.Mesh | None, mesh_axis: str):

@@ -4,7 +4,6 @@
 without recompiling; sizes and modes live in the static config of
 :class:`jaxfrenet.env.highway.HighwayEnv`.  Units are SI throughout.
 """
-
 from __future__ import annotations
 
 import jax
@@ -53,31 +52,17 @@ class VehiclePool:
     @staticmethod
     def paper() -> VehiclePool:
         a = lambda *v: jnp.asarray(v, jnp.float32)
-        return VehiclePool(
-            prob=a(0.65, 0.20, 0.15),
-            length=a(4.8, 5.5, 10.0),
-            width=a(2.0, 2.0, 2.0),
-            a_max=a(1.0, 0.9, 0.6),
-            b=a(1.7, 1.5, 1.2),
-            time_headway=a(1.6, 1.7, 1.9),
-            min_gap=a(2.0, 2.5, 3.0),
-            speed_factor=a(1.0, 0.95, 0.85),
-        )
+        return VehiclePool(prob=a(0.65, 0.20, 0.15), length=a(4.8, 5.5, 10.0),
+                           width=a(2.0, 2.0, 2.0), a_max=a(1.0, 0.9, 0.6), b=a(1.7, 1.5, 1.2),
+                           time_headway=a(1.6, 1.7, 1.9), min_gap=a(2.0, 2.5, 3.0),
+                           speed_factor=a(1.0, 0.95, 0.85))
 
     @staticmethod
     def reference() -> VehiclePool:
         """The released code's single blueprint (a Mercedes coupe) with the code's IDM."""
         a = lambda *v: jnp.asarray(v, jnp.float32)
-        return VehiclePool(
-            prob=a(1.0),
-            length=a(5.0),
-            width=a(2.0),
-            a_max=a(1.0),
-            b=a(1.7),
-            time_headway=a(1.6),
-            min_gap=a(2.0),
-            speed_factor=a(1.0),
-        )
+        return VehiclePool(prob=a(1.0), length=a(5.0), width=a(2.0), a_max=a(1.0), b=a(1.7),
+                           time_headway=a(1.6), min_gap=a(2.0), speed_factor=a(1.0))
 
 
 @struct.dataclass
@@ -210,57 +195,18 @@ class EnvParams:
 
 # Physical bounds of the scalar parameters: (field, lower, lower inclusive, upper).  Every field
 # must also be finite; ordered pairs (below) must not cross.
-_POSITIVE = (
-    "dt",
-    "v_target",
-    "v_max",
-    "episode_distance",
-    "ego_a_max",
-    "ego_b_max",
-    "t_f_min",
-    "t_f_max",
-    "lane_change_duration",
-    "sensing_range",
-    "traffic_lane_change_duration",
-    "ref_s_scale",
-    "ref_speed_scale",
-    "traffic_max_decel",
-)
-_NON_NEGATIVE = (
-    "obs_noise",
-    "ego_v_init_min",
-    "ego_v_init_max",
-    "v_f_min",
-    "density_min",
-    "density_max",
-    "lane_speed_min",
-    "lane_speed_max",
-    "speed_jitter",
-    "spawn_behind",
-    "spawn_ahead",
-    "spawn_jitter",
-    "spawn_clear_behind",
-    "spawn_clear_ahead",
-    "lateral_margin",
-    "lattice_lookahead",
-    "ref_v0_min",
-    "ref_v0_max",
-    "w_speed_width",
-    "driver_spread",
-    "cut_in_rate",
-    "cut_in_gap_min",
-    "cut_in_gap_max",
-)
-_ORDERED = (
-    ("v_f_min", "v_f_max"),
-    ("d_f_min", "d_f_max"),
-    ("t_f_min", "t_f_max"),
-    ("ego_v_init_min", "ego_v_init_max"),
-    ("density_min", "density_max"),
-    ("lane_speed_min", "lane_speed_max"),
-    ("ref_v0_min", "ref_v0_max"),
-    ("cut_in_gap_min", "cut_in_gap_max"),
-)
+_POSITIVE = ("dt", "v_target", "v_max", "episode_distance", "ego_a_max", "ego_b_max", "t_f_min", "t_f_max",
+             "lane_change_duration", "sensing_range", "traffic_lane_change_duration", "ref_s_scale",
+             "ref_speed_scale", "traffic_max_decel")
+_NON_NEGATIVE = ("obs_noise", "ego_v_init_min", "ego_v_init_max", "v_f_min", "density_min", "density_max",
+                 "lane_speed_min", "lane_speed_max", "speed_jitter", "spawn_behind", "spawn_ahead", "spawn_jitter",
+                 "spawn_clear_behind", "spawn_clear_ahead", "lateral_margin", "lattice_lookahead",
+                 "ref_v0_min", "ref_v0_max", "w_speed_width", "driver_spread", "cut_in_rate", "cut_in_gap_min",
+                 "cut_in_gap_max")
+_ORDERED = (("v_f_min", "v_f_max"), ("d_f_min", "d_f_max"), ("t_f_min", "t_f_max"),
+            ("ego_v_init_min", "ego_v_init_max"), ("density_min", "density_max"),
+            ("lane_speed_min", "lane_speed_max"), ("ref_v0_min", "ref_v0_max"),
+            ("cut_in_gap_min", "cut_in_gap_max"))
 
 
 def check_params(params: EnvParams) -> None:
@@ -272,10 +218,8 @@ def check_params(params: EnvParams) -> None:
     """
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
         if not np.all(np.isfinite(np.asarray(leaf, np.float64))):
-            raise ValueError(
-                f"{jax.tree_util.keystr(path, simple=True, separator='.')}: must be finite, "
-                f"got {np.asarray(leaf).tolist()}"
-            )
+            raise ValueError(f"{jax.tree_util.keystr(path, simple=True, separator='.')}: must be finite, "
+                             f"got {np.asarray(leaf).tolist()}")
     value = lambda name: float(np.asarray(getattr(params, name)))
     for name in _POSITIVE:
         if value(name) <= 0:
@@ -293,24 +237,16 @@ def check_params(params: EnvParams) -> None:
         if value(lo) > value(hi):
             raise ValueError(f"{lo}: must not exceed {hi} ({value(lo)} > {value(hi)})")
     car, gains = params.vehicle, params.tracker
-    positive = {
-        "vehicle.wheelbase": car.wheelbase,
-        "vehicle.rear_to_cg": car.rear_to_cg,
-        "vehicle.max_steer": car.max_steer,
-        "vehicle.max_steer_rate": car.max_steer_rate,
-        "vehicle.accel_lag": car.accel_lag,
-        "tracker.lateral_bandwidth": gains.lateral_bandwidth,
-        "tracker.lateral_damping": gains.lateral_damping,
-        "tracker.speed_gain": gains.speed_gain,
-    }
+    positive = {"vehicle.wheelbase": car.wheelbase, "vehicle.rear_to_cg": car.rear_to_cg,
+                "vehicle.max_steer": car.max_steer, "vehicle.max_steer_rate": car.max_steer_rate,
+                "vehicle.accel_lag": car.accel_lag, "tracker.lateral_bandwidth": gains.lateral_bandwidth,
+                "tracker.lateral_damping": gains.lateral_damping, "tracker.speed_gain": gains.speed_gain}
     for name, x in positive.items():
         if float(np.asarray(x)) <= 0:
             raise ValueError(f"{name}: must be > 0, got {float(np.asarray(x))}")
     if float(np.asarray(car.rear_to_cg)) >= float(np.asarray(car.wheelbase)):
-        raise ValueError(
-            f"vehicle.rear_to_cg: the centre of gravity lies between the axles, so below the "
-            f"wheelbase {float(np.asarray(car.wheelbase))}, got {float(np.asarray(car.rear_to_cg))}"
-        )
+        raise ValueError(f"vehicle.rear_to_cg: the centre of gravity lies between the axles, so below the "
+                         f"wheelbase {float(np.asarray(car.wheelbase))}, got {float(np.asarray(car.rear_to_cg))}")
     if float(np.asarray(car.max_steer)) >= 0.5 * np.pi:
         raise ValueError(f"vehicle.max_steer: a wheel angle below pi/2 rad, got {float(np.asarray(car.max_steer))}")
 
@@ -323,20 +259,20 @@ class EgoState:
     to ``plan_s0``, quintic in ``d``); ``plan_t`` is the time since it started.
     """
 
-    s: F  # m, on-track arc length in [0, L)
-    d: F  # m
-    v: F  # m/s, s_dot
-    a: F  # m/s^2, s_ddot
+    s: F                # m, on-track arc length in [0, L)
+    d: F                # m
+    v: F                # m/s, s_dot
+    a: F                # m/s^2, s_ddot
     d_dot: F
     d_ddot: F
-    yaw: F  # rad, Cartesian heading (for the yaw rate)
-    lon_coeffs: F  # [5, B]
-    lat_coeffs: F  # [6, B]
-    plan_t: F  # s since the plan started
-    plan_T: F  # s, plan duration
-    target_lane: F  # int32 lane index targeted by lane-level commands
-    distance: F  # m travelled this episode
-    body: BodyState | None = None  # tracking="controller": heading, wheel angle, speed, acceleration
+    yaw: F              # rad, Cartesian heading (for the yaw rate)
+    lon_coeffs: F       # [5, B]
+    lat_coeffs: F       # [6, B]
+    plan_t: F           # s since the plan started
+    plan_T: F           # s, plan duration
+    target_lane: F      # int32 lane index targeted by lane-level commands
+    distance: F         # m travelled this episode
+    body: BodyState | None = None   # tracking="controller": heading, wheel angle, speed, acceleration
 
 
 @struct.dataclass
@@ -352,17 +288,17 @@ class TrafficState:
     a: F
     length: F
     width: F
-    v0: F  # desired speed, m/s
+    v0: F               # desired speed, m/s
     a_max: F
     b: F
     time_headway: F
     min_gap: F
-    kind: F  # int32 index into the vehicle pool
-    active: F  # bool
-    has_leader: F  # bool: the next slot is this vehicle's leader (see scenarios.py)
-    lc_d0: F  # m, lateral start of the current lane change
-    lc_d1: F  # m, lateral target
-    lc_t: F  # s since the lane change started (>= duration: none running)
+    kind: F             # int32 index into the vehicle pool
+    active: F           # bool
+    has_leader: F       # bool: the next slot is this vehicle's leader (see scenarios.py)
+    lc_d0: F            # m, lateral start of the current lane change
+    lc_d1: F            # m, lateral target
+    lc_t: F             # s since the lane change started (>= duration: none running)
 
 
 @struct.dataclass
@@ -381,8 +317,8 @@ class EnvState:
 
     ego: EgoState
     traffic: TrafficState
-    history: F  # [B, rows, F] observation rows the next observation needs, oldest first
-    step: F  # int32 [B], RL steps this episode
-    episode_return: F  # [B]
-    lane: F  # int32 [B], ego lane index at the end of the last step
+    history: F          # [B, rows, F] observation rows the next observation needs, oldest first
+    step: F             # int32 [B], RL steps this episode
+    episode_return: F   # [B]
+    lane: F             # int32 [B], ego lane index at the end of the last step
     sensed: F | None = None  # sensor_latency > 0: [3, N, B] traffic (s, d, v) that many ticks ago

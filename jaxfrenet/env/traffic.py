@@ -4,7 +4,6 @@ All arrays keep the environment axis last: traffic fields are ``[N, B]``,
 ego fields ``[B]``.  Each function takes the environment's static
 :class:`~jaxfrenet.env.presets.Options` first.
 """
-
 from __future__ import annotations
 
 import functools
@@ -20,30 +19,17 @@ from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.idm import IDMParams, leader_gaps
 from jaxfrenet.sim.mobil import evaluate_lane_change
 
-__all__ = [
-    "traffic_idm",
-    "ego_leader",
-    "traffic_leaders",
-    "all_pairs_leaders",
-    "lane_decisions",
-    "cut_ins",
-    "advance_lane_changes",
-    "perceive",
-]
+__all__ = ["traffic_idm", "ego_leader", "traffic_leaders", "all_pairs_leaders", "lane_decisions", "cut_ins",
+           "advance_lane_changes", "perceive"]
 
 _CUT_IN_STREAM = 102
 
 
 def traffic_idm(traffic: TrafficState, params) -> IDMParams:
     """Each traffic vehicle's IDM parameters [N, B] (its own draw, the shared exponent and braking limit)."""
-    return IDMParams(
-        a_max=traffic.a_max,
-        b=traffic.b,
-        time_headway=traffic.time_headway,
-        min_gap=traffic.min_gap,
-        delta=params.traffic_idm_delta,
-        max_decel=params.traffic_max_decel,
-    )
+    return IDMParams(a_max=traffic.a_max, b=traffic.b, time_headway=traffic.time_headway,
+                     min_gap=traffic.min_gap, delta=params.traffic_idm_delta,
+                     max_decel=params.traffic_max_decel)
 
 
 def ego_leader(opts: Options, traffic, ds, dd, params):
@@ -66,7 +52,8 @@ def traffic_leaders(opts: Options, ego, traffic: TrafficState, ds, dd, params):
         gap_tt, v_tt = all_pairs_leaders(opts, traffic, params)
     else:
         nxt = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)
-        gap_tt = road_lib.delta_s(opts.road, traffic.s, nxt(traffic.s)) - 0.5 * (traffic.length + nxt(traffic.length))
+        gap_tt = road_lib.delta_s(opts.road, traffic.s, nxt(traffic.s)) \
+            - 0.5 * (traffic.length + nxt(traffic.length))
         gap_tt = jnp.where(traffic.has_leader, gap_tt, jnp.inf)
         v_tt = nxt(traffic.v)
     # The ego leads vehicle j when it is ahead of j (ds < 0) and overlaps it laterally.
@@ -90,16 +77,10 @@ def all_pairs_leaders(opts: Options, traffic: TrafficState, params):
     best_v = jnp.zeros_like(traffic.v)
     follower = jnp.arange(n)[:, None]
     for j in range(n):
-        ds = road_lib.delta_s(opts.road, traffic.s, traffic.s[j])  # candidate j - follower
+        ds = road_lib.delta_s(opts.road, traffic.s, traffic.s[j])           # candidate j - follower
         valid = traffic.active & traffic.active[j] & (follower != j)
-        gap = leader_gaps(
-            ds,
-            traffic.d[j] - traffic.d,
-            0.5 * (traffic.length + traffic.length[j]),
-            0.5 * (traffic.width + traffic.width[j]),
-            valid,
-            params.lateral_margin,
-        )
+        gap = leader_gaps(ds, traffic.d[j] - traffic.d, 0.5 * (traffic.length + traffic.length[j]),
+                          0.5 * (traffic.width + traffic.width[j]), valid, params.lateral_margin)
         closer = gap < best_gap
         best_gap = jnp.where(closer, gap, best_gap)
         best_v = jnp.where(closer, traffic.v[j], best_v)
@@ -108,7 +89,8 @@ def all_pairs_leaders(opts: Options, traffic: TrafficState, params):
 
 def lane_decisions(opts: Options, ego, traffic: TrafficState, params):
     """MOBIL for every traffic vehicle not already changing lanes (once per RL step)."""
-    return jax.vmap(functools.partial(_mobil_one_env, opts, params=params), in_axes=-1, out_axes=-1)(ego, traffic)
+    return jax.vmap(functools.partial(_mobil_one_env, opts, params=params),
+                    in_axes=-1, out_axes=-1)(ego, traffic)
 
 
 def _mobil_one_env(opts: Options, ego, traffic: TrafficState, *, params):
@@ -120,15 +102,12 @@ def _mobil_one_env(opts: Options, ego, traffic: TrafficState, *, params):
     width = append(traffic.width, opts.ego_width)
     v0 = append(traffic.v0, params.v_target)
     idm_all = IDMParams(
-        a_max=append(traffic.a_max, params.ego_idm.a_max),
-        b=append(traffic.b, params.ego_idm.b),
+        a_max=append(traffic.a_max, params.ego_idm.a_max), b=append(traffic.b, params.ego_idm.b),
         time_headway=append(traffic.time_headway, params.ego_idm.time_headway),
         min_gap=append(traffic.min_gap, params.ego_idm.min_gap),
-        delta=params.traffic_idm_delta,
-        max_decel=params.traffic_max_decel,
-    )
+        delta=params.traffic_idm_delta, max_decel=params.traffic_max_decel)
     active = jnp.concatenate([traffic.active, jnp.ones((1,), bool)])
-    ds = road_lib.delta_s(opts.road, s[:n, None], s[None, :])  # [n, n+1]
+    ds = road_lib.delta_s(opts.road, s[:n, None], s[None, :])          # [n, n+1]
     valid = active[None, :] & ~jnp.eye(n, n + 1, dtype=bool)
     idm_self = traffic_idm(traffic, params)
     idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
@@ -141,33 +120,17 @@ def _mobil_one_env(opts: Options, ego, traffic: TrafficState, *, params):
         exists = (t_lane >= opts.lanes.min_index) & (t_lane <= opts.lanes.max_index)
         t_d = opts.lane_centre(t_lane)
         change, gain, _ = evaluate_lane_change(
-            ds,
-            rep(d),
-            traffic.d,
-            t_d,
-            traffic.v,
-            rep(v),
-            traffic.length,
-            rep(length),
-            traffic.width,
-            rep(width),
-            valid,
-            traffic.v0,
-            rep(v0),
-            idm_self,
-            jax.tree.map(lambda p: rep(p) if jnp.ndim(p) else p, idm_all),
-            params.traffic_mobil,
-            params.lateral_margin,
-        )
+            ds, rep(d), traffic.d, t_d, traffic.v, rep(v), traffic.length, rep(length),
+            traffic.width, rep(width), valid, traffic.v0, rep(v0), idm_self,
+            jax.tree.map(lambda p: rep(p) if jnp.ndim(p) else p, idm_all), params.traffic_mobil,
+            params.lateral_margin)
         take = change & exists & idle & (gain > best_gain)
         best_gain = jnp.where(take, gain, best_gain)
         target = jnp.where(take, t_d, target)
     starts = target != traffic.d
-    return traffic.replace(
-        lc_d0=jnp.where(starts, traffic.d, traffic.lc_d0),
-        lc_d1=jnp.where(starts, target, traffic.lc_d1),
-        lc_t=jnp.where(starts, 0.0, traffic.lc_t),
-    )
+    return traffic.replace(lc_d0=jnp.where(starts, traffic.d, traffic.lc_d0),
+                           lc_d1=jnp.where(starts, target, traffic.lc_d1),
+                           lc_t=jnp.where(starts, 0.0, traffic.lc_t))
 
 
 def cut_ins(opts: Options, ego, traffic: TrafficState, params, seed):
@@ -179,29 +142,27 @@ def cut_ins(opts: Options, ego, traffic: TrafficState, params, seed):
     n_env = ego.s.shape[-1]
     ds, _ = opts.offsets(ego, traffic)
     hl, _ = opts.half_sums(traffic)
-    gap = ds - hl  # [N, B], > 0 ahead of the ego
+    gap = ds - hl                                                        # [N, B], > 0 ahead of the ego
     lane_e = opts.lanes.index(ego.d)
     beside = jnp.abs(opts.lanes.index(traffic.d) - lane_e) == 1
     idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
     able = idle & beside & (gap >= params.cut_in_gap_min) & (gap <= params.cut_in_gap_max)
     nearest = over_vehicles(jnp.minimum, jnp.where(able, gap, jnp.inf))
     chosen = able & (gap == nearest)
-    chosen = chosen & (jnp.cumsum(chosen.astype(jnp.int32), axis=0) == 1)  # one car on a tie
+    chosen = chosen & (jnp.cumsum(chosen.astype(jnp.int32), axis=0) == 1)   # one car on a tie
     p = 1.0 - jnp.exp(-params.cut_in_rate * params.dt * opts.ticks_per_step)
     fire = crng.uniform(seed, (n_env,), _CUT_IN_STREAM) < p
     start = chosen & fire
-    return traffic.replace(
-        lc_d0=jnp.where(start, traffic.d, traffic.lc_d0),
-        lc_d1=jnp.where(start, opts.lane_centre(lane_e), traffic.lc_d1),
-        lc_t=jnp.where(start, 0.0, traffic.lc_t),
-    )
+    return traffic.replace(lc_d0=jnp.where(start, traffic.d, traffic.lc_d0),
+                           lc_d1=jnp.where(start, opts.lane_centre(lane_e), traffic.lc_d1),
+                           lc_t=jnp.where(start, 0.0, traffic.lc_t))
 
 
 def advance_lane_changes(traffic: TrafficState, dt, duration):
     """One tick of every running lane change: ``d`` follows a quintic blend from ``lc_d0`` to ``lc_d1``."""
     t = traffic.lc_t + dt
     tau = jnp.clip(t / duration, 0.0, 1.0)
-    blend = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))  # quintic with zero end rates
+    blend = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))   # quintic with zero end rates
     d = traffic.lc_d0 + (traffic.lc_d1 - traffic.lc_d0) * blend
     running = traffic.lc_t < duration
     return traffic.replace(d=jnp.where(running, d, traffic.d), lc_t=t)
@@ -216,6 +177,4 @@ def perceive(opts: Options, state: EnvState, key, params) -> TrafficState:
     return tr.replace(
         s=road_lib.wrap_s(opts.road, s + params.obs_noise * params.sensing_range * noise[0]),
         d=d + params.obs_noise * 2.0 * opts.lanes.width * noise[1],
-        v=jnp.maximum(v + params.obs_noise * params.v_max * noise[2], 0.0),
-        active=seen,
-    )
+        v=jnp.maximum(v + params.obs_noise * params.v_max * noise[2], 0.0), active=seen)

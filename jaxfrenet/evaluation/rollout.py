@@ -6,7 +6,6 @@ Comfort scores of :mod:`jaxfrenet.metrics`; :func:`make_evaluator` does the same
 for policies built from data (checkpoints) inside one compilation.  The named
 scenario sets (:func:`scenario_set`) are the same for every agent.
 """
-
 from __future__ import annotations
 
 import functools
@@ -19,17 +18,8 @@ import numpy as np
 from jaxfrenet import metrics as M
 from jaxfrenet.env.scenarios import TEST_SET_SIZE, scenario_set_key
 
-__all__ = [
-    "EVAL_SEED",
-    "RANDOM_SETS",
-    "scenario_set",
-    "test_set",
-    "development_set",
-    "validation_set",
-    "evaluate_policy",
-    "make_evaluator",
-    "summarise",
-]
+__all__ = ["EVAL_SEED", "RANDOM_SETS", "scenario_set", "test_set", "development_set", "validation_set",
+           "evaluate_policy", "make_evaluator", "summarise"]
 
 # The key of an evaluation's steps (perception noise; stochastic policies) unless one is given:
 # the command's seed=, evaluate_policy and training's evaluations share it, so that they agree.
@@ -70,16 +60,8 @@ def validation_set(env, params, num_scenarios: int = TEST_SET_SIZE):
     return scenario_set(env, params, "validation", num_scenarios)
 
 
-def evaluate_policy(
-    env,
-    params,
-    policy: Callable,
-    state=None,
-    num_scenarios: int = TEST_SET_SIZE,
-    max_steps: int | None = None,
-    key=None,
-    metric_params: M.MetricParams | None = None,
-):
+def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: int = TEST_SET_SIZE,
+                    max_steps: int | None = None, key=None, metric_params: M.MetricParams | None = None):
     """Per-episode scores of ``policy`` on each environment's first episode.
 
     Args:
@@ -104,9 +86,8 @@ def evaluate_policy(
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def make_evaluator(
-    env, params, make_act: Callable, max_steps: int | None = None, metric_params: M.MetricParams | None = None
-):
+def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None,
+                   metric_params: M.MetricParams | None = None):
     """``scores(agent, state, obs, key=None, params=None)``: :func:`evaluate_policy` for policies built from data.
 
     ``make_act(agent) -> policy(state, obs, key)`` builds the policy inside the
@@ -124,31 +105,13 @@ def make_evaluator(
 
     @jax.jit
     def run(agent, state, obs, key):
-        return _scores(
-            state,
-            obs,
-            key,
-            params,
-            metric_params,
-            env=env,
-            policy=make_act(agent),
-            steps=steps,
-            num=state.step.shape[-1],
-        )
+        return _scores(state, obs, key, params, metric_params, env=env, policy=make_act(agent), steps=steps,
+                       num=state.step.shape[-1])
 
     @jax.jit
     def run_with(agent, state, obs, key, env_params):
-        return _scores(
-            state,
-            obs,
-            key,
-            env_params,
-            metric_params,
-            env=env,
-            policy=make_act(agent),
-            steps=steps,
-            num=state.step.shape[-1],
-        )
+        return _scores(state, obs, key, env_params, metric_params, env=env, policy=make_act(agent), steps=steps,
+                       num=state.step.shape[-1])
 
     def scores(agent, state, obs, key=None, params=None):
         key = jax.random.key(EVAL_SEED) if key is None else key
@@ -191,16 +154,7 @@ def _scores(state, obs, key, params, metric_params, *, env, policy, steps, num):
 def summarise(scores: dict) -> dict:
     """Means over episodes: the table's percentages, success and collision rates, return."""
     f = lambda k: float(np.mean(scores[k].astype(np.float64)))
-    return {
-        "speed": f("speed"),
-        "safety": f("safety"),
-        "comfort": f("comfort"),
-        "average": f("average"),
-        "success_rate": f("success"),
-        "collision_rate": f("collision"),
-        "offroad_rate": f("offroad"),
-        "mean_return": f("episode_return"),
-        "mean_length": f("episode_length"),
-        "finished": f("done"),
-        "episodes": int(scores["speed"].shape[0]),
-    }
+    return {"speed": f("speed"), "safety": f("safety"), "comfort": f("comfort"), "average": f("average"),
+            "success_rate": f("success"), "collision_rate": f("collision"), "offroad_rate": f("offroad"),
+            "mean_return": f("episode_return"), "mean_length": f("episode_length"),
+            "finished": f("done"), "episodes": int(scores["speed"].shape[0])}

@@ -4,14 +4,13 @@ Both drive the same scenario from the same start, keyed as the evaluation's
 episodes (so what the GIF shows is what ``python -m jaxfrenet.evaluate``
 scores); one strip per agent, a window following each ego.
 """
-
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
-from jaxfrenet import commands
 from jaxfrenet import config as C
+from jaxfrenet import commands
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.render.drive import check_scenario, gif_from_run
 
@@ -28,15 +27,8 @@ USAGE = """usage: python -m jaxfrenet.render gif <run_dir> [key=value ...]
   out=drive.gif         where the GIF goes
 """
 
-DEFAULTS = {
-    "baseline": "agile",
-    "scenario": "case1",
-    "seconds": "8",
-    "fps": "8",
-    "which": "best",
-    "label": "",
-    "out": "drive.gif",
-}
+DEFAULTS = {"baseline": "agile", "scenario": "case1", "seconds": "8", "fps": "8", "which": "best", "label": "",
+            "out": "drive.gif"}
 
 
 def _number(key: str, text: str, low: float, high: float) -> float:
@@ -52,9 +44,8 @@ def _number(key: str, text: str, low: float, high: float) -> float:
 def parse(args) -> dict:
     """``gif <run_dir> key=value ...`` as a dict of checked values (``ConfigError`` on bad input)."""
     if not args or args[0] != "gif":
-        raise C.ConfigError(
-            f"unknown command {args[0]!r}: the command is gif" if args else "a command is required: gif"
-        )
+        raise C.ConfigError(f"unknown command {args[0]!r}: the command is gif" if args
+                            else "a command is required: gif")
     if len(args) < 2 or "=" in args[1]:
         raise C.ConfigError("gif needs a run directory: python -m jaxfrenet.render gif <run_dir> [key=value ...]")
     values = dict(C.key_values(args[2:], DEFAULTS, "baseline=agile"), run_dir=args[1])

@@ -12,7 +12,6 @@
 
 Both are 6.5 inches wide with text of at least 8 pt, like :mod:`.figures`.
 """
-
 from __future__ import annotations
 
 import csv
@@ -30,10 +29,8 @@ from jaxfrenet.render.scene import _plt
 __all__ = ["table_chart", "learning_curves", "learning_chart", "CURVE_METRICS", "t_quantile"]
 
 # metrics.csv column: (axis label, scale to percent)
-CURVE_METRICS = {
-    "val_average": ("validation average score (%)", 1.0),
-    "success_rate": ("training success rate (%)", 100.0),
-}
+CURVE_METRICS = {"val_average": ("validation average score (%)", 1.0),
+                 "success_rate": ("training success rate (%)", 100.0)}
 # Student's t 97.5 % quantiles for 1..10 degrees of freedom.
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
@@ -43,7 +40,7 @@ def t_quantile(dof: int) -> float:
     if dof <= len(_T975):
         return _T975[dof - 1]
     z = 1.959964
-    return z + (z**3 + z) / (4 * dof) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * dof**2)
+    return z + (z ** 3 + z) / (4 * dof) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * dof ** 2)
 
 
 def _name(label: str, one_line: bool = True) -> str:
@@ -77,76 +74,33 @@ def table_chart(t: dict, path=None, width: float = 6.5, paper: dict | None = Non
         mean = np.array([r["mean"] for r in rows])
         low, high = np.array([r["ci95"][0] for r in rows]), np.array([r["ci95"][1] for r in rows])
         at = x - 0.4 + (i + 0.5) * bar_w
-        bars = ax.bar(
-            at,
-            mean,
-            bar_w * 0.92,
-            color=_colour(label, i),
-            yerr=np.stack([mean - low, high - mean]),
-            error_kw={"lw": 1.0, "capsize": 2.0, "capthick": 1.0},
-            gid=f"bars-{label}",
-        )
+        bars = ax.bar(at, mean, bar_w * 0.92, color=_colour(label, i), yerr=np.stack([mean - low, high - mean]),
+                      error_kw={"lw": 1.0, "capsize": 2.0, "capthick": 1.0}, gid=f"bars-{label}")
         seeds = rows[0]["n_seeds"]
         kind = t["agents"][label].get("kind", "")
         bars.set_label(_name(label, one_line=False) + (f", {seeds} seeds" if kind == "learned" else ""))
         handles.append(bars)
         column = t.get("paper", {}).get(paper.get(label, ""))
         if column:
-            ax.plot(
-                at,
-                [column[k] for k in TABLE_METRICS],
-                ls="none",
-                marker="D",
-                ms=4.5,
-                mfc="white",
-                mec="black",
-                mew=1.0,
-                zorder=5,
-                gid=f"paper-{label}",
-            )
+            ax.plot(at, [column[k] for k in TABLE_METRICS], ls="none", marker="D", ms=4.5, mfc="white",
+                    mec="black", mew=1.0, zorder=5, gid=f"paper-{label}")
     if any(t.get("paper", {}).get(paper.get(label, "")) for label in labels):
-        handles.append(
-            Line2D(
-                [],
-                [],
-                ls="none",
-                marker="D",
-                ms=4.5,
-                mfc="white",
-                mec="black",
-                mew=1.0,
-                label="the paper's value\n(its Table II)",
-            )
-        )
+        handles.append(Line2D([], [], ls="none", marker="D", ms=4.5, mfc="white", mec="black", mew=1.0,
+                              label="the paper's value\n(its Table II)"))
     ax.set_xticks(x)
-    ax.set_xticklabels([title_ for _, title_, _ in ROWS[: len(TABLE_METRICS)]], fontsize=FONT + 1)
+    ax.set_xticklabels([title_ for _, title_, _ in ROWS[:len(TABLE_METRICS)]], fontsize=FONT + 1)
     ax.set_ylim(0, 100)
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("score (%)", fontsize=FONT + 1)
     ax.tick_params(labelsize=FONT + 1, length=2)
     ax.grid(axis="y", alpha=0.3, lw=0.6)
     ax.set_axisbelow(True)
-    fig.legend(
-        handles=handles,
-        loc="center left",
-        bbox_to_anchor=(0.675, 0.49),
-        fontsize=FONT,
-        frameon=False,
-        handlelength=1.2,
-        labelspacing=0.55,
-    )
-    kind = (
-        f"{t['n_scenarios']} random scenarios"
-        if t["scenario_set"] in ("test", "development", "validation") or t["scenario_set"].startswith("seed:")
-        else "case study"
-    )
-    fig.suptitle(
-        title or f"Table II, {t['scenario_set']} set ({kind}): mean per-episode score, 95 % interval",
-        fontsize=FONT + 1,
-        x=0.085,
-        ha="left",
-        y=0.975,
-    )
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(0.675, 0.49), fontsize=FONT, frameon=False,
+               handlelength=1.2, labelspacing=0.55)
+    kind = (f"{t['n_scenarios']} random scenarios" if t["scenario_set"] in ("test", "development", "validation")
+            or t["scenario_set"].startswith("seed:") else "case study")
+    fig.suptitle(title or f"Table II, {t['scenario_set']} set ({kind}): mean per-episode score, 95 % interval",
+                 fontsize=FONT + 1, x=0.085, ha="left", y=0.975)
     if path is not None:
         fig.savefig(path, dpi=DPI)
     return fig
@@ -160,8 +114,7 @@ def learning_curves(runs: dict) -> dict:
     chunk without a validation has NaN there.  The seeds of a label must
     share their chunks' env-step counts (the same configuration).
     """
-    from omegaconf import OmegaConf  # only the runs' config files need it
-
+    from omegaconf import OmegaConf             # only the runs' config files need it
     out = {}
     for label, dirs in runs.items():
         steps, seeds, values = None, [], {m: [] for m in CURVE_METRICS}
@@ -206,7 +159,7 @@ def learning_chart(curves: dict, path=None, width: float = 6.5):
         colour = _colour(label, i)
         for ax, (metric, (ylabel, scale)) in zip(axes, CURVE_METRICS.items()):
             rows = np.asarray(c[metric], np.float64) * scale
-            keep = np.all(np.isfinite(rows), axis=0)  # the chunks every seed was measured at
+            keep = np.all(np.isfinite(rows), axis=0)           # the chunks every seed was measured at
             mean, low, high = _band(rows[:, keep])
             (line,) = ax.plot(x[keep], mean, color=colour, lw=1.5, marker="o", ms=2.5, gid=f"mean-{label}-{metric}")
             ax.fill_between(x[keep], low, high, color=colour, alpha=0.22, lw=0, gid=f"band-{label}-{metric}")
@@ -218,23 +171,10 @@ def learning_chart(curves: dict, path=None, width: float = 6.5):
         ax.tick_params(labelsize=FONT, length=2)
         ax.grid(alpha=0.3, lw=0.6)
         ax.set_xlim(left=0)
-    fig.legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(0.075, 0.985),
-        ncol=len(handles),
-        fontsize=FONT,
-        frameon=False,
-        handlelength=1.6,
-        columnspacing=1.2,
-    )
-    fig.text(
-        0.085,
-        0.765,
-        "mean over seeds per chunk of updates; band: 95 % t-interval of that mean",
-        fontsize=FONT,
-        ha="left",
-    )
+    fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.075, 0.985), ncol=len(handles),
+               fontsize=FONT, frameon=False, handlelength=1.6, columnspacing=1.2)
+    fig.text(0.085, 0.765, "mean over seeds per chunk of updates; band: 95 % t-interval of that mean",
+             fontsize=FONT, ha="left")
     if path is not None:
         fig.savefig(path, dpi=DPI)
     return fig

@@ -7,7 +7,6 @@ ticks), the other vehicles are exact at every decision (1 s apart) and, in
 between, on the cubic through their positions and speeds at the two
 decisions.  An ego whose episode ended stays where it ended, marked.
 """
-
 from __future__ import annotations
 
 from pathlib import Path
@@ -44,7 +43,7 @@ def pose_at(env, ep: F.Episode, time: float) -> dict:
     # the last step may have ended early: its state is at the last tick that ran
     span = min(ep.step_s, float(ep.t[-1]) - i * ep.step_s) if i == len(ep.states) - 2 else ep.step_s
     u = np.clip((time - i * ep.step_s) / max(span, 1e-9), 0.0, 1.0)
-    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    h00, h10, h01, h11 = 2 * u ** 3 - 3 * u ** 2 + 1, u ** 3 - 2 * u ** 2 + u, -2 * u ** 3 + 3 * u ** 2, u ** 3 - u ** 2
     cars = dict(a)
     cars["s"] = h00 * a["s"] + h10 * span * a["v"] + h01 * b["s"] + h11 * span * b["v"]
     cars["v"] = (1 - u) * a["v"] + u * b["v"]
@@ -61,47 +60,21 @@ def draw_frame(ax, env, ep: F.Episode, time: float, window=(-25.0, 75.0), title:
     ax.add_patch(_plt().Rectangle((lo, right), hi - lo, left - right, color="0.9", lw=0, zorder=0))
     for d in (right, left):
         ax.plot([lo, hi], [d, d], color="0.3", lw=1.2, zorder=1)
-    first = np.floor(lo / 12.0) * 12.0  # dashes fixed to the road, so that it moves past
+    first = np.floor(lo / 12.0) * 12.0                 # dashes fixed to the road, so that it moves past
     for c in env.lanes.centres[:-1]:
         b = c + 0.5 * env.lanes.width
         ax.plot([first, hi], [b, b], color="0.55", lw=0.9, ls=(0, (4, 8)), zorder=1)
     cars = pose["cars"]
     for i, j in enumerate(cars["slot"]):
         if lo - 5 < cars["s"][i] < hi + 5:
-            F.draw_vehicle(
-                ax,
-                cars["s"][i],
-                cars["d"][i],
-                cars["length"][i],
-                cars["width"][i],
-                F.KIND_COLOURS[int(cars["kind"][i]) % 3],
-                vertical=False,
-                label=f"{cars['v'][i]:.0f}",
-                gid=f"vehicle-{j}",
-            )
-    ego = F.draw_vehicle(
-        ax,
-        s_e,
-        d_e,
-        env.ego_length,
-        env.ego_width,
-        F.EGO_COLOUR,
-        vertical=False,
-        label=f"{v_e:.0f}",
-        gid="ego",
-        zorder=7,
-    )
+            F.draw_vehicle(ax, cars["s"][i], cars["d"][i], cars["length"][i], cars["width"][i],
+                           F.KIND_COLOURS[int(cars["kind"][i]) % 3], vertical=False, label=f"{cars['v'][i]:.0f}",
+                           gid=f"vehicle-{j}")
+    ego = F.draw_vehicle(ax, s_e, d_e, env.ego_length, env.ego_width, F.EGO_COLOUR, vertical=False,
+                         label=f"{v_e:.0f}", gid="ego", zorder=7)
     ended = time >= ep.t[-1] and ep.outcome != "running"
-    status = (
-        {
-            "success": "reached 500 m",
-            "collision": "collision",
-            "offroad": "off the road",
-            "truncated": "time limit",
-        }.get(ep.outcome, "")
-        if ended
-        else ""
-    )
+    status = {"success": "reached 500 m", "collision": "collision", "offroad": "off the road",
+              "truncated": "time limit"}.get(ep.outcome, "") if ended else ""
     if ended and ep.outcome in ("collision", "offroad"):
         ego.set_edgecolor("black")
         ego.set_linewidth(1.8)
@@ -113,44 +86,27 @@ def draw_frame(ax, env, ep: F.Episode, time: float, window=(-25.0, 75.0), title:
     for spine in ax.spines.values():
         spine.set_visible(False)
     ax.set_title(title, fontsize=F.FONT + 1, loc="left", pad=2, weight="bold")
-    ax.set_title(
-        f"{status}   t = {min(time, ep.t[-1]):4.1f} s  {s_e:4.0f} m".strip(),
-        fontsize=F.FONT + 1,
-        loc="right",
-        pad=2,
-        family="monospace",
-        color="#b00000" if ep.outcome in ("collision", "offroad") and ended else "black",
-    )
+    ax.set_title(f"{status}   t = {min(time, ep.t[-1]):4.1f} s  {s_e:4.0f} m".strip(), fontsize=F.FONT + 1,
+                 loc="right", pad=2, family="monospace",
+                 color="#b00000" if ep.outcome in ("collision", "offroad") and ended else "black")
 
 
-def drive_gif(
-    env_episodes: dict,
-    path,
-    seconds: float = 10.0,
-    fps: float = 8.0,
-    window=(-25.0, 75.0),
-    names: dict | None = None,
-    width: float = 7.0,
-    dpi: int = 115,
-    colours: int = 48,
-    caption: str = "",
-) -> Path:
+def drive_gif(env_episodes: dict, path, seconds: float = 10.0, fps: float = 8.0, window=(-25.0, 75.0),
+              names: dict | None = None, width: float = 7.0, dpi: int = 115, colours: int = 48,
+              caption: str = "") -> Path:
     """Writes a GIF of ``{label: (env, Episode)}``, one strip per agent, ``seconds`` of simulated time.
 
     ``fps`` frames per simulated second, played in real time; ``colours`` per
     frame's palette (fewer: a smaller file).  Returns the path.
     """
     from PIL import Image
-
     names = {**AGENT_NAMES, **(names or {})}
     plt = _plt()
-    strip = width * (window[1] - window[0]) ** -1 * 16.0  # inches of a to-scale 16 m road
+    strip = width * (window[1] - window[0]) ** -1 * 16.0            # inches of a to-scale 16 m road
     height = len(env_episodes) * (strip + 0.26) + (0.22 if caption else 0.04)
     fig = plt.figure(figsize=(width, height), dpi=dpi)
-    axes = [
-        fig.add_axes((0.01, 1 - (k + 1) * (strip + 0.26) / height, 0.975, strip / height))
-        for k in range(len(env_episodes))
-    ]
+    axes = [fig.add_axes((0.01, 1 - (k + 1) * (strip + 0.26) / height, 0.975, strip / height))
+            for k in range(len(env_episodes))]
     if caption:
         fig.text(0.01, 0.012, caption, fontsize=F.FONT, ha="left", va="bottom", color="0.25")
     frames = []
@@ -165,9 +121,8 @@ def drive_gif(
     plt.close(fig)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(
-        path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0, optimize=True
-    )
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0,
+                   optimize=True)
     return path
 
 
@@ -177,10 +132,8 @@ def check_scenario(name: str, key: str = "scenario"):
         return
     group, sep, index = name.partition(":")
     if not sep or group not in RANDOM_SETS or not index.isdigit() or int(index) >= TEST_SET_SIZE:
-        raise C.ConfigError(
-            f"bad value {name!r} for {key}: case1, case2, case3 or <set>:<index> with a set of "
-            f"{', '.join(RANDOM_SETS)} and an index below {TEST_SET_SIZE}"
-        )
+        raise C.ConfigError(f"bad value {name!r} for {key}: case1, case2, case3 or <set>:<index> with a set of "
+                            f"{', '.join(RANDOM_SETS)} and an index below {TEST_SET_SIZE}")
 
 
 def start_state(env, params, scenario: str):
@@ -190,7 +143,7 @@ def start_state(env, params, scenario: str):
     group, _, index = scenario.partition(":")
     i = int(index)
     state = scenario_set(env, params, group)[1]
-    return jax.tree.map(lambda x: x[..., i : i + 1], state).replace(history=state.history[i : i + 1])
+    return jax.tree.map(lambda x: x[..., i:i + 1], state).replace(history=state.history[i:i + 1])
 
 
 def agent_label(cfg) -> str:
@@ -199,16 +152,8 @@ def agent_label(cfg) -> str:
     return f"{algo}-lattice" if cfg.env.get("lane_planner") == "lattice" else algo
 
 
-def gif_from_run(
-    run_dir,
-    out,
-    baseline: str = "agile",
-    scenario: str = "case1",
-    seconds: float = 8.0,
-    fps: float = 8.0,
-    which: str = "best",
-    label: str = "",
-) -> Path:
+def gif_from_run(run_dir, out, baseline: str = "agile", scenario: str = "case1", seconds: float = 8.0,
+                 fps: float = 8.0, which: str = "best", label: str = "") -> Path:
     """The GIF of ``python -m jaxfrenet.render gif``: a run's agent (seed 0) and a baseline from one start.
 
     Raises ``ConfigError`` / ``CheckpointError`` for a run it cannot use.

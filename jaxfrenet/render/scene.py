@@ -15,13 +15,12 @@ look like bends.
 The paper's figures are drawn in the Frenet frame instead (:mod:`.frenet`,
 :mod:`.figures`).
 """
-
 from __future__ import annotations
 
 import functools
 import shutil
-from collections.abc import Callable, Sequence
 from pathlib import Path
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -36,13 +35,13 @@ from jaxfrenet.sim.polynomials import polyval
 __all__ = ["draw_scene", "rollout_frames", "animate", "draw_rollout"]
 
 EGO_COLOUR = "#d62728"
-CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")  # car, van, truck
+CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")      # car, van, truck
 
 
 def _plt():
     try:
-        import matplotlib.pyplot as plt  # the session's backend (Agg on a headless machine)
-    except ImportError as e:  # pragma: no cover
+        import matplotlib.pyplot as plt      # the session's backend (Agg on a headless machine)
+    except ImportError as e:                                        # pragma: no cover
         raise ImportError("jaxfrenet.render needs matplotlib: pip install matplotlib") from e
     return plt
 
@@ -79,19 +78,8 @@ def _plan_path(ego, steps=40):
     return s - s[0], d
 
 
-def draw_scene(
-    env,
-    state,
-    index: int = 0,
-    *,
-    ax=None,
-    window=(-30.0, 110.0),
-    show_plan: bool = True,
-    candidates=None,
-    title: str | None = None,
-    path=None,
-    ghost=None,
-):
+def draw_scene(env, state, index: int = 0, *, ax=None, window=(-30.0, 110.0), show_plan: bool = True,
+               candidates=None, title: str | None = None, path=None, ghost=None):
     """Draws one environment of a state.
 
     Args:
@@ -108,7 +96,7 @@ def draw_scene(
       The matplotlib axes.
     """
     plt = _plt()
-    if np.ndim(state.step) == 0:  # one environment: make it a batch of one
+    if np.ndim(state.step) == 0:                  # one environment: make it a batch of one
         state, index = as_batch_of_one(state), 0
     one = env_slice(state, index)
     ego, tr = one.ego, one.traffic
@@ -132,13 +120,8 @@ def draw_scene(
         ds_p, d_p = _plan_path(ego)
         x, y = view.xy(s_e + ds_p, d_p)
         ax.plot(x, y, color=EGO_COLOUR, lw=2.0, alpha=0.8, zorder=4)
-        ax.annotate(
-            "",
-            xy=(x[-1], y[-1]),
-            xytext=(x[-2], y[-2]),
-            arrowprops=dict(arrowstyle="->", color=EGO_COLOUR, lw=2.0),
-            zorder=4,
-        )
+        ax.annotate("", xy=(x[-1], y[-1]), xytext=(x[-2], y[-2]),
+                    arrowprops=dict(arrowstyle="->", color=EGO_COLOUR, lw=2.0), zorder=4)
     if path is not None:
         x, y = view.xy(np.asarray(path[0]), np.asarray(path[1]))
         ax.plot(x, y, color=EGO_COLOUR, lw=1.5, ls=":", zorder=4)
@@ -153,16 +136,8 @@ def draw_scene(
         ax.text(cx, cy, f"{float(tr.v[j]):.1f}", ha="center", va="center", fontsize=7, color="white", zorder=6)
     poly = _box(view, s_e, d_e, env.ego_length, env.ego_width)
     ax.add_patch(plt.Polygon(poly, closed=True, color=EGO_COLOUR, zorder=7))
-    ax.text(
-        *poly.mean(axis=0),
-        f"{float(ego.v):.1f}",
-        ha="center",
-        va="center",
-        fontsize=7,
-        color="white",
-        zorder=8,
-        weight="bold",
-    )
+    ax.text(*poly.mean(axis=0), f"{float(ego.v):.1f}", ha="center", va="center", fontsize=7, color="white",
+            zorder=8, weight="bold")
     if ghost is not None:
         poly = _box(view, float(ghost[0]), float(ghost[1]), env.ego_length, env.ego_width)
         ax.add_patch(plt.Polygon(poly, closed=True, color=EGO_COLOUR, alpha=0.3, zorder=7))
@@ -183,7 +158,6 @@ def planning_step(env):
     Returns ``(chosen, others, (v_f, d_f, t_f, on_road), (cost, feasible, lon, lat), (v_target, lane))``
     for a batched state; compiled once per env (the figures call it for one state at a time).
     """
-
     def step(state, baseline):
         ego, tr = state.ego, state.traffic
         v_target, lane = BL.behaviour(env, state, baseline)
@@ -193,25 +167,10 @@ def planning_step(env):
         v_f, d_f, t_f, _ = candidates
         ds = road_lib.delta_s(env.road, ego.s, tr.s)
         others = (ds, tr.d, tr.v, tr.length, tr.width, tr.active)
-        scored = evaluate_candidates(
-            ego.v,
-            ego.a,
-            ego.d,
-            ego.d_dot,
-            ego.d_ddot,
-            v_f,
-            d_f,
-            t_f,
-            v_target,
-            lane.astype(jnp.float32) * env.lanes.width,
-            others,
-            env.ego_length,
-            env.ego_width,
-            lat_p,
-            grid,
-        )
+        scored = evaluate_candidates(ego.v, ego.a, ego.d, ego.d_dot, ego.d_ddot, v_f, d_f, t_f, v_target,
+                                     lane.astype(jnp.float32) * env.lanes.width, others, env.ego_length,
+                                     env.ego_width, lat_p, grid)
         return chosen, others, candidates, scored, (v_target, lane)
-
     return jax.jit(step)
 
 
@@ -244,9 +203,8 @@ def _advance(key, state, obs, params, *, env, policy):
     return env.step_batch(k_step, state, policy(state, obs, k_act), params)
 
 
-def rollout_frames(
-    env, params, state, policy: Callable, steps: int, key=None, index: int = 0, stop_at_end: bool = True
-):
+def rollout_frames(env, params, state, policy: Callable, steps: int, key=None, index: int = 0,
+                   stop_at_end: bool = True):
     """Runs ``policy(state, obs, key) -> action [B, ...]`` and keeps every step's state.
 
     Returns ``(states, infos)``: lists of the batched states (the first is the
@@ -261,44 +219,28 @@ def rollout_frames(
         obs, nxt, r, te, tr, info = _advance(k, state, obs, params, env=env, policy=policy)
         infos.append(info)
         done = bool((te | tr)[index])
-        states.append(state if done else nxt)  # keep the final pre-reset state on screen
+        states.append(state if done else nxt)      # keep the final pre-reset state on screen
         state = nxt
         if done and stop_at_end:
             break
     return states, infos
 
 
-def animate(
-    env,
-    states: Sequence,
-    path,
-    index: int = 0,
-    fps: int = 4,
-    window=(-30.0, 110.0),
-    candidates=None,
-    title: str | None = None,
-) -> Path:
+def animate(env, states: Sequence, path, index: int = 0, fps: int = 4, window=(-30.0, 110.0),
+            candidates=None, title: str | None = None) -> Path:
     """Writes an animation of ``states`` (from :func:`rollout_frames`): GIF, or MP4 if ffmpeg exists.
 
     Returns the path written (its suffix says which format).
     """
     plt = _plt()
     from matplotlib import animation
-
     path = Path(path)
     fig, ax = plt.subplots(figsize=(10, 3.0))
 
     def frame(i):
         ax.clear()
-        draw_scene(
-            env,
-            states[i],
-            index,
-            ax=ax,
-            window=window,
-            candidates=candidates,
-            title=f"{title + ' - ' if title else ''}t = {i * env.ticks_per_step * 0.1:.1f} s",
-        )
+        draw_scene(env, states[i], index, ax=ax, window=window, candidates=candidates,
+                   title=f"{title + ' - ' if title else ''}t = {i * env.ticks_per_step * 0.1:.1f} s")
 
     anim = animation.FuncAnimation(fig, frame, frames=len(states), interval=1000 / fps)
     if path.suffix.lower() == ".mp4" and shutil.which("ffmpeg"):
@@ -310,24 +252,14 @@ def animate(
     return path
 
 
-def draw_rollout(
-    env, params, state, policy: Callable, steps: int, ax, title: str | None = None, key=None, window=(-30.0, 140.0)
-):
+def draw_rollout(env, params, state, policy: Callable, steps: int, ax, title: str | None = None,
+                 key=None, window=(-30.0, 140.0)):
     """Drives ``policy`` for ``steps`` RL steps from ``state`` (environment 0) and draws the
     starting scene with the driven path and the final ego position (transparent)."""
     states, infos = rollout_frames(env, params, state, policy, steps, key)
     s_path = np.concatenate([np.asarray(i["ticks"]["s"][0]) for i in infos])
     d_path = np.concatenate([np.asarray(i["ticks"]["d"][0]) for i in infos])
     s0 = float(state.ego.s[0])
-    s_path = s0 + np.asarray(road_lib.delta_s(env.road, s0, s_path))  # unwrap against the start
-    return draw_scene(
-        env,
-        state,
-        0,
-        ax=ax,
-        window=window,
-        show_plan=False,
-        path=(s_path, d_path),
-        ghost=(s_path[-1], d_path[-1]),
-        title=title,
-    )
+    s_path = s0 + np.asarray(road_lib.delta_s(env.road, s0, s_path))    # unwrap against the start
+    return draw_scene(env, state, 0, ax=ax, window=window, show_plan=False, path=(s_path, d_path),
+                      ghost=(s_path[-1], d_path[-1]), title=title)

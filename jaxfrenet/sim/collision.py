@@ -5,7 +5,6 @@ and ``width`` along ``d``.  This is the standard Frenet-frame approximation
 (it ignores the small yaw of a vehicle relative to the lane), exact for
 vehicles driving parallel to the reference line.
 """
-
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -39,7 +38,8 @@ def pairwise_overlap(s, d, length, width, active, track_length=None):
     if track_length is not None:
         ds = ds - track_length * jnp.round(ds / track_length)
     dd = d[..., None, :] - d[..., :, None]
-    hit = box_overlap(ds, dd, length[..., :, None], length[..., None, :], width[..., :, None], width[..., None, :])
+    hit = box_overlap(ds, dd, length[..., :, None], length[..., None, :],
+                      width[..., :, None], width[..., None, :])
     n = s.shape[-1]
     both = active[..., :, None] & active[..., None, :] & ~jnp.eye(n, dtype=bool)
     return hit & both

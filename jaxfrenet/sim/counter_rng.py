@@ -19,13 +19,12 @@ gives: a batch of single-environment draws, computed in one pass.  Use it for
 simulation noise, not for cryptography or learning-algorithm randomness
 (learners keep ``jax.random``).
 """
-
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
+import math
+
 import numpy as np
 
 __all__ = ["seed_from_key", "bits", "uniform", "normal"]
@@ -49,10 +48,8 @@ def seed_from_key(key) -> jnp.ndarray:
 
 def _check_per_env(seed, shape):
     if not shape or shape[-1] != seed.shape[0]:
-        raise ValueError(
-            f"per-environment seeds {seed.shape} need a draw whose last axis is the "
-            f"environment axis of size {seed.shape[0]}, got shape {shape}"
-        )
+        raise ValueError(f"per-environment seeds {seed.shape} need a draw whose last axis is the "
+                         f"environment axis of size {seed.shape[0]}, got shape {shape}")
 
 
 def _fmix32(x):
@@ -73,22 +70,23 @@ def bits(seed, shape: tuple[int, ...], stream: int = 0, offset=0) -> jnp.ndarray
     per_env = seed.ndim == 2
     if per_env:
         _check_per_env(seed, shape)
-    inner = shape[:-1] + (1,) if per_env else shape  # one environment's draw
+    inner = shape[:-1] + (1,) if per_env else shape            # one environment's draw
     n = int(np.prod(inner, dtype=np.int64)) if inner else 1
-    if n >= 2**32:
+    if n >= 2 ** 32:
         raise ValueError(f"counter_rng draws at most 2^32 numbers per call, asked for {n}")
     idx = jax.lax.iota(jnp.uint32, n).reshape(inner)
     if per_env:
-        seed = seed.T  # [2, B]: broadcasts against [..., 1]
-    base = seed[0] + np.uint32((stream * int(_STREAM)) % 2**32)
+        seed = seed.T                                            # [2, B]: broadcasts against [..., 1]
+    base = seed[0] + np.uint32((stream * int(_STREAM)) % 2 ** 32)
     base = base + jnp.asarray(offset, jnp.uint32) * np.uint32(0xB5297A4D)
     x = _fmix32(idx * _GOLDEN + base)
     return _fmix32(x ^ seed[1])
 
 
-def uniform(seed, shape: tuple[int, ...], stream: int = 0, minval=0.0, maxval=1.0, offset=0) -> jnp.ndarray:
+def uniform(seed, shape: tuple[int, ...], stream: int = 0, minval=0.0, maxval=1.0,
+            offset=0) -> jnp.ndarray:
     """float32 uniform on ``[minval, maxval)`` (24 random bits per number)."""
-    u = (bits(seed, shape, stream, offset) >> 8).astype(jnp.float32) * np.float32(2.0**-24)
+    u = (bits(seed, shape, stream, offset) >> 8).astype(jnp.float32) * np.float32(2.0 ** -24)
     return minval + u * (maxval - minval)
 
 
@@ -117,14 +115,14 @@ def normal(seed, shape: tuple[int, ...], stream: int = 0, offset=0) -> jnp.ndarr
     per_env = seed.ndim == 2
     if per_env:
         _check_per_env(seed, shape)
-    inner = shape[:-1] if per_env else shape  # one environment's draw, flattened
+    inner = shape[:-1] if per_env else shape                     # one environment's draw, flattened
     n = int(np.prod(inner, dtype=np.int64)) if inner else 1
     m = (n + 1) // 2
     envs = (seed.shape[0],) if per_env else ()
     b1 = bits(seed, (m,) + envs, 2 * stream, offset)
     b2 = bits(seed, (m,) + envs, 2 * stream + 1, offset)
-    u1 = 1.0 - (b1 >> 8).astype(jnp.float32) * np.float32(2.0**-24)  # (0, 1]
-    y = (b2 >> 8).astype(jnp.float32) * np.float32(2.0**-23) - 1.0  # [-1, 1)
+    u1 = 1.0 - (b1 >> 8).astype(jnp.float32) * np.float32(2.0 ** -24)    # (0, 1]
+    y = (b2 >> 8).astype(jnp.float32) * np.float32(2.0 ** -23) - 1.0      # [-1, 1)
     sign = 1.0 - 2.0 * (b2 & np.uint32(1)).astype(jnp.float32)
     radius = jnp.sqrt(-2.0 * jnp.log(u1))
     y2 = y * y

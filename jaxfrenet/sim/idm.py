@@ -13,22 +13,14 @@ reduces precomputed offsets (so the caller can reuse one pairwise pass for
 leaders, collisions and observations) and :func:`find_leaders` is the plain
 all-pairs search with wrap-around on a closed loop.
 """
-
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-__all__ = [
-    "IDMParams",
-    "idm_acceleration",
-    "leader_from_offsets",
-    "leader_gaps",
-    "find_leaders",
-    "equilibrium_gap",
-    "MIN_GAP_GUARD",
-]
+__all__ = ["IDMParams", "idm_acceleration", "leader_from_offsets", "leader_gaps", "find_leaders",
+           "equilibrium_gap", "MIN_GAP_GUARD"]
 
 # Gaps below this [m] are treated as this: a leader touching or overlapping the
 # follower then demands the maximum deceleration instead of a division by zero.
@@ -69,8 +61,7 @@ def idm_acceleration(v, v_desired, gap, v_lead, params: IDMParams = IDMParams())
     free = 1.0 - _power(jnp.maximum(v, 0.0) / v0, params.delta)
     dv = v - v_lead
     s_star = params.min_gap + jnp.maximum(
-        0.0, v * params.time_headway + v * dv / (2.0 * jnp.sqrt(params.a_max * params.b))
-    )
+        0.0, v * params.time_headway + v * dv / (2.0 * jnp.sqrt(params.a_max * params.b)))
     gap = jnp.maximum(gap, MIN_GAP_GUARD)
     # With gap = inf the ratio is 0 whatever v_lead is; where() keeps a NaN v_lead out.
     interaction = jnp.where(jnp.isinf(gap), 0.0, (s_star / gap) ** 2)
@@ -95,12 +86,12 @@ def equilibrium_gap(v, v_desired, params: IDMParams = IDMParams()):
     ``(s0 + v T) / sqrt(1 - (v / v0)^delta)``; infinite at ``v >= v0``.
     """
     ratio = 1.0 - _power(v / v_desired, params.delta)
-    return jnp.where(
-        ratio > 0, (params.min_gap + v * params.time_headway) / jnp.sqrt(jnp.maximum(ratio, 1e-30)), jnp.inf
-    )
+    return jnp.where(ratio > 0, (params.min_gap + v * params.time_headway) /
+                     jnp.sqrt(jnp.maximum(ratio, 1e-30)), jnp.inf)
 
 
-def leader_from_offsets(ds, dd, half_length_sum, half_width_sum, valid, lateral_margin=0.0, *, axis: int = -1):
+def leader_from_offsets(ds, dd, half_length_sum, half_width_sum, valid, lateral_margin=0.0,
+                        *, axis: int = -1):
     """Nearest vehicle ahead whose lateral extent overlaps the follower's.
 
     Reduces over ``axis`` (the candidate leaders; the last axis by default).
@@ -146,7 +137,7 @@ def find_leaders(s, d, length, width, active, track_length=None, lateral_margin=
       ``(index, gap)``, each [..., N]: each vehicle's leader (``-1`` if none or if
       the vehicle is inactive) and gap (``inf`` likewise).
     """
-    ds = s[..., None, :] - s[..., :, None]  # [..., follower i, candidate j]
+    ds = s[..., None, :] - s[..., :, None]          # [..., follower i, candidate j]
     if track_length is not None:
         ds = ds - track_length * jnp.round(ds / track_length)
     dd = d[..., None, :] - d[..., :, None]

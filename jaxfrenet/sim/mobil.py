@@ -9,7 +9,6 @@ A vehicle ``c`` considering a change compares accelerations before and after:
 follower (behind ``c`` in its current lane) and ``p`` the politeness.
 Accelerations come from the IDM (:mod:`jaxfrenet.sim.idm`).
 """
-
 from __future__ import annotations
 
 import jax
@@ -18,7 +17,8 @@ from flax import struct
 
 from jaxfrenet.sim.idm import IDMParams, idm_acceleration, leader_from_offsets
 
-__all__ = ["MOBILParams", "mobil_incentive", "mobil_safe", "mobil_decision", "neighbours", "evaluate_lane_change"]
+__all__ = ["MOBILParams", "mobil_incentive", "mobil_safe", "mobil_decision",
+           "neighbours", "evaluate_lane_change"]
 
 
 @struct.dataclass
@@ -38,13 +38,11 @@ class MOBILParams:
     bias: jnp.ndarray | float = 0.0
 
 
-def mobil_incentive(
-    acc_self, acc_self_new, acc_new_follower, acc_new_follower_new, acc_old_follower, acc_old_follower_new, politeness
-):
+def mobil_incentive(acc_self, acc_self_new, acc_new_follower, acc_new_follower_new,
+                    acc_old_follower, acc_old_follower_new, politeness):
     """MOBIL's net acceleration gain [m/s^2] of a lane change (all args broadcast)."""
     return (acc_self_new - acc_self) + politeness * (
-        (acc_new_follower_new - acc_new_follower) + (acc_old_follower_new - acc_old_follower)
-    )
+        (acc_new_follower_new - acc_new_follower) + (acc_old_follower_new - acc_old_follower))
 
 
 def mobil_safe(acc_new_follower_new, b_safe):
@@ -75,25 +73,10 @@ def _take(x, idx):
     return jnp.take_along_axis(x, jnp.maximum(idx, 0)[..., None], axis=-1)[..., 0]
 
 
-def evaluate_lane_change(
-    ds,
-    d_others,
-    d_self,
-    d_target,
-    v_self,
-    v_others,
-    length_self,
-    length_others,
-    width_self,
-    width_others,
-    valid,
-    v0_self,
-    v0_others,
-    idm_self: IDMParams,
-    idm_others: IDMParams,
-    mobil: MOBILParams,
-    lateral_margin=0.0,
-):
+def evaluate_lane_change(ds, d_others, d_self, d_target, v_self, v_others, length_self,
+                         length_others, width_self, width_others, valid, v0_self, v0_others,
+                         idm_self: IDMParams, idm_others: IDMParams, mobil: MOBILParams,
+                         lateral_margin=0.0):
     """MOBIL evaluation of moving one vehicle from ``d_self`` to ``d_target``.
 
     Batched over leading axes; the last axis of the ``*_others`` arrays holds
@@ -123,7 +106,8 @@ def evaluate_lane_change(
     v_lead_c = _take(v_others, lead_c)
     v_lead_t = _take(v_others, lead_t)
     v_o, v_n = _take(v_others, fol_o), _take(v_others, fol_n)
-    params_of = lambda idx: jax.tree.map(lambda p: _take(jnp.broadcast_to(p, ds.shape), idx), idm_others)
+    params_of = lambda idx: jax.tree.map(
+        lambda p: _take(jnp.broadcast_to(p, ds.shape), idx), idm_others)
     idm_o, idm_n = params_of(fol_o), params_of(fol_n)
     v0_o, v0_n = _take(v0_others, fol_o), _take(v0_others, fol_n)
     # The changer itself, now and in the target lane.

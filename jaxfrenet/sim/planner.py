@@ -37,7 +37,6 @@ of a uint32 per sample, so a candidate's collision test is one AND per sample,
 and goes through large batches ``LatticeGrid.chunk`` environments at a time
 so that its intermediates stay in cache.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -80,11 +79,11 @@ class LatticeGrid:
 class LatticeParams:
     """Traced planner parameters (SI units)."""
 
-    speed_span: jnp.ndarray | float = 2.0  # m/s, v_f grid half-width around the target
-    offset_span: jnp.ndarray | float = 0.5  # m, d_f grid half-width around the lane centre
-    t_min: jnp.ndarray | float = 3.0  # s
-    t_max: jnp.ndarray | float = 6.0  # s
-    horizon: jnp.ndarray | float = 6.0  # s, evaluation horizon
+    speed_span: jnp.ndarray | float = 2.0      # m/s, v_f grid half-width around the target
+    offset_span: jnp.ndarray | float = 0.5     # m, d_f grid half-width around the lane centre
+    t_min: jnp.ndarray | float = 3.0           # s
+    t_max: jnp.ndarray | float = 6.0           # s
+    horizon: jnp.ndarray | float = 6.0         # s, evaluation horizon
     w_offset: jnp.ndarray | float = 1.0
     w_speed: jnp.ndarray | float = 1.0
     w_accel: jnp.ndarray | float = 0.1
@@ -92,9 +91,9 @@ class LatticeParams:
     w_yaw_rate: jnp.ndarray | float = 1.0
     v_min: jnp.ndarray | float = 0.0
     v_max: jnp.ndarray | float = 25.0
-    a_max: jnp.ndarray | float = 4.0  # m/s^2 bound on |s''|
-    kappa_max: jnp.ndarray | float = 0.2  # 1/m bound on the path curvature (Frenet, relative)
-    safety_margin: jnp.ndarray | float = 0.5  # m added to every side of both boxes
+    a_max: jnp.ndarray | float = 4.0           # m/s^2 bound on |s''|
+    kappa_max: jnp.ndarray | float = 0.2       # 1/m bound on the path curvature (Frenet, relative)
+    safety_margin: jnp.ndarray | float = 0.5   # m added to every side of both boxes
 
 
 class Plan(NamedTuple):
@@ -103,12 +102,12 @@ class Plan(NamedTuple):
     v_f: jnp.ndarray
     d_f: jnp.ndarray
     t_f: jnp.ndarray
-    feasible: jnp.ndarray  # bool: some candidate was feasible (else: the fallback)
-    cost: jnp.ndarray  # the chosen candidate's cost (inf for the fallback)
-    index: jnp.ndarray  # int32 chosen candidate, -1 for the fallback
-    lon_coeffs: jnp.ndarray  # [5, B] chosen s(t) relative to s = 0
-    lat_coeffs: jnp.ndarray  # [6, B] chosen d(t)
-    candidate_cost: jnp.ndarray  # [C, B] cost of every candidate (inf where infeasible)
+    feasible: jnp.ndarray          # bool: some candidate was feasible (else: the fallback)
+    cost: jnp.ndarray              # the chosen candidate's cost (inf for the fallback)
+    index: jnp.ndarray             # int32 chosen candidate, -1 for the fallback
+    lon_coeffs: jnp.ndarray        # [5, B] chosen s(t) relative to s = 0
+    lat_coeffs: jnp.ndarray        # [6, B] chosen d(t)
+    candidate_cost: jnp.ndarray    # [C, B] cost of every candidate (inf where infeasible)
     candidate_feasible: jnp.ndarray  # [C, B]
 
 
@@ -119,15 +118,14 @@ def candidate_grid(v_target, target_lane, lanes, params: LatticeParams, grid: La
     ``(v_f, d_f, t_f, on_road)``; ``on_road`` is False for candidates aimed at a
     lane beyond the road's edge.
     """
-
     def span(n, width):
-        return jnp.linspace(-1.0, 1.0, n, dtype=jnp.float32) * width if n > 1 else jnp.zeros((1,), jnp.float32)
+        return (jnp.linspace(-1.0, 1.0, n, dtype=jnp.float32) * width if n > 1
+                else jnp.zeros((1,), jnp.float32))
 
     nv, nl, nd, nt = grid.num_speeds, grid.num_lanes, grid.num_offsets, grid.num_times
     dv = span(nv, params.speed_span)[:, None, None, None, None]
-    lane = (
-        jnp.asarray(target_lane, jnp.int32)[None] + jnp.arange(-grid.lanes_around, grid.lanes_around + 1)[:, None]
-    )  # [nl, B]
+    lane = (jnp.asarray(target_lane, jnp.int32)[None]
+            + jnp.arange(-grid.lanes_around, grid.lanes_around + 1)[:, None])          # [nl, B]
     on_road = (lane >= lanes.min_index) & (lane <= lanes.max_index)
     centre = lane.astype(jnp.float32) * lanes.width
     dd = span(nd, params.offset_span)[None, None, :, None, None]
@@ -206,15 +204,12 @@ def _longitudinal(v, a, v_f, t_f, t, v_target, others, ego_length, params):
     lon = quartic_coefficients(0.0, v, a, v_f, 0.0, t_f, axis=0)
     s, s_d, s_dd, s_ddd = _samples(lon, t_f, t, moving=True)
     mean_t = lambda x: jnp.mean(x, axis=-2)
-    cost = (
-        params.w_speed * mean_t((s_d - v_target) ** 2)
-        + params.w_accel * mean_t(s_dd * s_dd)
-        + params.w_jerk * mean_t(s_ddd * s_ddd)
-    )
+    cost = (params.w_speed * mean_t((s_d - v_target) ** 2)
+            + params.w_accel * mean_t(s_dd * s_dd) + params.w_jerk * mean_t(s_ddd * s_ddd))
     v_lo, v_hi, a_abs = _quartic_bounds(lon, t_f)
     ok = (v_lo >= params.v_min - 1e-3) & (v_hi <= params.v_max + 1e-3) & (a_abs <= params.a_max + 1e-3)
     ds, _, v_o, length, _, active = others
-    s_o = ds[:, None] + v_o[:, None] * t[:, None]  # [N, K, B]
+    s_o = ds[:, None] + v_o[:, None] * t[:, None]                      # [N, K, B]
     half = 0.5 * (ego_length + length[:, None]) + params.safety_margin
     bits = _overlap_bits(s, s_d, s_o, v_o[:, None], half, 0.5 * t[1], active[:, None])
     return lon, (s_d, s_dd), cost, ok, bits
@@ -231,21 +226,12 @@ def _lateral(d, d_dot, d_ddot, d_f, t_f, t, d_target, others, ego_width, params)
     lat = quintic_coefficients(d, d_dot, d_ddot, d_f, 0.0, 0.0, t_f, axis=0)
     dd_, d_d, d_dd, d_ddd = _samples(lat, t_f, t, moving=False)
     mean_t = lambda x: jnp.mean(x, axis=-2)
-    cost = (
-        params.w_offset * mean_t((dd_ - d_target) ** 2)
-        + params.w_accel * mean_t(d_dd * d_dd)
-        + params.w_jerk * mean_t(d_ddd * d_ddd)
-    )
+    cost = (params.w_offset * mean_t((dd_ - d_target) ** 2)
+            + params.w_accel * mean_t(d_dd * d_dd) + params.w_jerk * mean_t(d_ddd * d_ddd))
     _, d_o, _, _, width, _ = others
     half = 0.5 * (ego_width + width[:, None]) + params.safety_margin
-    bits = _overlap_bits(
-        dd_,
-        d_d,
-        jnp.broadcast_to(d_o[:, None], (d_o.shape[0],) + dd_.shape[-2:]),
-        jnp.zeros_like(d_o)[:, None],
-        half,
-        0.5 * t[1],
-    )
+    bits = _overlap_bits(dd_, d_d, jnp.broadcast_to(d_o[:, None], (d_o.shape[0],) + dd_.shape[-2:]),
+                         jnp.zeros_like(d_o)[:, None], half, 0.5 * t[1])
     return lat, (d_d, d_dd), cost, bits
 
 
@@ -261,7 +247,7 @@ def _coupled(lon_part, lat_part, params):
     cross = s_d * d_dd - d_d * s_dd
     yaw_rate = cross / speed_sq
     yaw_cost = params.w_yaw_rate * jnp.mean(yaw_rate * yaw_rate, axis=-2)
-    ok = jnp.all(jnp.abs(cross) <= params.kappa_max * speed_sq**1.5, axis=-2)
+    ok = jnp.all(jnp.abs(cross) <= params.kappa_max * speed_sq ** 1.5, axis=-2)
     for lo, la in zip(lon_bits, lat_bits):
         ok = ok & ~jnp.any((lo & la) != 0, axis=-2)
     return yaw_cost, ok
@@ -269,26 +255,11 @@ def _coupled(lon_part, lat_part, params):
 
 def _times(params, grid):
     k = grid.horizon_points
-    return params.horizon * (jnp.arange(k, dtype=jnp.float32) / (k - 1))  # 0 .. horizon
+    return params.horizon * (jnp.arange(k, dtype=jnp.float32) / (k - 1))      # 0 .. horizon
 
 
-def evaluate_candidates(
-    v,
-    a,
-    d,
-    d_dot,
-    d_ddot,
-    v_f,
-    d_f,
-    t_f,
-    v_target,
-    d_target,
-    others,
-    ego_length,
-    ego_width,
-    params: LatticeParams,
-    grid: LatticeGrid,
-):
+def evaluate_candidates(v, a, d, d_dot, d_ddot, v_f, d_f, t_f, v_target, d_target, others,
+                        ego_length, ego_width, params: LatticeParams, grid: LatticeGrid):
     """Cost and feasibility of given candidates.
 
     Args:
@@ -303,8 +274,10 @@ def evaluate_candidates(
       the cost is finite everywhere (feasibility is reported apart).
     """
     t = _times(params, grid)
-    lon, lon_kin, lon_cost, lon_ok, lon_bits = _longitudinal(v, a, v_f, t_f, t, v_target, others, ego_length, params)
-    lat, lat_kin, lat_cost, lat_bits = _lateral(d, d_dot, d_ddot, d_f, t_f, t, d_target, others, ego_width, params)
+    lon, lon_kin, lon_cost, lon_ok, lon_bits = _longitudinal(v, a, v_f, t_f, t, v_target, others,
+                                                             ego_length, params)
+    lat, lat_kin, lat_cost, lat_bits = _lateral(d, d_dot, d_ddot, d_f, t_f, t, d_target, others,
+                                                ego_width, params)
     yaw_cost, ok = _coupled((lon_kin, lon_bits), (lat_kin, lat_bits), params)
     return lon_cost + lat_cost + yaw_cost, ok & lon_ok, lon, lat
 
@@ -345,7 +318,8 @@ def _quartic_bounds(lon, t_f):
     return v_lo, v_hi, a_abs
 
 
-def _evaluate_grid(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes, params, grid):
+def _evaluate_grid(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
+                   params, grid):
     """:func:`evaluate_candidates` on the whole lattice, factored by axis.
 
     A lattice candidate's ``s(t)`` depends only on its ``(v_f, t_f)`` and its
@@ -362,45 +336,28 @@ def _evaluate_grid(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_le
     nv, nlat, nt = grid.num_speeds, grid.num_lanes * grid.num_offsets, grid.num_times
     shape = (nv, nlat, nt) + v_f.shape[1:]
     grid_of = lambda x: x.reshape(shape)
-    v_lon, t_lon = grid_of(v_f)[:, 0], grid_of(t_f)[:, 0]  # [nv, nt, B]
-    d_lat, t_lat = grid_of(d_f)[0], grid_of(t_f)[0]  # [nlat, nt, B]
+    v_lon, t_lon = grid_of(v_f)[:, 0], grid_of(t_f)[:, 0]          # [nv, nt, B]
+    d_lat, t_lat = grid_of(d_f)[0], grid_of(t_f)[0]                # [nlat, nt, B]
     d_target = jnp.asarray(target_lane, jnp.float32) * lanes.width
     t = _times(params, grid)
-    lon, (s_d, s_dd), lon_cost, lon_ok, lon_bits = _longitudinal(
-        v, a, v_lon, t_lon, t, v_target, others, ego_length, params
-    )
-    lat, (d_d, d_dd), lat_cost, lat_bits = _lateral(
-        d, d_dot, d_ddot, d_lat, t_lat, t, d_target, others, ego_width, params
-    )
-    as_lon = lambda x: x[:, None]  # [nv, 1, nt, ...]
-    as_lat = lambda x: x[None]  # [1, nlat, nt, ...]
-    yaw_cost, ok = _coupled(
-        ((as_lon(s_d), as_lon(s_dd)), [as_lon(w) for w in lon_bits]),
-        ((as_lat(d_d), as_lat(d_dd)), [as_lat(w) for w in lat_bits]),
-        params,
-    )
+    lon, (s_d, s_dd), lon_cost, lon_ok, lon_bits = _longitudinal(v, a, v_lon, t_lon, t, v_target, others,
+                                                                 ego_length, params)
+    lat, (d_d, d_dd), lat_cost, lat_bits = _lateral(d, d_dot, d_ddot, d_lat, t_lat, t, d_target, others,
+                                                    ego_width, params)
+    as_lon = lambda x: x[:, None]                                   # [nv, 1, nt, ...]
+    as_lat = lambda x: x[None]                                      # [1, nlat, nt, ...]
+    yaw_cost, ok = _coupled(((as_lon(s_d), as_lon(s_dd)), [as_lon(w) for w in lon_bits]),
+                            ((as_lat(d_d), as_lat(d_dd)), [as_lat(w) for w in lat_bits]), params)
     flat = lambda x: jnp.broadcast_to(x, shape).reshape(v_f.shape)
     cost = flat(as_lon(lon_cost) + as_lat(lat_cost) + yaw_cost)
     ok = flat(ok & as_lon(lon_ok))
     coeffs = lambda c, put: jnp.broadcast_to(put(c), (c.shape[0],) + shape).reshape((c.shape[0],) + v_f.shape)
-    return (cost, ok, coeffs(lon, lambda c: c[:, :, None]), coeffs(lat, lambda c: c[:, None]), on_road, (v_f, d_f, t_f))
+    return (cost, ok, coeffs(lon, lambda c: c[:, :, None]), coeffs(lat, lambda c: c[:, None]), on_road,
+            (v_f, d_f, t_f))
 
 
-def plan(
-    v,
-    a,
-    d,
-    d_dot,
-    d_ddot,
-    v_target,
-    target_lane,
-    others,
-    ego_length,
-    ego_width,
-    lanes,
-    params: LatticeParams,
-    grid: LatticeGrid,
-) -> Plan:
+def plan(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
+         params: LatticeParams, grid: LatticeGrid) -> Plan:
     """Best feasible lattice candidate per environment (see the module docstring).
 
     Args:
@@ -421,35 +378,21 @@ def plan(
     n = -(-size // grid.chunk)
     pad = n * grid.chunk - size
 
-    def split(x):  # [..., B] -> [n, ..., chunk], padded with the last environment
+    def split(x):       # [..., B] -> [n, ..., chunk], padded with the last environment
         x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)], mode="edge")
         return jnp.moveaxis(x.reshape(x.shape[:-1] + (n, grid.chunk)), -2, 0)
 
-    def merge(x):  # [n, ..., chunk] -> [..., B]
+    def merge(x):       # [n, ..., chunk] -> [..., B]
         x = jnp.moveaxis(x, 0, -2)
         return x.reshape(x.shape[:-2] + (n * grid.chunk,))[..., :size]
 
     return jax.tree.map(merge, jax.lax.map(run, jax.tree.map(split, inputs)))
 
 
-def _plan(
-    v,
-    a,
-    d,
-    d_dot,
-    d_ddot,
-    v_target,
-    target_lane,
-    others,
-    ego_length,
-    ego_width,
-    lanes,
-    params: LatticeParams,
-    grid: LatticeGrid,
-) -> Plan:
+def _plan(v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes,
+          params: LatticeParams, grid: LatticeGrid) -> Plan:
     cost, ok, lon, lat, on_road, (v_f, d_f, t_f) = _evaluate_grid(
-        v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes, params, grid
-    )
+        v, a, d, d_dot, d_ddot, v_target, target_lane, others, ego_length, ego_width, lanes, params, grid)
     ok = ok & on_road
     masked = jnp.where(ok, cost, jnp.inf)
     best = jnp.argmin(masked, axis=0).astype(jnp.int32)
@@ -462,14 +405,8 @@ def _plan(
     fb_lon = quartic_coefficients(0.0, v, a, 0.0, 0.0, t_brake, axis=0)
     fb_lat = quintic_coefficients(d, d_dot, d_ddot, lane_centre, 0.0, 0.0, t_brake, axis=0)
     return Plan(
-        v_f=jnp.where(feasible, pick(v_f), 0.0),
-        d_f=jnp.where(feasible, pick(d_f), lane_centre),
-        t_f=jnp.where(feasible, pick(t_f), t_brake),
-        feasible=feasible,
-        cost=jnp.where(feasible, pick(masked), jnp.inf),
-        index=jnp.where(feasible, best, -1),
-        lon_coeffs=jnp.where(feasible, pick_c(lon), fb_lon),
-        lat_coeffs=jnp.where(feasible, pick_c(lat), fb_lat),
-        candidate_cost=masked,
-        candidate_feasible=ok,
-    )
+        v_f=jnp.where(feasible, pick(v_f), 0.0), d_f=jnp.where(feasible, pick(d_f), lane_centre),
+        t_f=jnp.where(feasible, pick(t_f), t_brake), feasible=feasible,
+        cost=jnp.where(feasible, pick(masked), jnp.inf), index=jnp.where(feasible, best, -1),
+        lon_coeffs=jnp.where(feasible, pick_c(lon), fb_lon), lat_coeffs=jnp.where(feasible, pick_c(lat), fb_lat),
+        candidate_cost=masked, candidate_feasible=ok)

@@ -12,7 +12,6 @@ so that float32 keeps the boundary conditions to a few ulps for T in
 [0.5, 10] s; callers should pass positions relative to a nearby origin (the
 environment plans with ``x0 = 0``).
 """
-
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -32,8 +31,7 @@ def quintic_coefficients(x0, v0, a0, x1, v1, a1, T, *, axis: int = -1):
       [..., 6] coefficients ``c0 .. c5``.
     """
     x0, v0, a0, x1, v1, a1, T = jnp.broadcast_arrays(
-        *(jnp.asarray(a, jnp.float32) for a in (x0, v0, a0, x1, v1, a1, T))
-    )
+        *(jnp.asarray(a, jnp.float32) for a in (x0, v0, a0, x1, v1, a1, T)))
     h = x1 - x0
     c3 = (20.0 * h / T - (8.0 * v1 + 12.0 * v0) - (3.0 * a0 - a1) * T) / (2.0 * T * T)
     c4 = (-30.0 * h / T + (14.0 * v1 + 16.0 * v0) + (3.0 * a0 - 2.0 * a1) * T) / (2.0 * T * T * T)
@@ -52,7 +50,8 @@ def quartic_coefficients(x0, v0, a0, v1, a1, T, *, axis: int = -1):
     Returns:
       [..., 5] coefficients ``c0 .. c4``.
     """
-    x0, v0, a0, v1, a1, T = jnp.broadcast_arrays(*(jnp.asarray(a, jnp.float32) for a in (x0, v0, a0, v1, a1, T)))
+    x0, v0, a0, v1, a1, T = jnp.broadcast_arrays(
+        *(jnp.asarray(a, jnp.float32) for a in (x0, v0, a0, v1, a1, T)))
     dv = v1 - v0
     c3 = (3.0 * dv - (2.0 * a0 + a1) * T) / (3.0 * T * T)
     c4 = (-2.0 * dv + (a0 + a1) * T) / (4.0 * T * T * T)

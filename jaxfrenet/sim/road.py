@@ -17,7 +17,6 @@ Conventions (used throughout jaxfrenet):
 All functions are pure ``jnp``, float32, and broadcast over any leading shape
 of their ``s`` / ``d`` / ``x`` / ``y`` arguments.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -130,9 +129,8 @@ def _chord(u, theta0, kappa):
     return chord * jnp.cos(mid), chord * jnp.sin(mid)
 
 
-def from_pieces(
-    pieces: Sequence[tuple[float, float]], *, closed: bool, x0: float = 0.0, y0: float = 0.0, theta0: float = 0.0
-) -> Road:
+def from_pieces(pieces: Sequence[tuple[float, float]], *, closed: bool,
+                x0: float = 0.0, y0: float = 0.0, theta0: float = 0.0) -> Road:
     """Builds a :class:`Road` from ``(length [m], curvature [1/m])`` pieces.
 
     Start poses are integrated exactly in float64 with NumPy, then stored as
@@ -156,20 +154,12 @@ def from_pieces(
         if gap > 1e-3 or abs(turn - round(turn)) > 1e-9 or round(turn) == 0:
             raise ValueError(
                 f"road pieces do not close: end is {gap:.4f} m from the start and the "
-                f"total turn is {turn:.6f} revolutions (need a non-zero whole number)"
-            )
+                f"total turn is {turn:.6f} revolutions (need a non-zero whole number)")
     s0 = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
     f32 = lambda a: jnp.asarray(np.asarray(a, dtype=np.float64), dtype=jnp.float32)
-    return Road(
-        seg_s0=f32(s0),
-        seg_len=f32(lengths),
-        seg_x0=f32(xs[:-1]),
-        seg_y0=f32(ys[:-1]),
-        seg_theta0=f32(ths[:-1]),
-        seg_kappa=f32(kappas),
-        length=jnp.float32(lengths.sum()),
-        closed=closed,
-    )
+    return Road(seg_s0=f32(s0), seg_len=f32(lengths), seg_x0=f32(xs[:-1]), seg_y0=f32(ys[:-1]),
+                seg_theta0=f32(ths[:-1]), seg_kappa=f32(kappas),
+                length=jnp.float32(lengths.sum()), closed=closed)
 
 
 def _arc(radius: float, degrees: float) -> tuple[float, float]:
@@ -184,22 +174,10 @@ def closed_loop() -> Road:
     long-radius bends (200, 165, 180, 190 m) and an S-bend of two tight 75 m
     bends.  Two straights are solved so that the loop closes exactly.
     """
-
     def pieces(a, b):
-        return [
-            (a, 0.0),
-            _arc(200.0, 90),
-            (b, 0.0),
-            _arc(165.0, 90),
-            (250.0, 0.0),
-            _arc(75.0, -90),
-            (120.0, 0.0),
-            _arc(75.0, 90),
-            (200.0, 0.0),
-            _arc(180.0, 90),
-            (450.0, 0.0),
-            _arc(190.0, 90),
-        ]
+        return [(a, 0.0), _arc(200.0, 90), (b, 0.0), _arc(165.0, 90), (250.0, 0.0),
+                _arc(75.0, -90), (120.0, 0.0), _arc(75.0, 90), (200.0, 0.0), _arc(180.0, 90),
+                (450.0, 0.0), _arc(190.0, 90)]
 
     # The end point is affine in the two free straights (headings 0 and pi/2), so
     # one evaluation with zero lengths gives the closing lengths directly.
@@ -271,9 +249,8 @@ def pose(road: Road, s):
     """
     s = jnp.asarray(s, jnp.float32)
     s = wrap_s(road, s)
-    s0, x0, y0, theta0, kappa = _segment_fields(
-        road, s, road.seg_s0, road.seg_x0, road.seg_y0, road.seg_theta0, road.seg_kappa
-    )
+    s0, x0, y0, theta0, kappa = _segment_fields(road, s, road.seg_s0, road.seg_x0, road.seg_y0,
+                                                road.seg_theta0, road.seg_kappa)
     u = s - s0
     dx, dy = _chord(u, theta0, kappa)
     return x0 + dx, y0 + dy, theta0 + kappa * u, kappa

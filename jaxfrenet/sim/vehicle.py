@@ -38,22 +38,13 @@ midpoint (RK2) step with the new wheel angle and acceleration held over the
 tick; the speed stops at 0 instead of reversing.  All arrays broadcast; no
 axis is special.  Units are SI, angles in radians.
 """
-
 from __future__ import annotations
 
 import jax.numpy as jnp
 from flax import struct
 
-__all__ = [
-    "VehicleParams",
-    "TrackerParams",
-    "BodyState",
-    "Reference",
-    "initial_body",
-    "control",
-    "advance",
-    "track_tick",
-]
+__all__ = ["VehicleParams", "TrackerParams", "BodyState", "Reference", "initial_body", "control", "advance",
+           "track_tick"]
 
 F = jnp.ndarray
 
@@ -104,10 +95,10 @@ class TrackerParams:
 class BodyState:
     """The tracked vehicle's own state beyond its Frenet position (arrays of one shape)."""
 
-    psi: F  # rad, heading relative to the road tangent
-    steer: F  # rad, front wheel angle
-    speed: F  # m/s, speed of the centre of gravity
-    accel: F  # m/s^2, actual longitudinal acceleration
+    psi: F       # rad, heading relative to the road tangent
+    steer: F     # rad, front wheel angle
+    speed: F     # m/s, speed of the centre of gravity
+    accel: F     # m/s^2, actual longitudinal acceleration
 
 
 @struct.dataclass
@@ -134,20 +125,8 @@ def initial_body(speed, kappa, vehicle: VehicleParams) -> BodyState:
     return BodyState(psi=zero - beta, steer=steer, speed=speed, accel=zero)
 
 
-def control(
-    body: BodyState,
-    d,
-    s_dot,
-    d_dot,
-    kappa,
-    ref: Reference,
-    accel_cmd,
-    vehicle: VehicleParams,
-    tracker: TrackerParams,
-    a_max,
-    b_max,
-    dt,
-):
+def control(body: BodyState, d, s_dot, d_dot, kappa, ref: Reference, accel_cmd, vehicle: VehicleParams,
+            tracker: TrackerParams, a_max, b_max, dt):
     """One controller update: the new ``(steer, accel)`` after the actuators' limits and lag.
 
     ``accel_cmd`` is an extra longitudinal command (e.g. an IDM's) added to the
@@ -208,20 +187,8 @@ def advance(d, body: BodyState, steer, accel, kappa, vehicle: VehicleParams, dt)
     return ds, d1, new, s_dot1, d_dot1, yaw_rate
 
 
-def track_tick(
-    d,
-    s_dot,
-    d_dot,
-    body: BodyState,
-    kappa,
-    ref: Reference,
-    accel_cmd,
-    vehicle: VehicleParams,
-    tracker: TrackerParams,
-    a_max,
-    b_max,
-    dt,
-):
+def track_tick(d, s_dot, d_dot, body: BodyState, kappa, ref: Reference, accel_cmd, vehicle: VehicleParams,
+               tracker: TrackerParams, a_max, b_max, dt):
     """:func:`control` then :func:`advance`: one tick of the tracked vehicle."""
     steer, accel = control(body, d, s_dot, d_dot, kappa, ref, accel_cmd, vehicle, tracker, a_max, b_max, dt)
     return advance(d, body, steer, accel, kappa, vehicle, dt)

@@ -7,7 +7,6 @@ weighted by the episodes that ended; with several seeds, a column per seed too).
 Both logs are rewound to the checkpoint on resume, so a resumed run's logs equal
 an uninterrupted run's.
 """
-
 from __future__ import annotations
 
 import csv
@@ -23,15 +22,8 @@ import numpy as np
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
 
-__all__ = [
-    "MA_WINDOW",
-    "EPISODE_COLUMNS",
-    "HAS_TENSORBOARD",
-    "chunk_metrics",
-    "episode_moving_average",
-    "EpisodeLog",
-    "MetricsLog",
-]
+__all__ = ["MA_WINDOW", "EPISODE_COLUMNS", "HAS_TENSORBOARD", "chunk_metrics", "episode_moving_average",
+           "EpisodeLog", "MetricsLog"]
 
 # TensorBoard is optional (pip install "jaxfrenet[tensorboard]"), and tensorboardX imports torch
 # where it is installed, which takes seconds: it is imported only by a run that writes events.
@@ -63,7 +55,7 @@ def chunk_metrics(metrics: dict) -> dict:
             out[k] = float(v[-1].mean())
         elif k == "episodes":
             out[k] = float(per_seed_ep.mean())
-        elif k == "invalid_actions":  # a count: the chunk's total, per seed, then the seeds' mean
+        elif k == "invalid_actions":      # a count: the chunk's total, per seed, then the seeds' mean
             out[k] = float(v.sum(axis=0).mean())
         else:
             with np.errstate(all="ignore"):
@@ -87,7 +79,7 @@ def episode_moving_average(episodes, return_sums, window: int = MA_WINDOW):
     cs = np.concatenate([[0.0], np.cumsum(s)])
     out = np.full(n.shape, np.nan)
     for t in np.flatnonzero(cn[1:] >= window):
-        j = np.searchsorted(cn, cn[t + 1] - window, side="right") - 1  # the update partly inside
+        j = np.searchsorted(cn, cn[t + 1] - window, side="right") - 1    # the update partly inside
         inside = cn[t + 1] - cn[j + 1]
         out[t] = (cs[t + 1] - cs[j + 1] + (window - inside) * s[j] / n[j]) / window
     return out, cn[1:]
@@ -108,14 +100,13 @@ class EpisodeLog:
         self.chunk = np.zeros((0,), np.int32)
         self.episodes = np.zeros((0, num_seeds), np.float64)
         self.return_sum = np.zeros((0, num_seeds), np.float64)
-        self.complete = True  # holds every update of the run so far
+        self.complete = True                       # holds every update of the run so far
         if resume_chunk is not None:
             if self.path.exists():
                 with np.load(self.path) as z:
                     keep = z["chunk"] <= resume_chunk
-                    self.chunk, self.episodes, self.return_sum = (
-                        z[k][keep] for k in ("chunk", "episodes", "return_sum")
-                    )
+                    self.chunk, self.episodes, self.return_sum = (z[k][keep] for k in ("chunk", "episodes",
+                                                                                      "return_sum"))
             # A run saved before this log existed has none for its first chunks.
             self.complete = resume_chunk == 0 or (self.chunk.size > 0 and int(self.chunk.min()) == 1)
 
@@ -135,19 +126,14 @@ class EpisodeLog:
         """``training_ma100`` of the summary (per seed), or None without a complete log."""
         if not self.complete or not len(self.chunk):
             return None
-        per_seed = [
-            episode_moving_average(self.episodes[:, i], self.return_sum[:, i]) for i in range(self.episodes.shape[1])
-        ]
+        per_seed = [episode_moving_average(self.episodes[:, i], self.return_sum[:, i])
+                    for i in range(self.episodes.shape[1])]
         final = [float(ma[-1]) for ma, _ in per_seed]
         best = [float(np.nanmax(ma)) if np.isfinite(ma).any() else float("nan") for ma, _ in per_seed]
-        at = [int((np.nanargmax(ma) + 1) * steps_per_update) if np.isfinite(ma).any() else None for ma, _ in per_seed]
-        return {
-            "window": MA_WINDOW,
-            "episodes": [int(e[-1]) for _, e in per_seed],
-            "final": final,
-            "best": best,
-            "best_at_env_steps": at,
-        }
+        at = [int((np.nanargmax(ma) + 1) * steps_per_update) if np.isfinite(ma).any() else None
+              for ma, _ in per_seed]
+        return {"window": MA_WINDOW, "episodes": [int(e[-1]) for _, e in per_seed], "final": final,
+                "best": best, "best_at_env_steps": at}
 
 
 def _cell(row: dict, key: str) -> float:
@@ -162,7 +148,7 @@ class MetricsLog:
     def __init__(self, run_dir: Path, num_seeds: int, resume_chunk: int | None, tensorboard: bool, sweep=None):
         self.path = run_dir / "metrics.csv"
         self.num_seeds = num_seeds
-        self.sweep = sweep  # a sweep's per-member lists become per-configuration columns
+        self.sweep = sweep                 # a sweep's per-member lists become per-configuration columns
         self.rows: list[dict] = []
         if resume_chunk is not None and self.path.exists():
             with open(self.path) as f:
@@ -172,17 +158,13 @@ class MetricsLog:
         self.tb = None
         if tensorboard:
             if not HAS_TENSORBOARD:
-                print(
-                    "tensorboard=true, but tensorboardX is not installed: no events are written "
-                    "(pip install 'jaxfrenet[tensorboard]', or tensorboard=false)",
-                    file=sys.stderr,
-                )
+                print("tensorboard=true, but tensorboardX is not installed: no events are written "
+                      "(pip install 'jaxfrenet[tensorboard]', or tensorboard=false)", file=sys.stderr)
             else:
                 # A resume opens a new events file that purges every step the earlier files logged
                 # (events still in flight when a run was killed may be lost) and logs metrics.csv's
                 # kept rows again: after any resume the events hold each row once, as metrics.csv.
-                from tensorboardX import SummaryWriter  # optional and slow to import (see HAS_TENSORBOARD)
-
+                from tensorboardX import SummaryWriter      # optional and slow to import (see HAS_TENSORBOARD)
                 self.tb = SummaryWriter(str(run_dir), purge_step=0 if resume_chunk is not None else None)
                 for row in self.rows:
                     self._log_scalars(row)
@@ -197,7 +179,7 @@ class MetricsLog:
         flat = {}
         for k, v in row.items():
             if isinstance(v, list):
-                key = k.replace("_per_seed", "")
+                key = k.replace('_per_seed', '')
                 if self.sweep is not None:
                     flat.update(self._sweep_columns(key, v))
                 elif self.num_seeds > 1:
@@ -217,7 +199,7 @@ class MetricsLog:
         """``key_cfg<c>`` (mean over the configuration's seeds), then ``key_cfg<c>_seed<s>`` for several seeds."""
         out, n = {}, self.sweep.num_seeds
         for c in range(self.sweep.num_configs):
-            values = members[c * n : (c + 1) * n]
+            values = members[c * n:(c + 1) * n]
             out[SW.config_column(key, c)] = SW.nanmean(values)
             if n > 1:
                 out.update(zip(SW.member_columns(key, c, n), values))
@@ -250,23 +232,16 @@ class MetricsLog:
         steps = np.asarray([float(r["env_steps"]) for r in self.rows])
         fig = Figure(figsize=(10, 3.4))
         axes = fig.subplots(1, 2)
-        for ax, key, label in (
-            (axes[0], "episode_return", "mean episode return"),
-            (axes[1], "success_rate", "success rate"),
-        ):
+        for ax, key, label in ((axes[0], "episode_return", "mean episode return"),
+                               (axes[1], "success_rate", "success rate")):
             if self.sweep is not None:
                 self._plot_sweep(ax, steps, key)
             else:
                 seeds = [k for k in self.fields if k.startswith(key + "_seed")]
                 for k in seeds:
                     ax.plot(steps, [_cell(r, k) for r in self.rows], lw=0.8, alpha=0.5)
-                ax.plot(
-                    steps,
-                    [_cell(r, key) for r in self.rows],
-                    lw=2.0,
-                    color="k",
-                    label="mean over seeds" if seeds else None,
-                )
+                ax.plot(steps, [_cell(r, key) for r in self.rows], lw=2.0, color="k",
+                        label="mean over seeds" if seeds else None)
             ax.set_xlabel("environment steps")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
@@ -283,11 +258,10 @@ class MetricsLog:
         n = self.sweep.num_seeds
         for c in range(self.sweep.num_configs):
             mean = [_cell(r, SW.config_column(key, c)) for r in self.rows]
-            (line,) = ax.plot(steps, mean, lw=1.6, label=self.sweep.describe(c))
+            line, = ax.plot(steps, mean, lw=1.6, label=self.sweep.describe(c))
             if n > 1:
                 seeds = np.asarray([[_cell(r, k) for k in SW.member_columns(key, c, n)] for r in self.rows])
-                with warnings.catch_warnings():  # a chunk where no seed ended an episode
+                with warnings.catch_warnings():           # a chunk where no seed ended an episode
                     warnings.simplefilter("ignore", RuntimeWarning)
-                    ax.fill_between(
-                        steps, np.nanmin(seeds, 1), np.nanmax(seeds, 1), color=line.get_color(), alpha=0.2, lw=0
-                    )
+                    ax.fill_between(steps, np.nanmin(seeds, 1), np.nanmax(seeds, 1), color=line.get_color(),
+                                    alpha=0.2, lw=0)

@@ -6,7 +6,6 @@
 * :func:`finite_per_seed` finds non-finite parameters, which stop the run with :class:`Diverged`;
 * :class:`RunDirLock` keeps a second run or resume out of a run directory in use.
 """
-
 from __future__ import annotations
 
 import fcntl
@@ -27,7 +26,7 @@ from jaxfrenet import runs as R
 
 __all__ = ["HANG_STATUS", "Interrupt", "Watchdog", "end_hung_run", "Diverged", "finite_per_seed", "RunDirLock"]
 
-HANG_STATUS = 124  # the exit status of a run the watchdog ended
+HANG_STATUS = 124              # the exit status of a run the watchdog ended
 
 
 class Interrupt:
@@ -73,7 +72,8 @@ class Watchdog:
     and nothing is watched.
     """
 
-    def __init__(self, on_hang, after_s: float, factor: float = 20.0, poll_s: float = 5.0, idle_cpu: float = 0.02):
+    def __init__(self, on_hang, after_s: float, factor: float = 20.0, poll_s: float = 5.0,
+                 idle_cpu: float = 0.02):
         self.on_hang, self.after_s, self.factor, self.poll_s, self.idle_cpu = on_hang, after_s, factor, poll_s, idle_cpu
         self.durations: list[float] = []
         self._started: float | None = None
@@ -101,7 +101,7 @@ class Watchdog:
         cpu, wall = time.process_time(), time.monotonic()
         while not self._stop.wait(self.poll_s):
             cpu_now, wall_now = time.process_time(), time.monotonic()
-            busy = (cpu_now - cpu) / max(wall_now - wall, 1e-9)  # cores' worth of CPU since the last poll
+            busy = (cpu_now - cpu) / max(wall_now - wall, 1e-9)     # cores' worth of CPU since the last poll
             cpu, wall = cpu_now, wall_now
             started = self._started
             if started is None or not self.durations:
@@ -115,14 +115,11 @@ class Watchdog:
 def end_hung_run(run_dir: Path, elapsed: float, median: float):
     """The watchdog's verdict: one line naming the hang and the resume command, then exit 124."""
     last = R.latest_checkpoint(run_dir)
-    print(
-        f"error: hang: a chunk has run {elapsed:.0f} s (median {median:.1f} s) with the process idle, "
-        f"as in the XLA-CPU deadlock (docs/known-issues.md); the last checkpoint "
-        f"{last.name if last else '(none)'} is intact: python -m jaxfrenet.train resume={run_dir}",
-        file=sys.stderr,
-        flush=True,
-    )
-    os._exit(HANG_STATUS)  # the main thread is parked inside XLA: end the process
+    print(f"error: hang: a chunk has run {elapsed:.0f} s (median {median:.1f} s) with the process idle, "
+          f"as in the XLA-CPU deadlock (docs/known-issues.md); the last checkpoint "
+          f"{last.name if last else '(none)'} is intact: python -m jaxfrenet.train resume={run_dir}",
+          file=sys.stderr, flush=True)
+    os._exit(HANG_STATUS)                      # the main thread is parked inside XLA: end the process
 
 
 class Diverged(RuntimeError):
@@ -163,10 +160,8 @@ class RunDirLock:
             f.seek(0)
             holder = f.read().strip() or "another process"
             f.close()
-            raise C.ConfigError(
-                f"run_dir {str(self.run_dir)!r} is in use by a live run ({holder}); wait for it "
-                "to end, or choose another run_dir"
-            ) from None
+            raise C.ConfigError(f"run_dir {str(self.run_dir)!r} is in use by a live run ({holder}); wait for it "
+                                "to end, or choose another run_dir") from None
         f.seek(0)
         f.truncate()
         f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
@@ -178,5 +173,5 @@ class RunDirLock:
 
     def __exit__(self, *exc):
         if self._file is not None:
-            self._file.close()  # closing releases the lock
+            self._file.close()                 # closing releases the lock
         return False

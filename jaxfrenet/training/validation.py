@@ -1,6 +1,5 @@
 """Scoring a run's policies while it trains: the validation set picks ``best.jfc``, the development
 set scores the policies a run hands on (:class:`Evaluator`)."""
-
 from __future__ import annotations
 
 import math
@@ -32,7 +31,7 @@ class Evaluator:
         # A sweep's members are scored as seeds: the policy does not depend on the swept values.
         self.env, self.params, self.num_seeds = env, params, num_members
         self.validating = int(cfg.validation_scenarios) > 0
-        self.column = C.select_column(cfg)  # e.g. val_average: what best.jfc maximises
+        self.column = C.select_column(cfg)                 # e.g. val_average: what best.jfc maximises
         names = {"val_average": "average", "val_mean_return": "return", "val_success_rate": "success"}
         self.criterion = f"validation {names[self.column]}" if self.validating else "training success, then return"
         k = min(int(cfg.validations), num_chunks)
@@ -54,7 +53,8 @@ class Evaluator:
     def per_seed(self, agent, name: str, num: int) -> list[dict]:
         """``summarise`` of each seed of a (policy) state with a leading seed axis."""
         obs, state = self._set(name, num)
-        return [summarise(self.scores(jax.tree.map(lambda x: x[i], agent), state, obs)) for i in range(self.num_seeds)]
+        return [summarise(self.scores(jax.tree.map(lambda x: x[i], agent), state, obs))
+                for i in range(self.num_seeds)]
 
     def validate(self, state) -> dict:
         """A metrics row's ``val_*`` columns (means over seeds, and per seed)."""
@@ -68,6 +68,5 @@ class Evaluator:
 
     def blank(self) -> dict:
         nan = float("nan")
-        return {
-            c: v for k in self.FIELDS for c, v in ((f"val_{k}", nan), (f"val_{k}_per_seed", [nan] * self.num_seeds))
-        }
+        return {c: v for k in self.FIELDS
+                for c, v in ((f"val_{k}", nan), (f"val_{k}_per_seed", [nan] * self.num_seeds))}

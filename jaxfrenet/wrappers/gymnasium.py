@@ -44,8 +44,8 @@ Seeding follows Gymnasium: ``reset(seed=s)`` re-seeds (a JAX key from ``s``),
 ``reset()`` without a seed continues the same random stream, and equal seeds
 give equal episodes.  Install with ``pip install "jaxfrenet[gym]"``.
 """
-
 from __future__ import annotations
+
 
 import gymnasium as gym
 import jax
@@ -75,7 +75,7 @@ def to_gym_space(space) -> spaces.Space:
 def _seed_key(seed):
     if seed is None:
         seed = int(np.random.SeedSequence().generate_state(1)[0])
-    return jax.random.key(int(seed) % (2**32))
+    return jax.random.key(int(seed) % (2 ** 32))
 
 
 def _check_render_mode(render_mode):
@@ -151,7 +151,6 @@ class _Core:
             # Only what the adapters return, so XLA drops the rest (per-tick traces, state features).
             info = {k: info[k] for k in _INFO_KEYS + ("reward_terms", "final_obs")}
             return obs, next_state, reward, terminated, truncated, info
-
         self.step = jax.jit(step)
 
         def step_same(key, state, action):
@@ -168,13 +167,9 @@ class _Core:
             leaves, self.info_treedef = jax.tree.flatten(info)
             self.info_dtypes = [np.dtype(x.dtype) for x in leaves]
             f32 = lambda x: x.astype(jnp.float32)
-            rows = (
-                [f32(reward), f32(terminated), f32(truncated)]
-                + [f32(jnp.where(done, 0, x)) for x in leaves]
-                + [f32(jnp.where(done, x, 0)) for x in leaves]
-            )
+            rows = ([f32(reward), f32(terminated), f32(truncated)] + [f32(jnp.where(done, 0, x)) for x in leaves]
+                    + [f32(jnp.where(done, x, 0)) for x in leaves])
             return key, next_state, (obs, final_obs, jnp.stack(rows))
-
         self.step_same = jax.jit(step_same)
 
     def unpack_same(self, packed: np.ndarray):
@@ -182,16 +177,10 @@ class _Core:
         in the types ``SyncVectorEnv`` gives: float64, int64 and bool."""
         n = len(self.info_dtypes)
         widen = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
-        info = lambda rows: jax.tree.unflatten(
-            self.info_treedef, [r.astype(widen[d.kind]) for r, d in zip(rows, self.info_dtypes, strict=True)]
-        )
-        return (
-            packed[0].astype(np.float64),
-            packed[1].astype(bool),
-            packed[2].astype(bool),
-            info(packed[3 : 3 + n]),
-            info(packed[3 + n : 3 + 2 * n]),
-        )
+        info = lambda rows: jax.tree.unflatten(self.info_treedef, [
+            r.astype(widen[d.kind]) for r, d in zip(rows, self.info_dtypes, strict=True)])
+        return (packed[0].astype(np.float64), packed[1].astype(bool), packed[2].astype(bool),
+                info(packed[3:3 + n]), info(packed[3 + n:3 + 2 * n]))
 
 
 class HighwayVectorEnv(VectorEnv):
@@ -209,16 +198,9 @@ class HighwayVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(
-        self,
-        num_envs: int = 64,
-        preset: str = "paper",
-        action_mode: str = "continuous",
-        render_mode: str | None = None,
-        params=None,
-        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
-        **env_kwargs,
-    ):
+    def __init__(self, num_envs: int = 64, preset: str = "paper", action_mode: str = "continuous",
+                 render_mode: str | None = None, params=None,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, **env_kwargs):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         _check_render_mode(render_mode)
@@ -274,20 +256,18 @@ class HighwayVectorEnv(VectorEnv):
         reward, terminated, truncated, live, ended = self._core.unpack_same(packed)
         done = terminated | truncated
         infos = _with_masks(live, ~done)
-        infos.update(
-            final_obs=final_obs, _final_obs=done.copy(), final_info=_with_masks(ended, done), _final_info=done.copy()
-        )
+        infos.update(final_obs=final_obs, _final_obs=done.copy(), final_info=_with_masks(ended, done),
+                     _final_info=done.copy())
         return obs, reward, terminated, truncated, infos
 
     def _step_next(self, key, actions):
         hold = self._resetting
         obs, self._state, reward, terminated, truncated, info = self._core.step(
-            key, self._state, actions, jnp.asarray(hold)
-        )
+            key, self._state, actions, jnp.asarray(hold))
         live = ~hold
         terminated, truncated = np.asarray(terminated) & live, np.asarray(truncated) & live
         done = terminated | truncated
-        obs = np.asarray(obs)  # next episodes' first observations where ``done``
+        obs = np.asarray(obs)                  # next episodes' first observations where ``done``
         shown = np.where(self._obs_mask(done), np.asarray(info["final_obs"]), obs)
         if hold.any():
             shown = np.where(self._obs_mask(hold), self._next_obs, shown)
@@ -317,14 +297,8 @@ class HighwayGymEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(
-        self,
-        preset: str = "paper",
-        action_mode: str = "continuous",
-        render_mode: str | None = None,
-        params=None,
-        **env_kwargs,
-    ):
+    def __init__(self, preset: str = "paper", action_mode: str = "continuous", render_mode: str | None = None,
+                 params=None, **env_kwargs):
         _check_render_mode(render_mode)
         self.env = HighwayEnv(preset, action_mode=action_mode, **env_kwargs)
         self.params = self.env.default_params if params is None else params
@@ -373,8 +347,7 @@ class HighwayGymEnv(gym.Env):
 
 def _render_rgb(env, state, index) -> np.ndarray:
     """An RGB image (H, W, 3) uint8 of environment ``index``."""
-    from jaxfrenet import render  # imports matplotlib (~0.4 s): only an env that renders pays for it
-
+    from jaxfrenet import render       # imports matplotlib (~0.4 s): only an env that renders pays for it
     plt = render._plt()
     fig, ax = plt.subplots(figsize=(8, 2.4), dpi=80)
     render.draw_scene(env, state, index, ax=ax)
@@ -386,11 +359,8 @@ def _render_rgb(env, state, index) -> np.ndarray:
 
 def _register():
     if ENV_ID not in gym.registry:
-        gym.register(
-            id=ENV_ID,
-            entry_point="jaxfrenet.wrappers.gymnasium:HighwayGymEnv",
-            vector_entry_point="jaxfrenet.wrappers.gymnasium:HighwayVectorEnv",
-        )
+        gym.register(id=ENV_ID, entry_point="jaxfrenet.wrappers.gymnasium:HighwayGymEnv",
+                     vector_entry_point="jaxfrenet.wrappers.gymnasium:HighwayVectorEnv")
 
 
 _register()

@@ -23,7 +23,6 @@ step info (:mod:`jaxfrenet.env.highway`) plus ``terminated``, ``truncated``
 episode is bootstrapped from ``final_observation``), and
 ``final_observation``, the observation the step ended on before any reset.
 """
-
 from __future__ import annotations
 
 import jax
@@ -32,7 +31,7 @@ import jax.numpy as jnp
 from jaxfrenet.env.batching import as_batch_of_one, env_slice
 from jaxfrenet.env.highway import HighwayEnv
 
-try:  # optional: pip install "jaxfrenet[gymnax]"
+try:                                             # optional: pip install "jaxfrenet[gymnax]"
     from gymnax.environments import environment as _gymnax_env
     from gymnax.environments import spaces as _gymnax_spaces
 except ImportError:
@@ -118,13 +117,8 @@ class GymnaxHighway(_Base):
     def step(self, key, state, action, params=None):
         """One step with auto-reset: five values (``classic``) or six (``gymnax1``)."""
         obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
-        info = {
-            **info,
-            "terminated": terminated,
-            "truncated": truncated,
-            "discount": 1.0 - terminated.astype(jnp.float32),
-            "final_observation": info["final_obs"],
-        }
+        info = {**info, "terminated": terminated, "truncated": truncated,
+                "discount": 1.0 - terminated.astype(jnp.float32), "final_observation": info["final_obs"]}
         if self.step_api == "gymnax1":
             return obs, state, reward, terminated, truncated, info
         return obs, state, reward, terminated | truncated, info
@@ -136,8 +130,7 @@ class GymnaxHighway(_Base):
     def step_env(self, key, state, action, params):
         """One step without auto-reset: ``(obs, state, reward, terminated, info)``."""
         obs, state, reward, terminated, truncated, info = self.env.step_env_batch(
-            key, as_batch_of_one(state), jnp.asarray(action)[None], params
-        )
+            key, as_batch_of_one(state), jnp.asarray(action)[None], params)
         first = lambda x: x[0]
         info = {**jax.tree.map(first, info), "truncated": truncated[0]}
         return obs[0], env_slice(state, 0), reward[0], terminated[0], info

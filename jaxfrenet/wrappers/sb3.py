@@ -9,7 +9,6 @@ SB3 has its own vector-env protocol (lists of info dicts,
 class speaks it on top of :class:`~jaxfrenet.wrappers.gymnasium.HighwayVectorEnv`.
 Install with ``pip install "jaxfrenet[sb3]"`` (it brings PyTorch).
 """
-
 from __future__ import annotations
 
 import numpy as np
@@ -21,14 +20,8 @@ __all__ = ["HighwaySB3VecEnv"]
 
 
 class HighwaySB3VecEnv(VecEnv):
-    def __init__(
-        self,
-        num_envs: int = 64,
-        preset: str = "paper",
-        action_mode: str = "continuous",
-        seed: int | None = None,
-        **kwargs,
-    ):
+    def __init__(self, num_envs: int = 64, preset: str = "paper", action_mode: str = "continuous",
+                 seed: int | None = None, **kwargs):
         self.venv = HighwayVectorEnv(num_envs, preset, action_mode, **kwargs)
         super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._seed = seed
@@ -36,7 +29,7 @@ class HighwaySB3VecEnv(VecEnv):
 
     def reset(self):
         obs, _ = self.venv.reset(seed=self._seed)
-        self._seed = None  # later resets continue the stream
+        self._seed = None                       # later resets continue the stream
         return obs
 
     def step_async(self, actions):
@@ -46,14 +39,12 @@ class HighwaySB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         done = terminated | truncated
         infos = [{} for _ in range(self.num_envs)]
-        final = info["final_info"]  # the ended episodes' totals, from the simulator
+        final = info["final_info"]                # the ended episodes' totals, from the simulator
         for i in np.flatnonzero(done):
-            infos[i] = {
-                "terminal_observation": info["final_obs"][i],
-                "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
-                "episode": {"r": float(final["episode_return"][i]), "l": int(final["episode_length"][i])},
-                "is_success": bool(final["success"][i]),
-            }
+            infos[i] = {"terminal_observation": info["final_obs"][i],
+                        "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
+                        "episode": {"r": float(final["episode_return"][i]), "l": int(final["episode_length"][i])},
+                        "is_success": bool(final["success"][i])}
         return obs, reward.astype(np.float32), done, infos
 
     def seed(self, seed: int | None = None):
