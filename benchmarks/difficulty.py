@@ -158,7 +158,7 @@ def markdown(densities, labels, results, leads, n) -> str:
 
 def plot(densities, labels, kinds, results, leads, n, path: Path):
     """Average against density, one line per agent with its shaded 95 % band; significant leads ringed."""
-    from matplotlib.figure import Figure          # no pyplot: leaves a notebook's backend alone
+    from matplotlib.figure import Figure  # no pyplot: leaves a notebook's backend alone
     from matplotlib.lines import Line2D
     fig = Figure(figsize=(7.5, 3.6))
     ax = fig.subplots()

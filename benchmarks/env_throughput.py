@@ -22,8 +22,8 @@ import statistics
 
 import jax
 
-from benchmarks._common import compile_timed, machine, table, time_call, write
 import jaxfrenet.wrappers.gymnax as jfx
+from benchmarks._common import compile_timed, machine, table, time_call, write
 from jaxfrenet import HighwayEnv
 from jaxfrenet.env.highway import REALISM
 

@@ -201,7 +201,7 @@ def paper_table() -> str:
 
 
 def plot(labels: list[dict], preset: str, path: Path):
-    from matplotlib.figure import Figure          # no pyplot: no backend or global state needed
+    from matplotlib.figure import Figure  # no pyplot: no backend or global state needed
     from matplotlib.lines import Line2D
 
     fig = Figure(figsize=(7.5, 3.8), dpi=130)

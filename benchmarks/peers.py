@@ -126,7 +126,7 @@ def jaxfrenet_variants(num_envs: int, vehicles: int, target_s: float) -> list[Va
 
 
 def highjax_variants(num_envs: int, vehicles: int, target_s: float) -> list[Variant]:
-    import highjax                                   # optional peer: imported only when measured
+    import highjax  # optional peer: imported only when measured
     env, params = highjax.make("highjax-highway-v0", n_npcs=vehicles)
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     reset = jax.vmap(env.reset, in_axes=(0, None))
@@ -161,7 +161,7 @@ def _python_loop(step, sample, target_s: float):
 
 
 def envpool_variants(num_envs: int, vehicles: int, target_s: float, threads: list[int]) -> list[Variant]:
-    import envpool                                   # optional peer
+    import envpool  # optional peer
     out = []
     for t in threads:
         if t > num_envs:                             # a thread beyond one per env has nothing to step
@@ -190,7 +190,7 @@ def _make_highway_env(name: str, config: dict):
 def highway_env_variants(num_envs: int, vehicles: int, target_s: float) -> list[Variant]:
     """``highway-v0`` at 15 Hz (as HighJax and EnvPool simulate), and at one env also ``highway-fast-v0``,
     highway-env's own fast setting (5 Hz simulation, 3 lanes)."""
-    import gymnasium as gym                          # optional peer, as is highway_env (in _make_highway_env)
+    import gymnasium as gym  # optional peer, as is highway_env (in _make_highway_env)
     out = []
     for name, hz in (("highway-v0", 15), ("highway-fast-v0", 5))[:2 if num_envs == 1 else 1]:
         config = {"vehicles_count": vehicles, "simulation_frequency": hz, "policy_frequency": 1}

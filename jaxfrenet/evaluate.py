@@ -21,20 +21,39 @@ import jax
 import numpy as np
 from omegaconf import OmegaConf
 
+from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import metrics as M
 from jaxfrenet import runs as R
 from jaxfrenet import stats as S
-from jaxfrenet import commands
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import REALISM, REALISTIC, HighwayEnv
 from jaxfrenet.env.scenarios import scenario_seed
 from jaxfrenet.env.state import EnvParams
+from jaxfrenet.evaluation import (
+    CASES,
+    EVAL_SEED,
+    PAPER_TABLE,
+    RANDOM_SETS,
+    ROWS,
+    TABLE_METRICS,
+    Agent,
+    bar_chart,
+    development_set,
+    evaluate_policy,
+    initial_states,
+    make_evaluator,
+    markdown_table,
+    means,
+    scenario_set,
+    score_matrices,
+    summarise,
+    table,
+    test_set,
+    validation_set,
+    write_csv,
+)
 from jaxfrenet.render import compare_agents
-from jaxfrenet.evaluation import (CASES, EVAL_SEED, PAPER_TABLE, RANDOM_SETS, ROWS, TABLE_METRICS, Agent, bar_chart,
-                                  development_set, evaluate_policy, initial_states, make_evaluator, markdown_table,
-                                  means, scenario_set, score_matrices, summarise, table, test_set, validation_set,
-                                  write_csv)
 
 __all__ = ["compare", "load_agents", "parse_agents", "realism_params", "run", "main", "USAGE",
            # the library's names (jaxfrenet.evaluation), importable from the command's module too
@@ -317,7 +336,7 @@ def run(values, agents, out=None) -> dict:
                             **{f"{label}/{k}": m[k].astype(np.float32) for label, m in mats.items() for k in m})
         bar_chart(t, out_dir / f"bars-{tag}.png")
     if values["render"] == "true":
-        import matplotlib.pyplot as plt        # pyplot picks a backend when imported: only for a figure
+        import matplotlib.pyplot as plt  # pyplot picks a backend when imported: only for a figure
         fig = compare_agents(CASES, {a.label: (a.policy, a.env, a.params) for a in loaded},
                                     path=out_dir / "case_studies.png")
         plt.close(fig)

@@ -22,9 +22,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
-from jaxfrenet import commands
 
 __all__ = ["export_policy", "load_exported", "main"]
 

@@ -39,10 +39,10 @@ import numpy as np
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
-from jaxfrenet import commands
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
 from jaxfrenet.training.summary import finish, one_line

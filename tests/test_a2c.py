@@ -3,11 +3,11 @@ its config checks.  What every learner must do is tests/test_learners.py's."""
 import dataclasses
 
 import numpy as np
-import pytest
-
 import probes
-from jaxfrenet.agents import a2c
+import pytest
 from test_learners import CONFIGS, policy_value, trained
+
+from jaxfrenet.agents import a2c
 
 NAME = "a2c"
 CFG = CONFIGS[NAME]

@@ -3,8 +3,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import make_env
+
 from jaxfrenet import metrics as M
 from jaxfrenet.agents import baselines as BL
 

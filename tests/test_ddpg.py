@@ -6,11 +6,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
-
 import probes
+import pytest
 from conftest import make_env
 from test_learners import CONFIGS, GAMMA, changed, compiled, trained
+
 from jaxfrenet import runs as R
 from jaxfrenet.agents import baselines, ddpg
 from jaxfrenet.env.highway import env_slice

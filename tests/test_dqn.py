@@ -6,11 +6,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
-
 import probes
-from jaxfrenet.agents import dqn
+import pytest
 from test_learners import CONFIGS, changed, trained
+
+from jaxfrenet.agents import dqn
 
 NAME = "dqn"
 CFG = CONFIGS[NAME]

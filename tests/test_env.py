@@ -5,8 +5,8 @@ import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import B, compiled_reset, compiled_single_env, compiled_step, folded_rollout, make_env
+
 from jaxfrenet.env.highway import env_slice
 from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature

@@ -6,8 +6,8 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import assert_one_line_error
+
 from jaxfrenet.evaluate import PAPER_TABLE
 
 

@@ -2,10 +2,10 @@
 import jax
 import numpy as np
 import pytest
-
-import jaxfrenet.wrappers.gymnax as jfx
 from conftest import optional_extra
 from purejaxrl_ppo import make_train
+
+import jaxfrenet.wrappers.gymnax as jfx
 
 
 def test_make_returns_env_and_params_with_gymnax_spaces_and_five_values():

@@ -15,10 +15,10 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import probes
 import pytest
 from omegaconf import OmegaConf
 
-import probes
 from jaxfrenet import config as C
 from jaxfrenet.agents import LEARNERS, a2c, ddpg, dqn, get_learner, ppo, trpo
 from jaxfrenet.agents.networks import EncoderConfig

@@ -2,12 +2,12 @@
 import flax.linen as nn
 import jax
 import numpy as np
-import pytest
-
 import probes
+import pytest
+from test_learners import CONFIGS, changed
+
 from jaxfrenet import HighwayEnv
 from jaxfrenet.agents import a2c, ddpg, dqn, networks, ppo, trpo
-from test_learners import CONFIGS, changed
 
 
 def test_conv1d_matches_flax_conv():

@@ -3,8 +3,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import B, compiled_reset, compiled_step, make_env
+
 from jaxfrenet.env import observation as O
 from jaxfrenet.sim.road import Lanes
 

@@ -132,6 +132,7 @@ def test_grid_has_the_documented_shape_and_marks_lanes_off_the_road():
 def test_factored_lattice_and_chunking_match_the_per_candidate_evaluation():
     """plan() works the lattice out per axis and in chunks; neither may change a number."""
     import dataclasses
+
     from jaxfrenet.sim.planner import _evaluate_grid
     rng = np.random.default_rng(3)
     ego, others, ego_lane = _random_scene(rng, B=300)

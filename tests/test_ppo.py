@@ -4,12 +4,12 @@ encoder, its config checks.  What every learner must do is tests/test_learners.p
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
-
 import probes
+import pytest
+from test_learners import CONFIGS, changed, compiled, policy_value, trained
+
 from jaxfrenet.agents import ppo
 from jaxfrenet.agents.onpolicy import actor_critic, collect_rollout
-from test_learners import CONFIGS, changed, compiled, policy_value, trained
 
 NAME = "ppo"
 CFG = CONFIGS[NAME]

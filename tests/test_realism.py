@@ -5,12 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import compiled_reset, make_env
 
 from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.highway import REALISTIC, HighwayEnv
-from conftest import compiled_reset, make_env
 
 
 def _hold_action(params, v, d, n):

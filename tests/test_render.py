@@ -18,6 +18,7 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from conftest import make_env
+
 from jaxfrenet import render
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.env.scenarios import CASE_STUDIES, case_study_state

@@ -12,15 +12,15 @@ import types
 import jax
 import numpy as np
 import pytest
+from conftest import assert_one_line_error
 from omegaconf import OmegaConf
+from test_train import train
 
 from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet import runs as R
 from jaxfrenet import train as T
 from jaxfrenet.training.safety import Watchdog
-from conftest import assert_one_line_error
-from test_train import train
 
 # 6 updates of 16 envs x 8 steps in 2 chunks; no validation or evaluation: the sweep's own paths only.
 TINY = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=768",

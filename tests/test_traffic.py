@@ -2,8 +2,8 @@
 import jax
 import jax.numpy as jnp
 import pytest
-
 from conftest import folded_rollout, make_env
+
 from jaxfrenet.sim.collision import pairwise_overlap
 
 

@@ -7,8 +7,8 @@ import csv
 import json
 import os
 import signal
-import subprocess
 import struct
+import subprocess
 import sys
 import time
 
@@ -16,11 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, optional_extra
+from test_export import check_export
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
-from conftest import assert_one_line_error, optional_extra
-from test_export import check_export
 from jaxfrenet import xla_flags
 from jaxfrenet.training.runlog import episode_moving_average
 from jaxfrenet.training.safety import HANG_STATUS, RunDirLock, Watchdog

@@ -5,13 +5,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import probes
 import pytest
 from jax.flatten_util import ravel_pytree
+from test_learners import CONFIGS, FAST, policy_value, trained
 
-import probes
 from jaxfrenet.agents import networks, trpo
 from jaxfrenet.agents.onpolicy import actor_critic
-from test_learners import CONFIGS, FAST, policy_value, trained
 
 NAME = "trpo"
 CFG = CONFIGS[NAME]

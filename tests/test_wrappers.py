@@ -1,7 +1,6 @@
 """Gymnasium and Stable-Baselines3 adapters."""
 import numpy as np
 import pytest
-
 from conftest import optional_extra
 
 gym = pytest.importorskip("gymnasium", reason="the Gymnasium adapters need the 'gym' extra: "

@@ -41,7 +41,6 @@ tailgates, changes lanes for any gain, and prefers reaching its speed.
 """
 from __future__ import annotations
 
-
 import jax.numpy as jnp
 from flax import struct
 

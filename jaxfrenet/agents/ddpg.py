@@ -73,8 +73,16 @@ import numpy as np
 import optax
 
 from jaxfrenet.agents import common, networks, offpolicy, replay
-from jaxfrenet.agents.common import (OBS_KEY, STATE_KEY, Learner, PrivilegedObservation, episode_metrics,
-                                     finish_episode_metrics, polyak, trainer)
+from jaxfrenet.agents.common import (
+    OBS_KEY,
+    STATE_KEY,
+    Learner,
+    PrivilegedObservation,
+    episode_metrics,
+    finish_episode_metrics,
+    polyak,
+    trainer,
+)
 from jaxfrenet.agents.ddpg_config import CRITIC_INPUTS, DEMOS, NOISES, DDPGConfig, demo_envs, validate
 
 __all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy", "validate", "demo_envs",

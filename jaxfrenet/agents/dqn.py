@@ -43,8 +43,7 @@ import jax.numpy as jnp
 import optax
 
 from jaxfrenet.agents import networks, offpolicy, replay
-from jaxfrenet.agents.common import (Learner, episode_metrics, finish_episode_metrics, linear_schedule,
-                                     polyak, trainer)
+from jaxfrenet.agents.common import Learner, episode_metrics, finish_episode_metrics, linear_schedule, polyak, trainer
 
 __all__ = ["DQNConfig", "RunnerState", "make_learner", "make_train", "make_policy", "double_q_target",
            "validate", "LOSSES"]

@@ -27,11 +27,34 @@ turn it into exit status 2.
 * :mod:`.usage` -- the ``--help`` text.
 """
 from jaxfrenet.config.cli import SWEEP_PREFIX, key_values, parse, split_overrides, sweep_fields, sweep_grid
-from jaxfrenet.config.saved import (LEGACY_DEFAULTS, LEGACY_TRAIN_DEFAULTS, command_line, from_saved, load_saved,
-                                    upgrade_saved)
-from jaxfrenet.config.tree import (ENCODER_FIELDS, PRESET_DIR, SELECT_BY, ConfigError, EnvConfig, TrainConfig,
-                                   algo_config, all_keys, check_ranges, checked_params, env_params, env_params_fields,
-                                   learner, make_env, make_mesh, schema, select_column, suggest)
+from jaxfrenet.config.saved import (
+                                    LEGACY_DEFAULTS,
+                                    LEGACY_TRAIN_DEFAULTS,
+                                    command_line,
+                                    from_saved,
+                                    load_saved,
+                                    upgrade_saved,
+)
+from jaxfrenet.config.tree import (
+                                    ENCODER_FIELDS,
+                                    PRESET_DIR,
+                                    SELECT_BY,
+                                    ConfigError,
+                                    EnvConfig,
+                                    TrainConfig,
+                                    algo_config,
+                                    all_keys,
+                                    check_ranges,
+                                    checked_params,
+                                    env_params,
+                                    env_params_fields,
+                                    learner,
+                                    make_env,
+                                    make_mesh,
+                                    schema,
+                                    select_column,
+                                    suggest,
+)
 from jaxfrenet.config.usage import HELP_WIDTH, field_help, help_text
 
 __all__ = ["learner", "ConfigError", "TrainConfig", "EnvConfig", "schema", "parse", "from_saved",

@@ -13,8 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from jaxfrenet.config.cli import SWEEP_PREFIX, parse, split_overrides, sweep_fields
-from jaxfrenet.config.tree import (ENCODER_FIELDS, ConfigError, algo_config, all_keys, check_ranges, flat_fields,
-                                   schema)
+from jaxfrenet.config.tree import ENCODER_FIELDS, ConfigError, algo_config, all_keys, check_ranges, flat_fields, schema
 
 __all__ = ["LEGACY_DEFAULTS", "LEGACY_TRAIN_DEFAULTS", "upgrade_saved", "load_saved", "from_saved", "command_line"]
 

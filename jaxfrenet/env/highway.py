@@ -100,8 +100,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxfrenet.env import actions, dynamics
-from jaxfrenet.env import traffic as traffic_lib
 from jaxfrenet.env import observation as obs_lib
+from jaxfrenet.env import traffic as traffic_lib
 from jaxfrenet.env.actions import Space
 from jaxfrenet.env.batching import SingleEnvCalls, env_slice, select_env, split_key
 from jaxfrenet.env.presets import PRESETS, Options, Preset, get_preset

@@ -12,10 +12,31 @@
 The command ``python -m jaxfrenet.evaluate`` (:mod:`jaxfrenet.evaluate`) loads
 the agents and writes the tables.
 """
-from jaxfrenet.evaluation.rollout import (EVAL_SEED, RANDOM_SETS, development_set, evaluate_policy, make_evaluator,
-                                          scenario_set, summarise, test_set, validation_set)
-from jaxfrenet.evaluation.tables import (CASES, PAPER_TABLE, ROWS, TABLE_METRICS, Agent, bar_chart, initial_states,
-                                         markdown_table, means, score_matrices, table, write_csv)
+from jaxfrenet.evaluation.rollout import (
+                                          EVAL_SEED,
+                                          RANDOM_SETS,
+                                          development_set,
+                                          evaluate_policy,
+                                          make_evaluator,
+                                          scenario_set,
+                                          summarise,
+                                          test_set,
+                                          validation_set,
+)
+from jaxfrenet.evaluation.tables import (
+                                          CASES,
+                                          PAPER_TABLE,
+                                          ROWS,
+                                          TABLE_METRICS,
+                                          Agent,
+                                          bar_chart,
+                                          initial_states,
+                                          markdown_table,
+                                          means,
+                                          score_matrices,
+                                          table,
+                                          write_csv,
+)
 
 __all__ = ["EVAL_SEED", "RANDOM_SETS", "scenario_set", "test_set", "development_set", "validation_set",
            "evaluate_policy", "make_evaluator", "summarise", "CASES", "PAPER_TABLE", "ROWS", "TABLE_METRICS", "Agent",

@@ -17,9 +17,14 @@
 
 ``python -m benchmarks.figures`` makes every figure of ``docs/gallery.md``.
 """
-from jaxfrenet.render.scene import _plt  # noqa: F401  (pyplot, for the Gymnasium wrapper's frames)
-from jaxfrenet.render.scene import animate, draw_rollout, draw_scene, rollout_frames
 from jaxfrenet.render.figures import compare_agents, corridor_figure, lattice_figure
+from jaxfrenet.render.scene import (
+           _plt,  # noqa: F401  (pyplot, for the Gymnasium wrapper's frames)
+           animate,
+           draw_rollout,
+           draw_scene,
+           rollout_frames,
+)
 
 __all__ = ["draw_scene", "rollout_frames", "animate", "draw_rollout", "compare_agents", "lattice_figure",
            "corridor_figure"]

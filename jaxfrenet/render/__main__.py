@@ -9,8 +9,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jaxfrenet import config as C
 from jaxfrenet import commands
+from jaxfrenet import config as C
 from jaxfrenet.agents import baselines as BL
 from jaxfrenet.render.drive import check_scenario, gif_from_run
 

@@ -114,7 +114,7 @@ def learning_curves(runs: dict) -> dict:
     chunk without a validation has NaN there.  The seeds of a label must
     share their chunks' env-step counts (the same configuration).
     """
-    from omegaconf import OmegaConf             # only the runs' config files need it
+    from omegaconf import OmegaConf  # only the runs' config files need it
     out = {}
     for label, dirs in runs.items():
         steps, seeds, values = None, [], {m: [] for m in CURVE_METRICS}

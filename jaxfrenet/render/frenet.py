@@ -28,7 +28,7 @@ from matplotlib import patheffects
 from matplotlib.patches import Rectangle
 
 from jaxfrenet import metrics as M
-from jaxfrenet.evaluation import EVAL_SEED      # the episodes' key: the figures show the episodes it scores
+from jaxfrenet.evaluation import EVAL_SEED  # the episodes' key: the figures show the episodes it scores
 from jaxfrenet.render.scene import planning_step
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.polynomials import polyval

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import functools
 import shutil
-from pathlib import Path
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +40,7 @@ CAR_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")      # car, van, truck
 
 def _plt():
     try:
-        import matplotlib.pyplot as plt      # the session's backend (Agg on a headless machine)
+        import matplotlib.pyplot as plt  # the session's backend (Agg on a headless machine)
     except ImportError as e:                                        # pragma: no cover
         raise ImportError("jaxfrenet.render needs matplotlib: pip install matplotlib") from e
     return plt

@@ -21,10 +21,10 @@ simulation noise, not for cryptography or learning-algorithm randomness
 """
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["seed_from_key", "bits", "uniform", "normal"]

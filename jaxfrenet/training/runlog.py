@@ -164,7 +164,7 @@ class MetricsLog:
                 # A resume opens a new events file that purges every step the earlier files logged
                 # (events still in flight when a run was killed may be lost) and logs metrics.csv's
                 # kept rows again: after any resume the events hold each row once, as metrics.csv.
-                from tensorboardX import SummaryWriter      # optional and slow to import (see HAS_TENSORBOARD)
+                from tensorboardX import SummaryWriter  # optional and slow to import (see HAS_TENSORBOARD)
                 self.tb = SummaryWriter(str(run_dir), purge_step=0 if resume_chunk is not None else None)
                 for row in self.rows:
                     self._log_scalars(row)

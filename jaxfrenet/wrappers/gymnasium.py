@@ -46,7 +46,6 @@ give equal episodes.  Install with ``pip install "jaxfrenet[gym]"``.
 """
 from __future__ import annotations
 
-
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -347,7 +346,7 @@ class HighwayGymEnv(gym.Env):
 
 def _render_rgb(env, state, index) -> np.ndarray:
     """An RGB image (H, W, 3) uint8 of environment ``index``."""
-    from jaxfrenet import render       # imports matplotlib (~0.4 s): only an env that renders pays for it
+    from jaxfrenet import render  # imports matplotlib (~0.4 s): only an env that renders pays for it
     plt = render._plt()
     fig, ax = plt.subplots(figsize=(8, 2.4), dpi=80)
     render.draw_scene(env, state, index, ax=ax)
