@@ -39,6 +39,7 @@ from jax.experimental import multihost_utils
 import jaxfrenet
 from jaxfrenet import config as C
 from jaxfrenet.agents import baselines, ddpg
+from jaxfrenet.agents.frame_replay import FrameReplay
 from jaxfrenet.agents.replay import ReplayBuffer
 from jaxfrenet.env.highway import env_slice
 
@@ -206,13 +207,16 @@ def policy_state(state, batch_dims: int = 1):
     ``jax.eval_shape``).  ``batch_dims``: the leading axes before a buffer's
     slot axis (1: the seed axis of the trainer's vmapped state).
     """
+    cut = lambda d: jax.lax.slice_in_dim(d, 0, 0, axis=batch_dims)
+
     def slim(x):
         if isinstance(x, ReplayBuffer):
-            cut = lambda d: jax.lax.slice_in_dim(d, 0, 0, axis=batch_dims)
             return x._replace(data=jax.tree.map(cut, x.data))
+        if isinstance(x, FrameReplay):
+            return x._replace(transitions=slim(x.transitions), rows=cut(x.rows), first=cut(x.first), age=cut(x.age))
         return x
 
-    is_buffer = lambda x: isinstance(x, ReplayBuffer)
+    is_buffer = lambda x: isinstance(x, (ReplayBuffer, FrameReplay))
     apply = lambda s: jax.tree.map(slim, s, is_leaf=is_buffer)
     if all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(state)):
         return jax.eval_shape(apply, state)

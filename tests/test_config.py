@@ -32,7 +32,8 @@ def test_ddpg_demonstrators_the_command_line_refuses():
 def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     """Runs saved before DDPG's critic_layer_norm and bootstrap_at_goal (both default True)
     existed were trained without them, those saved before critic_input with the
-    observation critic, and those saved before demo without demonstrations."""
+    observation critic, those saved before demo without demonstrations, and those saved
+    before obs_storage (DDPG's and DQN's) with a full replay, the layout of their checkpoints."""
     from omegaconf import OmegaConf
 
     cfg = C.parse(["algo=ddpg"])
@@ -41,14 +42,18 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert C.from_saved(saved).algo.critic_layer_norm is True          # saved: kept
     assert (cfg.algo.critic_input, cfg.algo.demo) == ("observation", "none")   # the paper's agent again
     for key in C.LEGACY_DEFAULTS["ddpg"]:
-        assert cfg.algo[key] in (True, "observation", "none")           # today's default
+        assert cfg.algo[key] in (True, "observation", "none", "auto")   # today's default
         del saved.algo[key]
     old = C.from_saved(saved)
     assert old.algo.critic_layer_norm is False and C.algo_config(old).critic_layer_norm is False
     assert old.algo.bootstrap_at_goal is False and C.algo_config(old).bootstrap_at_goal is False
     assert C.algo_config(old).critic_input == "observation"
-    assert C.algo_config(old).demo == "none"
-    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input", "demo"}
+    assert C.algo_config(old).demo == "none" and C.algo_config(old).obs_storage == "full"
+    assert set(C.LEGACY_DEFAULTS["ddpg"]) == {"critic_layer_norm", "bootstrap_at_goal", "critic_input", "demo",
+                                              "obs_storage"}
+    dqn = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=dqn"])))
+    del dqn.algo["obs_storage"]
+    assert C.algo_config(C.from_saved(dqn)).obs_storage == "full"
     ppo = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ppo"])))
     assert C.upgrade_saved(ppo) == ppo
     # A run saved before the validation set picked best.jfc by training success, and still does.

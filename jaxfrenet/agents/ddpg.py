@@ -84,6 +84,7 @@ from jaxfrenet.agents.common import (
     trainer,
 )
 from jaxfrenet.agents.ddpg_config import CRITIC_INPUTS, DEMOS, NOISES, DDPGConfig, demo_envs, validate
+from jaxfrenet.agents.frame_replay import FrameReplay
 
 __all__ = ["DDPGConfig", "RunnerState", "make_learner", "make_train", "make_policy", "validate", "demo_envs",
            "td_target", "smoothed_action", "NETWORKS", "NOISES", "CRITIC_INPUTS", "DEMOS"]
@@ -103,7 +104,7 @@ class RunnerState(NamedTuple):
     critic_target: Any
     actor_opt: Any
     critic_opt: Any
-    buffer: replay.ReplayBuffer
+    buffer: replay.ReplayBuffer | FrameReplay   # as the config's obs_storage resolves on the env
     window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
     env_state: Any
     obs: Any                  # [num_envs, *obs_shape] observations to act on next; with
@@ -212,7 +213,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
     else:
         actor_in = critic_in = lambda o: o
     as_float = lambda obs: jax.tree.map(lambda x: x.astype(jnp.float32), obs)
-    capacity = offpolicy.replay_capacity(config, example)
+    layout = offpolicy.replay_layout(config, env, example, structured=_asymmetric(config, env))
     learning_updates = offpolicy.learning_updates(config, num_updates)
     anneal = config.anneal_lr
     actor_tx = offpolicy.adam(config.actor_lr, config.max_grad_norm,
@@ -256,7 +257,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         return RunnerState(
             actor_params, critic_params, actor_params, critic_params,
             actor_tx.init(actor_params), critic_tx.init(critic_params),
-            *offpolicy.init_replay(config, example, capacity),
+            *layout.init(),
             env_state, obs,
             jnp.zeros((num_envs, action_dim)), rng, jnp.int32(0), jnp.int32(0))
 
@@ -302,7 +303,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
             ap, cp, at, ct, ao, co = carry
             # (no split without smoothing: plain DDPG keeps its sampling stream)
             k_sample, k_smooth = jax.random.split(key) if config.target_noise > 0 else (key, key)
-            batch, slots = replay.sample_with_slots(buffer, k_sample, config.batch_size)
+            batch, slots = layout.sample_with_slots(buffer, k_sample, config.batch_size)
             batch = replay.as_float32(batch)
             (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(cp, at, ct, batch, k_smooth)
             updates, co = critic_tx.update(grads, co, cp)
@@ -350,8 +351,8 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
         if ou:
             noise = jnp.where(done[:, None], 0.0, noise)     # a fresh process per episode
         terminated = common.no_bootstrap(terminated, info, config.bootstrap_at_goal)
-        buffer, window = offpolicy.push(rs.buffer, rs.window, rs.obs, action, reward, as_float(info["final_obs"]),
-                                        terminated, done, config.gamma)
+        buffer, window = layout.push(rs.buffer, rs.window, rs.obs, action, reward, as_float(info["final_obs"]),
+                                     terminated, done, config.gamma)
         env_steps = rs.env_steps + num_envs
         nets = (rs.actor_params, rs.critic_params, rs.actor_target, rs.critic_target,
                 rs.actor_opt, rs.critic_opt)

@@ -48,6 +48,8 @@ class DDPGConfig:
     """Env steps of uniform random actions before learning starts (CleanRL's)."""
     obs_dtype: str = replay.DEFAULT_OBS_DTYPE
     """Storage dtype of the replay's observations (see jaxfrenet.agents.replay)."""
+    obs_storage: str = "auto"
+    """Replay observations: full, frames (new rows once, same batches), or auto."""
     max_replay_gib: float = 4.0
     """GiB: refuse replay buffers larger than this, all seeds together."""
     num_seeds: int = 1

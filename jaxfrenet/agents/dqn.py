@@ -44,6 +44,7 @@ import optax
 
 from jaxfrenet.agents import networks, offpolicy, replay
 from jaxfrenet.agents.common import Learner, episode_metrics, finish_episode_metrics, linear_schedule, polyak, trainer
+from jaxfrenet.agents.frame_replay import FrameReplay
 
 __all__ = ["DQNConfig", "RunnerState", "make_learner", "make_train", "make_policy", "double_q_target",
            "validate", "LOSSES"]
@@ -79,6 +80,8 @@ class DQNConfig:
     """Env steps before the first gradient step (CleanRL's)."""
     obs_dtype: str = replay.DEFAULT_OBS_DTYPE
     """Storage dtype of the replay's observations (see jaxfrenet.agents.replay)."""
+    obs_storage: str = "auto"
+    """Replay observations: full, frames (new rows once, same batches), or auto."""
     max_replay_gib: float = 4.0
     """GiB: refuse replay buffers larger than this, all seeds together."""
     num_seeds: int = 1
@@ -122,7 +125,7 @@ class RunnerState(NamedTuple):
     params: Any               # online QNetwork variables
     target_params: Any
     opt_state: Any
-    buffer: replay.ReplayBuffer
+    buffer: replay.ReplayBuffer | FrameReplay   # as the config's obs_storage resolves on the env
     window: replay.NStepWindow  # the last n_step steps of every env (unused for n_step = 1)
     env_state: Any
     obs: jnp.ndarray          # [num_envs, *obs_shape] observations to act on next
@@ -177,7 +180,7 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
     obs_shape = tuple(env.observation_shape)
     obs_dtype = replay.OBS_DTYPES[config.obs_dtype]
     example = replay.transition_example(obs_shape, obs_dtype, (), jnp.int32)
-    capacity = offpolicy.replay_capacity(config, example)
+    layout = offpolicy.replay_layout(config, env, example)
     epsilon = linear_schedule(config.start_e, config.end_e,
                               config.exploration_fraction * config.total_timesteps)
     tx = offpolicy.adam(config.learning_rate, config.max_grad_norm)
@@ -187,7 +190,7 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         obs, env_state = env.reset_batch(k_env, env_params, num_envs)
         obs = obs.astype(jnp.float32)
         params = network.init(k_net, obs[:1])
-        return RunnerState(params, params, tx.init(params), *offpolicy.init_replay(config, example, capacity),
+        return RunnerState(params, params, tx.init(params), *layout.init(),
                            env_state, obs, rng, jnp.int32(0), jnp.int32(0))
 
     def loss_fn(params, target_params, batch):
@@ -211,7 +214,7 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         """``gradient_steps`` steps; the target follows every ``target_update_interval``-th."""
         def step(carry, key):
             params, target_params, opt_state, count = carry
-            batch = replay.as_float32(replay.sample(buffer, key, config.batch_size))
+            batch = replay.as_float32(layout.sample_with_slots(buffer, key, config.batch_size)[0])
             (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, target_params, batch)
             updates, opt_state = tx.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
@@ -234,8 +237,8 @@ def make_learner(config: DQNConfig, env, env_params) -> Learner:
         action = jnp.where(jax.random.uniform(k_explore, (num_envs,)) < eps, random, greedy)
         obs, env_state, reward, terminated, truncated, info = env.step_batch(
             k_env, rs.env_state, action, env_params)
-        buffer, window = offpolicy.push(rs.buffer, rs.window, rs.obs, action, reward, info["final_obs"],
-                                        terminated, info["episode_done"], config.gamma)
+        buffer, window = layout.push(rs.buffer, rs.window, rs.obs, action, reward, info["final_obs"],
+                                     terminated, info["episode_done"], config.gamma)
         env_steps = rs.env_steps + num_envs
         (params, target_params, opt_state), losses, grad_steps = offpolicy.gated(
             config, env_steps, rs.grad_steps, learn, ("loss", "q_mean"),

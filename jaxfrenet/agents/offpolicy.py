@@ -8,32 +8,40 @@ learner's networks live here once (as SB3's ``OffPolicyAlgorithm``):
 
 * :func:`validate` checks the fields every off-policy config has (sizes, the
   replay budget, ``gamma`` / ``tau``, the replay's storage dtype);
-* :func:`replay_capacity` rounds ``buffer_size`` to a multiple of
-  ``num_envs`` (contiguous adds) and refuses a buffer over ``max_replay_gib``;
-* :func:`init_replay` / :func:`push` build the buffer and its n-step window
-  and add one step of all envs;
+* :func:`replay_layout` chooses how the replay stores observations (in full,
+  or as per-step frames where the env's observation is a sliding window:
+  :mod:`jaxfrenet.agents.frame_replay`, bit-identical batches), rounds
+  ``buffer_size`` to a multiple of ``num_envs`` (contiguous adds) and refuses
+  a buffer over ``max_replay_gib``; the :class:`ReplayLayout` it returns
+  builds the buffer and its n-step window, adds one step of all envs, and
+  samples;
 * :func:`gated` runs the learner's ``learn`` as a real branch once the
   warm-up is over (NaN losses before), and counts the gradient steps;
 * :func:`adam` is the optimiser both use (optionally clipped and annealed).
 """
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import optax
 
-from jaxfrenet.agents import common, replay
+from jaxfrenet.agents import common, frame_replay, replay
 from jaxfrenet.agents.common import linear_schedule
 
-__all__ = ["validate", "check_config", "replay_capacity", "init_replay", "push", "gated", "adam",
-           "learning_updates"]
+__all__ = ["validate", "check_config", "ReplayLayout", "replay_layout", "gated", "adam", "learning_updates"]
 
 
 def check_config(config, **ranges) -> None:
-    """:func:`~jaxfrenet.agents.common.check_config` plus the replay storage dtype (``obs_dtype``)."""
+    """:func:`~jaxfrenet.agents.common.check_config` plus the replay's storage (``obs_dtype``,
+    ``obs_storage``)."""
     common.check_config(config, **ranges)
     if config.obs_dtype not in replay.OBS_DTYPES:
         raise ValueError(f"obs_dtype={config.obs_dtype!r}; choose one of {tuple(replay.OBS_DTYPES)}")
+    if config.obs_storage not in frame_replay.OBS_STORAGES:
+        raise ValueError(f"obs_storage={config.obs_storage!r}; choose one of {frame_replay.OBS_STORAGES}")
 
 
 def validate(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) -> None:
@@ -52,31 +60,81 @@ def validate(config, *, positive_ints=(), positive=(), unit=(), nonnegative=()) 
                          f"num_envs={config.num_envs} env steps")
 
 
-def replay_capacity(config, example) -> int:
-    """Replay slots for ``config``: ``buffer_size`` rounded up to a multiple of ``num_envs``.
+@dataclasses.dataclass(frozen=True)
+class ReplayLayout:
+    """How a learner's replay holds its transitions (static: built once per learner).
 
-    Raises ``ValueError`` when ``num_seeds`` such buffers of ``example``
-    transitions exceed ``max_replay_gib``.
+    Attributes:
+      example: one :class:`~jaxfrenet.agents.replay.Transition` in storage
+        dtypes (``jax.ShapeDtypeStruct`` leaves; also the n-step window's layout).
+      capacity: transition slots, a multiple of ``num_envs``.
+      num_envs, n_step: the learner's.
+      frames: ``(H, T)`` where observations are stored as per-step frames
+        (:mod:`jaxfrenet.agents.frame_replay`), ``None`` where in full.
+    """
+
+    example: Any
+    capacity: int
+    num_envs: int
+    n_step: int
+    frames: tuple[int, int] | None
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of one buffer (the n-step window aside)."""
+        if self.frames is None:
+            return replay.nbytes(self.example, self.capacity)
+        return frame_replay.nbytes(self.frames, self.example.obs.shape, self.example.obs.dtype,
+                                   self.example.action.shape, self.example.action.dtype, self.capacity,
+                                   self.num_envs, self.n_step)
+
+    def init(self):
+        """``(buffer, window)``: an empty replay and the n-step window of every env."""
+        window = replay.nstep_init(self.example, self.n_step, self.num_envs)
+        if self.frames is None:
+            return replay.init(self.example, self.capacity), window
+        ex = self.example
+        return frame_replay.init(self.frames, ex.obs.shape, ex.obs.dtype, ex.action.shape, ex.action.dtype,
+                                 self.capacity, self.num_envs, self.n_step), window
+
+    def push(self, buffer, window, obs, action, reward, final_obs, terminated, done, gamma: float):
+        """One step of all envs into the n-step window and the replay; returns ``(buffer, window)``.
+
+        ``final_obs`` is the true next observation (``info["final_obs"]``), so a
+        truncated episode is bootstrapped; ``terminated`` marks those that are not.
+        """
+        if self.frames is not None:
+            return frame_replay.push(buffer, window, self.frames, obs, action, reward, final_obs, terminated,
+                                     done, gamma)
+        window, transition, valid = replay.nstep_push(window, obs, action, reward, final_obs, terminated,
+                                                      done, gamma)
+        return replay.add(buffer, transition, valid), window
+
+    def sample_with_slots(self, buffer, key, batch_size: int):
+        """``(batch, slots)`` drawn uniformly from the filled slots, in storage dtypes
+        (:func:`jaxfrenet.agents.replay.sample_with_slots`; slot ``i`` holds env ``i % num_envs``)."""
+        if self.frames is None:
+            return replay.sample_with_slots(buffer, key, batch_size)
+        return frame_replay.sample_with_slots(buffer, self.frames, self.n_step, key, batch_size)
+
+
+def replay_layout(config, env, example, structured: bool = False) -> ReplayLayout:
+    """The :class:`ReplayLayout` of ``config`` on ``env`` for transitions like ``example``.
+
+    ``config.obs_storage`` picks the observations' storage
+    (:func:`jaxfrenet.agents.frame_replay.resolve`; ``structured``: the
+    observations are pytrees).  Raises ``ValueError`` when ``num_seeds``
+    buffers exceed ``max_replay_gib``.
     """
     capacity = replay.round_capacity(config.buffer_size, config.num_envs)
-    replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
-    return capacity
-
-
-def init_replay(config, example, capacity: int):
-    """``(buffer, window)``: an empty replay of ``capacity`` and the n-step window of every env."""
-    return replay.init(example, capacity), replay.nstep_init(example, config.n_step, config.num_envs)
-
-
-def push(buffer, window, obs, action, reward, final_obs, terminated, done, gamma: float):
-    """One step of all envs into the n-step window and the replay; returns ``(buffer, window)``.
-
-    ``final_obs`` is the true next observation (``info["final_obs"]``), so a
-    truncated episode is bootstrapped; ``terminated`` marks those that are not.
-    """
-    window, transition, valid = replay.nstep_push(window, obs, action, reward, final_obs, terminated,
-                                                  done, gamma)
-    return replay.add(buffer, transition, valid), window
+    storage = frame_replay.resolve(config.obs_storage, env, structured)
+    frames = frame_replay.window_of(env) if storage == "frames" else None
+    layout = ReplayLayout(example, capacity, config.num_envs, config.n_step, frames)
+    if frames is None:
+        replay.check_memory(example, capacity, config.max_replay_gib, seeds=config.num_seeds)
+    else:
+        frame_replay.check_memory(layout.nbytes, capacity, config.max_replay_gib, seeds=config.num_seeds)
+    return layout
 
 
 def gated(config, env_steps, grad_steps, learn, loss_keys, nets, *operands):

@@ -31,13 +31,13 @@ perception noise (sigma = 0.01); bfloat16 would keep only 8 bits.  A paper
 transition (two 30 x 30 observations, a 3-action, reward, flag) then takes
 3.6 KB instead of 7.2 KB: 1e6 transitions are 3.6 GB rather than 7.2 GB.
 
-The next observation is stored explicitly rather than recovered from the
-following row.  Implicit storage would halve memory again, but the true next
-observation of a *truncated* transition (``info["final_obs"]``) is not the
-next row's observation (that is the new episode's first), and it arrives in
-a data-dependent subset of the environments, which a static-shape buffer
-cannot hold without either a second full-size array or dropping the
-bootstrap of truncated transitions -- the very bug the learners must avoid.
+Here the next observation is stored explicitly rather than recovered from
+the following row: the true next observation of a *truncated* transition
+(``info["final_obs"]``) is not the next row's observation (that is the new
+episode's first), and it arrives in a data-dependent subset of the
+environments.  Where the observation is a sliding window of rows (the paper
+preset), :mod:`jaxfrenet.agents.frame_replay` stores each step's new rows
+once instead, and rebuilds bit-identical batches at about a fifth of the bytes.
 
 **n-step transitions.**  :func:`nstep_push` keeps the last ``n`` steps of
 every environment in an :class:`NStepWindow` and turns the oldest into one
@@ -62,8 +62,8 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["ReplayBuffer", "Transition", "NStepWindow", "init", "add", "sample", "nstep_init",
-           "nstep_push", "sample_with_slots", "transition_example", "nbytes", "transition_nbytes", "check_memory",
-           "round_capacity", "as_float32", "DEFAULT_OBS_DTYPE", "OBS_DTYPES"]
+           "nstep_push", "nstep_boot", "sample_with_slots", "transition_example", "nbytes", "transition_nbytes",
+           "check_memory", "round_capacity", "as_float32", "DEFAULT_OBS_DTYPE", "OBS_DTYPES"]
 
 DEFAULT_OBS_DTYPE = "float16"
 OBS_DTYPES = {"float32": jnp.float32, "float16": jnp.float16, "bfloat16": jnp.bfloat16}
@@ -306,3 +306,16 @@ def nstep_push(window: NStepWindow, obs, action, reward, next_obs, terminated, d
         alive = alive & ~d
     out = Transition(at(window.obs, 0), at(window.action, 0), ret, boot_obs, discount)
     return window, out, count >= n
+
+
+def nstep_boot(window: NStepWindow) -> jax.Array:
+    """``[B]`` int32: for the transitions :func:`nstep_push` just returned, the steps from their
+    observation to the one whose ``next_obs`` they bootstrap from (``m - 1``: the window's first
+    episode end, else ``n - 1``)."""
+    n = window.done.shape[0]
+    boot = jnp.full(window.done.shape[1:], n - 1, jnp.int32)
+    oldest = window.count % n
+    for k in reversed(range(n - 1)):            # the earliest episode end wins
+        done = jax.lax.dynamic_index_in_dim(window.done, (oldest + k) % n, axis=0, keepdims=False)
+        boot = jnp.where(done, k, boot)
+    return boot

@@ -25,7 +25,9 @@ LEGACY_DEFAULTS = {
     "ddpg": {"critic_layer_norm": False,      # runs saved before the LayerNorm critic
              "bootstrap_at_goal": False,      # ... before the goal was bootstrapped
              "critic_input": "observation",   # ... before the critic_input option
-             "demo": "none"},                 # ... before the demo option
+             "demo": "none",                  # ... before the demo option
+             "obs_storage": "full"},          # ... before frame storage (a checkpoint's layout)
+    "dqn": {"obs_storage": "full"},
 }
 
 

@@ -237,6 +237,20 @@ class HighwayEnv(SingleEnvCalls):
         return (len(self.options.preset.obs_rows), self.options.preset.num_features)
 
     @property
+    def observation_window(self) -> tuple[int, int] | None:
+        """``(H, T)`` where the observation is a sliding window of ``H`` rows to which each step
+        appends ``T`` and a reset shows its first row ``H`` times (the paper preset), else ``None``.
+
+        The off-policy learners' replay stores each step's rows once there
+        (:mod:`jaxfrenet.agents.frame_replay`).
+        """
+        opts = self.options
+        rows = len(opts.preset.obs_rows)
+        if opts.ticks_per_step >= rows or opts.stored_rows != rows or opts.preset.obs_rows != tuple(range(rows)):
+            return None
+        return rows, opts.ticks_per_step
+
+    @property
     def observation_space(self) -> Space:
         return Space(self.observation_shape, jnp.float32, -1.0, 1.0)
 
