@@ -333,6 +333,13 @@ def learning_curve(page: Path = README) -> str:
         lines.append(f"The last chunk's policy: {last['success_rate']:.1%} (collisions {last['collision_rate']:.1%}; "
                      f"Speed {last['speed']:.0f} / Safety {last['safety']:.0f} / Comfort {last['comfort']:.0f}, "
                      f"Average {last['average']:.1f}).")
+    big, rb = s.get("largest_file"), s.get("replay")
+    if big and rb:
+        used = next(iter(rb.values()))
+        lines.append(f"Its largest file is `{big['name']}`, {big['bytes'] / 1e6:,.0f} MB (the run directory "
+                     f"{big['run_dir_bytes'] / 1e6:,.0f} MB): the replay stores {used['capacity']:,} transitions "
+                     f"as {used['layout']} at {used['bytes_per_transition']:,.0f} bytes each "
+                     f"({rb['full']['bytes_per_transition']:,.0f} in full).")
     if (d / "time_to_80.json").exists():
         t = json.loads((d / "time_to_80.json").read_text())
         lines.append(f"Training success (exploring) first passed 80 % after {t['env_steps']:,} environment steps, "
