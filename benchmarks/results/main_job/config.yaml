@@ -1,10 +1,11 @@
+# written by jaxfrenet 0.1.0, jax 0.10.2, jaxlib 0.10.2, numpy 2.4.6, python 3.11.7, backend cpu, machine x86_64, cpu AMD EPYC
 num_envs: 0
-total_timesteps: 1000000
+total_timesteps: 0
 seed: 0
 num_seeds: 1
 num_devices: 1
 distributed: false
-run_dir: /tmp/s15/runs/ddpg-s0
+run_dir: /tmp/main-job-gsad3wrt/run
 resume: ''
 chunk_updates: 391
 checkpoint_every_s: 60.0
@@ -14,7 +15,9 @@ validation_scenarios: 1000
 validations: 15
 select_by: auto
 tensorboard: true
-progress: true
+progress: false
+hang_after_s: 300.0
+sweep: {}
 env:
   preset: paper
   action_mode: auto
@@ -23,6 +26,8 @@ env:
   ticks_per_step: 0
   traffic_lane_changes: false
   observation_noise: auto
+  realism: ideal
+  tracking: auto
   params:
     dt: 0.1
     v_target: 13.89
@@ -67,16 +72,21 @@ env:
     traffic_max_decel: 9.0
     traffic_lane_change_duration: 3.0
     lateral_margin: 0.3
+    driver_spread: 0.0
+    cut_in_rate: 0.0
+    cut_in_gap_min: 3.0
+    cut_in_gap_max: 15.0
     ref_v0_min: 8.33
     ref_v0_max: 11.11
 algo:
-  total_timesteps: 3000000
+  total_timesteps: 1000000
   num_envs: 256
   gradient_steps: 4
   batch_size: 256
   buffer_size: 262144
   learning_starts: 25000
   obs_dtype: float16
+  obs_storage: auto
   max_replay_gib: 4.0
   num_seeds: 1
   gamma: 0.97
@@ -96,17 +106,18 @@ algo:
   twin_critics: false
   target_noise: 0.0
   target_noise_clip: 0.5
-  network: auto
-  conv_features: 16
-  ego_conv_features: 4
-  conv_kernel: 0
-  conv_stride: 0
-  conv_hidden:
-  - 64
-  conv_activation: relu
-  mlp_hidden:
-  - 256
-  mlp_activation: relu
+  encoder:
+    network: auto
+    conv_features: 16
+    ego_conv_features: 4
+    conv_kernel: 0
+    conv_stride: 0
+    conv_hidden:
+    - 64
+    conv_activation: relu
+    mlp_hidden:
+    - 256
+    mlp_activation: relu
   actor_hidden:
   - 64
   - 64
