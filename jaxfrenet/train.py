@@ -22,7 +22,8 @@ uninterrupted one.  Ctrl-C (or SIGTERM, as a cluster scheduler sends it) writes 
 checkpoint after the chunk in flight and exits with status 130 (143 for SIGTERM).
 Bad input exits with status 2 and one line on stderr; non-finite parameters stop the run
 (status 3, one line) without saving them; a chunk that hangs with the process idle ends it
-(status 124, one line naming the resume command; ``hang_after_s``).
+(status 124, one line naming the resume command; ``hang_after_s``), and ``supervise=true``
+restarts it from its last checkpoint by itself.
 """
 from __future__ import annotations
 
@@ -43,6 +44,7 @@ from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
+from jaxfrenet.training import supervisor
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
 from jaxfrenet.training.summary import finish, one_line
@@ -51,7 +53,7 @@ from jaxfrenet.training.validation import Evaluator
 __all__ = ["main", "run", "train", "resolve"]
 
 # Keys that may change when resuming (they do not change what is computed).
-RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume", "hang_after_s")
+RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume", "hang_after_s", "supervise")
 STEPS_PER_CHUNK = 100_000
 
 
@@ -279,7 +281,17 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m jaxfrenet.train``: the exit status (0; 2 bad input; 3 diverged; 124 hung; 128 + signal)."""
-    return commands.run(argv, C.help_text, _main, needs_args=False)
+    return commands.run(argv, C.help_text, _supervised, needs_args=False)
+
+
+def _supervised(args: list[str]) -> int:
+    """``supervise=true``: the training runs in a child process that a hang restarts
+    (:mod:`jaxfrenet.training.supervisor`); otherwise it runs here."""
+    if not supervisor.is_child():
+        cfg, resuming = resolve(args)
+        if cfg.supervise:
+            return supervisor.supervise(args, cfg.run_dir, resuming, RESUMABLE_OVERRIDES)
+    return _main(args)
 
 
 def _main(args: list[str]) -> int:

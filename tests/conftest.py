@@ -49,8 +49,7 @@ def optional_extra(module: str, extra: str, *, skip: bool = False):
 # ``pytest -n 2`` neither worker is left with one of them at the end while the
 # other idles (longest-first scheduling).
 _LONGEST_FIRST = (
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",     # 172
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[03",     # 159
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",     # 172 + 159 - DDPG's run (02+03)
     "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 64 (01)
     "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 51
     "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",      # 45

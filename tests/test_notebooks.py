@@ -1,11 +1,10 @@
 """The notebooks run top to bottom (JAXFRENET_NOTEBOOK_BUDGET=smoke); a failing cell fails the test.
 
-Each runs as its own test, in its own kernel and temporary working directory
-(so the runs and figures it writes stay out of the checkout, and pytest-xdist
-can spread the three over its workers).  Notebook 03 therefore trains its own
-smoke-budget DDPG run instead of reusing notebook 02's, which it does for a
-user who runs them in order.  The committed outputs come from the full
-budget (see notebooks/README.md).
+Each runs in its own kernel, in a temporary working directory (so the runs
+and figures it writes stay out of the checkout).  Notebooks 02 and 03 run in
+order in one directory, as a user runs them: 03 reuses the DDPG run 02
+trained, and does not train its own.  The committed outputs come from the
+full budget (see notebooks/README.md).
 """
 from pathlib import Path
 
@@ -32,14 +31,20 @@ def test_the_three_notebooks_are_there_with_their_committed_pictures():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_each_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
+@pytest.mark.parametrize("stems", [("01_quickstart",), ("02_train_and_compare", "03_case_studies")],
+                         ids=lambda stems: "+".join(stems))
+def test_each_notebook_runs_top_to_bottom(stems, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFRENET_NOTEBOOK_BUDGET", "smoke")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    book = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(book, timeout=900, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()              # raises CellExecutionError naming the notebook's failing cell
-    assert all(c.get("execution_count") for c in book.cells if c.cell_type == "code"), path.name
-    images = [o for o in _outputs(book) if {"image/png", "image/gif"} & set(o.get("data", {}))]
-    assert images, f"{path.name} drew no figure"
+    for stem in stems:
+        path = next(p for p in NOTEBOOKS if p.stem == stem)
+        book = nbformat.read(path, as_version=4)
+        client = nbclient.NotebookClient(book, timeout=900, kernel_name="python3",
+                                         resources={"metadata": {"path": str(tmp_path)}})
+        client.execute()          # raises CellExecutionError naming the notebook's failing cell
+        assert all(c.get("execution_count") for c in book.cells if c.cell_type == "code"), path.name
+        images = [o for o in _outputs(book) if {"image/png", "image/gif"} & set(o.get("data", {}))]
+        assert images, f"{path.name} drew no figure"
+        if stem == "03_case_studies":       # it reused 02's run
+            printed = "".join(o.get("text", "") for o in _outputs(book) if o.get("output_type") == "stream")
+            assert "using runs/ddpg-smoke" in printed, printed[-2000:]

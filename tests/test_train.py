@@ -249,6 +249,7 @@ def _assert_same_run(a, b):
     assert summary(a) == summary(b) and summary(a)["by"] == "validation average"
 
 
+@pytest.mark.xdist_group("uninterrupted")     # one worker trains the fixture's run
 @pytest.mark.slow
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
 def test_resume_after_ctrl_c_or_sigterm_reproduces_the_uninterrupted_run(uninterrupted, tmp_path, signum, status):
@@ -290,6 +291,7 @@ def _tensorboard_scalars(run):
     return scalars
 
 
+@pytest.mark.xdist_group("uninterrupted")     # one worker trains the fixture's run
 @pytest.mark.slow
 def test_resume_after_sigkill_between_checkpoints_reproduces_the_run(uninterrupted, tmp_path):
     """Also with TensorBoard on: the resumed run's events hold each step once, as metrics.csv."""
@@ -360,6 +362,45 @@ def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     assert len((run / "metrics.csv").read_text().splitlines()) == 2        # the chunk that diverged is logged
 
 
+# Loaded by the supervised child processes of the test below (through PYTHONPATH): the child's second
+# chunk sits idle until the watchdog ends it, once (the marker file), as the XLA-CPU deadlock would.
+_STALL_ONCE = """
+import os
+_marker = os.environ.get("JAXFRENET_TEST_STALL_ONCE")
+if _marker and os.environ.get("JAXFRENET_SUPERVISED") == "1":
+    import time
+    from jaxfrenet.training import safety
+    _end_chunk = safety.Watchdog.end_chunk
+
+    def _stalling_end_chunk(self):
+        if len(self.durations) == 1 and not os.path.exists(_marker):
+            open(_marker, "w").close()
+            time.sleep(600)
+        _end_chunk(self)
+
+    safety.Watchdog.end_chunk = _stalling_end_chunk
+"""
+
+
+@pytest.mark.xdist_group("uninterrupted")     # one worker trains the fixture's run
+@pytest.mark.slow
+def test_supervise_restarts_a_hung_run_from_its_last_checkpoint(uninterrupted, tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_STALL_ONCE)
+    env = _env()
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(site), env.get("PYTHONPATH", "")) if p)
+    env["JAXFRENET_TEST_STALL_ONCE"] = str(tmp_path / "stalled")
+    run = tmp_path / "supervised"
+    out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *RESUME_ARGS, "supervise=true", "hang_after_s=2",
+                          f"run_dir={run}"], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert (tmp_path / "stalled").exists(), out.stderr[-3000:]
+    assert "error: hang: " in out.stderr and "supervise: restart 1 of 3 from ckpt-000001.jfc" in out.stderr
+    _assert_same_run(uninterrupted, run)        # the hung chunk replayed: as if it never hung
+
+
+@pytest.mark.xdist_group("uninterrupted")     # one worker trains the fixture's run
 @pytest.mark.slow
 def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupted, tmp_path):
     import shutil
@@ -379,6 +420,7 @@ def test_a_corrupt_checkpoint_is_named_and_never_silently_restarted(uninterrupte
         R.load_checkpoint(last, None)
 
 
+@pytest.mark.xdist_group("uninterrupted")     # one worker trains the fixture's run
 @pytest.mark.slow
 def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted):
     out = train([*RESUME_ARGS, f"run_dir={uninterrupted}"])

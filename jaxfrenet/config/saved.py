@@ -100,7 +100,8 @@ def from_saved(saved: DictConfig, overrides: list[str] = ()) -> DictConfig:
 
 # Keys that say where and how a run is kept, not what it learns.
 _BOOKKEEPING = ("seed", "num_seeds", "run_dir", "resume", "progress", "tensorboard", "checkpoint_every_s",
-                "keep_checkpoints", "num_devices", "distributed", "chunk_updates", "hang_after_s")
+                "keep_checkpoints", "num_devices", "distributed", "chunk_updates", "hang_after_s",
+                "supervise")
 
 
 def command_line(cfg: DictConfig) -> str:
