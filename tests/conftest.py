@@ -59,7 +59,7 @@ _LONGEST_FIRST = (
     "tests/test_env.py::test_vmapped_single_env_calls_run_the_batched_program",  # 2 x 60
     "tests/test_env.py::test_vmap_with_a_shared_key",                        # 100
     "tests/test_gymnax.py::test_purejaxrl_style_ppo",                        # 42
-    "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps_with_1024_envs",  # 24 + 21
+    "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps",          # 24 + 21 + 26
     "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 23
     "tests/test_render.py::test_case_study_comparison_draws_every_agent",    # 16
     "tests/test_render.py::test_animation_writes_one_frame_per_step",        # 13

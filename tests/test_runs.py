@@ -100,6 +100,7 @@ _WRITER = textwrap.dedent("""
     from test_runs import _state, _assert_is_state
 
     run_dir, keep = Path(sys.argv[1]), 2
+    sys.stdin.readline()              # started ahead of its turn (imports done): wait for the previous kill
     stale = len(list(run_dir.glob("checkpoints/*.tmp")))
     with RunDirLock(run_dir):
         left = len(list(run_dir.glob("checkpoints/*.tmp")))
@@ -142,9 +143,14 @@ def _assert_is_state(state, k: int):
 def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_last_checkpoint(tmp_path, tries):
     rng = random.Random(27)                        # the kill delays are reproducible
     run_dir, last_saved, stale = tmp_path / "run", -1, 0
+    spawn = lambda: subprocess.Popen([sys.executable, "-c", _WRITER, str(run_dir), str(Path(__file__).parent)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    following = spawn()
     for t in range(tries):
-        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(run_dir), str(Path(__file__).parent)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # Each writer imports while the one before it runs, and starts once that one is dead.
+        proc, following = following, (spawn() if t + 1 < tries else None)
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
         ready = proc.stdout.readline().split()
         assert ready[:1] == ["ready"], (ready, proc.stderr.read() if proc.poll() is not None else "")
         # The writer resumed from the last complete checkpoint and the killed writer's temporaries are gone.
@@ -186,13 +192,15 @@ FIXTURES = Path(__file__).parent / "fixtures" / "runs"
 # each reviewed: today's default does what the old version did.  A field added since, with neither a
 # legacy default nor a place here, fails the test below.
 PREDATED_WITH_TODAYS_DEFAULT = {
-    "425d4b9": set(),
+    "425d4b9": {"supervise"},     # off: the run trains in its own process, as then
     "8216f6c": {
         # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
         "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
         "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
         # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
         "select_by", "validations", "hang_after_s",
+        # Off: the run trains in its own process, as then.
+        "supervise",
         # PPO's option defaults to off, the old rollout.
         "algo.bootstrap_at_goal",
         # DDPG's: read only with a demonstrator or the state critic, which the legacy demo=none and
