@@ -285,9 +285,20 @@ def build(cfg, mesh=None):
 
 
 def make_learner(spec, acfg, env, env_params):
-    """``spec.make_learner`` on ``env``, given the demonstrator ``acfg.demo`` names (DDPG's)."""
+    """``spec.make_learner`` on ``env``, given the demonstrator ``acfg.demo`` names (DDPG's).
+
+    A learner refuses a config it cannot build on ``env`` with a ``ValueError`` naming the field
+    (``obs_storage=frames`` on an env without a window observation, a replay over
+    ``max_replay_gib``): that is the user's, a :class:`~jaxfrenet.config.ConfigError`.  Building
+    traces nothing, so no error of the learner's code is mistaken for one.
+    """
     demo = demonstrator(acfg, env, env_params)
-    return spec.make_learner(acfg, env, env_params, *(() if demo is None else (demo,)))
+    try:
+        return spec.make_learner(acfg, env, env_params, *(() if demo is None else (demo,)))
+    except C.ConfigError:
+        raise
+    except ValueError as e:
+        raise C.ConfigError(f"bad algo setting: {e}") from None
 
 
 def demonstrator(acfg, env, env_params):

@@ -79,6 +79,11 @@ def test_help_lists_every_key_with_its_default():
     (["env.params.max_steps=-5"], "bad env.params.max_steps: must be >= 1, got -5"),
     (["seed=4294967301"], "must lie in [0, 2**32)"),
     (["total_timesteps=3000000000"], "overflow the learners' int32 step counters"),
+    (["run_dir=${oc.env:JAXFRENET_UNSET_VARIABLE}"], "cannot resolve run_dir"),
+    # Refused by the learner while it is built: the user's setting all the same.
+    (["env.preset=reference", "algo.obs_storage=frames", "num_envs=8"],
+     "bad algo setting: obs_storage='frames' needs an env whose observation is a sliding window"),
+    (["algo.buffer_size=100000000", "num_envs=8"], "bad algo setting: replay memory estimate 63.5"),
 ])
 def test_bad_input_exits_2_with_one_clear_line(args, expected):
     assert_one_line_error(train(args), expected)

@@ -113,6 +113,11 @@ def parse(args: list[str]) -> DictConfig:
             raise ConfigError(f"bad value {v!r} for {k}: expected {kind} like {current!r}") from e
         except OmegaConfBaseException as e:
             raise ConfigError(f"bad override {k}={v}: {str(e).splitlines()[0]}") from e
+    try:
+        OmegaConf.resolve(cfg)         # ${...} interpolations now, while the key they are in can be named
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"cannot resolve {getattr(e, 'full_key', None) or 'an interpolation'}: "
+                          f"{str(e).splitlines()[0]}") from None
     check_ranges(cfg)
     if sweeps:
         cfg.sweep = _parse_sweep(cfg, sweeps)
