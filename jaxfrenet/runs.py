@@ -183,9 +183,13 @@ def load_checkpoint(path, template):
 
 
 def list_checkpoints(run_dir) -> list[Path]:
-    """The periodic checkpoints of a run, oldest first."""
+    """The periodic checkpoints of a run (``ckpt-<chunk>.jfc``), oldest first.
+
+    Other files there (a user's ``ckpt-final.jfc``, say) are not the run's and are left alone.
+    """
     d = Path(run_dir) / "checkpoints"
-    return sorted(d.glob("ckpt-*.jfc"), key=lambda p: int(p.stem.split("-")[1])) if d.exists() else []
+    ours = [p for p in d.glob("ckpt-*.jfc") if p.stem[5:].isdigit()] if d.exists() else []
+    return sorted(ours, key=lambda p: int(p.stem[5:]))
 
 
 def latest_checkpoint(run_dir) -> Path | None:

@@ -242,3 +242,13 @@ def test_a_run_dir_of_an_earlier_format_loads_with_its_config_and_acts_as_it_did
     got = np.asarray(policy(None, jnp.asarray(obs), jax.random.key(0)))
     assert got.dtype == want.dtype and got.shape == want.shape
     np.testing.assert_array_equal(got, want)          # bit-identical: the same parameters, the same network
+
+
+def test_the_periodic_checkpoints_are_ckpt_and_a_chunk_number_in_order(tmp_path):
+    d = tmp_path / "checkpoints"
+    d.mkdir()
+    for name in ("ckpt-000010.jfc", "ckpt-000002.jfc", "ckpt-final.jfc", "ckpt-.jfc", "best.jfc"):
+        (d / name).write_bytes(b"")
+    assert [p.name for p in R.list_checkpoints(tmp_path)] == ["ckpt-000002.jfc", "ckpt-000010.jfc"]
+    assert R.latest_checkpoint(tmp_path).name == "ckpt-000010.jfc"
+    assert R.list_checkpoints(tmp_path / "none") == [] and R.latest_checkpoint(tmp_path / "none") is None
