@@ -191,22 +191,25 @@ FIXTURES = Path(__file__).parent / "fixtures" / "runs"
 # Fields of today's schema that a fixture's config.yaml predates and that have no LEGACY_DEFAULTS entry,
 # each reviewed: today's default does what the old version did.  A field added since, with neither a
 # legacy default nor a place here, fails the test below.
+_BEFORE_VALIDATION = {
+    # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
+    "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
+    "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
+    # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
+    "select_by", "validations", "hang_after_s",
+    # Off: the run trains in its own process, as then.
+    "supervise",
+    # PPO's option defaults to off, the old rollout.
+    "algo.bootstrap_at_goal",
+    # DDPG's: read only with a demonstrator or the state critic, which the legacy demo=none and
+    # critic_input=observation turn off.
+    "algo.bc_weight", "algo.demo_fraction", "algo.state_critic_hidden",
+}
 PREDATED_WITH_TODAYS_DEFAULT = {
+    # Also before DDPG's critic_layer_norm and bootstrap_at_goal, which LEGACY_DEFAULTS turn off.
+    "15c7e8b": _BEFORE_VALIDATION,
     "425d4b9": {"supervise"},     # off: the run trains in its own process, as then
-    "8216f6c": {
-        # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
-        "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
-        "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
-        # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
-        "select_by", "validations", "hang_after_s",
-        # Off: the run trains in its own process, as then.
-        "supervise",
-        # PPO's option defaults to off, the old rollout.
-        "algo.bootstrap_at_goal",
-        # DDPG's: read only with a demonstrator or the state critic, which the legacy demo=none and
-        # critic_input=observation turn off.
-        "algo.bc_weight", "algo.demo_fraction", "algo.state_critic_hidden",
-    },
+    "8216f6c": _BEFORE_VALIDATION,
 }
 
 
