@@ -82,7 +82,7 @@ def throughput() -> str:
         out.append(f"\nhighway-env's `{fast['env']}` steps {_fmt(fast['steps_per_s'], ',.1f')} times a second in one "
                    f"process on {_cpu(hw['machine']['cpu'])}: the paper preset at {best['num_envs']} envs is "
                    f"{_fmt(best['steps_per_s'] / fast['steps_per_s'])}x faster.")
-    out += [f"\n{line}" for line in (peers_summary(), roofline_summary()) if line]
+    out += [f"\n{line}" for line in (peers_summary(), roofline_summary(), main_job_summary()) if line]
     return "\n".join(out) + "\n"
 
 
@@ -298,6 +298,21 @@ def section() -> str:
                            f"{ma(r, 'training_ma100_best')} | {ma(r, 'training_ma100_best_last')} | {paper} |")
             out.append("")
     return "\n".join(out).rstrip() + "\n"
+
+
+def main_job_summary() -> str:
+    """One line on the main job's wall-clock and largest file (``results/main_job/``)."""
+    path = RESULTS / "main_job" / "summary.json"
+    if not path.exists():
+        return ""
+    s = json.loads(path.read_text())
+    if "wall_clock_s" not in s or "largest_file" not in s:
+        return ""
+    return (f"The main job (`python -m benchmarks.main_job`): `{s['command']}` took {s['wall_clock_s'] / 60:.1f} min "
+            f"in all on {_cpu(s['machine']['cpu'])} ({s['env_steps']:,} env steps at {s['steps_per_s']:,.0f} a second "
+            f"with learning, compilation, validation and the final evaluation included); its largest file, a "
+            f"checkpoint with the replay, is {s['largest_file']['bytes'] / 1e6:,.0f} MB "
+            f"([the main job](docs/performance.md#the-main-job)).")
 
 
 def learning_curve(page: Path = README) -> str:
