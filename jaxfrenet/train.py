@@ -46,7 +46,15 @@ from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
 from jaxfrenet.training import supervisor
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
-from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
+from jaxfrenet.training.safety import (
+    Diverged,
+    Interrupt,
+    RunDirLock,
+    Watchdog,
+    end_hung_run,
+    finite_per_seed,
+    nonfinite_losses,
+)
 from jaxfrenet.training.summary import finish, one_line
 from jaxfrenet.training.validation import Evaluator
 
@@ -212,6 +220,15 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
             row.update(sweep.metric_columns(metrics, skip=("episodes", "env_steps", *EPISODE_COLUMNS)))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
         finite = np.asarray(finite_fn(state))
+        losses = nonfinite_losses(metrics)
+        if finite.all() and losses:
+            log.add(row)
+            log.close()
+            last = R.latest_checkpoint(run_dir)
+            raise Diverged(
+                f"non-finite {', '.join(losses)} in chunk {c + 1}: the run stopped without saving its state; "
+                f"its last good checkpoint is {last.name if last else 'none'} and best.jfc is unchanged. "
+                f"Lower the learning rate or clip gradients, and start a new run")
         if not finite.all():
             log.add(row)
             log.close()

@@ -367,6 +367,17 @@ def test_non_finite_parameters_stop_the_run_without_saving_them(tmp_path):
     assert len((run / "metrics.csv").read_text().splitlines()) == 2        # the chunk that diverged is logged
 
 
+def test_non_finite_losses_count_only_where_the_learner_learned():
+    from jaxfrenet.training.safety import nonfinite_losses
+    nan = float("nan")
+    warm = {"critic_loss": [[nan], [nan], [1.0]], "actor_loss": [[nan], [nan], [2.0]], "grad_steps": [[0], [0], [4]],
+            "episode_return": [[nan], [nan], [nan]]}
+    assert nonfinite_losses(warm) == []                       # NaN before learning_starts, and not a loss
+    warm["critic_loss"][2] = [float("inf")]
+    assert nonfinite_losses(warm) == ["critic_loss"]
+    assert nonfinite_losses({"value_loss": [[0.5, nan]], "policy_loss": [[0.1, 0.2]]}) == ["value_loss"]
+
+
 # Loaded by the supervised child processes of the test below (through PYTHONPATH): the child's second
 # chunk sits idle until the watchdog ends it, once (the marker file), as the XLA-CPU deadlock would.
 _STALL_ONCE = """

@@ -3,7 +3,8 @@
 * :class:`Interrupt` turns SIGINT / SIGTERM into a flag the loop checks between chunks;
 * :class:`Watchdog` ends a run whose chunk stalls with the process idle (the XLA-CPU deadlock,
   ``docs/known-issues.md``) through :func:`end_hung_run`, with status :data:`HANG_STATUS`;
-* :func:`finite_per_seed` finds non-finite parameters, which stop the run with :class:`Diverged`;
+* :func:`finite_per_seed` finds non-finite parameters, and :func:`nonfinite_losses` non-finite
+  losses once learning has started; either stops the run with :class:`Diverged`;
 * :class:`RunDirLock` keeps a second run or resume out of a run directory in use.
 """
 from __future__ import annotations
@@ -20,11 +21,13 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 
-__all__ = ["HANG_STATUS", "Interrupt", "Watchdog", "end_hung_run", "Diverged", "finite_per_seed", "RunDirLock"]
+__all__ = ["HANG_STATUS", "Interrupt", "Watchdog", "end_hung_run", "Diverged", "finite_per_seed", "nonfinite_losses",
+           "RunDirLock"]
 
 HANG_STATUS = 124              # the exit status of a run the watchdog ended
 
@@ -134,6 +137,19 @@ def finite_per_seed(state) -> jax.Array:
             seed_ok = jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1)
             ok = seed_ok if ok is None else ok & seed_ok
     return ok
+
+
+def nonfinite_losses(metrics: dict) -> list[str]:
+    """The loss metrics (keys with ``loss`` in them) of a chunk that are non-finite where it learned.
+
+    ``metrics``: the chunk's per-update values on the host (``[updates, seeds]``).  An
+    off-policy learner reports NaN losses before ``learning_starts`` and counts its
+    ``grad_steps``; an update with none is skipped.  Learners without ``grad_steps`` learn
+    in every update.
+    """
+    learned = np.asarray(metrics["grad_steps"]) > 0 if "grad_steps" in metrics else True
+    return [k for k, v in metrics.items()
+            if "loss" in k and not np.isfinite(np.where(learned, np.asarray(v, np.float64), 0.0)).all()]
 
 
 class RunDirLock:
