@@ -39,10 +39,14 @@ TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
 
 def _env():
-    """The subprocess's environment: the session's compilation cache (inherited), every program cached."""
+    """The subprocess's environment: the session's compilation cache (inherited), every program cached,
+    and unoptimised LLVM code (``--xla_backend_optimization_level=0``): compiling is nearly all of
+    these tiny runs' time, and it takes about a third less CPU.  Every comparison here is between
+    runs made with the same flags."""
     env = dict(os.environ)
     env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1",
+               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
     return env
 
 
