@@ -17,6 +17,7 @@ import numpy as np
 
 from jaxfrenet import metrics as M
 from jaxfrenet.env.scenarios import TEST_SET_SIZE, scenario_set_key
+from jaxfrenet.multihost import to_host
 
 __all__ = ["EVAL_SEED", "RANDOM_SETS", "scenario_set", "test_set", "development_set", "validation_set",
            "evaluate_policy", "make_evaluator", "summarise"]
@@ -83,7 +84,7 @@ def evaluate_policy(env, params, policy: Callable, state=None, num_scenarios: in
     steps = int(params.max_steps) if max_steps is None else int(max_steps)
     key = jax.random.key(EVAL_SEED) if key is None else key
     out = _episodes(state, obs, key, params, metric_params, env=env, policy=policy, steps=steps, num=num)
-    return {k: np.asarray(v) for k, v in out.items()}
+    return {k: np.asarray(v) for k, v in to_host(out).items()}
 
 
 def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None,
@@ -116,7 +117,7 @@ def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None
     def scores(agent, state, obs, key=None, params=None):
         key = jax.random.key(EVAL_SEED) if key is None else key
         out = run(agent, state, obs, key) if params is None else run_with(agent, state, obs, key, params)
-        return {k: np.asarray(v) for k, v in out.items()}
+        return {k: np.asarray(v) for k, v in to_host(out).items()}
 
     return scores
 

@@ -95,8 +95,8 @@ class EpisodeLog:
     env (DQN, DDPG): an on-policy update ends thousands of episodes at once.
     """
 
-    def __init__(self, run_dir: Path, resume_chunk: int | None, num_seeds: int):
-        self.path = run_dir / "episodes.npz"
+    def __init__(self, run_dir: Path, resume_chunk: int | None, num_seeds: int, write: bool = True):
+        self.path, self.write = run_dir / "episodes.npz", write      # write: False on processes other than 0
         self.chunk = np.zeros((0,), np.int32)
         self.episodes = np.zeros((0, num_seeds), np.float64)
         self.return_sum = np.zeros((0, num_seeds), np.float64)
@@ -118,6 +118,8 @@ class EpisodeLog:
         self.chunk = np.concatenate([self.chunk, np.full(len(n), chunk, np.int32)])
         self.episodes = np.concatenate([self.episodes, n])
         self.return_sum = np.concatenate([self.return_sum, np.where(n > 0, ret * n, 0.0)])
+        if not self.write:
+            return
         buf = io.BytesIO()
         np.savez(buf, chunk=self.chunk, episodes=self.episodes, return_sum=self.return_sum)
         R.atomic_write(self.path, buf.getvalue())
@@ -143,10 +145,14 @@ def _cell(row: dict, key: str) -> float:
 
 
 class MetricsLog:
-    """metrics.csv (rewound to the checkpoint on resume), TensorBoard, the learning curve."""
+    """metrics.csv (rewound to the checkpoint on resume), TensorBoard, the learning curve.
 
-    def __init__(self, run_dir: Path, num_seeds: int, resume_chunk: int | None, tensorboard: bool, sweep=None):
-        self.path = run_dir / "metrics.csv"
+    With ``write=False`` (processes other than 0 of a multi-host run) it keeps the rows and writes nothing.
+    """
+
+    def __init__(self, run_dir: Path, num_seeds: int, resume_chunk: int | None, tensorboard: bool, sweep=None,
+                 write: bool = True):
+        self.path, self.write = run_dir / "metrics.csv", write
         self.num_seeds = num_seeds
         self.sweep = sweep                 # a sweep's per-member lists become per-configuration columns
         self.rows: list[dict] = []
@@ -156,7 +162,7 @@ class MetricsLog:
         self.fields: list[str] | None = list(self.rows[0].keys()) if self.rows else None
         self._rewrite()
         self.tb = None
-        if tensorboard:
+        if tensorboard and write:
             if not HAS_TENSORBOARD:
                 print("tensorboard=true, but tensorboardX is not installed: no events are written "
                       "(pip install 'jaxfrenet[tensorboard]', or tensorboard=false)", file=sys.stderr)
@@ -170,7 +176,7 @@ class MetricsLog:
                     self._log_scalars(row)
 
     def _rewrite(self):
-        if self.fields is None:
+        if self.fields is None or not self.write:
             return
         lines = [",".join(self.fields)] + [",".join(str(r[k]) for k in self.fields) for r in self.rows]
         R.atomic_write(self.path, "\n".join(lines) + "\n")
@@ -227,7 +233,7 @@ class MetricsLog:
             from matplotlib.figure import Figure
         except ImportError:
             return None
-        if not self.rows:
+        if not self.rows or not self.write:
             return None
         steps = np.asarray([float(r["env_steps"]) for r in self.rows])
         fig = Figure(figsize=(10, 3.4))

@@ -14,7 +14,7 @@ __all__ = ["finish", "one_line"]
 
 
 def finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validation_s, run_dir, num_chunks,
-           training_ma=None, sweep=None) -> dict:
+           training_ma=None, sweep=None, write: bool = True) -> dict:
     """Writes ``summary.json`` (scoring the handed-on policy on the development set), the learning
     curve and the ``runs.jsonl`` line; returns the summary.
 
@@ -22,7 +22,8 @@ def finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validat
     :class:`~jaxfrenet.training.runlog.MetricsLog`; ``evaluator``: its
     :class:`~jaxfrenet.training.validation.Evaluator`; ``training_ma``: ``training_ma100``
     (:meth:`~jaxfrenet.training.runlog.EpisodeLog.moving_average`) or None; ``sweep``: the
-    :class:`~jaxfrenet.sweep.Sweep` of a sweep run.
+    :class:`~jaxfrenet.sweep.Sweep` of a sweep run; ``write``: False on processes other than 0 of a
+    multi-host run, which score the policies with process 0 (the scores are collectives) and write nothing.
     """
     last = log.rows[-1] if log.rows else {}
     steps = int(float(last.get("env_steps", 0)))
@@ -62,6 +63,8 @@ def finish(cfg, env, acfg, evaluator, state, best, log, wall, compile_s, validat
             "best_jfc": f"one chunk for every member: the best by {evaluator.criterion}, averaged over all "
                         f"{sweep.num_members} members",
             "ranked_by": sweep.ranked_by(table), "table": table}
+    if not write:
+        return summary
     R.atomic_write(run_dir / "summary.json", json.dumps(summary, indent=1))
     title = f"{cfg.algo_name} on {cfg.env.preset} ({cfg.num_seeds} seed(s)"
     title += f" x {sweep.num_configs} configurations, band: lowest to highest seed)" if sweep else ")"
