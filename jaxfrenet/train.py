@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import os
 import signal
 import sys
 import time
@@ -36,19 +37,22 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jax._src import xla_bridge
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
 from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
+from jaxfrenet.multihost import to_host
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import Diverged, Interrupt, RunDirLock, Watchdog, end_hung_run, finite_per_seed
 from jaxfrenet.training.summary import finish, one_line
 from jaxfrenet.training.validation import Evaluator
 
-__all__ = ["main", "run", "train", "resolve"]
+__all__ = ["main", "run", "train", "resolve", "start", "wants_distributed", "start_distributed"]
 
 # Keys that may change when resuming (they do not change what is computed).
 RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume", "hang_after_s")
@@ -93,8 +97,71 @@ def run(overrides=(), out=sys.stdout) -> dict:
     Takes the command's ``key=value`` overrides (``resume=<run_dir>`` included);
     raises :class:`~jaxfrenet.config.ConfigError` on bad input.
     """
-    cfg, resuming = resolve(list(overrides))
+    cfg, resuming = start(list(overrides))
     return train(cfg, resuming, out)
+
+
+def start(args: list[str]):
+    """:func:`resolve`, after starting ``jax.distributed`` where the config asks for it (``distributed``).
+
+    ``jax.distributed.initialize()`` must run before anything touches a JAX backend, and
+    building the config's schema does (it builds an env for its defaults), so ``distributed``
+    is read first from the command line or, for ``resume=<dir>``, from the saved config.yaml
+    (:func:`wants_distributed`).
+    """
+    distributed = wants_distributed(args)
+    if distributed:
+        start_distributed()
+    cfg, resuming = resolve(args)
+    if bool(cfg.distributed) != distributed:   # the two readings of one config disagree: our bug
+        raise RuntimeError(f"distributed read as {distributed} before the config was resolved, "
+                           f"{cfg.distributed} after")
+    return cfg, resuming
+
+
+def wants_distributed(args: list[str]) -> bool:
+    """``distributed`` of the config ``args`` resolve to, read without touching a JAX backend.
+
+    Where it cannot be read (a bad value, a missing config.yaml) it is False, and
+    :func:`resolve` then reports the mistake.
+    """
+    overrides = dict(a.split("=", 1) for a in args if "=" in a)
+    node = OmegaConf.structured(C.TrainConfig)     # the run's own keys, typed, without the env and learner
+    try:
+        if overrides.get("resume"):
+            saved = OmegaConf.load(Path(overrides["resume"]) / "config.yaml")
+            return bool(OmegaConf.merge(node, {"distributed": saved.get("distributed", False)}).distributed)
+        return bool(OmegaConf.merge(node, OmegaConf.from_dotlist(
+            [f"distributed={overrides['distributed']}"] if "distributed" in overrides else [])).distributed)
+    except (OSError, ValueError, AttributeError, OmegaConfBaseException):
+        return False
+
+
+def start_distributed():
+    """``jax.distributed.initialize()``, once per process: one process per host, the same command everywhere.
+
+    A cluster manager (SLURM, Open MPI, Kubernetes, Cloud TPU) is detected by jax; elsewhere
+    ``JAX_COORDINATOR_ADDRESS`` (``host:port`` of process 0), ``JAX_NUM_PROCESSES`` and
+    ``JAX_PROCESS_ID`` name the processes.
+    """
+    if jax.distributed.is_initialized():
+        return
+    if xla_bridge.backends_are_initialized():
+        raise C.ConfigError("distributed=true: JAX is already in use in this process, and jax.distributed must "
+                            "start first: call jax.distributed.initialize() before any JAX computation")
+    numbers = {}
+    for var, arg in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
+        text = os.environ.get(var, "").strip()
+        if text:
+            if not text.isdigit():
+                raise C.ConfigError(f"bad value {text!r} for the environment variable {var}: expected an integer >= 0")
+            numbers[arg] = int(text)
+    try:
+        jax.distributed.initialize(**numbers)
+    except ValueError as e:                        # jax names what it could not find (address, count, id)
+        raise C.ConfigError(f"distributed=true: cannot start jax.distributed ({e}); without a cluster manager "
+                            "set JAX_COORDINATOR_ADDRESS=<host:port of process 0>, JAX_NUM_PROCESSES and "
+                            "JAX_PROCESS_ID on every process") from None
 
 
 def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
@@ -110,6 +177,9 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
 
 def _train(cfg, resuming, out, stop, watchdog) -> dict:
     run_dir = Path(cfg.run_dir)
+    # Multi-host: every process computes (and takes part in every collective), process 0 writes
+    # the run dir, which the processes share (a resume reads it on every host).
+    writer = jax.process_index() == 0
     mesh = C.make_mesh(cfg)
     env, params, spec, acfg, learner = R.build(cfg, mesh)
     num_updates = learner.num_updates
@@ -152,8 +222,9 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
                                 "or choose another run_dir")
         with guard():
             state = init(keys)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        R.atomic_write(run_dir / "config.yaml", R.software_comment() + OmegaConf.to_yaml(cfg))
+        if writer:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            R.atomic_write(run_dir / "config.yaml", R.software_comment() + OmegaConf.to_yaml(cfg))
 
     def run_chunk(state, n):
         return jax.lax.scan(lambda s, _: update_all(s), state, None, length=n)
@@ -172,8 +243,8 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     with guard():
         chunk_fn(chunk)
     compile_s = time.perf_counter() - t0
-    log = MetricsLog(run_dir, members, start_chunk if resuming else None, cfg.tensorboard, sweep)
-    episode_log = EpisodeLog(run_dir, start_chunk if resuming else None, members)
+    log = MetricsLog(run_dir, members, start_chunk if resuming else None, cfg.tensorboard, sweep, write=writer)
+    episode_log = EpisodeLog(run_dir, start_chunk if resuming else None, members, write=writer)
     steps_total = num_updates * learner.steps_per_update
     bar = None
     if cfg.progress:
@@ -187,9 +258,10 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     def checkpoint(c, wall):
         meta = {"chunk": c, "update": min(c * chunk, num_updates), "wall_s": wall, "best": best,
                 "algo": cfg.algo_name, "env_steps": min(c * chunk, num_updates) * learner.steps_per_update}
-        R.save_checkpoint(ckpt_dir / f"ckpt-{c:06d}.jfc", state, meta)
-        for old in R.list_checkpoints(run_dir)[:-cfg.keep_checkpoints]:
-            old.unlink(missing_ok=True)
+        R.save_checkpoint(ckpt_dir / f"ckpt-{c:06d}.jfc", state, meta)     # every process: it gathers
+        if writer:
+            for old in R.list_checkpoints(run_dir)[:-cfg.keep_checkpoints]:
+                old.unlink(missing_ok=True)
 
     wall = saved_at = wall_before
     validation_s = 0.0                             # this process's validation time (compilation included), not in wall
@@ -199,7 +271,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         t = time.perf_counter()
         watchdog.start_chunk()
         state, metrics = chunk_fn(n)(state)
-        metrics = jax.device_get(metrics)
+        metrics = to_host(metrics)                 # [chunk updates, seeds, ...] on every process
         watchdog.end_chunk()
         dt = time.perf_counter() - t
         wall += dt
@@ -209,7 +281,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         if sweep is not None:                      # losses, learning rate ... per configuration too
             row.update(sweep.metric_columns(metrics, skip=("episodes", "env_steps", *EPISODE_COLUMNS)))
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
-        finite = np.asarray(finite_fn(state))
+        finite = to_host(finite_fn(state))
         if not finite.all():
             log.add(row)
             log.close()
@@ -268,7 +340,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     one_step = learner.steps_per_update == getattr(acfg, "num_envs", None)
     ma = episode_log.moving_average(learner.steps_per_update) if one_step else None
     summary = finish(cfg, env, acfg, evaluator, state, (best, best_agent), log, wall, compile_s, validation_s,
-                      run_dir, num_chunks, ma, sweep)
+                      run_dir, num_chunks, ma, sweep, write=writer)
     if sweep is not None:
         print(f"sweep: {sweep.num_configs} configurations x {sweep.num_seeds} seed(s), ranked by "
               f"{summary['sweep']['ranked_by']} (mean [95% interval over seeds]):", file=out)
@@ -283,11 +355,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args: list[str]) -> int:
-    if any(a.replace(" ", "") in ("distributed=true", "distributed=True") for a in args):
-        # Before anything touches a JAX backend: one process per host, the same command everywhere.
-        jax.distributed.initialize()
     try:
-        cfg, resuming = resolve(args)
+        cfg, resuming = start(args)
         summary = train(cfg, resuming)
     except KeyboardInterrupt:
         print("aborted (second Ctrl-C): no checkpoint written for the chunk in flight", file=sys.stderr)
