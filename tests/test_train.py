@@ -7,10 +7,12 @@ import csv
 import json
 import os
 import signal
+import socket
 import struct
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -385,28 +387,100 @@ def test_a_new_run_refuses_to_overwrite_an_existing_one(uninterrupted):
     assert out.returncode == 2 and "already holds a run" in out.stderr
 
 
+# ``python -m jaxfrenet.train`` under an audit hook (the processes of a multi-host run): every open for
+# writing, rename, removal and directory made below the watched directory is recorded, and written to
+# a file outside it at exit.
+AUDITED_TRAIN = """
+import os, runpy, sys
+watched, report, *args = sys.argv[1:]
+WRITE = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
+seen = []
+def hook(event, a):
+    if event == "open" and isinstance(a[0], (str, os.PathLike)):
+        writing = (a[2] or 0) & WRITE or any(c in (a[1] or "") for c in "wax+")
+        if writing and os.path.abspath(a[0]).startswith(watched):
+            seen.append(f"open {a[0]}")
+    elif event in ("os.rename", "os.remove", "os.mkdir"):
+        path = a[1] if event == "os.rename" else a[0]          # rename: (src, dst, ...), the others (path, ...)
+        if os.path.abspath(path).startswith(watched):
+            seen.append(f"{event} {path}")
+sys.addaudithook(hook)
+sys.argv = ["jaxfrenet.train", *args]
+try:
+    runpy.run_module("jaxfrenet.train", run_name="__main__", alter_sys=True)
+finally:
+    with open(report, "w") as f:
+        f.write("\\n".join(seen))
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_all(procs: dict, timeout: float) -> dict:
+    """Each process's return code (None: killed); one that fails ends the rest (they would wait for it)."""
+    deadline = time.monotonic() + timeout
+    while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
+        if any(p.poll() not in (None, 0) for p in procs.values()):
+            deadline = min(deadline, time.monotonic() + 5)
+        time.sleep(0.2)
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return {name: p.returncode if p.returncode is not None and p.returncode >= 0 else None
+            for name, p in procs.items()}
+
+
 @pytest.mark.slow
 def test_two_cpu_devices_train_like_one(tmp_path):
-    """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance."""
+    """num_devices=2 (forced host devices) reproduces the 1-device run within float tolerance, and two
+    jax.distributed processes of one CPU device each, into one run dir, reproduce the 2-device run
+    bit for bit (the same mesh, the same programs), with process 1 writing nothing there."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
-            "chunk_updates=2", "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false"]
-    env = _env()
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    runs = {}
-    for n in (1, 2):
-        run = tmp_path / f"dev{n}"
-        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args, f"num_devices={n}", f"run_dir={run}"],
-                             capture_output=True, text=True, env=env, timeout=900)
-        assert out.returncode == 0, out.stderr[-3000:]
-        runs[n] = run
-    a, b = _metrics(runs[1]), _metrics(runs[2])
-    head = [h for h in (runs[1] / "metrics.csv").read_text().splitlines()[0].split(",") if h not in TIMING_COLUMNS]
+            "chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "progress=false", "tensorboard=false"]
+    flags = _env().get("XLA_FLAGS", "")
+    runs = {"dev1": tmp_path / "dev1", "dev2": tmp_path / "dev2", "procs": tmp_path / "procs" / "run"}
+    procs, logs = {}, {name: open(tmp_path / f"{name}.stderr", "w") for name in ("dev1", "dev2", "process0",
+                                                                                  "process1")}
+    for n in (1, 2):         # all four processes at once: the two of the distributed run wait on each other
+        env = {**_env(), "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2"}
+        procs[f"dev{n}"] = subprocess.Popen(
+            [sys.executable, "-m", "jaxfrenet.train", *args, f"num_devices={n}", f"run_dir={runs[f'dev{n}']}"],
+            stdout=subprocess.DEVNULL, stderr=logs[f"dev{n}"], env=env)
+    port, watched = _free_port(), str(tmp_path / "procs")
+    for i in (0, 1):
+        env = {**_env(), "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=1",
+               "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i)}
+        procs[f"process{i}"] = subprocess.Popen(
+            [sys.executable, "-c", AUDITED_TRAIN, watched, str(tmp_path / f"writes{i}.txt"), *args,
+             "distributed=true", "num_devices=0", f"run_dir={runs['procs']}"],
+            stdout=subprocess.DEVNULL, stderr=logs[f"process{i}"], env=env)
+    codes = _wait_all(procs, timeout=900)
+    for name, f in logs.items():
+        f.close()
+        assert codes[name] == 0, f"{name} ended with {codes[name]}: {Path(f.name).read_text()[-3000:]}"
+    # Process 0 wrote the run dir (the audit hook sees its writes); process 1 wrote nothing there.
+    writes = [(tmp_path / f"writes{i}.txt").read_text().splitlines() for i in (0, 1)]
+    assert writes[1] == [], writes[1][:5]
+    written = {Path(w.split(" ", 1)[1]).name.split(".")[0] for w in writes[0]}
+    assert {"config", "metrics", "episodes", "summary", "runs", "best", "ckpt-000002"} <= written, written
+    assert (runs["procs"].parent / "runs.jsonl").read_text().count("\n") == 1
+    head = [h for h in (runs["dev1"] / "metrics.csv").read_text().splitlines()[0].split(",") if h not in TIMING_COLUMNS]
+    a, b, c = _metrics(runs["dev1"]), _metrics(runs["dev2"]), _metrics(runs["procs"])
+    assert b == c                    # every logged value, validation scores included, as text
     for row_a, row_b in zip(a, b):
         for name, x, y in zip(head, row_a, row_b):
             if name != "num_devices":
                 np.testing.assert_allclose(float(x), float(y), rtol=1e-4, atol=1e-5, err_msg=name)
-    for x, y in zip(_state(runs[1]), _state(runs[2])):
+    for x, y, z in zip(_state(runs["dev1"]), _state(runs["dev2"]), _state(runs["procs"])):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+        np.testing.assert_array_equal(y, z)
+    summaries = [json.loads((runs[k] / "summary.json").read_text()) for k in ("dev2", "procs")]
+    assert summaries[0]["evaluation"] == summaries[1]["evaluation"]
 
 
 def test_asking_for_more_devices_than_exist_is_a_clear_error(tmp_path):
