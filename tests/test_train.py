@@ -23,6 +23,7 @@ from test_export import check_export
 
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
+from jaxfrenet import train as T
 from jaxfrenet import xla_flags
 from jaxfrenet.training.runlog import episode_moving_average
 from jaxfrenet.training.safety import HANG_STATUS, RunDirLock, Watchdog
@@ -442,7 +443,10 @@ def test_two_cpu_devices_train_like_one(tmp_path):
     bit for bit (the same mesh, the same programs), with process 1 writing nothing there."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
             "chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "progress=false", "tensorboard=false"]
-    flags = _env().get("XLA_FLAGS", "")
+    # Unoptimised LLVM code: compiling is nearly all of these four tiny runs' time, and this halves
+    # it. What is compared (one mesh, laid out three ways) does not depend on it: at the default
+    # level too the two processes reproduce the 2-device run bit for bit (measured).
+    flags = _env().get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
     runs = {"dev1": tmp_path / "dev1", "dev2": tmp_path / "dev2", "procs": tmp_path / "procs" / "run"}
     procs, logs = {}, {name: open(tmp_path / f"{name}.stderr", "w") for name in ("dev1", "dev2", "process0",
                                                                                   "process1")}
@@ -481,6 +485,29 @@ def test_two_cpu_devices_train_like_one(tmp_path):
         np.testing.assert_array_equal(y, z)
     summaries = [json.loads((runs[k] / "summary.json").read_text()) for k in ("dev2", "procs")]
     assert summaries[0]["evaluation"] == summaries[1]["evaluation"]
+
+
+def test_distributed_is_read_from_the_config_before_jax_starts(tmp_path):
+    """``distributed`` comes from the command line or a resumed run's config.yaml, read without a JAX
+    backend (jax.distributed must start before one); a process that cannot start it gets one line."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("algo_name: ppo\ndistributed: true\n")
+    assert T.wants_distributed(["algo=ppo", "distributed=true"]) and T.wants_distributed([f"resume={run}"])
+    assert not T.wants_distributed(["algo=ppo"]) and not T.wants_distributed([f"resume={tmp_path / 'none'}"])
+    assert not T.wants_distributed(["distributed=maybe"])          # resolve() names the bad value
+    code = ("import sys; from jax._src import xla_bridge; from jaxfrenet import train as T; "
+            "print(T.wants_distributed(sys.argv[1:]), xla_bridge.backends_are_initialized())")
+    out = subprocess.run([sys.executable, "-c", code, f"resume={run}"], capture_output=True, text=True, env=_env())
+    assert out.stdout.split() == ["True", "False"], out.stderr[-2000:]
+    named = ("JAX_COORDINATOR", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")        # no processes named: none found
+    env = {k: v for k, v in _env().items() if not k.startswith(named)}
+    for extra, expected in (({}, "set JAX_COORDINATOR_ADDRESS="),
+                            ({"JAX_NUM_PROCESSES": "two"}, "bad value 'two' for the environment variable JAX_NUM_")):
+        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", "distributed=true",
+                              f"run_dir={tmp_path / 'x'}"], capture_output=True, text=True, env={**env, **extra})
+        assert_one_line_error(out, expected)
+    assert not (tmp_path / "x").exists()
 
 
 def test_asking_for_more_devices_than_exist_is_a_clear_error(tmp_path):
