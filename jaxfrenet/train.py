@@ -38,6 +38,7 @@ from pathlib import Path
 import jax
 import numpy as np
 from jax._src import xla_bridge
+from jax.experimental import multihost_utils
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
@@ -179,7 +180,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
     run_dir = Path(cfg.run_dir)
     # Multi-host: every process computes (and takes part in every collective), process 0 writes
     # the run dir, which the processes share (a resume reads it on every host).
-    writer = jax.process_index() == 0
+    writer, multi_process = jax.process_index() == 0, jax.process_count() > 1
     mesh = C.make_mesh(cfg)
     env, params, spec, acfg, learner = R.build(cfg, mesh)
     num_updates = learner.num_updates
@@ -319,10 +320,15 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
                 post["best"] = f"{best['score'][0]:.1f}@{best['chunk']}"     # validation score and chunk
             bar.set_postfix(post)
         last = c + 1 == num_chunks
-        if last or stop.requested or wall - saved_at >= cfg.checkpoint_every_s:
+        save, halt = last or stop.requested or wall - saved_at >= cfg.checkpoint_every_s, stop.requested
+        if multi_process:
+            # Each process has its own clock and gets its own signals, but saving is a collective
+            # (the state is gathered): all save, and all stop, where any process would.
+            save, halt = (bool(x) for x in multihost_utils.process_allgather(np.array([save, halt])).any(axis=0))
+        if save:
             checkpoint(c + 1, wall)
             saved_at = wall
-        if stop.requested and not last:
+        if halt and not last:
             interrupted = True
             break
     if bar is not None:
