@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-import os
 import signal
 import sys
 import time
@@ -38,8 +37,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from jax._src import xla_bridge
-from jax.experimental import multihost_utils
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
@@ -48,7 +45,7 @@ from jaxfrenet import commands
 from jaxfrenet import config as C
 from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
-from jaxfrenet.multihost import to_host
+from jaxfrenet.multihost import any_process, start_distributed, to_host
 from jaxfrenet.training import supervisor
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import (
@@ -63,7 +60,7 @@ from jaxfrenet.training.safety import (
 from jaxfrenet.training.summary import finish, one_line
 from jaxfrenet.training.validation import Evaluator
 
-__all__ = ["main", "run", "train", "resolve", "start", "wants_distributed", "start_distributed"]
+__all__ = ["main", "run", "train", "resolve", "start", "wants_distributed", "early_flag"]
 
 # Keys that may change when resuming (they do not change what is computed).
 RESUMABLE_OVERRIDES = ("progress", "tensorboard", "eval_scenarios", "resume", "hang_after_s", "supervise")
@@ -155,33 +152,6 @@ def early_flag(args: list[str], key: str) -> bool:
         return bool(OmegaConf.merge(node, value)[key])
     except (OSError, ValueError, AttributeError, OmegaConfBaseException):
         return False
-
-
-def start_distributed():
-    """``jax.distributed.initialize()``, once per process: one process per host, the same command everywhere.
-
-    A cluster manager (SLURM, Open MPI, Kubernetes, Cloud TPU) is detected by jax; elsewhere
-    ``JAX_COORDINATOR_ADDRESS`` (``host:port`` of process 0), ``JAX_NUM_PROCESSES`` and
-    ``JAX_PROCESS_ID`` name the processes.
-    """
-    if jax.distributed.is_initialized():
-        return
-    if xla_bridge.backends_are_initialized():
-        raise C.ConfigError("distributed=true: JAX is already in use in this process, and jax.distributed must "
-                            "start first: call jax.distributed.initialize() before any JAX computation")
-    numbers = {}
-    for var, arg in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
-        text = os.environ.get(var, "").strip()
-        if text:
-            if not text.isdigit():
-                raise C.ConfigError(f"bad value {text!r} for the environment variable {var}: expected an integer >= 0")
-            numbers[arg] = int(text)
-    try:
-        jax.distributed.initialize(**numbers)
-    except ValueError as e:                        # jax names what it could not find (address, count, id)
-        raise C.ConfigError(f"distributed=true: cannot start jax.distributed ({e}); without a cluster manager "
-                            "set JAX_COORDINATOR_ADDRESS=<host:port of process 0>, JAX_NUM_PROCESSES and "
-                            "JAX_PROCESS_ID on every process") from None
 
 
 def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
@@ -352,7 +322,7 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         if multi_process:
             # Each process has its own clock and gets its own signals, but saving is a collective
             # (the state is gathered): all save, and all stop, where any process would.
-            save, halt = (bool(x) for x in multihost_utils.process_allgather(np.array([save, halt])).any(axis=0))
+            save, halt = any_process(save, halt)
         if save:
             checkpoint(c + 1, wall)
             saved_at = wall
