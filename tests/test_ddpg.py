@@ -13,6 +13,7 @@ from test_learners import CONFIGS, GAMMA, changed, compiled, trained
 
 from jaxfrenet import runs as R
 from jaxfrenet.agents import baselines, ddpg
+from jaxfrenet.agents.frame_replay import FrameReplay
 from jaxfrenet.env.highway import env_slice
 
 NAME = "ddpg"
@@ -250,7 +251,8 @@ def test_the_front_end_demonstrates_the_highway_with_the_safe_baseline():
     rs = jax.jit(learner.init)(jax.random.key(3))
     new, _ = jax.jit(learner.update)(rs)
     expert = jax.jit(baselines.make_policy(env, params, "safe"))(env_slice(rs.env_state, slice(0, 2)))
-    stored = np.asarray(new.buffer.data.action[:8])
+    buffer = new.buffer.transitions if isinstance(new.buffer, FrameReplay) else new.buffer   # frames by default
+    stored = np.asarray(buffer.data.action[:8])
     np.testing.assert_allclose(stored[:2], np.asarray(expert), atol=1e-6)
     assert np.abs(stored[2:, None] - np.asarray(expert)[None]).max(axis=-1).min() > 1e-3
 

@@ -33,7 +33,7 @@ SWEEP = ["sweep.algo.learning_rate=[3e-4,1e-3]", "num_seeds=2"]
 def swept(tmp_path_factory):
     """A 2 learning rates x 2 seeds sweep, trained by the command line."""
     run_dir = tmp_path_factory.mktemp("sweep") / "run"
-    out = train([*TINY, *SWEEP, f"run_dir={run_dir}"])
+    out = train([*TINY, *SWEEP, f"run_dir={run_dir}"], fast_compile=False)    # compared with in-process runs
     assert out.returncode == 0, out.stderr[-3000:]
     return run_dir, out.stdout
 

@@ -41,21 +41,23 @@ COMMON = ["chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "prog
 TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
 
-def _env():
+def _env(fast_compile: bool = True):
     """The subprocess's environment: the session's compilation cache (inherited), every program cached,
-    and unoptimised LLVM code (``--xla_backend_optimization_level=0``): compiling is nearly all of
-    these tiny runs' time, and it takes about a third less CPU.  Every comparison here is between
-    runs made with the same flags."""
+    and with ``fast_compile`` unoptimised LLVM code (``--xla_backend_optimization_level=0``):
+    compiling is nearly all of these tiny runs' time, and it takes about a third less CPU.  Its
+    numbers differ in the last bits, so a run compared bit for bit with one made in the tests'
+    own process (optimised) needs ``fast_compile=False``."""
     env = dict(os.environ)
     env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1",
-               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
+    if fast_compile:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
     return env
 
 
-def train(args, **kw):
+def train(args, fast_compile: bool = True, **kw):
     return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                          env=_env(), timeout=900, **kw)
+                          env=_env(fast_compile), timeout=900, **kw)
 
 
 def test_help_lists_every_key_with_its_default():
