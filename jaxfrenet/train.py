@@ -273,23 +273,15 @@ def _train(cfg, resuming, out, stop, watchdog) -> dict:
         row["env_steps"] = (c * chunk + n) * learner.steps_per_update
         finite = to_host(finite_fn(state))
         losses = nonfinite_losses(metrics)
-        if finite.all() and losses:
+        if not finite.all() or losses:
             log.add(row)
             log.close()
             last = R.latest_checkpoint(run_dir)
-            raise Diverged(
-                f"non-finite {', '.join(losses)} in chunk {c + 1}: the run stopped without saving its state; "
-                f"its last good checkpoint is {last.name if last else 'none'} and best.jfc is unchanged. "
-                f"Lower the learning rate or clip gradients, and start a new run")
-        if not finite.all():
-            log.add(row)
-            log.close()
-            last = R.latest_checkpoint(run_dir)
-            raise Diverged(
-                f"non-finite parameters after chunk {c + 1} (seed index {np.flatnonzero(~finite).tolist()}): "
-                f"the run stopped without saving them; its last good checkpoint is "
-                f"{last.name if last else 'none'} and best.jfc is unchanged. Lower the learning rate or "
-                f"clip gradients, and start a new run")
+            what = (f"non-finite parameters after chunk {c + 1} (seed index {np.flatnonzero(~finite).tolist()}): "
+                    f"the run stopped without saving them" if not finite.all() else
+                    f"non-finite {', '.join(losses)} in chunk {c + 1}: the run stopped without saving its state")
+            raise Diverged(f"{what}; its last good checkpoint is {last.name if last else 'none'} and best.jfc is "
+                           f"unchanged. Lower the learning rate or clip gradients, and start a new run")
         if row.get("invalid_actions", 0) > 0:
             print(f"warning: chunk {c + 1}: {row['invalid_actions']:.0f} NaN actions a seed (mean) were "
                   f"replaced by the hold action (metrics.csv: invalid_actions)", file=out)
