@@ -14,7 +14,10 @@ A run directory holds::
 **Checkpoint format** (``.jfc``): a magic line, a JSON header (format
 version, metadata, the versions and platform that wrote it, the SHA-256 of
 the payload, the shape and dtype of every array), then the payload: the runner state's leaves as msgpack (flax
-serialization).  PRNG keys are stored as their raw key data and re-wrapped.
+serialization).  PRNG keys are stored as their raw key data and re-wrapped.  A large array that one
+value mostly fills (the empty regions of a replay's observations) is stored losslessly as that
+value's bits, a bit mask of where it stands and the other elements (format 2); the bits read back
+are the bits written.
 Files are written to a temporary name, flushed, fsynced and renamed, so a
 checkpoint is either complete or absent; a truncated or altered file fails
 its checksum and raises :class:`CheckpointError` naming the file, as does a
@@ -44,10 +47,15 @@ from jaxfrenet.agents.replay import ReplayBuffer
 from jaxfrenet.env.highway import env_slice
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
-           "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state"]
+           "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state", "read_arrays"]
 
 MAGIC = b"JAXFRENET-CHECKPOINT\n"
-VERSION = 1
+VERSION = 2
+# Arrays of at least this many bytes, in which one bit pattern fills at least this share of a
+# sample, are stored as that pattern, a packed mask and the other elements.
+_FILL_MIN_BYTES = 1 << 20
+_FILL_MIN_SHARE = 0.25
+_FILL_SAMPLE = 1 << 16
 
 
 def software() -> dict:
@@ -117,14 +125,48 @@ def save_checkpoint(path, state, meta: dict) -> Path:
         else:
             keys.append(None)
             arrays.append(np.asarray(x))
-    payload = serialization.msgpack_serialize({str(i): a for i, a in enumerate(arrays)})
+    stored, fills = zip(*[_encode(a) for a in arrays]) if arrays else ((), ())
+    payload = serialization.msgpack_serialize({str(i): a for i, a in enumerate(stored)})
     header = {
         "version": VERSION, "meta": meta, "written_by": software(), "sha256": hashlib.sha256(payload).hexdigest(),
-        "leaves": [{"shape": list(a.shape), "dtype": str(a.dtype), "key_impl": k} for a, k in zip(arrays, keys)],
+        "leaves": [{"shape": list(a.shape), "dtype": str(a.dtype), "key_impl": k, "fill": f}
+                   for a, k, f in zip(arrays, keys, fills)],
     }
     head = json.dumps(header).encode()
     atomic_write(path, MAGIC + len(head).to_bytes(8, "little") + head + payload)
     return Path(path)
+
+
+def _encode(a: np.ndarray):
+    """``(stored, fill)``: ``a`` and ``None``, or, where one bit pattern mostly fills a large array,
+    ``{"mask": packed bits where it stands, "rest": the other elements' bits}`` and that pattern."""
+    if a.nbytes < _FILL_MIN_BYTES or a.dtype.kind not in "fiu" or a.dtype.itemsize not in (1, 2, 4, 8):
+        return a, None
+    bits = np.ascontiguousarray(a).reshape(-1).view(f"u{a.dtype.itemsize}")
+    values, counts = np.unique(bits[::max(1, bits.size // _FILL_SAMPLE)], return_counts=True)
+    if counts.max() < _FILL_MIN_SHARE * counts.sum():
+        return a, None
+    fill = values[np.argmax(counts)]
+    at_fill = bits == fill
+    return {"mask": np.packbits(at_fill), "rest": bits[~at_fill]}, int(fill)
+
+
+def _decode(stored, spec: dict) -> np.ndarray:
+    """The array that :func:`_encode` stored as ``stored``, bit for bit."""
+    if spec.get("fill") is None:
+        return np.asarray(stored)
+    dtype, shape = np.dtype(spec["dtype"]), tuple(spec["shape"])
+    size = int(np.prod(shape))
+    bits = np.full(size, spec["fill"], f"u{dtype.itemsize}")
+    bits[~np.unpackbits(stored["mask"], count=size).astype(bool)] = stored["rest"]
+    return bits.view(dtype).reshape(shape)
+
+
+def read_arrays(path) -> list[np.ndarray]:
+    """A checkpoint's arrays as NumPy arrays, in leaf order (PRNG keys as their key data)."""
+    header, payload = _read(path)
+    data = serialization.msgpack_restore(payload)
+    return [_decode(data[str(i)], spec) for i, spec in enumerate(header["leaves"])]
 
 
 def _read(path):
@@ -168,7 +210,7 @@ def load_checkpoint(path, template):
     data = serialization.msgpack_restore(payload)
     out = []
     for i, (spec, ref) in enumerate(zip(specs, leaves)):
-        a = np.asarray(data[str(i)])
+        a = _decode(data[str(i)], spec)
         if spec["key_impl"] is not None:
             x = jax.random.wrap_key_data(jnp.asarray(a), impl=spec["key_impl"])
             ref_shape = ref.shape

@@ -46,11 +46,38 @@ def test_checkpoint_round_trip_records_the_software_that_wrote_it(tmp_path):
 def test_a_newer_format_version_is_refused_with_a_clear_line(tmp_path):
     path = R.save_checkpoint(tmp_path / "c.jfc", STATE, {})
     _with_header(path, version=99)
-    with pytest.raises(R.CheckpointError, match="format version 99.*reads versions up to 1: upgrade jaxfrenet"):
+    with pytest.raises(R.CheckpointError, match="format version 99.*reads versions up to 2: upgrade jaxfrenet"):
         R.load_checkpoint(path, STATE)
     _with_header(path, version="1")
     with pytest.raises(R.CheckpointError, match="no format version"):
         R.load_checkpoint(path, STATE)
+
+
+def test_mostly_filled_arrays_are_stored_small_and_read_back_bit_for_bit(tmp_path):
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((3, 1001, 211)).astype(np.float16)      # a replay's rows: -1 marks an empty region
+    obs[rng.random(obs.shape) < 0.6] = -1.0
+    obs.reshape(-1)[:5] = [np.nan, -0.0, 0.0, np.inf, -np.inf]
+    signed = np.where(rng.random(300_000) < 0.7, np.float32(0.0), rng.standard_normal(300_000).astype(np.float32))
+    signed[::7] = -0.0                                                 # -0.0 is not the fill 0.0
+    ints = np.where(rng.random(400_000) < 0.5, 7, rng.integers(-9, 9, 400_000)).astype(np.int32)
+    dense = rng.standard_normal(300_000).astype(np.float32)            # no value fills it: stored as is
+    state = {"obs": obs, "signed": signed, "ints": ints, "dense": dense, "flags": rng.random(2_000_000) < 0.9,
+             "all_fill": np.full(600_000, -1.0, np.float16), "key": jax.random.key(5)}
+    path = R.save_checkpoint(tmp_path / "c.jfc", state, {})
+    back, _ = R.load_checkpoint(path, state)
+    for name in ("obs", "signed", "ints", "dense", "flags", "all_fill"):
+        a, b = np.asarray(state[name]), np.asarray(back[name])
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert a.tobytes() == b.tobytes(), name                       # bits, so NaN and -0.0 count
+    assert np.array_equal(jax.random.key_data(back["key"]), jax.random.key_data(state["key"]))
+    header, _ = R._read(path)
+    fills = {name: spec["fill"] for name, spec in zip(sorted(state), header["leaves"])}
+    assert fills["obs"] == int(np.float16(-1.0).view(np.uint16)) and fills["signed"] == 0 and fills["ints"] == 7
+    assert fills["dense"] is None and fills["flags"] is None and fills["key"] is None
+    full = sum(np.asarray(v).nbytes for k, v in state.items() if k != "key")
+    assert path.stat().st_size < full - 0.55 * obs.nbytes - 0.6 * signed.nbytes
+    assert [a.tobytes() for a in R.read_arrays(path)][0] == np.asarray(state["all_fill"]).tobytes()
 
 
 def test_two_writers_of_one_file_never_fail_and_leave_a_complete_file(tmp_path):

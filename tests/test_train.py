@@ -216,11 +216,7 @@ def test_every_algorithm_runs_end_to_end(algo, tmp_path):
 
 def _state(run):
     """The final checkpoint's arrays."""
-    path = R.latest_checkpoint(run)
-    header, payload = R._read(path)
-    from flax import serialization
-    data = serialization.msgpack_restore(payload)
-    return [np.asarray(data[str(i)]) for i in range(len(header["leaves"]))]
+    return R.read_arrays(R.latest_checkpoint(run))
 
 
 def _metrics(run):
