@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from jaxfrenet.agents import LEARNERS, LearnerSpec
 from jaxfrenet.agents.networks import EncoderConfig
-from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, PRESETS, REALISM, TRACKING, HighwayEnv
+from jaxfrenet.env.highway import ACTION_MODES, LANE_PLANNERS, LEADER_SEARCHES, PRESETS, REALISM, TRACKING, HighwayEnv
 from jaxfrenet.env.state import EnvParams, check_params
 
 __all__ = ["PRESET_DIR", "ENCODER_FIELDS", "ConfigError", "EnvConfig", "TrainConfig", "SELECT_BY", "learner",
@@ -63,6 +63,8 @@ class EnvConfig:
     """ideal (plans driven exactly) or realistic (tracked car, cut-ins, sensor lag)."""
     tracking: str = "auto"
     """Ego follows its plan: auto (the realism's), ideal, or controller."""
+    leader_search: str = "all_pairs"
+    """With traffic lane changes: all_pairs (every tick, over all pairs) or lane_order (once a step)."""
 
 
 @dataclasses.dataclass
@@ -221,6 +223,8 @@ def check_ranges(cfg: DictConfig):
          + suggest(cfg.env.realism, REALISM))
     need(cfg.env.tracking in ("auto",) + TRACKING, "env.tracking", f"choose one of auto, {', '.join(TRACKING)}"
          + suggest(cfg.env.tracking, ("auto",) + TRACKING))
+    need(cfg.env.leader_search in LEADER_SEARCHES, "env.leader_search", f"choose one of {', '.join(LEADER_SEARCHES)}"
+         + suggest(cfg.env.leader_search, LEADER_SEARCHES))
     need(cfg.env.max_vehicles >= 0, "env.max_vehicles", "must be >= 1 (0 means the preset's)")
     need(cfg.env.ticks_per_step >= 0, "env.ticks_per_step", "must be >= 1 (0 means the preset's)")
     mode = _action_mode(cfg)
@@ -320,6 +324,8 @@ def make_env(cfg: DictConfig, mesh=None):
                   realism=e.get("realism", "ideal"), mesh=mesh)
     if e.get("tracking", "auto") != "auto":
         kwargs["tracking"] = e.tracking
+    if e.get("leader_search", "all_pairs") != "all_pairs":
+        kwargs["leader_search"] = e.leader_search
     if e.max_vehicles:
         kwargs["max_vehicles"] = int(e.max_vehicles)
     if e.ticks_per_step:

@@ -20,7 +20,7 @@ import os
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ENABLED", "materialise", "batch_first", "over_vehicles", "take_static"]
+__all__ = ["ENABLED", "materialise", "batch_first", "over_vehicles", "take_static", "take_rows"]
 
 ENABLED = os.environ.get("JAXFRENET_XLA_CPU_WORKAROUNDS", "1") != "0"
 
@@ -93,3 +93,20 @@ def take_static(x, indices: tuple[int, ...]):
     if tuple(indices) == tuple(range(lo, lo + len(indices))):
         return x[lo:lo + len(indices)]
     return jnp.stack([x[i] for i in indices])
+
+
+def take_rows(fields, idx):
+    """``[x[idx[q, b], b] for x in fields]``: rows of several ``[N, B]`` arrays at one index ``[Q, B]``.
+
+    ``idx`` must lie in ``[0, N)``.  One gather on the fields stacked and
+    flattened, instead of one ``take_along_axis`` per field: XLA-CPU emits a
+    gather as a scalar loop, and the flat form with the fields side by side
+    costs about half as much per element.
+    """
+    if not ENABLED:
+        return [jnp.take_along_axis(x, idx, axis=0) for x in fields]
+    n, b = fields[0].shape
+    stacked = jnp.stack([jnp.asarray(x, jnp.float32) for x in fields]).reshape(len(fields), n * b)
+    flat = (idx * b + jnp.arange(b, dtype=idx.dtype)).reshape(-1)
+    out = stacked.at[:, flat].get(mode="promise_in_bounds").reshape((len(fields),) + idx.shape)
+    return [o.astype(x.dtype) for o, x in zip(out, fields)]

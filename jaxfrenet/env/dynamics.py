@@ -30,7 +30,7 @@ from jaxfrenet.sim.idm import idm_acceleration
 from jaxfrenet.sim.polynomials import polyval
 from jaxfrenet.sim.vehicle import Reference, initial_body, track_tick
 
-__all__ = ["Carry", "step", "tick", "new_state", "fresh_episodes", "observe"]
+__all__ = ["Carry", "step", "tick", "traffic_decisions", "new_state", "fresh_episodes", "observe"]
 
 # Below this longitudinal speed [m/s] the heading of the velocity is taken
 # against this speed instead, so the yaw rate of a (nearly) stopped car stays finite.
@@ -52,6 +52,7 @@ class Carry(NamedTuple):
     finished: jnp.ndarray
     ticks: jnp.ndarray       # int32 scalar, ticks run (never batched: the gate of materialise)
     sensed: Any = None       # sensor_latency > 0: [3, N, B] traffic (s, d, v) sensor_latency ticks before the end
+    links: Any = None        # lane changes: the step's traffic_lib.LaneLinks
 
 
 def step(opts: Options, key, state: EnvState, action, params):
@@ -63,18 +64,20 @@ def step(opts: Options, key, state: EnvState, action, params):
     ego0, traffic = state.ego, state.traffic
     ego, request, illegal, invalid = actions.plan(opts, ego0, traffic, action, params)
     seed = crng.seed_from_key(key)
-    if opts.traffic_lane_changes:
+    in_scan = opts.lane_changing and opts.leader_search == "lane_order"
+    if not in_scan and opts.traffic_lane_changes:
         traffic = traffic_lib.lane_decisions(opts, ego, traffic, params)
-    if opts.cut_ins:
+    if not in_scan and opts.cut_ins:
         traffic = traffic_lib.cut_ins(opts, ego, traffic, params, seed)
     ds, dd = opts.offsets(ego, traffic)
     lead_gap, lead_v = traffic_lib.ego_leader(opts, traffic, ds, dd, params)
     n_env = ego.s.shape[-1]
     false = jnp.zeros((n_env,), bool)
     sensed = jnp.stack([traffic.s, traffic.d, traffic.v]) if opts.sensor_latency else None
-    carry = Carry(ego, traffic, ds, dd, lead_gap, lead_v, ~false, false, false, false, jnp.int32(0), sensed)
+    links = traffic_lib.no_links(traffic) if in_scan else None
+    carry = Carry(ego, traffic, ds, dd, lead_gap, lead_v, ~false, false, false, false, jnp.int32(0), sensed, links)
     carry, (seen, ticks) = jax.lax.scan(
-        functools.partial(tick, opts, params=params), carry, None, length=opts.ticks_per_step)
+        functools.partial(tick, opts, params=params, seed=seed), carry, None, length=opts.ticks_per_step)
     ego, traffic = carry.ego, carry.traffic
     gate = carry.ticks > 0
 
@@ -108,8 +111,15 @@ def step(opts: Options, key, state: EnvState, action, params):
     return observe(opts, history), next_state, reward, terminated, truncated, info, gate
 
 
-def tick(opts: Options, carry: Carry, _, *, params):
-    """One simulator tick of ``dt``: motion, lane changes, the ego-versus-traffic pass, episode end."""
+def tick(opts: Options, carry: Carry, _, *, params, seed=None):
+    """One simulator tick of ``dt``: motion, lane changes, the ego-versus-traffic pass, episode end.
+
+    With ``leader_search="lane_order"``, the first tick of a step first lets
+    traffic decide its lane changes (:func:`traffic_decisions`).
+    """
+    if opts.lane_changing and opts.leader_search == "lane_order":
+        carry = jax.lax.cond(carry.ticks == 0, functools.partial(traffic_decisions, opts, params=params, seed=seed),
+                             lambda c: c, carry)
     ego, traffic = carry.ego, carry.traffic
     dt = params.dt
     # The motion is materialised once: its long chain of cheap ops would
@@ -143,7 +153,7 @@ def tick(opts: Options, carry: Carry, _, *, params):
         collided=carry.collided | (alive & hit),
         offroad=carry.offroad | (alive & off & ~hit),
         finished=carry.finished | (alive & arrived & ~hit & ~off),
-        ticks=carry.ticks + 1, sensed=carry.sensed)
+        ticks=carry.ticks + 1, sensed=carry.sensed, links=carry.links)
     if opts.sensor_latency and opts.sensor_latency < opts.ticks_per_step:
         now = jnp.stack([nxt.traffic.s, nxt.traffic.d, nxt.traffic.v])
         nxt = nxt._replace(sensed=jnp.where(carry.ticks == opts.ticks_per_step - opts.sensor_latency - 1,
@@ -163,6 +173,25 @@ def tick(opts: Options, carry: Carry, _, *, params):
     return nxt, (seen, ticks)
 
 
+def traffic_decisions(opts: Options, carry: Carry, *, params, seed):
+    """The traffic's decisions of an RL step, at its first tick: MOBIL lane changes, cut-ins, and each
+    vehicle's leaders for the step (:func:`~jaxfrenet.env.traffic.lane_links`).
+
+    They run inside the tick scan, under a ``lax.cond`` on its counter, for
+    the counter's sake: it is the gate of the fusion barriers these
+    searches need (:func:`~jaxfrenet.env._xla_cpu.materialise`).  Decisions
+    change only the lane-change fields, so the tick's offsets, computed
+    before them, stand.
+    """
+    gate = carry.ticks >= 0
+    ego, traffic = carry.ego, carry.traffic
+    if opts.traffic_lane_changes:
+        traffic = traffic_lib.lane_decisions(opts, ego, traffic, params, gate)
+    if opts.cut_ins:
+        traffic = traffic_lib.cut_ins(opts, ego, traffic, params, seed)
+    return carry._replace(traffic=traffic, links=traffic_lib.lane_links(opts, ego, traffic, params, gate))
+
+
 def _move(opts: Options, carry: Carry, params):
     """Accelerations from the state at the start of a tick, then one tick of motion.
 
@@ -171,7 +200,7 @@ def _move(opts: Options, carry: Carry, params):
     """
     ego, traffic = carry.ego, carry.traffic
     dt = params.dt
-    gap, v_lead = traffic_lib.traffic_leaders(opts, ego, traffic, carry.ds, carry.dd, params)
+    gap, v_lead = traffic_lib.traffic_leaders(opts, ego, traffic, carry.ds, carry.dd, params, carry.links)
     a_tr = idm_acceleration(traffic.v, traffic.v0, gap, v_lead, traffic_lib.traffic_idm(traffic, params))
     v_t, ds_t, _ = _ballistic(traffic.v, a_tr, dt)
     traffic_fields = dict(s=road_lib.wrap_s(opts.road, traffic.s + ds_t), v=v_t,

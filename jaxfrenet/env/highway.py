@@ -112,12 +112,14 @@ from jaxfrenet.sim import counter_rng as crng
 from jaxfrenet.sim import road as road_lib
 from jaxfrenet.sim.planner import LatticeGrid
 
-__all__ = ["HighwayEnv", "PRESETS", "ACTION_MODES", "TRACKING", "REALISM", "REALISTIC", "Space", "env_slice"]
+__all__ = ["HighwayEnv", "PRESETS", "ACTION_MODES", "TRACKING", "REALISM", "REALISTIC", "LEADER_SEARCHES", "Space",
+           "env_slice"]
 
 ACTION_MODES = ("continuous", "discrete")
 LANE_PLANNERS = ("quintic", "lattice")
 TRACKING = ("ideal", "controller")
 REALISM = ("ideal", "realistic")
+LEADER_SEARCHES = ("all_pairs", "lane_order")
 # realism="realistic": the static options it turns on (each still settable on its own) and the traced
 # parameters it sets (see docs/environment.md for where each value comes from).
 REALISTIC = {
@@ -155,6 +157,12 @@ class HighwayEnv(SingleEnvCalls):
         ``traffic_lane_changes``).
       sensor_latency: ticks by which :meth:`perceive` (what the baselines plan
         on with ``perception="sensor"``) lags the world, 0 to ``ticks_per_step``.
+      leader_search: with traffic lane changes or cut-ins, how traffic finds
+        its leaders and MOBIL its neighbours: ``"all_pairs"`` (default: every
+        tick, the nearest vehicle ahead whose box overlaps laterally, over all
+        pairs) or ``"lane_order"`` (:mod:`~jaxfrenet.sim.lane_order`: each
+        lane's order once per RL step, a vehicle changing lanes counting in
+        both of its lanes; about twice as fast in the realistic setting).
       realism: ``"ideal"`` (default) or ``"realistic"``, which turns on
         :data:`REALISTIC`: controller tracking, MOBIL lane changes, cut-ins, a
         2-tick sensor latency and heterogeneous drivers.  An option given
@@ -173,7 +181,8 @@ class HighwayEnv(SingleEnvCalls):
                  traffic_lane_changes: bool | None = None, observation_noise: bool | None = None,
                  lane_planner: str = "quintic", lattice_grid: LatticeGrid | None = None,
                  tracking: str | None = None, cut_ins: bool | None = None, sensor_latency: int | None = None,
-                 realism: str = "ideal", mesh: jax.sharding.Mesh | None = None, mesh_axis: str = "data"):
+                 leader_search: str = "all_pairs", realism: str = "ideal", mesh: jax.sharding.Mesh | None = None,
+                 mesh_axis: str = "data"):
         spec = get_preset(preset)
         if action_mode not in ACTION_MODES:
             raise ValueError(f"unknown action_mode {action_mode!r}; choose one of {ACTION_MODES}")
@@ -181,6 +190,8 @@ class HighwayEnv(SingleEnvCalls):
             raise ValueError(f"unknown lane_planner {lane_planner!r}; choose one of {LANE_PLANNERS}")
         if realism not in REALISM:
             raise ValueError(f"unknown realism {realism!r}; choose one of {REALISM}")
+        if leader_search not in LEADER_SEARCHES:
+            raise ValueError(f"unknown leader_search {leader_search!r}; choose one of {LEADER_SEARCHES}")
         implied = REALISTIC["options"] if realism == "realistic" else _IDEAL
         tracking = implied["tracking"] if tracking is None else tracking
         traffic_lane_changes = implied["traffic_lane_changes"] if traffic_lane_changes is None else traffic_lane_changes
@@ -204,7 +215,7 @@ class HighwayEnv(SingleEnvCalls):
             preset=spec, action_mode=action_mode, road=road if road is not None else road_lib.closed_loop(),
             lanes=lanes, ego_length=float(ego_length), ego_width=float(ego_width), max_vehicles=max_vehicles,
             ticks_per_step=ticks_per_step, traffic_lane_changes=bool(traffic_lane_changes), cut_ins=bool(cut_ins),
-            tracking=tracking, sensor_latency=int(sensor_latency),
+            tracking=tracking, sensor_latency=int(sensor_latency), leader_search=leader_search,
             observation_noise=spec.observation_noise if observation_noise is None else bool(observation_noise),
             lane_planner=lane_planner,
             lattice_grid=lattice_grid if lattice_grid is not None else LatticeGrid(lanes_around=0))

@@ -104,6 +104,7 @@ class Options:
     cut_ins: bool
     tracking: str
     sensor_latency: int
+    leader_search: str
     observation_noise: bool
     lane_planner: str
     lattice_grid: LatticeGrid

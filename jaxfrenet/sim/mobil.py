@@ -11,6 +11,8 @@ Accelerations come from the IDM (:mod:`jaxfrenet.sim.idm`).
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -18,7 +20,7 @@ from flax import struct
 from jaxfrenet.sim.idm import IDMParams, idm_acceleration, leader_from_offsets
 
 __all__ = ["MOBILParams", "mobil_incentive", "mobil_safe", "mobil_decision",
-           "neighbours", "evaluate_lane_change"]
+           "neighbours", "evaluate_lane_change", "Leader", "Follower", "change_from_neighbours"]
 
 
 @struct.dataclass
@@ -103,13 +105,44 @@ def evaluate_lane_change(ds, d_others, d_self, d_target, v_self, v_others, lengt
     dd_new = d_others - d_target[..., None]
     lead_c, gap_c, fol_o, gap_o = neighbours(ds, dd_cur, hl, hw, valid, lateral_margin)
     lead_t, gap_t, fol_n, gap_n = neighbours(ds, dd_new, hl, hw, valid, lateral_margin)
-    v_lead_c = _take(v_others, lead_c)
-    v_lead_t = _take(v_others, lead_t)
-    v_o, v_n = _take(v_others, fol_o), _take(v_others, fol_n)
     params_of = lambda idx: jax.tree.map(
         lambda p: _take(jnp.broadcast_to(p, ds.shape), idx), idm_others)
-    idm_o, idm_n = params_of(fol_o), params_of(fol_n)
-    v0_o, v0_n = _take(v0_others, fol_o), _take(v0_others, fol_n)
+    follower = lambda idx, gap: Follower(gap=gap, v=_take(v_others, idx), v0=_take(v0_others, idx),
+                                         idm=params_of(idx), present=idx >= 0)
+    return change_from_neighbours(v_self, v0_self, length_self, idm_self,
+                                  Leader(gap_c, _take(v_others, lead_c)), Leader(gap_t, _take(v_others, lead_t)),
+                                  follower(fol_o, gap_o), follower(fol_n, gap_n), mobil)
+
+
+class Leader(NamedTuple):
+    """A lane's leader of the changer: bumper gap [m] (``inf``: none) and speed [m/s]."""
+
+    gap: jnp.ndarray
+    v: jnp.ndarray
+
+
+class Follower(NamedTuple):
+    """A lane's follower of the changer: bumper gap [m], speed, desired speed, IDM parameters, and
+    whether there is one."""
+
+    gap: jnp.ndarray
+    v: jnp.ndarray
+    v0: jnp.ndarray
+    idm: IDMParams
+    present: jnp.ndarray
+
+
+def change_from_neighbours(v_self, v0_self, length_self, idm_self: IDMParams, cur_lead: Leader,
+                           target_lead: Leader, old_follower: Follower, new_follower: Follower,
+                           mobil: MOBILParams):
+    """MOBIL's decision from the changer's four neighbours (all arguments broadcast).
+
+    Returns ``(change, incentive, acc_new_follower_new)`` as :func:`evaluate_lane_change`.
+    """
+    gap_c, v_lead_c = cur_lead
+    gap_t, v_lead_t = target_lead
+    gap_o, v_o, v0_o, idm_o, has_o = old_follower
+    gap_n, v_n, v0_n, idm_n, has_n = new_follower
     # The changer itself, now and in the target lane.
     a_c = idm_acceleration(v_self, v0_self, gap_c, v_lead_c, idm_self)
     a_c_new = idm_acceleration(v_self, v0_self, gap_t, v_lead_t, idm_self)
@@ -121,8 +154,6 @@ def evaluate_lane_change(ds, d_others, d_self, d_target, v_self, v_others, lengt
     # Old follower: follows the changer now, the changer's current leader afterwards.
     a_o = idm_acceleration(v_o, v0_o, gap_o, v_self, idm_o)
     a_o_new = idm_acceleration(v_o, v0_o, gap_o + gap_c + length_self, v_lead_c, idm_o)
-    has_n = fol_n >= 0
-    has_o = fol_o >= 0
     a_n, a_n_new = jnp.where(has_n, a_n, 0.0), jnp.where(has_n, a_n_new, 0.0)
     a_o, a_o_new = jnp.where(has_o, a_o, 0.0), jnp.where(has_o, a_o_new, 0.0)
     incentive = mobil_incentive(a_c, a_c_new, a_n, a_n_new, a_o, a_o_new, mobil.politeness)
