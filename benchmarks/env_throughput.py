@@ -25,7 +25,7 @@ import jax
 import jaxfrenet.wrappers.gymnax as jfx
 from benchmarks._common import compile_timed, machine, table, time_call, write
 from jaxfrenet import HighwayEnv
-from jaxfrenet.env.highway import REALISM
+from jaxfrenet.env.highway import LEADER_SEARCHES, REALISM
 
 DEFAULT_ENVS = (1, 64, 512, 4096, 16384)
 
@@ -63,11 +63,14 @@ def _initial_state(env, params, num_envs: int, api: str):
 
 
 def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
-            repeats: int = 3, apis: tuple[str, ...] = ("batch",), realisms: tuple[str, ...] = ("ideal",)) -> list[dict]:
-    """One row per API and realism setting.  Their timed runs alternate (A B A B ...), so that a slow
+            repeats: int = 3, apis: tuple[str, ...] = ("batch",), realisms: tuple[str, ...] = ("ideal",),
+            leader_searches: tuple[str, ...] = ("all_pairs",)) -> list[dict]:
+    """One row per API, realism setting and leader search (the ideal setting's traffic keeps its lanes
+    and needs none: it is measured once).  Their timed runs alternate (A B A B ...), so that a slow
     spell of the machine falls on all of them alike and their ratio stays fair."""
-    envs = {r: HighwayEnv(preset, action_mode=action_mode, realism=r) for r in realisms}
-    variants = list(itertools.product(realisms, apis))
+    settings = [(r, ls) for r in realisms for ls in (leader_searches if r != "ideal" else leader_searches[:1])]
+    envs = {(r, ls): HighwayEnv(preset, action_mode=action_mode, realism=r, leader_search=ls) for r, ls in settings}
+    variants = [(setting, api) for setting in settings for api in apis]
     states = {(r, api): _initial_state(envs[r], envs[r].default_params, num_envs, api) for r, api in variants}
     # Size the loop from a short probe of the first variant so each of its timed runs takes about target_s.
     probe_steps = 4
@@ -90,12 +93,13 @@ def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_
             times[v].append(t)
     rows = []
     for v in variants:
-        realism, api = v
-        env, params = envs[realism], envs[realism].default_params
+        (realism, leader_search), api = v
+        env, params = envs[v[0]], envs[v[0]].default_params
         med, best = statistics.median(times[v]), min(times[v])
         sps = steps * num_envs / med
         rows.append({
-            "preset": preset, "api": api, "realism": realism, "action_mode": action_mode, "num_envs": num_envs,
+            "preset": preset, "api": api, "realism": realism, "leader_search": leader_search,
+            "action_mode": action_mode, "num_envs": num_envs,
             "steps": steps,
             "ticks_per_step": env.ticks_per_step, "max_vehicles": env.max_vehicles,
             "compile_s": compile_s[v], "run_s_median": med, "run_s_best": best,
@@ -114,19 +118,23 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--apis", nargs="+", default=["batch"], choices=APIS)
     ap.add_argument("--realism", nargs="+", default=["ideal"], choices=list(REALISM))
+    ap.add_argument("--leader-search", nargs="+", default=["all_pairs"], choices=list(LEADER_SEARCHES),
+                    help="the traffic's leader searches to measure in the settings with lane changes")
     ap.add_argument("--out", default="env_throughput")
     args = ap.parse_args(argv)
     rows = []
     for preset, n in itertools.product(args.presets, args.envs):
         for row in measure(preset, n, args.action_mode, args.target_seconds, args.repeats, tuple(args.apis),
-                           tuple(args.realism)):
+                           tuple(args.realism), tuple(args.leader_search)):
             rows.append(row)
-            print(f"{preset:9s} {row['api']:5s} {row['realism']:9s} {n:6d} envs: {row['steps_per_s']:12,.0f} steps/s "
+            print(f"{preset:9s} {row['api']:5s} {row['realism']:9s} {row['leader_search']:10s} {n:6d} envs: "
+                  f"{row['steps_per_s']:12,.0f} steps/s "
                   f"(best {row['steps_per_s_best']:,.0f}; compile {row['compile_s']:.1f} s)", flush=True)
     path = write(args.out, {"rows": rows})
     m = machine()
     print(f"\nMachine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']})\n")
     print(table(rows, [("preset", "preset", ""), ("api", "api", ""), ("realism", "realism", ""),
+                       ("leader_search", "leader search", ""),
                        ("num_envs", "envs", "d"),
                        ("steps_per_s", "env steps/s", ",.0f"),
                        ("sim_s_per_wall_s", "simulated s / wall s", ",.0f"),

@@ -463,15 +463,21 @@ def realism(page: Path = README, full: bool = False) -> str:
     thr = _load("env_throughput_realism")
     if thr:
         m = thr["machine"]
-        rows = {(x["realism"], x["num_envs"]): x for x in thr["rows"]}
+        rows = {(x["realism"], x.get("leader_search", "all_pairs"), x["num_envs"]): x for x in thr["rows"]}
+        searches = [ls for ls in ("all_pairs", "lane_order") if any(k[:2] == ("realistic", ls) for k in rows)]
+        flags = " --leader-search " + " ".join(searches) if searches != ["all_pairs"] else ""
         out.append(f"Throughput of both settings (`python -m benchmarks.env_throughput --realism ideal realistic "
-                   f"--presets paper`, {_cpu(m['cpu'])}, {m['cores']} cores; the settings' runs alternate):\n")
-        out += ["| envs | ideal env steps/s | realistic env steps/s | realistic / ideal |", "|---:|---:|---:|---:|"]
+                   f"--presets paper{flags}`, {_cpu(m['cpu'])}, {m['cores']} cores; the runs alternate; "
+                   "`lane_order`: `env.leader_search=lane_order`):\n")
+        name = lambda ls: "realistic" if ls == "all_pairs" else f"realistic, {ls}"
+        head = ["envs", "ideal env steps/s"] + [c for ls in searches for c in (f"{name(ls)} env steps/s", "/ ideal")]
+        out += ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
         for n in sorted({x["num_envs"] for x in thr["rows"]}):
-            a, b = rows.get(("ideal", n)), rows.get(("realistic", n))
-            if a and b:
-                out.append(f"| {n} | {_fmt(a['steps_per_s'])} | {_fmt(b['steps_per_s'])} | "
-                           f"{b['steps_per_s'] / a['steps_per_s']:.2f} |")
+            a = rows.get(("ideal", "all_pairs", n))
+            bs = [rows.get(("realistic", ls, n)) for ls in searches]
+            if a and all(bs):
+                cells = [c for b in bs for c in (_fmt(b["steps_per_s"]), f"{b['steps_per_s'] / a['steps_per_s']:.2f}")]
+                out.append(f"| {n} | {_fmt(a['steps_per_s'])} | " + " | ".join(cells) + " |")
         out.append("")
     p = RESULTS / "difficulty-realistic.md"
     if p.exists():

@@ -279,8 +279,9 @@ def test_nan_actions_hold_and_are_flagged(preset):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("preset, options, n", [("paper", {}, 256), ("reference", {}, 256),
-                                               ("paper", {"tracking": "controller"}, 1024)],
-                         ids=["paper", "reference", "paper-tracked"])
+                                               ("paper", {"tracking": "controller"}, 1024),
+                                               ("paper", {"realism": "realistic", "leader_search": "lane_order"}, 256)],
+                         ids=["paper", "reference", "paper-tracked", "paper-realistic-lane-order"])
 def test_no_nan_or_inf_over_1000_random_steps(preset, options, n):
     """And no NaN anywhere: not in any output, not in the state (the tracked ego's body included);
     1024 envs for the tracked ego, the vehicle model's check (256 for the planned egos)."""

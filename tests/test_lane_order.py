@@ -3,10 +3,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import compiled_reset, compiled_step, make_env
+from conftest import compiled_reset, make_env
 
 from jaxfrenet.env import traffic as T
-from jaxfrenet.env.highway import REALISTIC
 from jaxfrenet.sim import lane_order as LO
 
 
@@ -133,17 +132,20 @@ def test_mobil_on_the_lane_order_decides_as_the_all_pairs_search_where_no_change
 
 
 @pytest.mark.slow
-def test_lane_order_traffic_rolls_out_finite_and_decides_changes():
-    n = 256
-    params = ENV.default_params
-    _, state = compiled_reset(ENV, n)(jax.random.key(0), params)
-    step = compiled_step(ENV)
-    started = 0
-    for i in range(60):
-        action = ENV.action_space.sample(jax.random.key(100 + i), (n,))
-        obs, state, reward, *_ = step(jax.random.key(i), state, action, params)
-        started += int((np.asarray(state.traffic.lc_t) < params.dt * ENV.ticks_per_step + 1e-6).sum())
-        assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(reward)).all()
-        assert np.isfinite(np.asarray(state.traffic.s)).all() and np.isfinite(np.asarray(state.traffic.v)).all()
-    assert started > 50
-    assert REALISTIC["options"]["traffic_lane_changes"]
+def test_vmapped_single_env_steps_equal_the_batch_with_decisions_in_the_tick_scan():
+    """The decisions run under a cond on the tick counter: jax.vmap(env.step) must batch it as step_batch does."""
+    n = 3
+    keys = jax.random.split(jax.random.key(4), n)
+    obs_v, state_v = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, PARAMS)
+    _, state_b = jax.jit(lambda k: ENV.reset_batch(k, PARAMS, n))(keys)
+    step_v = jax.jit(jax.vmap(ENV.step, in_axes=(0, 0, 0, None)))
+    step_b = jax.jit(ENV.step_batch)
+    for i in range(6):
+        acts = ENV.action_space.sample(jax.random.key(20 + i), (n,))
+        ks = jax.random.split(jax.random.key(30 + i), n)
+        out_v, out_b = step_v(ks, state_v, acts, PARAMS), step_b(ks, state_b, acts, PARAMS)
+        state_v, state_b = out_v[1], out_b[1]
+        np.testing.assert_allclose(np.asarray(out_v[0]), np.asarray(out_b[0]), atol=1e-5)
+        for field in ("s", "d", "lc_d1", "lc_t"):
+            np.testing.assert_allclose(np.asarray(getattr(state_v.traffic, field)),
+                                       np.asarray(getattr(state_b.traffic, field)).T, atol=1e-4)

@@ -118,8 +118,11 @@ def tick(opts: Options, carry: Carry, _, *, params, seed=None):
     traffic decide its lane changes (:func:`traffic_decisions`).
     """
     if opts.lane_changing and opts.leader_search == "lane_order":
-        carry = jax.lax.cond(carry.ticks == 0, functools.partial(traffic_decisions, opts, params=params, seed=seed),
-                             lambda c: c, carry)
+        # Only what the decisions change goes through the branch.
+        keep = lambda c: (c.traffic.lc_d0, c.traffic.lc_d1, c.traffic.lc_t, c.links)
+        lc_d0, lc_d1, lc_t, links = jax.lax.cond(
+            carry.ticks == 0, lambda c: keep(traffic_decisions(opts, c, params=params, seed=seed)), keep, carry)
+        carry = carry._replace(traffic=carry.traffic.replace(lc_d0=lc_d0, lc_d1=lc_d1, lc_t=lc_t), links=links)
     ego, traffic = carry.ego, carry.traffic
     dt = params.dt
     # The motion is materialised once: its long chain of cheap ops would
@@ -155,9 +158,10 @@ def tick(opts: Options, carry: Carry, _, *, params, seed=None):
         finished=carry.finished | (alive & arrived & ~hit & ~off),
         ticks=carry.ticks + 1, sensed=carry.sensed, links=carry.links)
     if opts.sensor_latency and opts.sensor_latency < opts.ticks_per_step:
-        now = jnp.stack([nxt.traffic.s, nxt.traffic.d, nxt.traffic.v])
-        nxt = nxt._replace(sensed=jnp.where(carry.ticks == opts.ticks_per_step - opts.sensor_latency - 1,
-                                            now, carry.sensed))
+        # A branch on the (unbatched) counter: the snapshot is written at its one tick, not selected at all.
+        nxt = nxt._replace(sensed=jax.lax.cond(
+            carry.ticks == opts.ticks_per_step - opts.sensor_latency - 1,
+            lambda: jnp.stack([nxt.traffic.s, nxt.traffic.d, nxt.traffic.v]), lambda: carry.sensed))
     seen = (nxt.ds, nxt.dd, nxt.ego.d, nxt.ego.v, nxt.ego.distance)
     ticks = {
         "alive": alive,
