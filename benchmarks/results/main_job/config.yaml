@@ -5,7 +5,7 @@ seed: 0
 num_seeds: 1
 num_devices: 1
 distributed: false
-run_dir: /tmp/main-job-gsad3wrt/run
+run_dir: /tmp/main-job-talvtdy2/run
 resume: ''
 chunk_updates: 391
 checkpoint_every_s: 60.0
@@ -17,6 +17,7 @@ select_by: auto
 tensorboard: true
 progress: false
 hang_after_s: 300.0
+supervise: false
 sweep: {}
 env:
   preset: paper
@@ -28,6 +29,7 @@ env:
   observation_noise: auto
   realism: ideal
   tracking: auto
+  leader_search: all_pairs
   params:
     dt: 0.1
     v_target: 13.89
