@@ -157,12 +157,9 @@ class HighwayEnv(SingleEnvCalls):
         ``traffic_lane_changes``).
       sensor_latency: ticks by which :meth:`perceive` (what the baselines plan
         on with ``perception="sensor"``) lags the world, 0 to ``ticks_per_step``.
-      leader_search: with traffic lane changes or cut-ins, how traffic finds
-        its leaders and MOBIL its neighbours: ``"all_pairs"`` (default: every
-        tick, the nearest vehicle ahead whose box overlaps laterally, over all
-        pairs) or ``"lane_order"`` (:mod:`~jaxfrenet.sim.lane_order`: each
-        lane's order once per RL step, a vehicle changing lanes counting in
-        both of its lanes; about twice as fast in the realistic setting).
+      leader_search: how lane-changing traffic finds leaders and MOBIL neighbours:
+        ``"all_pairs"`` (default; every tick, over all pairs) or ``"lane_order"``
+        (once per RL step, :mod:`~jaxfrenet.sim.lane_order`).
       realism: ``"ideal"`` (default) or ``"realistic"``, which turns on
         :data:`REALISTIC`: controller tracking, MOBIL lane changes, cut-ins, a
         2-tick sensor latency and heterogeneous drivers.  An option given
