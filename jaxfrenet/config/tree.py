@@ -64,7 +64,7 @@ class EnvConfig:
     tracking: str = "auto"
     """Ego follows its plan: auto (the realism's), ideal, or controller."""
     leader_search: str = "all_pairs"
-    """With traffic lane changes: all_pairs (every tick, over all pairs) or lane_order (once a step)."""
+    """How lane-changing traffic finds leaders: all_pairs (each tick) or lane_order."""
 
 
 @dataclasses.dataclass
