@@ -191,7 +191,8 @@ def test_a_checkpoint_writer_killed_at_random_points_loses_nothing_beyond_its_la
         proc.wait()
         reader.join()
         assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
-        saved = [int(ln.split()[1]) for ln in lines if ln.startswith("saved")]
+        # A line the kill cut short (no newline) is not a report.
+        saved = [int(ln.split()[1]) for ln in lines if ln.startswith("saved") and ln.endswith("\n")]
         last_saved = saved[-1] if saved else int(ready[1]) - 1
         # Resume as `train resume=` does: the newest periodic checkpoint, loaded with the template.  It is the
         # last one reported complete, or the one in flight if the kill came after its rename.

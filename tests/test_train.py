@@ -55,9 +55,9 @@ def _env(fast_compile: bool = True):
     return env
 
 
-def train(args, fast_compile: bool = True, **kw):
+def train(args, fast_compile: bool = True, timeout: float = 900, **kw):
     return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                          env=_env(fast_compile), timeout=900, **kw)
+                          env=_env(fast_compile), timeout=timeout, **kw)
 
 
 def test_help_lists_every_key_with_its_default():
