@@ -23,6 +23,16 @@ from jaxfrenet import HighwayEnv, xla_flags
 # `python -m jaxfrenet.train` subprocesses and notebook kernels inherit it.
 xla_flags.disable_concurrency_optimized_scheduler()
 
+# Unoptimised LLVM code (XLA's backend optimisation level 0) for the whole session, subprocesses and
+# notebook kernels included: compiling is most of the tests' time on CPU, and at level 0 it takes about
+# a third less.  A program that runs long rather than compiles long asks for optimised code itself
+# (``compiler_options=OPTIMISED``).  Results differ from optimised code's in the last bits, so a
+# comparison bit for bit is between programs compiled at the same level.  A level the caller set wins.
+_OPT_LEVEL_FLAG = "--xla_backend_optimization_level"
+if _OPT_LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_LEVEL_FLAG}=0".strip()
+OPTIMISED = {"xla_backend_optimization_level": 3}       # XLA's default level
+
 B = 64          # batch used by the contract tests
 
 # CI installs every optional extra and sets this: there a missing extra fails its tests instead of
@@ -127,9 +137,24 @@ def env(request):
     return make_env(*request.param)
 
 
+@pytest.fixture
+def in_process(capsys, tmp_path, monkeypatch):
+    """``in_process(main, args)``: a command's ``main`` called in this process, from an empty working
+    directory, as a ``subprocess.run`` result (``returncode``, ``stdout``, ``stderr``).  A command refuses
+    bad input inside ``main`` (:func:`jaxfrenet.commands.run`), so the cases of a bad-input table run
+    here, without a Python and JAX start-up each; one case per command also runs as a subprocess."""
+    def call(main, args):
+        monkeypatch.chdir(tmp_path)
+        capsys.readouterr()
+        status = main(list(args))
+        out = capsys.readouterr()
+        return types.SimpleNamespace(returncode=status, stdout=out.out, stderr=out.err)
+    return call
+
+
 def assert_one_line_error(out, expected, status=2):
-    """A command-line refusal (a ``subprocess.run`` result): exit ``status``, one stderr line
-    containing ``expected``, no traceback."""
+    """A command-line refusal (a ``subprocess.run`` or :func:`in_process` result): exit ``status``, one
+    stderr line containing ``expected``, no traceback."""
     assert out.returncode == status, out.stderr[-3000:]
     err = out.stderr.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
@@ -143,9 +168,10 @@ def folded_rollout(env, params, num_envs, steps, act, fold, init):
     in one ``lax.scan``, the actions from ``act(key)``; each step's outputs
     ``(obs, state, reward, terminated, truncated, info)`` are folded into the accumulator
     (starting at ``init``) by ``fold(acc, outputs) -> acc``.  One program, compiled once:
-    no per-step dispatch, and no per-step outputs kept.
+    no per-step dispatch, and no per-step outputs kept.  Optimised code: these rollouts run
+    long (thousands of steps), and run several times faster optimised.
     """
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=OPTIMISED)
     def run(key):
         _, state = env.reset_batch(key, params, num_envs)
 

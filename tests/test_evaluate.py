@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error
 
+from jaxfrenet import evaluate as E
 from jaxfrenet.evaluate import PAPER_TABLE
 
 
@@ -31,8 +32,12 @@ def evaluate(args, **kw):
                                                    "density_max?)"),
     (["agents=safe", "env.params.density_max=nan"], "must be finite"),
 ])
-def test_bad_input_exits_2_with_one_clear_line(args, expected):
-    assert_one_line_error(evaluate(args), expected)
+def test_bad_input_exits_2_with_one_clear_line(args, expected, in_process):
+    assert_one_line_error(in_process(E.main, args), expected)
+
+
+def test_bad_input_on_the_command_line_exits_2_with_one_clear_line():
+    assert_one_line_error(evaluate(["agents=sage"]), "bad agent 'sage'")
 
 
 @pytest.mark.slow

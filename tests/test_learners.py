@@ -26,7 +26,6 @@ from jaxfrenet.agents.onpolicy import actor_critic
 from jaxfrenet.config import ENCODER_FIELDS
 
 GAMMA = 0.9
-FAST = {"xla_backend_optimization_level": 0}
 ON_POLICY = ("ppo", "a2c", "trpo")
 
 # Small budgets, tiny MLPs.  PPO: 32 envs x 8 steps, 4 epochs x 4 minibatches, 60 updates.
@@ -100,9 +99,9 @@ def make_probe(name, probe, rows=None):
 
 
 def compiled(train, vmapped=False):
-    """``train`` jitted and compiled at the lowest optimisation level, for one key or a pair."""
+    """``train`` jitted and compiled (at the session's level, conftest.py), for one key or a pair."""
     keys = jax.random.split(jax.random.key(0), 2) if vmapped else jax.random.key(0)
-    return jax.jit(jax.vmap(train) if vmapped else train).lower(keys).compile(FAST)
+    return jax.jit(jax.vmap(train) if vmapped else train).lower(keys).compile()
 
 
 @functools.cache

@@ -6,7 +6,6 @@ order in one directory, as a user runs them: 03 reuses the DDPG run 02
 trained, and does not train its own.  The committed outputs come from the
 full budget (see notebooks/README.md).
 """
-import os
 from pathlib import Path
 
 import pytest
@@ -37,11 +36,6 @@ def test_the_three_notebooks_are_there_with_their_committed_pictures():
 def test_each_notebook_runs_top_to_bottom(stems, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFRENET_NOTEBOOK_BUDGET", "smoke")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    if "02_train_and_compare" in stems:
-        # Their kernels compile unoptimised LLVM code: compiling is most of their smoke budgets' time
-        # (01's 4096-env rollouts run faster optimised).
-        monkeypatch.setenv("XLA_FLAGS",
-                           (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
     for stem in stems:
         path = next(p for p in NOTEBOOKS if p.stem == stem)
         book = nbformat.read(path, as_version=4)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import compiled_reset, make_env
+from conftest import OPTIMISED, compiled_reset, make_env
 
 from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
@@ -78,7 +78,8 @@ CUT_IN_ENVS = 4096
 @functools.cache
 def _cut_in_step():
     env, n = CUT_IN_ENV, CUT_IN_ENVS
-    return jax.jit(lambda k, s, p: env.step_batch(k, s, _hold_action(p, 12.0, 0.0, n), p))
+    return jax.jit(lambda k, s, p: env.step_batch(k, s, _hold_action(p, 12.0, 0.0, n), p),
+                   compiler_options=OPTIMISED)          # 4096 envs: runs longer than it compiles
 
 
 def test_cut_in_starts_at_its_rate_and_gap():

@@ -34,7 +34,7 @@ SWEEP = ["sweep.algo.learning_rate=[3e-4,1e-3]", "num_seeds=2"]
 def swept(tmp_path_factory):
     """A 2 learning rates x 2 seeds sweep, trained by the command line."""
     run_dir = tmp_path_factory.mktemp("sweep") / "run"
-    out = train([*TINY, *SWEEP, f"run_dir={run_dir}"], fast_compile=False)    # compared with in-process runs
+    out = train([*TINY, *SWEEP, f"run_dir={run_dir}"])    # compared with in-process runs: the same XLA flags
     assert out.returncode == 0, out.stderr[-3000:]
     return run_dir, out.stdout
 
@@ -121,8 +121,8 @@ def test_a_sweep_resumes_to_the_uninterrupted_run(swept, tmp_path):
     # Known only once traced: PPO builds its network from log_std_init as a Python float.
     (["sweep.algo.log_std_init=[0,-0.5]"], "sweep.algo.log_std_init changes the program's shape or structure"),
 ])
-def test_a_sweep_the_program_cannot_vary_exits_2_with_one_line(args, expected, tmp_path):
-    assert_one_line_error(train([*TINY, *args, f"run_dir={tmp_path / 'run'}"]), expected)
+def test_a_sweep_the_program_cannot_vary_exits_2_with_one_line(args, expected, tmp_path, in_process):
+    assert_one_line_error(in_process(T.main, [*TINY, *args, f"run_dir={tmp_path / 'run'}"]), expected)
 
 
 @pytest.mark.parametrize("args, expected", [

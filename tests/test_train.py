@@ -41,23 +41,18 @@ COMMON = ["chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "prog
 TIMING_COLUMNS = {"wall_s", "chunk_s", "steps_per_s"}
 
 
-def _env(fast_compile: bool = True):
-    """The subprocess's environment: the session's compilation cache (inherited), every program cached,
-    and with ``fast_compile`` unoptimised LLVM code (``--xla_backend_optimization_level=0``):
-    compiling is nearly all of these tiny runs' time, and it takes about a third less CPU.  Its
-    numbers differ in the last bits, so a run compared bit for bit with one made in the tests'
-    own process (optimised) needs ``fast_compile=False``."""
+def _env():
+    """The subprocess's environment: the session's compilation cache and XLA flags (conftest.py: unoptimised
+    LLVM code, which compiles these tiny runs about a third faster), with every program cached."""
     env = dict(os.environ)
     env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
-    if fast_compile:
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
     return env
 
 
-def train(args, fast_compile: bool = True, timeout: float = 900, **kw):
+def train(args, timeout: float = 900, **kw):
     return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                          env=_env(fast_compile), timeout=timeout, **kw)
+                          env=_env(), timeout=timeout, **kw)
 
 
 def test_help_lists_every_key_with_its_default():
@@ -94,8 +89,12 @@ def test_help_lists_every_key_with_its_default():
      "bad algo setting: obs_storage='frames' needs an env whose observation is a sliding window"),
     (["algo.buffer_size=100000000", "num_envs=8"], "bad algo setting: replay memory estimate 63.5"),
 ])
-def test_bad_input_exits_2_with_one_clear_line(args, expected):
-    assert_one_line_error(train(args), expected)
+def test_bad_input_exits_2_with_one_clear_line(args, expected, in_process):
+    assert_one_line_error(in_process(T.main, args), expected)
+
+
+def test_bad_input_on_the_command_line_exits_2_with_one_clear_line():
+    assert_one_line_error(train(["algo=ppo", "algo.lerning_rate=1e-3"]), "did you mean algo.learning_rate")
 
 
 def test_episode_moving_average_matches_the_episodes_in_order():
@@ -503,10 +502,10 @@ def test_two_cpu_devices_train_like_one(tmp_path):
     bit for bit (the same mesh, the same programs), with process 1 writing nothing there."""
     args = ["algo=ppo", "num_envs=16", "algo.num_steps=8", "algo.num_minibatches=2", "total_timesteps=512",
             "chunk_updates=2", "eval_scenarios=8", "validation_scenarios=8", "progress=false", "tensorboard=false"]
-    # Unoptimised LLVM code: compiling is nearly all of these four tiny runs' time, and this halves
-    # it. What is compared (one mesh, laid out three ways) does not depend on it: at the default
-    # level too the two processes reproduce the 2-device run bit for bit (measured).
-    flags = _env().get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    # The session's XLA flags (unoptimised LLVM code, conftest.py). What is compared (one mesh, laid
+    # out three ways) does not depend on them: optimised too, the two processes reproduce the 2-device
+    # run bit for bit.
+    flags = _env().get("XLA_FLAGS", "")
     runs = {"dev1": tmp_path / "dev1", "dev2": tmp_path / "dev2", "procs": tmp_path / "procs" / "run"}
     procs, logs = {}, {name: open(tmp_path / f"{name}.stderr", "w") for name in ("dev1", "dev2", "process0",
                                                                                   "process1")}

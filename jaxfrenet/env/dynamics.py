@@ -64,7 +64,7 @@ def step(opts: Options, key, state: EnvState, action, params):
     ego0, traffic = state.ego, state.traffic
     ego, request, illegal, invalid = actions.plan(opts, ego0, traffic, action, params)
     seed = crng.seed_from_key(key)
-    in_scan = opts.lane_changing and opts.leader_search == "lane_order"
+    in_scan = opts.lane_order
     if not in_scan and opts.traffic_lane_changes:
         traffic = traffic_lib.lane_decisions(opts, ego, traffic, params)
     if not in_scan and opts.cut_ins:
@@ -117,7 +117,7 @@ def tick(opts: Options, carry: Carry, _, *, params, seed=None):
     With ``leader_search="lane_order"``, the first tick of a step first lets
     traffic decide its lane changes (:func:`traffic_decisions`).
     """
-    if opts.lane_changing and opts.leader_search == "lane_order":
+    if opts.lane_order:
         # Only what the decisions change goes through the branch.
         keep = lambda c: (c.traffic.lc_d0, c.traffic.lc_d1, c.traffic.lc_t, c.links)
         lc_d0, lc_d1, lc_t, links = jax.lax.cond(

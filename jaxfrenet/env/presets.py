@@ -115,6 +115,11 @@ class Options:
         return self.traffic_lane_changes or self.cut_ins
 
     @property
+    def lane_order(self) -> bool:
+        """Lanes change and leaders come from the step's lane order: traffic decides in the tick scan's first tick."""
+        return self.lane_changing and self.leader_search == "lane_order"
+
+    @property
     def action_is_trajectory(self) -> bool:
         return self.preset.trajectory_actions and self.action_mode == "continuous"
 

@@ -103,7 +103,7 @@ def traffic_leaders(opts: Options, ego, traffic: TrafficState, ds, dd, params, l
     The ego leads where it is ahead and overlaps laterally.
     """
     hl, hw = opts.half_sums(traffic)
-    if opts.lane_changing and opts.leader_search == "lane_order":
+    if opts.lane_order:
         gap_tt, v_tt = _linked_leaders(opts, traffic, links)
     elif opts.lane_changing:
         gap_tt, v_tt = all_pairs_leaders(opts, traffic, params)
