@@ -54,25 +54,22 @@ def optional_extra(module: str, extra: str, *, skip: bool = False):
             pytest.skip(f"needs the {extra!r} extra: pip install 'jaxfrenet[{extra}]'")
         return None
 
-# The longest tests, measured (seconds, ``pytest -n 2`` on a quiet machine,
-# with the shared compilation cache below): run first, so that with
-# ``pytest -n 2`` neither worker is left with one of them at the end while the
-# other idles (longest-first scheduling).
+# The longest tests, longest first (``pytest -n 2 --durations=0`` on a quiet 2-core machine, with
+# the shared compilation cache below): run first, so that with ``pytest -n 2`` neither worker is
+# left with one of them at the end while the other idles (longest-first scheduling).
 _LONGEST_FIRST = (
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",     # 172 + 159 - DDPG's run (02+03)
-    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 64 (01)
-    "tests/test_train.py::test_two_cpu_devices_train_like_one",              # 51
-    "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",      # 45
-    "tests/test_train.py::test_every_algorithm_runs_end_to_end",             # 28-39 each
-    "tests/test_evaluate.py::test_baselines_on_a_small_set_write_every",      # 35
-    "tests/test_env.py::test_single_env_api_jits_vmaps",                     # 34
-    "tests/test_env.py::test_vmapped_single_env_calls_run_the_batched_program",  # 2 x 60
-    "tests/test_env.py::test_vmap_with_a_shared_key",                        # 100
-    "tests/test_gymnax.py::test_purejaxrl_style_ppo",                        # 42
-    "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps",          # 24 + 21 + 26
-    "tests/test_render.py::test_scene_draws_every_visible_vehicle",          # 23
-    "tests/test_render.py::test_case_study_comparison_draws_every_agent",    # 16
-    "tests/test_render.py::test_animation_writes_one_frame_per_step",        # 13
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom[02",     # DDPG's run, reused by 03
+    "tests/test_train.py::test_two_cpu_devices_train_like_one",              # four processes
+    "tests/test_train.py::test_every_algorithm_runs_end_to_end",
+    "tests/test_notebooks.py::test_each_notebook_runs_top_to_bottom",        # 01
+    "tests/test_runs.py::test_a_checkpoint_writer_killed_at_random_points",
+    "tests/test_env.py::test_no_nan_or_inf_over_1000_random_steps",
+    "tests/test_env.py::test_vmap_with_a_shared_key",
+    "tests/test_gymnax.py::test_purejaxrl_style_ppo",
+    "tests/test_train.py::test_supervise_restarts_a_hung_run",
+    "tests/test_env.py::test_vmapped_single_env_calls_run_the_batched_program",
+    "tests/test_env.py::test_single_env_api_jits_vmaps",
+    "tests/test_train.py::test_multi_seed_dqn_on_the_reference_preset",
 )
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import probes
 import pytest
 from jax.flatten_util import ravel_pytree
-from test_learners import CONFIGS, FAST, policy_value, trained
+from test_learners import CONFIGS, policy_value, trained
 
 from jaxfrenet.agents import networks, trpo
 from jaxfrenet.agents.onpolicy import actor_critic
@@ -99,7 +99,7 @@ def test_one_update_stays_in_the_trust_region():
     config = dataclasses.replace(CFG, max_kl=0.01)
     learner = trpo.make_learner(config, env, None)
     init = jax.jit(learner.init)
-    update = jax.jit(learner.update).lower(init(jax.random.key(0))).compile(FAST)
+    update = jax.jit(learner.update).lower(init(jax.random.key(0))).compile()
     net = actor_critic(config, env)
     state = init(jax.random.key(3))
     for _ in range(4):
