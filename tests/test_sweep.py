@@ -150,9 +150,9 @@ def test_several_sweep_keys_make_a_grid_the_last_varying_fastest():
 @pytest.mark.slow
 def test_a_validated_sweep_ranks_by_validation_and_scores_every_member(tmp_path):
     args = [a for a in TINY if not a.startswith(("eval_scenarios", "validation_scenarios"))]
-    # The XLA-CPU hang of docs/known-issues.md (a vmapped program's threads park, now and then, before
-    # the first chunk, where the watchdog has no median yet) stalls a run now and then: one more
-    # try, in a fresh run dir.
+    # The XLA-CPU hang of docs/known-issues.md (a vmapped program's threads park before the first
+    # chunk, where the watchdog has no median yet) stalls a run now and then: one more try, in a
+    # fresh run dir.
     for attempt in range(2):
         run_dir = tmp_path / f"run{attempt}"
         try:

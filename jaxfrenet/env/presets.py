@@ -111,7 +111,8 @@ class Options:
 
     @property
     def lane_changing(self) -> bool:
-        """Traffic leaves its lane (MOBIL or cut-ins): the all-pairs leader search, lane changes every tick."""
+        """Traffic leaves its lane (MOBIL or cut-ins): lane changes run every tick, and leaders are searched for
+        (``leader_search``) instead of being the next slot."""
         return self.traffic_lane_changes or self.cut_ins
 
     @property
