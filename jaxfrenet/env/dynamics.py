@@ -192,7 +192,7 @@ def traffic_decisions(opts: Options, carry: Carry, *, params, seed):
     if opts.traffic_lane_changes:
         traffic = traffic_lib.lane_decisions(opts, ego, traffic, params, gate)
     if opts.cut_ins:
-        traffic = traffic_lib.cut_ins(opts, ego, traffic, params, seed)
+        traffic = traffic_lib.cut_ins(opts, ego, traffic, params, seed, gate)
     return carry._replace(traffic=traffic, links=traffic_lib.lane_links(opts, ego, traffic, params, gate))
 
 

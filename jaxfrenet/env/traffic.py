@@ -252,15 +252,21 @@ def _lane_order_decisions(opts: Options, ego, traffic: TrafficState, params, gat
     tgt = _neighbours(opts, ego, traffic, me2, t_d, t_ahead, t_behind, params)
     idm_self = traffic_idm(traffic, params)
     rows = lambda x, k: jax.tree.map(lambda y: y[k * n:(k + 1) * n] if jnp.ndim(y) == 2 else y, x)
-    best_gain = jnp.full(traffic.s.shape, -jnp.inf)
-    target = traffic.d
-    for k in range(2):                                            # left, then right: ties keep left
-        t_lead, t_fol = rows(tgt[0], k), rows(tgt[1], k)
-        change, gain, _ = change_from_neighbours(traffic.v, traffic.v0, traffic.length, idm_self, cur[0],
-                                                 t_lead, cur[1], t_fol, params.traffic_mobil)
-        take = change & exists[k * n:(k + 1) * n] & idle & (gain > best_gain)
-        best_gain = jnp.where(take, gain, best_gain)
-        target = jnp.where(take, t_d[k * n:(k + 1) * n], target)
+
+    def choose():
+        best_gain = jnp.full(traffic.s.shape, -jnp.inf)
+        target = traffic.d
+        for k in range(2):                                        # left, then right: ties keep left
+            t_lead, t_fol = rows(tgt[0], k), rows(tgt[1], k)
+            change, gain, _ = change_from_neighbours(traffic.v, traffic.v0, traffic.length, idm_self, cur[0],
+                                                     t_lead, cur[1], t_fol, params.traffic_mobil)
+            take = change & exists[k * n:(k + 1) * n] & idle & (gain > best_gain)
+            best_gain = jnp.where(take, gain, best_gain)
+            target = jnp.where(take, t_d[k * n:(k + 1) * n], target)
+        return target
+
+    # Into a buffer of its own: each of the three fields below would otherwise repeat the evaluation.
+    target = materialise(gate, choose)
     starts = target != traffic.d
     return traffic.replace(lc_d0=jnp.where(starts, traffic.d, traffic.lc_d0),
                            lc_d1=jnp.where(starts, target, traffic.lc_d1),
@@ -295,26 +301,32 @@ def _neighbours(opts: Options, ego, traffic: TrafficState, me: dict, lane_d, ahe
     return lead, fol
 
 
-def cut_ins(opts: Options, ego, traffic: TrafficState, params, seed):
+def cut_ins(opts: Options, ego, traffic: TrafficState, params, seed, gate=None):
     """Starts cut-ins (once per RL step): with probability ``1 - exp(-cut_in_rate * step time)`` the
     nearest car in a lane next to the ego's whose bumper gap ahead of the ego lies in
     ``[cut_in_gap_min, cut_in_gap_max]``, and which is not changing lanes, steers into the ego's lane.
     It changes lanes as MOBIL's do, over ``traffic_lane_change_duration``, without MOBIL's safety check.
+    ``gate``: the fusion barrier's (:func:`~jaxfrenet.env._xla_cpu.materialise`) around the choice.
     """
     n_env = ego.s.shape[-1]
-    ds, _ = opts.offsets(ego, traffic)
-    hl, _ = opts.half_sums(traffic)
-    gap = ds - hl                                                        # [N, B], > 0 ahead of the ego
     lane_e = opts.lanes.index(ego.d)
-    beside = jnp.abs(opts.lanes.index(traffic.d) - lane_e) == 1
-    idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
-    able = idle & beside & (gap >= params.cut_in_gap_min) & (gap <= params.cut_in_gap_max)
-    nearest = over_vehicles(jnp.minimum, jnp.where(able, gap, jnp.inf))
-    chosen = able & (gap == nearest)
-    chosen = chosen & (jnp.cumsum(chosen.astype(jnp.int32), axis=0) == 1)   # one car on a tie
-    p = 1.0 - jnp.exp(-params.cut_in_rate * params.dt * opts.ticks_per_step)
-    fire = crng.uniform(seed, (n_env,), _CUT_IN_STREAM) < p
-    start = chosen & fire
+
+    def starts():
+        ds, _ = opts.offsets(ego, traffic)
+        hl, _ = opts.half_sums(traffic)
+        gap = ds - hl                                                    # [N, B], > 0 ahead of the ego
+        beside = jnp.abs(opts.lanes.index(traffic.d) - lane_e) == 1
+        idle = traffic.active & (traffic.lc_t >= params.traffic_lane_change_duration)
+        able = idle & beside & (gap >= params.cut_in_gap_min) & (gap <= params.cut_in_gap_max)
+        nearest = over_vehicles(jnp.minimum, jnp.where(able, gap, jnp.inf))
+        chosen = able & (gap == nearest)
+        chosen = chosen & (jnp.cumsum(chosen.astype(jnp.int32), axis=0) == 1)   # one car on a tie
+        p = 1.0 - jnp.exp(-params.cut_in_rate * params.dt * opts.ticks_per_step)
+        fire = crng.uniform(seed, (n_env,), _CUT_IN_STREAM) < p
+        return chosen & fire
+
+    # Into a buffer of its own: each of the three fields below would otherwise repeat the search.
+    start = materialise(gate, starts)
     return traffic.replace(lc_d0=jnp.where(start, traffic.d, traffic.lc_d0),
                            lc_d1=jnp.where(start, opts.lane_centre(lane_e), traffic.lc_d1),
                            lc_t=jnp.where(start, 0.0, traffic.lc_t))
