@@ -161,7 +161,11 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
     writes a checkpoint and returns ``{"interrupted": True}``.
     """
     hung = functools.partial(end_hung_run, Path(cfg.run_dir))
-    with Interrupt() as stop, RunDirLock(Path(cfg.run_dir)), Watchdog(hung, float(cfg.hang_after_s)) as watchdog:
+    # On a CPU backend a chunk in progress keeps a core busy, so one that sits idle is hung even before
+    # any chunk has finished; elsewhere the host may idle while the device computes.
+    watch_first = jax.default_backend() == "cpu"
+    with Interrupt() as stop, RunDirLock(Path(cfg.run_dir)), \
+            Watchdog(hung, float(cfg.hang_after_s), watch_first=watch_first) as watchdog:
         return _train(cfg, resuming, out, stop, watchdog)
 
 

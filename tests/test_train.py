@@ -664,6 +664,30 @@ def test_watchdog_names_a_stalled_chunk_and_not_a_busy_one():
     assert len(calls) == 1 and 0.5 < calls[0] < time.perf_counter() - t
 
 
+def test_watch_first_names_a_stalled_first_chunk_and_not_a_busy_one():
+    """With no finished chunk there is no median: ``watch_first`` (CPU backends) calls a first chunk hung
+    once the process has stayed idle through ``after_s`` of it, never a busy one; without it nothing is."""
+    from jax.experimental import io_callback
+
+    stalled = jax.jit(lambda x: io_callback(lambda v: (time.sleep(2.0), v)[1], jax.ShapeDtypeStruct((), x.dtype), x))
+    jax.block_until_ready(stalled(jnp.float32(0.0)))             # compiled, outside the watched chunks
+    stall = lambda: jax.block_until_ready(stalled(jnp.float32(1.0)))
+
+    def busy():
+        t = time.perf_counter()
+        while time.perf_counter() - t < 1.5:
+            pass
+
+    for watch_first, bodies, hung in ((True, [busy], False), (True, [stall], True), (False, [stall], False)):
+        calls = []
+        with Watchdog(lambda elapsed, median: calls.append((elapsed, median)), after_s=0.5, poll_s=0.1,
+                      watch_first=watch_first) as wd:
+            _chunks(wd, bodies)
+        assert bool(calls) == hung, (watch_first, calls)
+        if hung:
+            assert len(calls) == 1 and calls[0][1] is None and 0.5 < calls[0][0] < 2.0
+
+
 def test_a_hung_run_ends_with_one_line_and_the_resume_command(tmp_path):
     code = (f"from jaxfrenet.training import safety; "
             f"safety.end_hung_run(__import__('pathlib').Path({str(tmp_path)!r}), 900, 2.0)")
@@ -672,3 +696,6 @@ def test_a_hung_run_ends_with_one_line_and_the_resume_command(tmp_path):
     err = out.stderr.strip()
     assert len(err.splitlines()) == 1 and "hang: a chunk has run 900 s (median 2.0 s)" in err
     assert f"resume={tmp_path}" in err
+    code = code.replace("900, 2.0", "400, None")              # a first chunk: no median yet
+    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stderr.strip()
+    assert len(err.splitlines()) == 1 and "a chunk has run 400 s (no chunk had finished)" in err

@@ -114,7 +114,7 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
     hang_after_s: float = 300.0
-    """s; a chunk idle this long and 20x the median is a hang: exit 124 (0: off)."""
+    """s; a chunk idle this long (and 20x any median) is a hang: exit 124 (0: off)."""
     supervise: bool = False
     """Train in a child process; restart a hung run from its last checkpoint."""
     sweep: dict[str, Any] = dataclasses.field(default_factory=dict)

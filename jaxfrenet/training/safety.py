@@ -71,13 +71,16 @@ class Watchdog:
     A chunk stalls when it has run longer than ``after_s`` and ``factor`` times the median
     of the finished chunks while the process has used less than ``idle_cpu`` of one core
     over the last ``poll_s``: what the XLA-CPU deadlock looks like (every thread parked).
-    A slow but busy chunk is never called hung.  Without a finished chunk there is no median
-    and nothing is watched.
+    A slow but busy chunk is never called hung.  Before any chunk has finished there is no
+    median: with ``watch_first`` (for CPU backends, where a running chunk keeps a core busy)
+    such a chunk stalls when the process has stayed idle through ``after_s`` of it, and
+    ``on_hang`` gets ``median=None``; without it nothing is watched then.
     """
 
     def __init__(self, on_hang, after_s: float, factor: float = 20.0, poll_s: float = 5.0,
-                 idle_cpu: float = 0.02):
+                 idle_cpu: float = 0.02, watch_first: bool = False):
         self.on_hang, self.after_s, self.factor, self.poll_s, self.idle_cpu = on_hang, after_s, factor, poll_s, idle_cpu
+        self.watch_first = watch_first
         self.durations: list[float] = []
         self._started: float | None = None
         self._stop = threading.Event()
@@ -102,23 +105,31 @@ class Watchdog:
 
     def _watch(self):
         cpu, wall = time.process_time(), time.monotonic()
+        idle_since = None                      # the start of the polls, in a row, that found the process idle
         while not self._stop.wait(self.poll_s):
             cpu_now, wall_now = time.process_time(), time.monotonic()
-            busy = (cpu_now - cpu) / max(wall_now - wall, 1e-9)     # cores' worth of CPU since the last poll
+            idle = (cpu_now - cpu) / max(wall_now - wall, 1e-9) < self.idle_cpu   # cores' worth since the last poll
+            idle_since = (wall if idle_since is None else idle_since) if idle else None
             cpu, wall = cpu_now, wall_now
             started = self._started
-            if started is None or not self.durations:
+            if started is None:
                 continue
-            elapsed, median = wall_now - started, statistics.median(self.durations)
-            if elapsed > max(self.after_s, self.factor * median) and busy < self.idle_cpu:
-                self.on_hang(elapsed, median)
+            elapsed = wall_now - started
+            if self.durations:
+                median = statistics.median(self.durations)
+                if elapsed > max(self.after_s, self.factor * median) and idle:
+                    self.on_hang(elapsed, median)
+                    return
+            elif self.watch_first and idle_since is not None and wall_now - max(idle_since, started) >= self.after_s:
+                self.on_hang(elapsed, None)
                 return
 
 
-def end_hung_run(run_dir: Path, elapsed: float, median: float):
+def end_hung_run(run_dir: Path, elapsed: float, median: float | None):
     """The watchdog's verdict: one line naming the hang and the resume command, then exit 124."""
     last = R.latest_checkpoint(run_dir)
-    print(f"error: hang: a chunk has run {elapsed:.0f} s (median {median:.1f} s) with the process idle, "
+    seen = "no chunk had finished" if median is None else f"median {median:.1f} s"
+    print(f"error: hang: a chunk has run {elapsed:.0f} s ({seen}) with the process idle, "
           f"as in the XLA-CPU deadlock (docs/known-issues.md); the last checkpoint "
           f"{last.name if last else '(none)'} is intact: python -m jaxfrenet.train resume={run_dir}",
           file=sys.stderr, flush=True)
