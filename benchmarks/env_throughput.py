@@ -64,12 +64,14 @@ def _initial_state(env, params, num_envs: int, api: str):
 
 def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_s: float = 1.0,
             repeats: int = 3, apis: tuple[str, ...] = ("batch",), realisms: tuple[str, ...] = ("ideal",),
-            leader_searches: tuple[str, ...] = ("all_pairs",)) -> list[dict]:
-    """One row per API, realism setting and leader search (the ideal setting's traffic keeps its lanes
-    and needs none: it is measured once).  Their timed runs alternate (A B A B ...), so that a slow
-    spell of the machine falls on all of them alike and their ratio stays fair."""
+            leader_searches: tuple[str, ...] = ("auto",)) -> list[dict]:
+    """One row per API, realism setting and leader search (``auto``: the setting's own; the ideal
+    setting's traffic keeps its lanes and needs none: it is measured once).  Their timed runs
+    alternate (A B A B ...), so that a slow spell of the machine falls on all of them alike and
+    their ratio stays fair."""
     settings = [(r, ls) for r in realisms for ls in (leader_searches if r != "ideal" else leader_searches[:1])]
-    envs = {(r, ls): HighwayEnv(preset, action_mode=action_mode, realism=r, leader_search=ls) for r, ls in settings}
+    envs = {(r, ls): HighwayEnv(preset, action_mode=action_mode, realism=r, leader_search=None if ls == "auto" else ls)
+            for r, ls in settings}
     variants = [(setting, api) for setting in settings for api in apis]
     states = {(r, api): _initial_state(envs[r], envs[r].default_params, num_envs, api) for r, api in variants}
     # Size the loop from a short probe of the first variant so each of its timed runs takes about target_s.
@@ -93,8 +95,9 @@ def measure(preset: str, num_envs: int, action_mode: str = "continuous", target_
             times[v].append(t)
     rows = []
     for v in variants:
-        (realism, leader_search), api = v
+        (realism, _), api = v
         env, params = envs[v[0]], envs[v[0]].default_params
+        leader_search = env.options.leader_search
         med, best = statistics.median(times[v]), min(times[v])
         sps = steps * num_envs / med
         rows.append({
@@ -118,8 +121,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--apis", nargs="+", default=["batch"], choices=APIS)
     ap.add_argument("--realism", nargs="+", default=["ideal"], choices=list(REALISM))
-    ap.add_argument("--leader-search", nargs="+", default=["all_pairs"], choices=list(LEADER_SEARCHES),
-                    help="the traffic's leader searches to measure in the settings with lane changes")
+    ap.add_argument("--leader-search", nargs="+", default=["auto"], choices=["auto", *LEADER_SEARCHES],
+                    help="the traffic's leader searches to measure in the settings with lane changes "
+                         "(auto: each setting's own)")
     ap.add_argument("--out", default="env_throughput")
     args = ap.parse_args(argv)
     rows = []

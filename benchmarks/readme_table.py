@@ -19,6 +19,7 @@ import os
 import sys
 from pathlib import Path
 
+from jaxfrenet.env.highway import REALISTIC
 from jaxfrenet.evaluate import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -388,7 +389,7 @@ def evaluation(page: Path = README, full: bool = True) -> str:
     if (d / "bars-test.png").exists():
         out.append(_figure("Table II as bars with 95 % intervals", d / "bars-test.png", page) + "\n")
     if (d / "claims.md").exists():
-        out.append("The paper's orderings, one by one (`python -m benchmarks.claims`):\n")
+        out.append(f"The paper's orderings, one by one (`{_claims_command(d)}`):\n")
         out.append((d / "claims.md").read_text().strip() + "\n")
     return "\n".join(out)
 
@@ -457,19 +458,20 @@ def realism(page: Path = README, full: bool = False) -> str:
                    f"{','.join(_agent_specs(t))} scenarios=test env.realism=realistic`):\n")
         out.append(markdown_table(t) + "\n")
     if (d / "claims.md").exists():
-        out.append("The paper's orderings in the realistic setting (`python -m benchmarks.claims --scores "
-                   "benchmarks/results/evaluation-realistic`):\n")
+        out.append(f"The paper's orderings in the realistic setting (`{_claims_command(d, d)}`):\n")
         out.append((d / "claims.md").read_text().strip() + "\n")
     thr = _load("env_throughput_realism")
     if thr:
         m = thr["machine"]
         rows = {(x["realism"], x.get("leader_search", "all_pairs"), x["num_envs"]): x for x in thr["rows"]}
-        searches = [ls for ls in ("all_pairs", "lane_order") if any(k[:2] == ("realistic", ls) for k in rows)]
-        flags = " --leader-search " + " ".join(searches) if searches != ["all_pairs"] else ""
+        own = REALISTIC["options"]["leader_search"]           # the realistic setting's own search first
+        searches = sorted({k[1] for k in rows if k[0] == "realistic"}, key=lambda ls: ls != own)
+        flags = " --leader-search " + " ".join(searches) if searches != [own] else ""
+        others = ", ".join(f"`{ls}`: `env.leader_search={ls}`" for ls in searches if ls != own)
         out.append(f"Throughput of both settings (`python -m benchmarks.env_throughput --realism ideal realistic "
-                   f"--presets paper{flags}`, {_cpu(m['cpu'])}, {m['cores']} cores; the runs alternate; "
-                   "`lane_order`: `env.leader_search=lane_order`):\n")
-        name = lambda ls: "realistic" if ls == "all_pairs" else f"realistic, {ls}"
+                   f"--presets paper{flags}`, {_cpu(m['cpu'])}, {m['cores']} cores; the runs alternate"
+                   + (f"; {others}" if others else "") + "):\n")
+        name = lambda ls: "realistic" if ls == own else f"realistic, {ls}"
         head = ["envs", "ideal env steps/s"] + [c for ls in searches for c in (f"{name(ls)} env steps/s", "/ ideal")]
         out += ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
         for n in sorted({x["num_envs"] for x in thr["rows"]}):
@@ -487,6 +489,16 @@ def realism(page: Path = README, full: bool = False) -> str:
             out.append(_figure("Average against traffic density, realistic", RESULTS / "difficulty-realistic.png",
                                page) + "\n")
     return "\n".join(out)
+
+
+def _claims_command(folder: Path, scores: Path | None = None) -> str:
+    """The ``benchmarks.claims`` command that wrote ``folder/claims.md`` (its end-to-end columns from claims.json)."""
+    cmd = "python -m benchmarks.claims"
+    if scores is not None:
+        cmd += f" --scores {scores.relative_to(ROOT)}"
+    meta = folder / "claims.json"
+    variants = json.loads(meta.read_text())["columns"][1:] if meta.exists() else []
+    return cmd + (f" --variants {','.join(variants)}" if variants else "")
 
 
 DOCS = ROOT / "docs"

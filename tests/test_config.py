@@ -62,6 +62,29 @@ def test_a_saved_config_missing_a_changed_default_keeps_the_old_value():
     assert C.from_saved(ppo).validation_scenarios == 0
 
 
+def test_a_run_saved_while_all_pairs_was_the_default_keeps_the_search_it_trained_with():
+    """env.leader_search=auto (the realism setting's) replaced all_pairs as the default.  A saved run whose
+    traffic changed lanes searched all pairs and keeps doing so; for one whose traffic kept its lanes the
+    search had no effect, and it reads as auto (in the realistic setting it meets that setting's traffic)."""
+    from omegaconf import OmegaConf
+
+    def saved(*args, drop=False):
+        cfg = OmegaConf.create(OmegaConf.to_container(C.parse(["algo=ddpg", *args])))
+        if drop:
+            del cfg.env["leader_search"]
+        return cfg
+
+    read = lambda cfg: C.from_saved(cfg).env.leader_search
+    assert read(saved("env.leader_search=all_pairs")) == "auto"
+    assert read(saved(drop=True)) == "auto"
+    assert read(saved("env.realism=realistic", "env.leader_search=all_pairs")) == "all_pairs"
+    assert read(saved("env.traffic_lane_changes=true", drop=True)) == "all_pairs"
+    assert read(saved("env.realism=realistic", "env.leader_search=lane_order")) == "lane_order"
+    assert read(saved("env.realism=realistic")) == "auto"          # saved today: as it is
+    assert C.make_env(C.from_saved(saved("env.realism=realistic", "env.leader_search=all_pairs"))) \
+        .options.leader_search == "all_pairs"
+
+
 def test_a_preset_file_sets_the_defaults_of_its_pairing_only():
     """jaxfrenet/presets/<algo>-<env preset>.yaml (on the reference preset DDPG trains 4.5M
     steps, PPO rolls out 1024 envs x 8 steps); the other pairings keep the dataclass defaults,

@@ -25,10 +25,14 @@ def test_realistic_setting_turns_on_its_options_and_an_explicit_option_wins():
     assert (env.tracking, env.traffic_lane_changes, env.cut_ins, env.sensor_latency) == ("controller", True, True, 2)
     for k, v in REALISTIC["params"].items():
         assert float(getattr(env.default_params, k)) == pytest.approx(v)
-    mixed = HighwayEnv("paper", realism="realistic", tracking="ideal", sensor_latency=0)
+    assert env.options.leader_search == "lane_order"
+    mixed = HighwayEnv("paper", realism="realistic", tracking="ideal", sensor_latency=0, leader_search="all_pairs")
     assert (mixed.tracking, mixed.sensor_latency, mixed.cut_ins) == ("ideal", 0, True)
+    assert mixed.options.leader_search == "all_pairs"
     ideal = HighwayEnv("paper")
     assert (ideal.tracking, ideal.cut_ins, ideal.sensor_latency) == ("ideal", False, 0)
+    assert ideal.options.leader_search == HighwayEnv("paper", traffic_lane_changes=True).options.leader_search \
+        == "all_pairs"
     assert float(ideal.default_params.cut_in_rate) == 0.0 and float(ideal.default_params.driver_spread) == 0.0
     with pytest.raises(ValueError, match="realism"):
         HighwayEnv("paper", realism="carla")
@@ -167,9 +171,14 @@ def test_the_command_line_knows_the_realism_keys():
     assert cfg.env.params.cut_in_rate == pytest.approx(REALISTIC["params"]["cut_in_rate"])
     env = C.make_env(cfg)
     assert env.tracking == "controller" and env.cut_ins
+    assert cfg.env.leader_search == "auto" and env.options.leader_search == "lane_order"
+    env = C.make_env(C.parse(["algo=ddpg", "env.realism=realistic", "env.leader_search=all_pairs"]))
+    assert env.options.leader_search == "all_pairs"
     cfg = C.parse(["algo=ddpg", "env.tracking=controller"])
     env = C.make_env(cfg)
     assert env.tracking == "controller" and not env.cut_ins and env.realism == "ideal"
+    with pytest.raises(C.ConfigError, match="env.leader_search"):
+        C.parse(["env.leader_search=sorted"])
     with pytest.raises(C.ConfigError, match="env.realism"):
         C.parse(["env.realism=carla"])
     with pytest.raises(C.ConfigError, match="env.tracking"):

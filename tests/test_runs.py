@@ -223,7 +223,7 @@ _BEFORE_VALIDATION = {
     # The realism options: their defaults (ideal, no driver spread, no cut-ins) are the old environment.
     "env.realism", "env.tracking", "env.params.driver_spread", "env.params.cut_in_rate",
     "env.params.cut_in_gap_min", "env.params.cut_in_gap_max",
-    # all_pairs, the default, is the search every earlier version ran.
+    # auto, today's default, searches all pairs without the realistic setting, as every earlier version did.
     "env.leader_search",
     # Without the validation set (LEGACY_TRAIN_DEFAULTS) neither is read; the watchdog changes no result.
     "select_by", "validations", "hang_after_s",
@@ -238,7 +238,7 @@ _BEFORE_VALIDATION = {
 PREDATED_WITH_TODAYS_DEFAULT = {
     # Also before DDPG's critic_layer_norm and bootstrap_at_goal, which LEGACY_DEFAULTS turn off.
     "15c7e8b": _BEFORE_VALIDATION,
-    "425d4b9": {"supervise", "env.leader_search"},     # supervise off, leader_search all_pairs: as then
+    "425d4b9": {"supervise", "env.leader_search"},     # supervise off, leader_search all_pairs (ideal): as then
     "8216f6c": _BEFORE_VALIDATION,
 }
 

@@ -38,16 +38,33 @@ LEGACY_TRAIN_DEFAULTS = {"validation_scenarios": 0}     # runs saved before the 
 
 def upgrade_saved(saved: DictConfig) -> DictConfig:
     """A saved run's config with the fields it predates (:data:`LEGACY_DEFAULTS`,
-    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values, and the encoder's
+    :data:`LEGACY_TRAIN_DEFAULTS`) set to their old values, the encoder's
     fields of a config saved flat (``algo.network``, ``algo.conv_features``, ...)
-    moved into ``algo.encoder``."""
+    moved into ``algo.encoder``, and its leader search as :func:`_leader_search` reads it."""
     saved = _nest_encoder(saved)
     algo = saved.get("algo") or {}
     missing = {k: v for k, v in LEGACY_DEFAULTS.get(saved.get("algo_name", ""), {}).items() if k not in algo}
     top = {k: v for k, v in LEGACY_TRAIN_DEFAULTS.items() if k not in saved}
     if missing:
         top["algo"] = missing
+    search = _leader_search(saved.get("env") or {})
+    if search is not None:
+        top["env"] = {"leader_search": search}
     return OmegaConf.merge(saved, top) if top else saved
+
+
+def _leader_search(env) -> str | None:
+    """``env.leader_search`` of a run saved while ``all_pairs`` was every setting's default (or before the key).
+
+    A run whose traffic changed lanes searched all pairs, and keeps doing so.
+    For a run whose traffic kept its lanes the search had no effect, so it
+    reads as today's default, ``auto``: evaluated in the realistic setting, the
+    run meets that setting's traffic.  ``None``: nothing to change.
+    """
+    if env.get("leader_search", "all_pairs") != "all_pairs":
+        return None
+    lane_changing = bool(env.get("traffic_lane_changes", False)) or env.get("realism", "ideal") == "realistic"
+    return "all_pairs" if lane_changing else "auto"
 
 
 def _nest_encoder(saved: DictConfig) -> DictConfig:

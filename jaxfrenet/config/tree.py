@@ -63,8 +63,8 @@ class EnvConfig:
     """ideal (plans driven exactly) or realistic (tracked car, cut-ins, sensor lag)."""
     tracking: str = "auto"
     """Ego follows its plan: auto (the realism's), ideal, or controller."""
-    leader_search: str = "all_pairs"
-    """How lane-changing traffic finds leaders: all_pairs (each tick) or lane_order."""
+    leader_search: str = "auto"
+    """Traffic's leader search: auto (the realism's), all_pairs or lane_order."""
 
 
 @dataclasses.dataclass
@@ -223,8 +223,9 @@ def check_ranges(cfg: DictConfig):
          + suggest(cfg.env.realism, REALISM))
     need(cfg.env.tracking in ("auto",) + TRACKING, "env.tracking", f"choose one of auto, {', '.join(TRACKING)}"
          + suggest(cfg.env.tracking, ("auto",) + TRACKING))
-    need(cfg.env.leader_search in LEADER_SEARCHES, "env.leader_search", f"choose one of {', '.join(LEADER_SEARCHES)}"
-         + suggest(cfg.env.leader_search, LEADER_SEARCHES))
+    searches = ("auto", *LEADER_SEARCHES)
+    need(cfg.env.leader_search in searches, "env.leader_search", f"choose one of {', '.join(searches)}"
+         + suggest(cfg.env.leader_search, searches))
     need(cfg.env.max_vehicles >= 0, "env.max_vehicles", "must be >= 1 (0 means the preset's)")
     need(cfg.env.ticks_per_step >= 0, "env.ticks_per_step", "must be >= 1 (0 means the preset's)")
     mode = _action_mode(cfg)
@@ -324,7 +325,7 @@ def make_env(cfg: DictConfig, mesh=None):
                   realism=e.get("realism", "ideal"), mesh=mesh)
     if e.get("tracking", "auto") != "auto":
         kwargs["tracking"] = e.tracking
-    if e.get("leader_search", "all_pairs") != "all_pairs":
+    if e.get("leader_search", "auto") != "auto":
         kwargs["leader_search"] = e.leader_search
     if e.max_vehicles:
         kwargs["max_vehicles"] = int(e.max_vehicles)

@@ -123,10 +123,12 @@ LEADER_SEARCHES = ("all_pairs", "lane_order")
 # realism="realistic": the static options it turns on (each still settable on its own) and the traced
 # parameters it sets (see docs/environment.md for where each value comes from).
 REALISTIC = {
-    "options": {"tracking": "controller", "traffic_lane_changes": True, "cut_ins": True, "sensor_latency": 2},
+    "options": {"tracking": "controller", "traffic_lane_changes": True, "cut_ins": True, "sensor_latency": 2,
+                "leader_search": "lane_order"},
     "params": {"driver_spread": 0.25, "cut_in_rate": 0.02},
 }
-_IDEAL = {"tracking": "ideal", "traffic_lane_changes": False, "cut_ins": False, "sensor_latency": 0}
+_IDEAL = {"tracking": "ideal", "traffic_lane_changes": False, "cut_ins": False, "sensor_latency": 0,
+          "leader_search": "all_pairs"}
 
 
 class HighwayEnv(SingleEnvCalls):
@@ -158,12 +160,13 @@ class HighwayEnv(SingleEnvCalls):
       sensor_latency: ticks by which :meth:`perceive` (what the baselines plan
         on with ``perception="sensor"``) lags the world, 0 to ``ticks_per_step``.
       leader_search: how lane-changing traffic finds leaders and MOBIL neighbours:
-        ``"all_pairs"`` (default; every tick, over all pairs) or ``"lane_order"``
-        (once per RL step, :mod:`~jaxfrenet.sim.lane_order`).
+        ``"all_pairs"`` (every tick, over all pairs) or ``"lane_order"`` (once
+        per RL step, :mod:`~jaxfrenet.sim.lane_order`); default: the realism
+        setting's (``all_pairs`` ideal, ``lane_order`` realistic).
       realism: ``"ideal"`` (default) or ``"realistic"``, which turns on
         :data:`REALISTIC`: controller tracking, MOBIL lane changes, cut-ins, a
-        2-tick sensor latency and heterogeneous drivers.  An option given
-        explicitly wins over the setting.
+        2-tick sensor latency, heterogeneous drivers and the lane-order leader
+        search.  An option given explicitly wins over the setting.
       mesh, mesh_axis: shard the environments over ``mesh[mesh_axis]``
         (data parallelism, :mod:`~jaxfrenet.env.sharding`): the batched calls
         constrain the state and their outputs to be split along the
@@ -178,7 +181,7 @@ class HighwayEnv(SingleEnvCalls):
                  traffic_lane_changes: bool | None = None, observation_noise: bool | None = None,
                  lane_planner: str = "quintic", lattice_grid: LatticeGrid | None = None,
                  tracking: str | None = None, cut_ins: bool | None = None, sensor_latency: int | None = None,
-                 leader_search: str = "all_pairs", realism: str = "ideal", mesh: jax.sharding.Mesh | None = None,
+                 leader_search: str | None = None, realism: str = "ideal", mesh: jax.sharding.Mesh | None = None,
                  mesh_axis: str = "data"):
         spec = get_preset(preset)
         if action_mode not in ACTION_MODES:
@@ -187,9 +190,10 @@ class HighwayEnv(SingleEnvCalls):
             raise ValueError(f"unknown lane_planner {lane_planner!r}; choose one of {LANE_PLANNERS}")
         if realism not in REALISM:
             raise ValueError(f"unknown realism {realism!r}; choose one of {REALISM}")
+        implied = REALISTIC["options"] if realism == "realistic" else _IDEAL
+        leader_search = implied["leader_search"] if leader_search is None else leader_search
         if leader_search not in LEADER_SEARCHES:
             raise ValueError(f"unknown leader_search {leader_search!r}; choose one of {LEADER_SEARCHES}")
-        implied = REALISTIC["options"] if realism == "realistic" else _IDEAL
         tracking = implied["tracking"] if tracking is None else tracking
         traffic_lane_changes = implied["traffic_lane_changes"] if traffic_lane_changes is None else traffic_lane_changes
         cut_ins = implied["cut_ins"] if cut_ins is None else cut_ins
