@@ -100,8 +100,7 @@ def test_the_steps_leaders_are_the_next_members_of_each_lane_a_vehicle_occupies(
     tr = {k: np.asarray(getattr(state.traffic, k)) for k in ("s", "active", "lc_t", "lc_d0", "lc_d1", "length")}
     lead, shadow = _reference_links(np.asarray(state.ego.s), tr, ENV.road.length,
                                     PARAMS.traffic_lane_change_duration, ENV.lanes.width)
-    np.testing.assert_array_equal(np.asarray(links.lead), lead)
-    np.testing.assert_array_equal(np.asarray(links.shadow_lead), shadow)
+    np.testing.assert_array_equal(np.asarray(links.lead), np.concatenate([lead, shadow]))
     assert (shadow >= 0).sum() > 10 and (lead >= 0).sum() > 200          # the scene exercises both
     # Each tick's leader: the nearer of the two, bumper to bumper, and its speed.
     gap, v = jax.jit(lambda tr, ln: T._linked_leaders(ENV.options, tr, ln))(state.traffic, links)

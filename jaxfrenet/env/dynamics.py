@@ -292,8 +292,11 @@ def fresh_episodes(opts: Options, key, params, num_envs: int):
     return ego, traffic, seed
 
 
-def new_state(opts: Options, fresh, params, gate=None) -> EnvState:
-    """The state of new episodes ``fresh = (ego, traffic, seed)``; their history repeats the first tick's row."""
+def new_state(opts: Options, fresh, params, gate=None, generated: bool = False) -> EnvState:
+    """The state of new episodes ``fresh = (ego, traffic, seed)``; their history repeats the first tick's row.
+
+    ``generated``: static; ``fresh`` comes from :func:`fresh_episodes`, in the scenario generator's layout.
+    """
     ego, traffic, seed = fresh
     num_envs = ego.s.shape[-1]
     if opts.tracking == "controller" and ego.body is None:
@@ -302,7 +305,8 @@ def new_state(opts: Options, fresh, params, gate=None) -> EnvState:
         ego = ego.replace(body=None)
     ds, dd = opts.offsets(ego, traffic)
     seen = (ds[None], dd[None], ego.d[None], ego.v[None], ego.distance[None])
-    row = batch_first(gate, materialise(gate, lambda: opts.preset.rows(opts, seen, traffic, params, seed, gate)))
+    rows = lambda: opts.preset.rows(opts, seen, traffic, params, seed, gate, generated)
+    row = batch_first(gate, materialise(gate, rows))
     history = jnp.broadcast_to(row, (num_envs, opts.stored_rows, opts.preset.num_features))
     sensed = jnp.stack([traffic.s, traffic.d, traffic.v]) if opts.sensor_latency else None
     return EnvState(ego=ego, traffic=traffic, history=history,

@@ -301,7 +301,7 @@ class HighwayEnv(SingleEnvCalls):
             raise ValueError(f"num_envs={num_envs} must be a multiple of the {self.mesh.shape[self.mesh_axis]} "
                              f"devices of mesh axis {self.mesh_axis!r}")
         fresh = dynamics.fresh_episodes(self.options, key, params, int(num_envs))
-        state = shard_state(dynamics.new_state(self.options, fresh, params), self.mesh, self.mesh_axis)
+        state = shard_state(dynamics.new_state(self.options, fresh, params, generated=True), self.mesh, self.mesh_axis)
         return dynamics.observe(self.options, state.history), state
 
     def step_batch(self, key, state: EnvState, action, params: EnvParams | None = None):
@@ -324,7 +324,7 @@ class HighwayEnv(SingleEnvCalls):
         fresh = dynamics.fresh_episodes(opts, k_reset, params, state.step.shape[-1])
         obs, next_state, reward, terminated, truncated, info, gate = self._step(k_step, state, action, params)
         done = terminated | truncated
-        fresh = dynamics.new_state(opts, fresh, params, gate)
+        fresh = dynamics.new_state(opts, fresh, params, gate, generated=True)
         # Computed only where a caller uses it (jit drops unused outputs).
         info["final_state_features"] = self.state_features(next_state, params)
         next_state = shard_state(select_env(done, fresh, next_state), mesh, axis)

@@ -132,7 +132,12 @@ class Options:
     @property
     def lane_blocks(self) -> int | None:
         """Slots per lane block of the scenario layout, or None where traffic is not kept in blocks."""
-        return self.max_vehicles // self.lanes.num if self.preset.lane_blocks and not self.lane_changing else None
+        return None if self.lane_changing else self.scenario_lane_blocks
+
+    @property
+    def scenario_lane_blocks(self) -> int | None:
+        """Slots per lane block of the scenarios the preset generates (before any lane change), or None."""
+        return self.max_vehicles // self.lanes.num if self.preset.lane_blocks else None
 
     @property
     def row_ticks(self) -> tuple[int, ...]:
@@ -158,10 +163,12 @@ class Options:
         return lane.astype(jnp.float32) * self.lanes.width
 
 
-def paper_rows(opts: Options, seen, traffic, params, seed, gate=None):
+def paper_rows(opts: Options, seen, traffic, params, seed, gate=None, generated: bool = False):
     """The paper layout's rows [t, F, B] for the per-tick ``seen`` values (each [t, ...]).
 
     ``gate``: see :func:`~jaxfrenet.env._xla_cpu.materialise` (inner fusion barriers; ``None`` on cold paths).
+    ``generated``: static; the traffic is a scenario just generated, still in the preset's lane
+    blocks, so the cheaper lane-block search serves even where lanes change later.
     """
     ds, dd, ego_d, ego_v, distance = seen
     noise = None
@@ -169,12 +176,12 @@ def paper_rows(opts: Options, seen, traffic, params, seed, gate=None):
         noise = crng.normal(seed, (2, len(obs_lib.PAPER_REGIONS)) + ego_d.shape, _NOISE_STREAM)
     hl, _ = opts.half_sums(traffic)
     return obs_lib.paper_rows(distance, ego_d, ds, dd, hl, traffic.active, params, opts.lanes, noise,
-                              lane_blocks=opts.lane_blocks,
+                              lane_blocks=opts.scenario_lane_blocks if generated else opts.lane_blocks,
                               materialise=functools.partial(_xla_cpu.materialise, gate))
 
 
-def reference_rows(opts: Options, seen, traffic, params, seed, gate=None):
-    """The reference layout's rows [t, F, B] (see :func:`paper_rows`)."""
+def reference_rows(opts: Options, seen, traffic, params, seed, gate=None, generated: bool = False):
+    """The reference layout's rows [t, F, B] (see :func:`paper_rows`; one search serves every layout)."""
     ds, dd, ego_d, ego_v, distance = seen
     noise = None
     if opts.observation_noise:

@@ -44,25 +44,22 @@ def ego_leader(opts: Options, traffic, ds, dd, params):
 
 
 class LaneLinks(NamedTuple):
-    """Each traffic vehicle's leaders for one RL step (:mod:`~jaxfrenet.sim.lane_order`), [N, B].
+    """Each traffic vehicle's leaders for one RL step (:mod:`~jaxfrenet.sim.lane_order`), [2N, B].
 
-    ``lead`` is the leader in the lane it keeps or enters, ``shadow_lead``
-    the leader in the lane a running change leaves (``-1``: none); the
-    ``half_*`` fields are half the summed lengths of the vehicle and that
-    leader, m.
+    Row ``i < N`` is vehicle ``i``'s leader in the lane it keeps or enters,
+    row ``N + i`` its leader in the lane a running change leaves (``-1``:
+    none).  ``half`` is half the summed lengths of the vehicle and that
+    leader, m.  The two halves stay stacked, as the tick's gather reads them.
     """
 
     lead: jnp.ndarray
-    half_lead: jnp.ndarray
-    shadow_lead: jnp.ndarray
-    half_shadow: jnp.ndarray
+    half: jnp.ndarray
 
 
 def no_links(traffic: TrafficState) -> LaneLinks:
     """:class:`LaneLinks` with no leaders (the tick scan's carry before the first tick decides them)."""
-    none = jnp.full(traffic.s.shape, -1, jnp.int32)
-    inf = jnp.full(traffic.s.shape, jnp.inf, jnp.float32)
-    return LaneLinks(lead=none, half_lead=inf, shadow_lead=none, half_shadow=inf)
+    shape = (2 * traffic.s.shape[0],) + traffic.s.shape[1:]
+    return LaneLinks(lead=jnp.full(shape, -1, jnp.int32), half=jnp.full(shape, jnp.inf, jnp.float32))
 
 
 def lane_links(opts: Options, ego, traffic: TrafficState, params, gate=None) -> LaneLinks:
@@ -77,20 +74,18 @@ def lane_links(opts: Options, ego, traffic: TrafficState, params, gate=None) -> 
     keys, _ = _lane_order(opts, ego, traffic, params)
     lead = materialise(gate, lambda: _vehicle(lane_order.neighbours(keys, keys, want_behind=False)[0], n))
     (len_l,) = take_rows([traffic.length], jnp.maximum(lead, 0))
-    half = 0.5 * (jnp.concatenate([traffic.length, traffic.length]) + len_l)
-    return LaneLinks(lead=lead[:n], half_lead=half[:n], shadow_lead=lead[n:], half_shadow=half[n:])
+    return LaneLinks(lead=lead, half=0.5 * (jnp.concatenate([traffic.length, traffic.length]) + len_l))
 
 
 def _linked_leaders(opts: Options, traffic: TrafficState, links: LaneLinks):
     """Gap [m] and speed of each vehicle's nearest leader among its :class:`LaneLinks`, [N, B]."""
     n = traffic.s.shape[0]
-    lead = jnp.concatenate([links.lead, links.shadow_lead])
-    s_l, v_l = take_rows([traffic.s, traffic.v], jnp.maximum(lead, 0))
-    gap = road_lib.delta_s(opts.road, jnp.concatenate([traffic.s, traffic.s]), s_l) \
-        - jnp.concatenate([links.half_lead, links.half_shadow])
-    gap = jnp.where(lead >= 0, gap, jnp.inf)
-    gap, gap_s, v, v_s = gap[:n], gap[n:], v_l[:n], v_l[n:]
-    return jnp.minimum(gap, gap_s), jnp.where(gap_s < gap, v_s, v)
+    s_l, v_l = take_rows([traffic.s, traffic.v], jnp.maximum(links.lead, 0))
+    gap = road_lib.delta_s(opts.road, traffic.s, s_l[:n]) - links.half[:n]
+    gap = jnp.where(links.lead[:n] >= 0, gap, jnp.inf)
+    gap_s = road_lib.delta_s(opts.road, traffic.s, s_l[n:]) - links.half[n:]
+    gap_s = jnp.where(links.lead[n:] >= 0, gap_s, jnp.inf)
+    return jnp.minimum(gap, gap_s), jnp.where(gap_s < gap, v_l[n:], v_l[:n])
 
 
 def traffic_leaders(opts: Options, ego, traffic: TrafficState, ds, dd, params, links: LaneLinks | None = None):
