@@ -10,6 +10,7 @@ from conftest import OPTIMISED, compiled_reset, make_env
 from jaxfrenet import config as C
 from jaxfrenet import evaluate as E
 from jaxfrenet.agents import baselines as BL
+from jaxfrenet.env import dynamics
 from jaxfrenet.env.highway import REALISTIC, HighwayEnv
 
 
@@ -40,6 +41,21 @@ def test_realistic_setting_turns_on_its_options_and_an_explicit_option_wins():
         HighwayEnv("paper", tracking="pid")
     with pytest.raises(ValueError, match="sensor_latency"):
         HighwayEnv("paper", sensor_latency=11)
+
+
+def test_a_generated_scenarios_first_row_from_the_lane_blocks_is_the_general_searchs():
+    # Where traffic changes lanes the rows search every vehicle, but a scenario just generated is still in
+    # the generator's lane blocks, at lane centres: the cheaper search it gets must give the same bits.
+    env = HighwayEnv("paper", realism="realistic")
+    opts, params = env.options, env.default_params.replace(density_min=0.1, density_max=1.0)
+    assert opts.lane_blocks is None and opts.scenario_lane_blocks == 5
+    history = jax.jit(lambda key, generated: dynamics.new_state(
+        opts, dynamics.fresh_episodes(opts, key, params, 256), params, generated=generated).history,
+        static_argnums=1)
+    for seed in range(2):
+        blocks, general = history(jax.random.key(seed), True), history(jax.random.key(seed), False)
+        np.testing.assert_array_equal(np.asarray(blocks), np.asarray(general))
+        assert (np.asarray(general)[:, 0, 2:] > -1.0).mean() > 0.2      # occupied regions, not an empty road
 
 
 def test_driver_spread_draws_one_aggressiveness_per_driver():
