@@ -65,7 +65,8 @@ class Preset:
       obs_rows: which rows of the 30-tick window the observation shows.
       num_features: observation columns.
       scenario: ``(seed, num_envs, params, road, lanes, max_vehicles, ego_length) -> (ego, traffic)``.
-      rows: ``(options, seen, traffic, params, seed, gate) -> rows [t, F, B]``.
+      rows: ``(options, seen, traffic, params, seed, gate, generated) -> rows [t, F, B]``
+        (``generated``: the traffic is a scenario just drawn, still in the generator's layout).
       reward: ``(v_start, v_end, lane, prev_lane, request, illegal, collided, offroad, params)
         -> (reward, terms, lane_changed)``.
     """
