@@ -7,7 +7,6 @@ must exit 2 with one line.
 import csv
 import io
 import json
-import subprocess
 import types
 
 import jax
@@ -150,21 +149,10 @@ def test_several_sweep_keys_make_a_grid_the_last_varying_fastest():
 @pytest.mark.slow
 def test_a_validated_sweep_ranks_by_validation_and_scores_every_member(tmp_path):
     args = [a for a in TINY if not a.startswith(("eval_scenarios", "validation_scenarios"))]
-    # The XLA-CPU hang of docs/known-issues.md (a vmapped program's threads park in the first
-    # chunk) stalls a run now and then; the watchdog names it (exit 124, "error: hang: ") after
-    # hang_after_s of idling, or the timeout stops it: one more try, in a fresh run dir.
-    for attempt in range(2):
-        run_dir = tmp_path / f"run{attempt}"
-        try:
-            # Validation and development sets of one size: one compiled evaluator serves both.
-            out = train([*args, "eval_scenarios=8", "validation_scenarios=8", "validations=2", "hang_after_s=120",
-                         "sweep.algo.ent_coef=[0,0.01]", "num_seeds=2", f"run_dir={run_dir}"], timeout=420)
-        except subprocess.TimeoutExpired:
-            if attempt:
-                raise
-            continue
-        if not (out.returncode == 124 and "error: hang: " in out.stderr):
-            break
+    run_dir = tmp_path / "run"
+    # Validation and development sets of one size: one compiled evaluator serves both.
+    out = train([*args, "eval_scenarios=8", "validation_scenarios=8", "validations=2",
+                 "sweep.algo.ent_coef=[0,0.01]", "num_seeds=2", f"run_dir={run_dir}"], timeout=420)
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert len(summary["evaluation"]["per_seed"]) == 4              # every member scored

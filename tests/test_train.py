@@ -6,6 +6,7 @@ so the repeated runs of the resume tests compile once.
 import csv
 import json
 import os
+import shutil
 import signal
 import socket
 import struct
@@ -50,9 +51,27 @@ def _env():
     return env
 
 
+# The XLA-CPU race of docs/known-issues.md parks a vmapped program's threads in a chunk now and then.
+# The watchdog names it (exit 124, "error: hang: ") once the process has idled through the chunk for
+# hang_after_s: for the tests' tiny runs, whose chunks take seconds, this many.  A busy chunk is never
+# called hung, however slow.
+TEST_HANG_AFTER_S = 90
+
+
 def train(args, timeout: float = 900, **kw):
-    return subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
-                          env=_env(), timeout=timeout, **kw)
+    """``python -m jaxfrenet.train *args`` in a subprocess.  A run the watchdog ends as hung is run once
+    more (a fresh run from an emptied run dir, or the same resume), as the race is rare."""
+    args = list(args)
+    if not any(a == "--help" or a.startswith(("resume=", "hang_after_s=")) for a in args):
+        args.append(f"hang_after_s={TEST_HANG_AFTER_S}")
+    for attempt in range(2):
+        out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
+                             env=_env(), timeout=timeout, **kw)
+        if attempt or not (out.returncode == HANG_STATUS and "error: hang: " in out.stderr):
+            return out
+        run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
+        if run_dir and not any(a.startswith("resume=") for a in args):
+            shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def test_help_lists_every_key_with_its_default():
