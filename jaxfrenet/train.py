@@ -9,8 +9,6 @@
 Training runs as jitted chunks of updates (``chunk_updates`` each; the
 learner's ``update`` scanned) inside a short Python loop that logs a row of
 ``metrics.csv`` per chunk, updates the progress bar and writes checkpoints.
-The first chunk's program and the evaluator compile in background threads
-while ``init`` compiles (:mod:`jaxfrenet.training.ahead`).
 ``num_seeds > 1`` trains the seeds at once with ``vmap``; a sweep
 (``sweep.algo.<field>=[...]``, :mod:`jaxfrenet.sweep`) trains every
 configuration of its grid times every seed at once, in one program.  The run
@@ -49,7 +47,6 @@ from jaxfrenet import runs as R
 from jaxfrenet import sweep as SW
 from jaxfrenet.multihost import any_process, start_distributed, to_host
 from jaxfrenet.training import supervisor
-from jaxfrenet.training.ahead import Ahead
 from jaxfrenet.training.runlog import EPISODE_COLUMNS, EpisodeLog, MetricsLog, chunk_metrics
 from jaxfrenet.training.safety import (
     Diverged,
@@ -168,11 +165,11 @@ def train(cfg, resuming: bool = False, out=sys.stdout) -> dict:
     # any chunk has finished; elsewhere the host may idle while the device computes.
     watch_first = jax.default_backend() == "cpu"
     with Interrupt() as stop, RunDirLock(Path(cfg.run_dir)), \
-            Watchdog(hung, float(cfg.hang_after_s), watch_first=watch_first) as watchdog, Ahead() as ahead:
-        return _train(cfg, resuming, out, stop, watchdog, ahead)
+            Watchdog(hung, float(cfg.hang_after_s), watch_first=watch_first) as watchdog:
+        return _train(cfg, resuming, out, stop, watchdog)
 
 
-def _train(cfg, resuming, out, stop, watchdog, ahead) -> dict:
+def _train(cfg, resuming, out, stop, watchdog) -> dict:
     run_dir = Path(cfg.run_dir)
     # Multi-host: every process computes (and takes part in every collective), process 0 writes
     # the run dir, which the processes share (a resume reads it on every host).
@@ -199,32 +196,13 @@ def _train(cfg, resuming, out, stop, watchdog, ahead) -> dict:
     init = jax.jit(init_all)
     ckpt_dir = run_dir / "checkpoints"
 
-    def run_chunk(state, n):
-        return jax.lax.scan(lambda s, _: update_all(s), state, None, length=n)
-
-    chunk_program = jax.jit(run_chunk, static_argnums=1)
-    evaluator = Evaluator(cfg, env, params, spec, acfg, num_chunks, members)
-    print(f"compiling {cfg.algo_name} ({num_updates} updates of {learner.steps_per_update} env steps, "
-          f"{num_chunks} chunks) ...", file=out, flush=True)
     start_chunk, wall_before, best = 0, 0.0, None
-    path = R.latest_checkpoint(run_dir)
-    if resuming and path is None:
-        raise R.CheckpointError(f"cannot resume {run_dir}: no checkpoint in {ckpt_dir}")
-    if not resuming and (run_dir / "config.yaml").exists() and path is not None:
-        raise C.ConfigError(f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
-                            "or choose another run_dir")
-    t0 = time.perf_counter()
-    with guard():
-        template = jax.eval_shape(init_all, keys)
-    # One process on one device: the first chunk's program and the evaluator compile in background
-    # threads while init compiles and runs here.  Elsewhere the state's shardings are known only once
-    # it exists, and each program compiles on its first use.
-    first_chunk = None
-    if mesh is None and not multi_process:
-        first_chunk = ahead.start(lambda: chunk_program.lower(template, chunk).compile(), "chunk")
-        evaluator.compile_ahead(ahead, R.policy_state(template), int(cfg.eval_scenarios))
-
     if resuming:
+        path = R.latest_checkpoint(run_dir)
+        if path is None:
+            raise R.CheckpointError(f"cannot resume {run_dir}: no checkpoint in {ckpt_dir}")
+        with guard():
+            template = jax.eval_shape(init_all, keys)
         state, meta = R.load_checkpoint(path, template)
         start_chunk, wall_before, best = meta["chunk"], meta["wall_s"], meta.get("best")
         print(f"resuming {run_dir} from {path.name} (chunk {start_chunk}/{num_chunks})", file=out)
@@ -233,29 +211,32 @@ def _train(cfg, resuming, out, stop, watchdog, ahead) -> dict:
             print(f"warning: {path.name} was written by other software or hardware ({'; '.join(changed)}): "
                   "the resumed run will not be bit-identical to an uninterrupted one", file=sys.stderr)
     else:
+        if (run_dir / "config.yaml").exists() and R.latest_checkpoint(run_dir) is not None:
+            raise C.ConfigError(f"run_dir {str(run_dir)!r} already holds a run; resume it with resume={run_dir} "
+                                "or choose another run_dir")
         with guard():
             state = init(keys)
         if writer:
             run_dir.mkdir(parents=True, exist_ok=True)
             R.atomic_write(run_dir / "config.yaml", R.software_comment() + OmegaConf.to_yaml(cfg))
 
-    compiled, last_chunk = {}, None
+    def run_chunk(state, n):
+        return jax.lax.scan(lambda s, _: update_all(s), state, None, length=n)
+
+    t0 = time.perf_counter()
+    compiled = {}
     finite_fn = jax.jit(finite_per_seed)
 
     def chunk_fn(n):
         if n not in compiled:
-            compiled[n] = (last_chunk.result() if last_chunk is not None and n == num_updates % chunk
-                           else chunk_program.lower(state, n).compile())
+            compiled[n] = jax.jit(run_chunk, static_argnums=1).lower(state, n).compile()
         return compiled[n]
 
+    print(f"compiling {cfg.algo_name} ({num_updates} updates of {learner.steps_per_update} env steps, "
+          f"{num_chunks} chunks) ...", file=out, flush=True)
     with guard():
-        if first_chunk is not None:
-            compiled[chunk] = first_chunk.result()
         chunk_fn(chunk)
-    compile_s = time.perf_counter() - t0           # init and the first chunk's program, compiled
-    if first_chunk is not None and num_updates % chunk and num_chunks - start_chunk > 1:
-        # A shorter last chunk is another program: it compiles while the others train.
-        last_chunk = ahead.start(lambda: chunk_program.lower(template, num_updates % chunk).compile(), "last chunk")
+    compile_s = time.perf_counter() - t0
     log = MetricsLog(run_dir, members, start_chunk if resuming else None, cfg.tensorboard, sweep, write=writer)
     episode_log = EpisodeLog(run_dir, start_chunk if resuming else None, members, write=writer)
     steps_total = num_updates * learner.steps_per_update
@@ -265,6 +246,7 @@ def _train(cfg, resuming, out, stop, watchdog, ahead) -> dict:
                    unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr,
                    desc=f"{cfg.algo_name}/{cfg.env.preset}")
 
+    evaluator = Evaluator(cfg, env, params, spec, acfg, num_chunks, members)
     best_agent = None                              # the policy state of best.jfc, once this process wrote it
 
     def checkpoint(c, wall):
@@ -352,7 +334,8 @@ def _train(cfg, resuming, out, stop, watchdog, ahead) -> dict:
         return {"interrupted": True, "signal": stop.signum}
 
     if best_agent is None and best is not None:    # resumed after best.jfc was written: read it back
-        best_agent, _ = R.load_checkpoint(ckpt_dir / "best.jfc", R.policy_state(template))
+        template = R.policy_state(jax.eval_shape(init_all, keys))
+        best_agent, _ = R.load_checkpoint(ckpt_dir / "best.jfc", template)
     # The training episodes' order survives an update only where it is one step of every env.
     one_step = learner.steps_per_update == getattr(acfg, "num_envs", None)
     ma = episode_log.moving_average(learner.steps_per_update) if one_step else None

@@ -100,8 +100,6 @@ def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None
     defaults to :func:`evaluate_policy`'s.  ``params`` replaces the env
     params for one call as a traced argument, so a sweep over them (traffic
     density) shares one compilation.  Returns its per-episode arrays.
-    ``scores.compile_ahead(agent, state, obs)`` compiles it for those shapes
-    without running it.
     """
     metric_params = M.MetricParams(target_speed=float(params.v_target)) if metric_params is None else metric_params
     steps = int(params.max_steps) if max_steps is None else int(max_steps)
@@ -121,12 +119,6 @@ def make_evaluator(env, params, make_act: Callable, max_steps: int | None = None
         out = run(agent, state, obs, key) if params is None else run_with(agent, state, obs, key, params)
         return {k: np.asarray(v) for k, v in to_host(out).items()}
 
-    def compile_ahead(agent, state, obs):
-        """Compiles ``scores(agent, state, obs)`` (default key and params) before its first call;
-        ``agent`` may be ``jax.ShapeDtypeStruct`` leaves.  Safe in another thread."""
-        run.lower(agent, state, obs, jax.random.key(EVAL_SEED)).compile()
-
-    scores.compile_ahead = compile_ahead
     return scores
 
 

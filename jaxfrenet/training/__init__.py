@@ -7,5 +7,4 @@
 * :mod:`.summary` -- ``summary.json``, the ``runs.jsonl`` line and the one-line report;
 * :mod:`.safety` -- what stops a run cleanly: the run-directory lock, SIGINT / SIGTERM, the
   hang watchdog and the check for non-finite parameters.
-* :mod:`.ahead` -- background jobs: the run's programs compiled at the same time.
 """

@@ -44,38 +44,14 @@ class Evaluator:
 
         self.scores = make_evaluator(env, params, make_act)
         self._sets = {}
-        self._ahead = None
 
     def _set(self, name: str, num: int):
         if name not in self._sets:
             self._sets[name] = scenario_set(self.env, self.params, name, num)
         return self._sets[name]
 
-    def compile_ahead(self, ahead, policy_template, development: int) -> None:
-        """Draws the validation set and the ``development``-scenario set and compiles the scores for
-        them in a background job of ``ahead`` (:class:`~jaxfrenet.training.ahead.Ahead`);
-        :meth:`per_seed` waits for it.  ``policy_template``: the shapes of the policy state, with
-        the seed axis (``jax.eval_shape``)."""
-        agent = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype, weak_type=s.weak_type),
-                             policy_template)
-        wanted = [("validation", self.num_validation)] if self.validating else []
-        wanted += [("development", development)] if development else []
-
-        def work():
-            compiled = set()
-            for name, num in wanted:
-                obs, state = self._set(name, num)
-                if num not in compiled:            # one compilation per scenario count
-                    self.scores.compile_ahead(agent, state, obs)
-                    compiled.add(num)
-
-        if wanted:
-            self._ahead = ahead.start(work, "evaluator")
-
     def per_seed(self, agent, name: str, num: int) -> list[dict]:
         """``summarise`` of each seed of a (policy) state with a leading seed axis."""
-        if self._ahead is not None:
-            self._ahead.result()
         obs, state = self._set(name, num)
         return [summarise(self.scores(jax.tree.map(lambda x: x[i], agent), state, obs))
                 for i in range(self.num_seeds)]
