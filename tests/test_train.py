@@ -51,23 +51,24 @@ def _env():
     return env
 
 
-# The XLA-CPU race of docs/known-issues.md parks a vmapped program's threads in a chunk now and then.
-# The watchdog names it (exit 124, "error: hang: ") once the process has idled through the chunk for
-# hang_after_s: for the tests' tiny runs, whose chunks take seconds, this many.  A busy chunk is never
-# called hung, however slow.
-TEST_HANG_AFTER_S = 90
+# The XLA-CPU race of docs/known-issues.md parks a vmapped program's threads in a chunk now and then (in
+# full suite runs, the sweep fixture's first chunk, twice in a row once).  The watchdog names it (exit 124,
+# "error: hang: ") once the process has idled through the chunk for hang_after_s: for the tests' tiny runs,
+# whose chunks take seconds, this many.  A busy chunk is never called hung, however slow.
+TEST_HANG_AFTER_S = 60
+HANG_TRIES = 3
 
 
 def train(args, timeout: float = 900, **kw):
-    """``python -m jaxfrenet.train *args`` in a subprocess.  A run the watchdog ends as hung is run once
-    more (a fresh run from an emptied run dir, or the same resume), as the race is rare."""
+    """``python -m jaxfrenet.train *args`` in a subprocess.  A run the watchdog ends as hung is run again
+    (a fresh run from an emptied run dir, or the same resume), up to ``HANG_TRIES`` times in all."""
     args = list(args)
     if not any(a == "--help" or a.startswith(("resume=", "hang_after_s=")) for a in args):
         args.append(f"hang_after_s={TEST_HANG_AFTER_S}")
-    for attempt in range(2):
+    for attempt in range(HANG_TRIES):
         out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
                              env=_env(), timeout=timeout, **kw)
-        if attempt or not (out.returncode == HANG_STATUS and "error: hang: " in out.stderr):
+        if attempt + 1 == HANG_TRIES or not (out.returncode == HANG_STATUS and "error: hang: " in out.stderr):
             return out
         run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
         if run_dir and not any(a.startswith("resume=") for a in args):
