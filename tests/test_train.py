@@ -51,10 +51,9 @@ def _env():
     return env
 
 
-# The XLA-CPU race of docs/known-issues.md parks a vmapped program's threads in a chunk now and then (in
-# full suite runs, the sweep fixture's first chunk, twice in a row once).  The watchdog names it (exit 124,
-# "error: hang: ") once the process has idled through the chunk for hang_after_s: for the tests' tiny runs,
-# whose chunks take seconds, this many.  A busy chunk is never called hung, however slow.
+# The XLA-CPU race of docs/known-issues.md parks a vmapped program's threads in a chunk now and then.  The
+# watchdog names it (exit 124, "error: hang: ") once the process has idled through the chunk for hang_after_s:
+# for the tests' tiny runs, whose chunks take seconds, this many.  A busy chunk is never called hung, however slow.
 TEST_HANG_AFTER_S = 60
 HANG_TRIES = 3
 
