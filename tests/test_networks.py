@@ -1,4 +1,7 @@
-"""jaxfrenet.agents.networks: the conv encoder's convolution against flax's, and the encoder's window."""
+"""jaxfrenet.agents.networks: the orthogonal initialiser under vmap, the conv encoder's convolution against
+flax's, and the encoder's window."""
+import re
+
 import flax.linen as nn
 import jax
 import numpy as np
@@ -8,6 +11,25 @@ from test_learners import CONFIGS, changed
 
 from jaxfrenet import HighwayEnv
 from jaxfrenet.agents import a2c, ddpg, dqn, networks, ppo, trpo
+
+
+def test_orthogonal_under_vmap_factorises_one_matrix_at_a_time():
+    """networks.orthogonal equals flax's initialiser bit for bit, per key and under (nested) vmap, and a
+    vmapped draw lowers to unbatched QR calls: a batched one is what deadlocks XLA-CPU's thread pool."""
+    ours, ref = networks.orthogonal(np.sqrt(2.0)), nn.initializers.orthogonal(np.sqrt(2.0))
+    shape = (3, 4, 6)                                   # a Conv1D kernel: a [12, 6] matrix inside
+    keys = jax.random.split(jax.random.key(0), 6)
+    one_by_one = np.stack([ref(k, shape) for k in keys])
+    vmapped = jax.jit(jax.vmap(lambda k: ours(k, shape)))
+    np.testing.assert_array_equal(vmapped(keys), one_by_one)
+    nested = jax.jit(jax.vmap(jax.vmap(lambda k: ours(k, shape))))(keys.reshape(2, 3))
+    np.testing.assert_array_equal(nested.reshape(one_by_one.shape), one_by_one)
+    # The key not batched, under a vmap over something else: one draw, broadcast.
+    shared = jax.jit(jax.vmap(lambda x, k: ours(k, shape) * x, in_axes=(0, None)))(np.ones(2, np.float32), keys[0])
+    np.testing.assert_array_equal(shared, np.stack([one_by_one[0]] * 2))
+    # Every LAPACK call of the vmapped draw is on one matrix (no batch dimension), as unvmapped.
+    calls = re.findall(r'custom_call @(lapack_\w+)\(.*?num_batch_dims = "(\d+)"', vmapped.lower(keys).as_text())
+    assert calls and all(batch_dims == "0" for _, batch_dims in calls), calls
 
 
 def test_conv1d_matches_flax_conv():

@@ -72,8 +72,34 @@ def _symmetric_uniform(limit: float):
     return init
 
 
+def orthogonal(scale: float = 1.0):
+    """flax's orthogonal initialiser, with its QR factorisations one matrix at a time under ``vmap``.
+
+    Under ``jax.vmap`` of an ``init`` (several seeds or sweep members), the factorisation would
+    otherwise be one batched LAPACK call, which XLA-CPU runs by splitting the batch over the
+    intra-op thread pool that the calling thunk itself occupies; two such calls at once can park
+    every thread of the pool, and the program never finishes (docs/known-issues.md).  A
+    ``lax.map`` over the batch makes the same unbatched LAPACK calls in turn, with the same values.
+    """
+    base = nn.initializers.orthogonal(scale)
+
+    def init(key, shape, dtype=jnp.float32):
+        @jax.custom_batching.custom_vmap
+        def draw(k):
+            return base(k, shape, dtype)
+
+        @draw.def_vmap
+        def _one_at_a_time(axis_size, in_batched, k):
+            if not in_batched[0]:
+                return draw(k), False
+            return jax.lax.map(draw, k), True
+
+        return draw(key)
+    return init
+
+
 def _dense(features, scale=np.sqrt(2.0), name=None):
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale),
+    return nn.Dense(features, kernel_init=orthogonal(scale),
                     bias_init=nn.initializers.zeros, name=name)
 
 
@@ -130,7 +156,7 @@ class Conv1D(nn.Module):
     def __call__(self, x):
         k, s = self.kernel, self.stride
         n, t, c = x.shape
-        kernel = self.param("kernel", nn.initializers.orthogonal(np.sqrt(2.0)), (k, c, self.features))
+        kernel = self.param("kernel", orthogonal(np.sqrt(2.0)), (k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         p = (t - k) // s + 1
         if k == s:
