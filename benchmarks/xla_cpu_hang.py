@@ -6,7 +6,7 @@ under ``IDLE_CPU`` of a core for ``idle_s`` seconds in a row: the deadlock's sig
 parked) or ``busy at timeout``.  Only the verdict is meant to be compared; the wall time is reported
 for context, not as a throughput figure.
 
-    python -m benchmarks.xla_cpu_hang [--programs train,update] [--timeout-s 900] [--idle-s 60]
+    python -m benchmarks.xla_cpu_hang [--programs qr,qr-map,init,init-flax] [--repeats 4] [--idle-s 30]
 
 writes ``benchmarks/results/xla_cpu_hang.json`` with the jax and jaxlib versions.  Each subprocess's
 ``XLA_FLAGS`` is replaced by its set's flags (the ``benchmarks`` package's own setting of the scheduler
@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler"
+EIGEN = "--xla_cpu_multi_thread_eigen"
 # Each flag set names XLA's scheduler flag explicitly: jaxfrenet's commands set it to false unless
 # XLA_FLAGS already names it, so "=true" is what keeps XLA's default scheduler.
 FLAG_SETS = {
@@ -34,6 +35,9 @@ FLAG_SETS = {
     # jaxlib 0.10 accepts this flag but warns that it is no longer supported (the thunk runtime is the
     # only CPU runtime): the set shows whether it changes anything.
     "thunk runtime off": f"{SCHEDULER}=true --xla_cpu_use_thunk_runtime=false",
+    # Eigen's intra-op thread pool off: matrix products and convolutions run on the calling thread.
+    "eigen off": f"{SCHEDULER}=true {EIGEN}=false",
+    "scheduler and eigen off": f"{SCHEDULER}=false {EIGEN}=false",
 }
 
 # The command that hung in its first chunk under the default scheduler, every time.
@@ -59,6 +63,49 @@ print("compiled", flush=True)
 jax.block_until_ready(compiled(state))
 print("chunk done", flush=True)
 """
+
+# The deadlock itself in plain jax.numpy: three independent QR factorisations, vmapped over two keys.
+# XLA-CPU runs each batched factorisation as one LAPACK custom call that splits its batch over the
+# intra-op thread pool (jaxlib's ParallelBatchMap) and waits; when the thunk executor has two such
+# calls running at once on the pool's threads, nothing is left to run their pieces.  argv: "vmap" or
+# "map" (lax.map over the keys: the same unbatched calls one after another, as networks.orthogonal does).
+QR = """
+import sys
+import jax
+import jax.numpy as jnp
+
+def draw(key):
+    return [jnp.linalg.qr(jax.random.normal(k, (n, n)))[0]
+            for k, n in zip(jax.random.split(key, 3), (256, 128, 64))]
+
+keys = jax.random.split(jax.random.key(0), 2)
+init = jax.vmap(draw) if sys.argv[1] == "vmap" else (lambda ks: jax.lax.map(draw, ks))
+jax.block_until_ready(jax.jit(init)(keys))
+print("done", flush=True)
+"""
+
+# jaxfrenet's own case: a learner's init vmapped over three seeds (A2C on the paper preset, 8 envs),
+# with networks.orthogonal, or with flax's orthogonal initialiser in its place (argv[1] == "flax").
+INIT = """
+import sys
+import flax.linen as nn
+import jax
+from jaxfrenet import runs as R
+from jaxfrenet import train as T
+from jaxfrenet.agents import networks
+
+if sys.argv[1] == "flax":
+    networks.orthogonal = nn.initializers.orthogonal
+cfg, _ = T.resolve(["algo=a2c", "env.preset=paper", "num_seeds=3", "num_envs=8"])
+env, params, module, acfg, learner = R.build(cfg)
+jax.block_until_ready(jax.jit(jax.vmap(learner.init))(R.seed_keys(cfg)))
+print("initialised", flush=True)
+"""
+
+PROGRAMS = {"qr": "the plain-JAX reproducer, vmapped", "qr-map": "the same with lax.map",
+            "init": "a learner's vmapped init", "init-flax": "the same with flax's orthogonal initialiser",
+            "train": "the command that hung first", "update": "its first chunk after a vmapped init"}
+_SOURCE = {"qr": "QR", "qr-map": "QR", "init": "INIT", "init-flax": "INIT", "update": "UPDATE"}
 
 IDLE_CPU = 0.02          # cores' worth of CPU below which a process counts as idle
 POLL_S = 1.0
@@ -109,8 +156,8 @@ def run_one(argv: list[str], flags: str, timeout_s: float, idle_s: float) -> dic
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--programs", default="train,update", help="comma-separated: train (the command), update "
-                   "(its chunk, 2 seeds x 128 envs), update-1seed (1 x 128), update-16envs (2 x 16)")
+    p.add_argument("--programs", default=",".join(PROGRAMS),
+                   help="comma-separated: " + ", ".join(f"{k} ({v})" for k, v in PROGRAMS.items()))
     p.add_argument("--sets", default=",".join(FLAG_SETS), help="comma-separated flag sets: " + ", ".join(FLAG_SETS))
     p.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit of one run")
     p.add_argument("--idle-s", type=float, default=60.0, help="seconds at under 2%% of a core that make a hang")
@@ -120,10 +167,13 @@ def main(argv=None) -> int:
     p.add_argument("--append", action="store_true", help="keep the other (program, flag set) results of --out")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "xla_cpu_hang.json"))
     a = p.parse_args(argv)
-    programs = {"train": [*TRAIN, f"total_timesteps={a.total_timesteps}"],
-                "update": ["-c", UPDATE, str(a.chunk_updates), "2", "128"],
-                "update-1seed": ["-c", UPDATE, str(a.chunk_updates), "1", "128"],
-                "update-16envs": ["-c", UPDATE, str(a.chunk_updates), "2", "16"]}
+    programs = {"qr": ["-c", QR, "vmap"], "qr-map": ["-c", QR, "map"],
+                "init": ["-c", INIT, "jaxfrenet"], "init-flax": ["-c", INIT, "flax"],
+                "train": [*TRAIN, f"total_timesteps={a.total_timesteps}"],
+                "update": ["-c", UPDATE, str(a.chunk_updates), "2", "128"]}
+    unknown = set(a.programs.split(",")) - set(programs)
+    if unknown:
+        p.error(f"unknown program(s) {sorted(unknown)}; choose from {', '.join(PROGRAMS)}")
     done = json.loads(Path(a.out).read_text())["results"] if a.append and Path(a.out).exists() else []
     results = [r for r in done if (r["program"], r["flag_set"]) not in
                {(n, f) for n in a.programs.split(",") for f in a.sets.split(",")}]
@@ -137,8 +187,9 @@ def main(argv=None) -> int:
     record = {"jax": importlib.metadata.version("jax"), "jaxlib": importlib.metadata.version("jaxlib"),
               "python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
               "timeout_s": a.timeout_s,
-              "programs": {"update_source": UPDATE.strip(), **{k: " ".join(v if k == "train" else ["-c UPDATE", *v[2:]])
-                                                              for k, v in programs.items()}},
+              "sources": {"QR": QR.strip(), "INIT": INIT.strip(), "UPDATE": UPDATE.strip()},
+              "programs": {k: " ".join(v if k == "train" else [f"-c {_SOURCE[k]}", *v[2:]])
+                           for k, v in programs.items()},
               "results": results}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(record, indent=2) + "\n")

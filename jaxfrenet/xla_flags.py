@@ -1,10 +1,16 @@
 """The XLA setting that jaxfrenet's commands make for their process (``docs/known-issues.md``).
 
 XLA-CPU (jaxlib 0.10) can deadlock -- every thread parked, the computation never
-finishing -- when its concurrency-optimised thunk scheduler runs some of our
-programs: double DQN on the reference preset with ``num_seeds >= 2`` and 128 or
-256 envs hangs in its first chunk.  The other scheduler runs them all, with
-bit-identical results.  ``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``,
+finishing -- when two batched LAPACK calls run at once: each splits its batch over
+the intra-op thread pool that its own thunk occupies, then waits.  A QR factorisation
+under ``jax.vmap`` is such a call (flax's orthogonal initialiser, in a learner's
+``init`` vmapped over seeds or sweep members); :func:`jaxfrenet.agents.networks.orthogonal`
+removes it from jaxfrenet's programs.  The flag set here, XLA's other thunk scheduler,
+was the first way round it: it changes which programs hit the deadlock, not whether
+one can (double DQN's vmapped init hung under the default scheduler and not under
+this one; A2C's hung under both), so it is no fix.  It stays because it gives
+bit-identical results at about the same speed (faster at small batches).
+``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``,
 ``python -m jaxfrenet.export``, ``python -m jaxfrenet.render``, the benchmarks
 (``python -m benchmarks...``) and the tests call
 :func:`disable_concurrency_optimized_scheduler` first thing; importing jaxfrenet changes nothing.

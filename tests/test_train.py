@@ -51,11 +51,13 @@ def _env():
     return env
 
 
-# The XLA-CPU race of docs/known-issues.md parks a vmapped program's threads in a chunk now and then.  The
-# watchdog names it (exit 124, "error: hang: ") once the process has idled through the chunk for hang_after_s:
-# for the tests' tiny runs, whose chunks take seconds, this many.  A busy chunk is never called hung, however slow.
+# A run whose threads all park (the XLA-CPU deadlock of docs/known-issues.md, whose known cause, batched QR in
+# a vmapped init, networks.orthogonal removes) is named by the watchdog (exit 124, "error: hang: ") once the
+# process has idled through a chunk for hang_after_s: for the tests' tiny runs, whose chunks take seconds, this
+# many.  A busy chunk is never called hung, however slow.  A second try keeps one hang of an unknown cause from
+# failing the suite; two in a row fail it.
 TEST_HANG_AFTER_S = 60
-HANG_TRIES = 3
+HANG_TRIES = 2
 
 
 def train(args, timeout: float = 900, **kw):
@@ -604,9 +606,10 @@ def _without_the_scheduler_flag():
 
 @pytest.mark.slow
 def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
-    """Regression: XLA-CPU's concurrency-optimised scheduler deadlocked this run in its first chunk,
-    every time (all threads parked, 0 % CPU); ``python -m jaxfrenet.train`` switches it off itself,
-    so the subprocess gets no flag from the tests."""
+    """Regression: this run deadlocked XLA-CPU before its first chunk under the default scheduler,
+    every time (all threads parked, 0 % CPU): its vmapped init's batched QR factorisations, which
+    networks.orthogonal now makes one at a time.  The subprocess gets no scheduler flag from the tests
+    (``python -m jaxfrenet.train`` sets its own)."""
     args = ["algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128", "total_timesteps=1280",
             "eval_scenarios=0", "validation_scenarios=4", "progress=false", "tensorboard=false",
             f"run_dir={tmp_path / 'run'}"]

@@ -230,9 +230,7 @@ def make_learner(config: DDPGConfig, env, env_params, demonstrator=None) -> Lear
 
     # Twin critics' parameters are a pair (critic 1, critic 2), applied one
     # after the other; a single critic keeps plain DDPG's parameters (and its
-    # checkpoints).  (Stacking the pair and vmapping the critic over it
-    # deadlocks XLA-CPU under vmap over seeds, like the DQN case in
-    # jaxfrenet/xla_flags.py, even with that workaround.)
+    # checkpoints), and the checkpoints of twin critics keep the pair's layout.
     def q_values(critic_params, obs, action):
         """``[num_critics, B]``: every critic's Q."""
         if num_critics == 1:
