@@ -617,7 +617,7 @@ def test_multi_seed_dqn_on_the_reference_preset_does_not_hang(tmp_path):
         out = subprocess.run([sys.executable, "-m", "jaxfrenet.train", *args], capture_output=True, text=True,
                              env=_without_the_scheduler_flag(), timeout=300)
     except subprocess.TimeoutExpired:
-        pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU scheduler deadlock is back)")
+        pytest.fail("two-seed DQN on the reference preset hung (the XLA-CPU deadlock of a batched QR is back)")
     assert out.returncode == 0, out.stderr[-3000:]
     # Each seed is validated; best.jfc is the chunk with the best mean over seeds of the
     # validation return (the reference preset's select_by=auto: it is compared by return).
