@@ -5,11 +5,11 @@ finishing -- when two batched LAPACK calls run at once: each splits its batch ov
 the intra-op thread pool that its own thunk occupies, then waits.  A QR factorisation
 under ``jax.vmap`` is such a call (flax's orthogonal initialiser, in a learner's
 ``init`` vmapped over seeds or sweep members); :func:`jaxfrenet.agents.networks.orthogonal`
-removes it from jaxfrenet's programs.  The flag set here, XLA's other thunk scheduler,
-was the first way round it: it changes which programs hit the deadlock, not whether
-one can (double DQN's vmapped init hung under the default scheduler and not under
-this one; A2C's hung under both), so it is no fix.  It stays because it gives
-bit-identical results at about the same speed (faster at small batches).
+removes it from jaxfrenet's programs.  The flag set here selects XLA's other thunk
+scheduler.  That changes which programs hit the deadlock, not whether one can (double
+DQN's vmapped init hung under the default scheduler and not under this one; A2C's hung
+under both), so it is no fix; it is kept because results are bit-identical with it and
+it is about as fast (faster at small batches).
 ``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``,
 ``python -m jaxfrenet.export``, ``python -m jaxfrenet.render``, the benchmarks
 (``python -m benchmarks...``) and the tests call
