@@ -40,7 +40,7 @@ FLAG_SETS = {
     "scheduler and eigen off": f"{SCHEDULER}=false {EIGEN}=false",
 }
 
-# The command that hung in its first chunk under the default scheduler, every time.
+# The command that hung before its first chunk under the default scheduler, every time (its vmapped init).
 TRAIN = ["-m", "jaxfrenet.train", "algo=dqn", "env.preset=reference", "num_seeds=2", "num_envs=128",
          "eval_scenarios=0", "validation_scenarios=0", "progress=false", "tensorboard=false"]
 
@@ -102,10 +102,14 @@ jax.block_until_ready(jax.jit(jax.vmap(learner.init))(R.seed_keys(cfg)))
 print("initialised", flush=True)
 """
 
-PROGRAMS = {"qr": "the plain-JAX reproducer, vmapped", "qr-map": "the same with lax.map",
-            "init": "a learner's vmapped init", "init-flax": "the same with flax's orthogonal initialiser",
-            "train": "the command that hung first", "update": "its first chunk after a vmapped init"}
-_SOURCE = {"qr": "QR", "qr-map": "QR", "init": "INIT", "init-flax": "INIT", "update": "UPDATE"}
+# name: (what it is, the source run with -c, its argv; None for the train command).
+PROGRAMS = {"qr": ("the plain-JAX reproducer, vmapped", "QR", ["vmap"]),
+            "qr-map": ("the same with lax.map", "QR", ["map"]),
+            "init": ("a learner's vmapped init", "INIT", ["jaxfrenet"]),
+            "init-flax": ("the same with flax's orthogonal initialiser", "INIT", ["flax"]),
+            "train": ("the command that hung first", None, []),
+            "update": ("its first chunk after a vmapped init", "UPDATE", None)}
+SOURCES = {"QR": QR, "INIT": INIT, "UPDATE": UPDATE}
 
 IDLE_CPU = 0.02          # cores' worth of CPU below which a process counts as idle
 POLL_S = 1.0
@@ -157,7 +161,7 @@ def run_one(argv: list[str], flags: str, timeout_s: float, idle_s: float) -> dic
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--programs", default=",".join(PROGRAMS),
-                   help="comma-separated: " + ", ".join(f"{k} ({v})" for k, v in PROGRAMS.items()))
+                   help="comma-separated: " + ", ".join(f"{k} ({v[0]})" for k, v in PROGRAMS.items()))
     p.add_argument("--sets", default=",".join(FLAG_SETS), help="comma-separated flag sets: " + ", ".join(FLAG_SETS))
     p.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit of one run")
     p.add_argument("--idle-s", type=float, default=60.0, help="seconds at under 2%% of a core that make a hang")
@@ -167,10 +171,10 @@ def main(argv=None) -> int:
     p.add_argument("--append", action="store_true", help="keep the other (program, flag set) results of --out")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "xla_cpu_hang.json"))
     a = p.parse_args(argv)
-    programs = {"qr": ["-c", QR, "vmap"], "qr-map": ["-c", QR, "map"],
-                "init": ["-c", INIT, "jaxfrenet"], "init-flax": ["-c", INIT, "flax"],
-                "train": [*TRAIN, f"total_timesteps={a.total_timesteps}"],
-                "update": ["-c", UPDATE, str(a.chunk_updates), "2", "128"]}
+    update_argv = [str(a.chunk_updates), "2", "128"]
+    programs = {k: [*TRAIN, f"total_timesteps={a.total_timesteps}"] if source is None
+                else ["-c", SOURCES[source], *(update_argv if argv is None else argv)]
+                for k, (_, source, argv) in PROGRAMS.items()}
     unknown = set(a.programs.split(",")) - set(programs)
     if unknown:
         p.error(f"unknown program(s) {sorted(unknown)}; choose from {', '.join(PROGRAMS)}")
@@ -187,8 +191,8 @@ def main(argv=None) -> int:
     record = {"jax": importlib.metadata.version("jax"), "jaxlib": importlib.metadata.version("jaxlib"),
               "python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
               "timeout_s": a.timeout_s,
-              "sources": {"QR": QR.strip(), "INIT": INIT.strip(), "UPDATE": UPDATE.strip()},
-              "programs": {k: " ".join(v if k == "train" else [f"-c {_SOURCE[k]}", *v[2:]])
+              "sources": {k: v.strip() for k, v in SOURCES.items()},
+              "programs": {k: " ".join(v if PROGRAMS[k][1] is None else [f"-c {PROGRAMS[k][1]}", *v[2:]])
                            for k, v in programs.items()},
               "results": results}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
