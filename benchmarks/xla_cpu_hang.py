@@ -173,8 +173,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     update_argv = [str(a.chunk_updates), "2", "128"]
     programs = {k: [*TRAIN, f"total_timesteps={a.total_timesteps}"] if source is None
-                else ["-c", SOURCES[source], *(update_argv if argv is None else argv)]
-                for k, (_, source, argv) in PROGRAMS.items()}
+                else ["-c", SOURCES[source], *(update_argv if source_argv is None else source_argv)]
+                for k, (_, source, source_argv) in PROGRAMS.items()}
     unknown = set(a.programs.split(",")) - set(programs)
     if unknown:
         p.error(f"unknown program(s) {sorted(unknown)}; choose from {', '.join(PROGRAMS)}")

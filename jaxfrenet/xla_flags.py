@@ -6,10 +6,9 @@ the intra-op thread pool that its own thunk occupies, then waits.  A QR factoris
 under ``jax.vmap`` is such a call (flax's orthogonal initialiser, in a learner's
 ``init`` vmapped over seeds or sweep members); :func:`jaxfrenet.agents.networks.orthogonal`
 removes it from jaxfrenet's programs.  The flag set here selects XLA's other thunk
-scheduler.  That changes which programs hit the deadlock, not whether one can (double
-DQN's vmapped init hung under the default scheduler and not under this one; A2C's hung
-under both), so it is no fix; it is kept because results are bit-identical with it and
-it is about as fast (faster at small batches).
+scheduler.  That changes which programs hit the deadlock, not whether one can, so it is
+no fix (``docs/known-issues.md`` has the runs); it is kept because results are
+bit-identical with it and it is about as fast (faster at small batches).
 ``python -m jaxfrenet.train``, ``python -m jaxfrenet.evaluate``,
 ``python -m jaxfrenet.export``, ``python -m jaxfrenet.render``, the benchmarks
 (``python -m benchmarks...``) and the tests call
