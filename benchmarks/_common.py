@@ -53,8 +53,10 @@ def compile_timed(jitted, *args):
 
 
 def write(name: str, payload: dict) -> Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
+    """Writes ``payload`` with the machine to ``benchmarks/results/<name>.json`` (a ``name`` with a
+    directory is a path; a trailing ``.json`` is not doubled) and returns the path."""
+    path = RESULTS / f"{name.removesuffix('.json')}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"machine": machine(), "unix_time": time.time(), **payload}
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(payload, indent=1))

@@ -6,11 +6,12 @@
 
 Each run is ``python -m jaxfrenet.train algo=<algo> env.preset=<preset>`` in a
 subprocess (its whole wall-clock is timed, compilation and the final
-test-set evaluation included) writing to ``benchmarks/results/learning/``.
+development-set evaluation included) writing to ``benchmarks/results/learning/``.
 Reported per run: the learning curve (mean training return and success rate
 per chunk), environment steps per second with learning included, wall-clock,
 the time to reach 80 % training success, and the deterministic policy's
-success rate and return on the fixed test set.  For the reference preset the
+success rate and return on the 1000 development-set scenarios (``test_return`` in
+the rows, a name older files share).  For the reference preset the
 returns sit beside the paper's own training logs
 (``paper_code_training_stats.json``): there "MA100" is a mean over 100
 consecutive training episodes.  Our chunk returns are means over the
@@ -107,7 +108,7 @@ def collect(algo: str, preset: str, extra: list[str], run_dir: Path) -> dict:
     if preset == "paper" and algo in PAPER_LOGS:
         row["paper_hours"] = f"{PAPER_LOGS[algo]['hours']:.0f} h"
     print(f"{algo:5s} {preset:9s}: {row['env_steps']:>12,} steps in {total:6.0f} s "
-          f"({row['steps_per_s']:9,.0f} steps/s), test-set success {row['success_rate']:.1%}, "
+          f"({row['steps_per_s']:9,.0f} steps/s), development-set success {row['success_rate']:.1%}, "
           f"return {row['test_return']:.1f}, 80 % training success "
           f"{f'after {t80:.0f} s' if t80 is not None else 'not reached'}", flush=True)
     return row

@@ -70,6 +70,20 @@ def test_the_realism_comparison_pairs_each_scenario_across_settings(tmp_path):
     assert realism.main(["--ideal", str(tmp_path), "--realistic", str(tmp_path)]) == 2
 
 
+def test_a_results_name_may_be_a_path_and_may_end_in_json(tmp_path, monkeypatch):
+    """``--out NAME`` of every benchmark: a bare name lands in benchmarks/results, a path where it
+    says (its folder made), and ``x.json`` is ``x.json``, not ``x.json.json``."""
+    import json
+
+    from benchmarks import _common
+    monkeypatch.setattr(_common, "RESULTS", tmp_path / "results")
+    assert _common.write("bare", {"a": 1}) == tmp_path / "results" / "bare.json"
+    assert _common.write(str(tmp_path / "elsewhere" / "named.json"), {"a": 2}) == tmp_path / "elsewhere" / "named.json"
+    out = json.loads((tmp_path / "elsewhere" / "named.json").read_text())
+    assert out["a"] == 2 and out["machine"]["cores"] >= 1
+    assert sorted(p.name for p in tmp_path.rglob("*.json*")) == ["bare.json", "named.json"]
+
+
 def test_the_peers_benchmark_runs_jaxfrenet_and_reports_a_missing_peer(tmp_path, monkeypatch):
     """benchmarks.peers at one env: both jaxfrenet APIs measured, a peer that cannot be imported listed
     under ``missing`` with its reason (not a crash, no row), the comparison and the docs blocks built."""
