@@ -10,6 +10,8 @@ from pathlib import Path
 
 import jax
 
+from jaxfrenet.runs import cpu_id
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -26,6 +28,7 @@ def machine() -> dict:
         pass
     return {
         "cpu": cpu,
+        "cpu_id": cpu_id(),             # the model name alone does not tell two EPYC generations apart
         "cores": os.cpu_count(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),

@@ -62,15 +62,50 @@ def software() -> dict:
     """The versions and platform a run depends on to be bit-identical (recorded in checkpoints)."""
     return {"jaxfrenet": jaxfrenet.__version__, "jax": jax.__version__, "jaxlib": importlib.metadata.version("jaxlib"),
             "numpy": np.__version__, "python": platform.python_version(), "backend": jax.default_backend(),
-            "machine": platform.machine(), "cpu": platform.processor() or _cpu_model()}
+            "machine": platform.machine(), "cpu": platform.processor() or _cpu_model(), "cpu_id": cpu_id()}
+
+
+def _cpuinfo(text: str | None = None) -> dict[str, str]:
+    """The first processor's ``key: value`` lines of ``/proc/cpuinfo`` (or of ``text``); {} where there is none."""
+    if text is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                text = f.read()
+        except OSError:
+            return {}
+    info = {}
+    for line in text.splitlines():
+        if not line.strip():
+            if info:
+                break
+            continue
+        key, _, value = line.partition(":")
+        info.setdefault(key.strip(), value.strip())
+    return info
 
 
 def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
-    except OSError:
-        return ""
+    return _cpuinfo().get("model name", "")
+
+
+def cpu_id(cpuinfo: str | None = None) -> str:
+    """The CPU as XLA's code generation sees it, e.g. ``"AuthenticAMD family 26 model 2, avx512"``.
+
+    XLA-CPU compiles for the host's instruction set, so two CPUs of one model name ("AMD EPYC")
+    but another generation or vector width take other floating-point paths and learn other
+    figures from the same seed.  ``cpuinfo`` is the text of ``/proc/cpuinfo`` (read when None);
+    the result is empty where there is none (not Linux).
+    """
+    info = _cpuinfo(cpuinfo)
+    if "vendor_id" in info:                             # x86
+        flags = set(info.get("flags", "").split())
+        isa = next((name for name, flag in (("avx512", "avx512f"), ("avx2", "avx2"), ("avx", "avx"))
+                    if flag in flags), "sse")
+        return f"{info['vendor_id']} family {info.get('cpu family', '?')} model {info.get('model', '?')}, {isa}"
+    if "CPU implementer" in info:                       # Arm
+        isa = "sve" if "sve" in info.get("Features", "").split() else "neon"
+        return f"Arm implementer {info['CPU implementer']} part {info.get('CPU part', '?')}, {isa}"
+    return ""
 
 
 def software_comment() -> str:

@@ -43,6 +43,40 @@ def test_checkpoint_round_trip_records_the_software_that_wrote_it(tmp_path):
     assert R.software_differences({**meta["written_by"], "jax": "0.0.1"}) == [f"jax: 0.0.1 -> {jax.__version__}"]
 
 
+X86_CPUINFO = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 25
+model\t\t: 1
+model name\t: AMD EPYC 7B13
+flags\t\t: fpu sse2 avx avx2 fma
+
+processor\t: 1
+vendor_id\t: GenuineIntel
+"""
+ARM_CPUINFO = """processor\t: 0
+BogoMIPS\t: 50.00
+Features\t: fp asimd sve sve2
+CPU implementer\t: 0x41
+CPU part\t: 0xd40
+"""
+
+
+def test_the_cpu_id_tells_apart_cpus_that_share_a_model_name():
+    """XLA-CPU's code (and so a learned figure) follows the CPU's generation and vector width, which
+    the model name "AMD EPYC" does not tell: the record names family, model and instruction set, from
+    the first processor's block, and a resumed run from another one lists it among its differences."""
+    assert R.cpu_id(X86_CPUINFO) == "AuthenticAMD family 25 model 1, avx2"
+    avx512 = X86_CPUINFO.replace("fma", "fma avx512f avx512bw")
+    assert R.cpu_id(avx512) == "AuthenticAMD family 25 model 1, avx512"
+    assert R.cpu_id(ARM_CPUINFO) == "Arm implementer 0x41 part 0xd40, sve"
+    assert R.cpu_id(ARM_CPUINFO.replace(" sve sve2", "")) == "Arm implementer 0x41 part 0xd40, neon"
+    assert R.cpu_id("") == ""
+    now = R.software()
+    assert now["cpu_id"] == R.cpu_id()
+    other = {**now, "cpu_id": "AuthenticAMD family 23 model 49, avx2"}
+    assert R.software_differences(other) == [f"cpu_id: AuthenticAMD family 23 model 49, avx2 -> {now['cpu_id']}"]
+
+
 def test_a_newer_format_version_is_refused_with_a_clear_line(tmp_path):
     path = R.save_checkpoint(tmp_path / "c.jfc", STATE, {})
     _with_header(path, version=99)
