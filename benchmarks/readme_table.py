@@ -274,14 +274,21 @@ def section() -> str:
         out.append("")
     learn = _load("learning")
     if learn:
+        out.append("`python -m benchmarks.learning --budget full`: each learner from its default config, one seed "
+                   "(seed 0), through the training command, its wall-clock from start-up to the final evaluation; "
+                   "success and Average are those of its `best.jfc` (picked on the validation set) on the 1000 "
+                   "development-set scenarios. One seed each: a learner's seed spread is in its "
+                   "[experiments](experiments/index.md) page.")
+        out.append("")
         out.append("| learner (preset) | env steps | wall-clock | env steps/s incl. learning | "
-                   "development-set success | time to 80 % success | the paper's run | measured on |")
-        out.append("|---|---:|---:|---:|---:|---:|---:|---|")
+                   "development-set success | Average | time to 80 % success | the paper's run | measured on |")
+        out.append("|---|---:|---:|---:|---:|---:|---:|---:|---|")
         for r in learn["rows"]:
             t80 = f"{r['time_to_80_s']:.0f} s" if r.get("time_to_80_s") is not None else "not reached"
             cpu = r.get("cpu") or learn.get("machine", {}).get("cpu", "")
+            average = f"{r['average']:.1f}" if r.get("average") is not None else ""
             out.append(f"| {r['algo']} ({r['preset']}) | {_fmt(r['env_steps'])} | {r['wall_s']:.0f} s | "
-                       f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {t80} | "
+                       f"{_fmt(r['steps_per_s'])} | {r['success_rate']:.0%} | {average} | {t80} | "
                        f"{r.get('paper_hours', '')} | {_cpu(cpu)} |")
         out.append("")
         ref = [r for r in learn["rows"] if r["preset"] == "reference"]
