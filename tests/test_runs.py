@@ -308,7 +308,10 @@ def test_a_run_dir_of_an_earlier_format_loads_with_its_config_and_acts_as_it_did
     obs, want = np.load(run_dir / "obs.npy"), np.load(run_dir / "actions.npy")
     got = np.asarray(policy(None, jnp.asarray(obs), jax.random.key(0)))
     assert got.dtype == want.dtype and got.shape == want.shape
-    np.testing.assert_array_equal(got, want)          # bit-identical: the same parameters, the same network
+    # The same parameters through the same network. Not bit-for-bit: the fixture's actions were
+    # computed on another CPU, and XLA-CPU compiles for the host's vector width, which can reorder a dot product's sums
+    # (a few float32 ulps of these [-1, 1] actions); a wrong parameter or layer moves them by far more.
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
 
 
 def test_the_periodic_checkpoints_are_ckpt_and_a_chunk_number_in_order(tmp_path):
