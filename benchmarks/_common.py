@@ -10,25 +10,16 @@ from pathlib import Path
 
 import jax
 
-from jaxfrenet.runs import cpu_id
+from jaxfrenet.runs import cpu_id, cpu_model
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict:
     """What the numbers were measured on."""
-    cpu = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
-        "cpu_id": cpu_id(),             # the model name alone does not tell two EPYC generations apart
+        "cpu": cpu_model() or platform.processor() or "unknown",
+        "cpu_id": cpu_id(),             # the model name alone does not tell two CPU generations apart
         "cores": os.cpu_count(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),

@@ -47,7 +47,8 @@ from jaxfrenet.agents.replay import ReplayBuffer
 from jaxfrenet.env.highway import env_slice
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
-           "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state", "read_arrays"]
+           "best_checkpoint", "chosen_checkpoint", "atomic_write", "load_agent", "policy_state", "read_arrays",
+           "software", "cpu_model", "cpu_id"]
 
 MAGIC = b"JAXFRENET-CHECKPOINT\n"
 VERSION = 2
@@ -62,7 +63,7 @@ def software() -> dict:
     """The versions and platform a run depends on to be bit-identical (recorded in checkpoints)."""
     return {"jaxfrenet": jaxfrenet.__version__, "jax": jax.__version__, "jaxlib": importlib.metadata.version("jaxlib"),
             "numpy": np.__version__, "python": platform.python_version(), "backend": jax.default_backend(),
-            "machine": platform.machine(), "cpu": platform.processor() or _cpu_model(), "cpu_id": cpu_id()}
+            "machine": platform.machine(), "cpu": platform.processor() or cpu_model(), "cpu_id": cpu_id()}
 
 
 def _cpuinfo(text: str | None = None) -> dict[str, str]:
@@ -84,16 +85,17 @@ def _cpuinfo(text: str | None = None) -> dict[str, str]:
     return info
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
+    """The CPU's model name from ``/proc/cpuinfo``; empty where there is none."""
     return _cpuinfo().get("model name", "")
 
 
 def cpu_id(cpuinfo: str | None = None) -> str:
-    """The CPU as XLA's code generation sees it, e.g. ``"AuthenticAMD family 26 model 2, avx512"``.
+    """The CPU as XLA's code generation sees it: ``"<vendor> family <f> model <m>, <isa>"`` on x86.
 
-    XLA-CPU compiles for the host's instruction set, so two CPUs of one model name ("AMD EPYC")
-    but another generation or vector width take other floating-point paths and learn other
-    figures from the same seed.  ``cpuinfo`` is the text of ``/proc/cpuinfo`` (read when None);
+    XLA-CPU compiles for the host's instruction set, so two CPUs that report one model name but
+    differ in generation or vector width can sum in another order and learn other figures from
+    the same seed.  ``cpuinfo`` is the text of ``/proc/cpuinfo`` (read when None);
     the result is empty where there is none (not Linux).
     """
     info = _cpuinfo(cpuinfo)
