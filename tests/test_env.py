@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from conftest import B, compiled_reset, compiled_single_env, compiled_step, folded_rollout, make_env
 
+from jaxfrenet.env._xla_cpu import batch_to_last
 from jaxfrenet.env.highway import env_slice
 from jaxfrenet.env.state import check_params
 from jaxfrenet.sim.road import curvature
@@ -112,6 +113,16 @@ def test_vmapped_single_env_calls_run_the_batched_program(preset, mode):
     # The tick scan carries the batched layout (vehicles x envs), not n copies of one env.
     shapes = _scan_carry_shapes(jax.make_jaxpr(vstep)(ks, state_v, acts, p).jaxpr)
     assert (env.max_vehicles, n) in shapes and (env.max_vehicles, 1) not in shapes
+
+
+@pytest.mark.parametrize("batch", [1, 3, 4, 17, 48])
+@pytest.mark.parametrize("rest", [(), (5,), (20,), (3, 20)])
+def test_the_vmap_rules_batch_axis_move_is_moveaxis_exactly(batch, rest):
+    """The vmap rule's layout change (a reshaped transpose) moves each element where moveaxis does."""
+    x = np.random.default_rng(batch).integers(-2 ** 20, 2 ** 20, (batch,) + rest).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(jax.jit(batch_to_last)(x)), np.moveaxis(x, 0, -1))
+    if rest and batch == 48:          # the split path: [48, ...] -> [3, 16, ...]
+        assert "(3, 16" in str(jax.make_jaxpr(batch_to_last)(x))
 
 
 @pytest.mark.slow

@@ -3,10 +3,10 @@
 XLA on CPU fuses long chains of cheap elementwise ops into every consumer,
 emits reductions over a major axis and plain transposes as slow strided
 loops, and fuses index-array gathers as per-element lookups.  The env's hot
-path goes through the four helpers below instead of the plain ``jnp`` ops;
+path goes through the helpers below instead of the plain ``jnp`` ops;
 each computes exactly the same values (the workarounds are exact
-rearrangements: identity products of finite rows, unrolled min / max / or,
-static slices).
+rearrangements: identity products of finite rows, a reshaped transpose,
+unrolled min / max / or, static slices).
 
 The switch: the environment variable ``JAXFRENET_XLA_CPU_WORKAROUNDS`` read at
 import (default ``1``, on).  With ``0`` every helper is the plain ``jnp`` op,
@@ -20,7 +20,7 @@ import os
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ENABLED", "materialise", "batch_first", "over_vehicles", "take_static", "take_rows"]
+__all__ = ["ENABLED", "materialise", "batch_first", "batch_to_last", "over_vehicles", "take_static", "take_rows"]
 
 ENABLED = os.environ.get("JAXFRENET_XLA_CPU_WORKAROUNDS", "1") != "0"
 
@@ -60,6 +60,26 @@ def batch_first(gate, rows):
     swapped = materialise(gate, lambda: jax.lax.dot_general(
         rows, eye, (((1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST))   # [t, B, F]
     return jnp.swapaxes(swapped, 0, 1)
+
+
+def batch_to_last(x):
+    """``jnp.moveaxis(x, 0, -1)``: a leaf ``[B, ...]`` stacked batch-first, as ``[..., B]``.
+
+    Inside a compiled loop that carries ``x``, XLA-CPU compiles the plain
+    transpose into two strided copies in a row, one undoing the other, each a
+    pass of its own.  With the batch axis first split in two (``[B // k, k,
+    ...]``, a free reshape) the move instead fuses into its consumers.  Exact:
+    elements only move.  ``k`` is the largest divisor of ``B`` up to 16; any
+    split measured alike.
+    """
+    if not ENABLED or x.ndim < 2:
+        return jnp.moveaxis(x, 0, -1)
+    b, rest = x.shape[0], x.shape[1:]
+    k = max((d for d in range(2, 17) if b % d == 0), default=1)
+    if k == 1:
+        return jnp.moveaxis(x, 0, -1)
+    split = x.reshape((b // k, k) + rest)
+    return jnp.transpose(split, tuple(range(2, split.ndim)) + (0, 1)).reshape(rest + (b,))
 
 
 def over_vehicles(op, x):

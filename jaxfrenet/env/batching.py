@@ -11,6 +11,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from jaxfrenet.env._xla_cpu import batch_to_last
 from jaxfrenet.env.state import EnvParams, EnvState
 from jaxfrenet.sim import counter_rng as crng
 
@@ -30,7 +31,7 @@ def as_batch_of_one(state: EnvState) -> EnvState:
 
 def env_last(state: EnvState) -> EnvState:
     """A state stacked batch-first (as ``jax.vmap`` sees it) in the env-axis-last layout."""
-    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state).replace(history=state.history)
+    return jax.tree.map(batch_to_last, state).replace(history=state.history)
 
 
 def batch_leading(state: EnvState) -> EnvState:
