@@ -121,8 +121,8 @@ def test_the_vmap_rules_batch_axis_move_is_moveaxis_exactly(batch, rest):
     """The vmap rule's layout change (a reshaped transpose) moves each element where moveaxis does."""
     x = np.random.default_rng(batch).integers(-2 ** 20, 2 ** 20, (batch,) + rest).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(jax.jit(batch_to_last)(x)), np.moveaxis(x, 0, -1))
-    if rest and batch == 48:          # the split path: [48, ...] -> [3, 16, ...]
-        assert "(3, 16" in str(jax.make_jaxpr(batch_to_last)(x))
+    if rest and batch in (17, 48):    # split [17, ...] -> [17, 1, ...] and [48, ...] -> [3, 16, ...]
+        assert ("(17, 1" if batch == 17 else "(3, 16") in str(jax.make_jaxpr(batch_to_last)(x))
 
 
 @pytest.mark.slow

@@ -69,15 +69,14 @@ def batch_to_last(x):
     transpose into two strided copies in a row, one undoing the other, each a
     pass of its own.  With the batch axis first split in two (``[B // k, k,
     ...]``, a free reshape) the move instead fuses into its consumers.  Exact:
-    elements only move.  ``k`` is the largest divisor of ``B`` up to 16; any
-    split measured alike.
+    elements only move.  ``k`` is the largest divisor of ``B`` up to 16 (1 for
+    a prime ``B``: the 3-d transpose is what counts, and every ``k`` measured
+    alike).
     """
     if not ENABLED or x.ndim < 2:
         return jnp.moveaxis(x, 0, -1)
     b, rest = x.shape[0], x.shape[1:]
-    k = max((d for d in range(2, 17) if b % d == 0), default=1)
-    if k == 1:
-        return jnp.moveaxis(x, 0, -1)
+    k = max(d for d in range(1, 17) if b % d == 0)
     split = x.reshape((b // k, k) + rest)
     return jnp.transpose(split, tuple(range(2, split.ndim)) + (0, 1)).reshape(rest + (b,))
 
