@@ -70,8 +70,8 @@ def batch_to_last(x):
     pass of its own.  With the batch axis first split in two (``[B // k, k,
     ...]``, a free reshape) the move instead fuses into its consumers.  Exact:
     elements only move.  ``k`` is the largest divisor of ``B`` up to 16 (1 for
-    a prime ``B``: the 3-d transpose is what counts, and every ``k`` measured
-    alike).
+    a prime ``B``: the transpose over the extra axis is what counts, and every
+    ``k`` measured alike).
     """
     if not ENABLED or x.ndim < 2:
         return jnp.moveaxis(x, 0, -1)
